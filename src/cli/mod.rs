@@ -1,0 +1,101 @@
+//! The command line: clap derive, one file per subcommand.
+//!
+//! Every option can be given as `--flag`, as an environment variable `SWARMLOC_<FLAG>` (named on
+//! each option in `--help`), or in a TOML file passed with `--config FILE` (see `crate::config`).
+//! Precedence: flag, then environment, then config file, then the built-in default.
+
+pub mod allan;
+pub mod calibrate;
+pub mod demo;
+pub mod evaluate;
+pub mod export;
+pub mod load;
+pub mod serve;
+pub mod simulate;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use crate::telemetry::{self, LogFormat};
+
+/// Positions a UAV swarm from the signal strength of its radio links when GPS fails.
+#[derive(Debug, Parser)]
+#[command(name = "swarmloc", version, about, long_about = None)]
+pub struct Cli {
+    /// TOML configuration file: top-level keys and a table per subcommand, named like the flags
+    /// (e.g. `[serve]` / `bind = "127.0.0.1:8080"`).
+    #[arg(long, global = true, env = "SWARMLOC_CONFIG", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+
+    /// Log format on stderr. Filter with `RUST_LOG` (e.g. `RUST_LOG=swarmloc=debug`).
+    #[arg(long, global = true, env = "SWARMLOC_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Run the ground-station server (HTTP + WebSocket ingestion, live fixes, web map).
+    Serve(serve::ServeArgs),
+    /// Start the server and drive it with a simulated swarm: open the printed URL to watch.
+    Demo(demo::DemoArgs),
+    /// Write a simulated flight as a trace folder.
+    Simulate(simulate::SimulateArgs),
+    /// Replay a trace through each method and score it against truth.
+    Evaluate(evaluate::EvaluateArgs),
+    /// Fit P0 and γ per node from RSSI and true distance; write nodes.csv.
+    Calibrate(calibrate::CalibrateArgs),
+    /// Allan deviation of the channel-model residual; fit σv, σφ and T.
+    Allan(allan::AllanArgs),
+    /// Export the flights stored in a server database as a trace folder.
+    Export(export::ExportArgs),
+    /// Drive a running server with a simulated swarm and report its capacity.
+    Load(load::LoadArgs),
+}
+
+/// Entry point of the binary: config file, logging, dispatch; errors are printed, exit code 1.
+pub fn main() -> ExitCode {
+    let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
+    if let Err(e) = crate::config::apply_config_file(&argv) {
+        eprintln!("error: {e:#}");
+        return ExitCode::from(2);
+    }
+    let cli = Cli::parse_from(argv);
+    telemetry::init(cli.log_format, "info");
+    match run(cli.command) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// Run one subcommand.
+pub fn run(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Serve(a) => serve::run(a),
+        Command::Demo(a) => demo::run(a),
+        Command::Simulate(a) => simulate::run(a),
+        Command::Evaluate(a) => evaluate::run(a),
+        Command::Calibrate(a) => calibrate::run(a),
+        Command::Allan(a) => allan::run(a),
+        Command::Export(a) => export::run(a),
+        Command::Load(a) => load::run(a),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn cli_is_consistent() {
+        Cli::command().debug_assert();
+    }
+}

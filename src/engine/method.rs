@@ -1,0 +1,109 @@
+//! Method names (part of the CLI and JSON interface) and the factory of per-UAV filters.
+
+use std::fmt;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+use super::{EngineConfig, UavFilter, UavIx};
+
+/// The positioning methods. Their names are part of the CLI and JSON interface.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+pub enum MethodKind {
+    /// Plain baseline: invert each sample, 1 s moving mean, least-squares multilateration.
+    #[serde(rename = "baseline")]
+    Baseline,
+    /// The paper's least-squares ranging over the last M samples.
+    #[serde(rename = "ls")]
+    Ls,
+    /// Range EKF, state [d], coloured noise folded into R.
+    #[serde(rename = "ekf-white")]
+    EkfWhite,
+    /// Range EKF, state [d, φ], φ first-order Gauss–Markov (NOTES.md eq. 12–23).
+    #[serde(rename = "ekf-colored")]
+    EkfColored,
+    /// The same with the IMU velocity projected on the line of sight as control input ψ.
+    #[serde(rename = "ekf-colored-imu")]
+    EkfColoredImu,
+    /// Ours: one filter per UAV on position and velocity plus a coloured bias per link.
+    #[serde(rename = "tight")]
+    Tight,
+}
+
+impl MethodKind {
+    /// Every method, in the order reports and tables list them.
+    pub const ALL: [MethodKind; 6] = [
+        MethodKind::Baseline,
+        MethodKind::Ls,
+        MethodKind::EkfWhite,
+        MethodKind::EkfColored,
+        MethodKind::EkfColoredImu,
+        MethodKind::Tight,
+    ];
+
+    pub const fn name(self) -> &'static str {
+        match self {
+            MethodKind::Baseline => "baseline",
+            MethodKind::Ls => "ls",
+            MethodKind::EkfWhite => "ekf-white",
+            MethodKind::EkfColored => "ekf-colored",
+            MethodKind::EkfColoredImu => "ekf-colored-imu",
+            MethodKind::Tight => "tight",
+        }
+    }
+}
+
+impl fmt::Display for MethodKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for MethodKind {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        MethodKind::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            let names: Vec<_> = MethodKind::ALL.iter().map(|m| m.name()).collect();
+            format!("unknown method {s:?}; expected one of {}", names.join(", "))
+        })
+    }
+}
+
+/// How the path-loss exponent γ is obtained.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GammaMode {
+    /// γ from `nodes.csv` / the node registry (or the configured default).
+    #[default]
+    Fixed,
+    /// The paper's damped Gauss–Newton over the last M samples (NOTES.md eq. 24–29).
+    Adaptive,
+}
+
+impl FromStr for GammaMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "fixed" => Ok(GammaMode::Fixed),
+            "adaptive" => Ok(GammaMode::Adaptive),
+            _ => Err(format!("unknown gamma mode {s:?}; expected fixed or adaptive")),
+        }
+    }
+}
+
+impl fmt::Display for GammaMode {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(match self {
+            GammaMode::Fixed => "fixed",
+            GammaMode::Adaptive => "adaptive",
+        })
+    }
+}
+
+/// A fresh filter for a newly seen UAV running the configured method.
+pub fn new_filter(config: &EngineConfig, uav: UavIx) -> Box<dyn UavFilter> {
+    match config.method {
+        MethodKind::Tight => Box::new(super::tight::TightUav::new(config, uav)),
+        m => Box::new(super::range::RangeUav::new(config, uav, m)),
+    }
+}

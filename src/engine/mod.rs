@@ -1,0 +1,248 @@
+//! The engine: per-UAV and per-link filter state behind one causal streaming API.
+//!
+//! Inputs are pushed in time order ([`Input`]); outputs are range estimates (per report) and
+//! fixes (on demand, [`Engine::fix`]). The server feeds it report by report; `evaluate` is a loop
+//! over the very same calls (see `crate::eval`), so the live path and the replay path are one.
+//!
+//! Ids are interned: nodes get a [`NodeIx`] when the engine is built (or when added), UAVs a
+//! [`UavIx`] the first time they are seen. The hot path works on indices only.
+
+pub mod method;
+pub mod nodes;
+pub mod range;
+pub mod tight;
+
+use std::collections::HashMap;
+
+use nalgebra::{Matrix3, Vector3};
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+pub use method::{GammaMode, MethodKind};
+pub use nodes::{NodeIx, NodeTable};
+
+use crate::estimation::params::NoiseParams;
+use crate::model::NodeSpec;
+
+/// Index of a UAV inside one [`Engine`].
+pub type UavIx = u32;
+
+/// Engine configuration: which method, how γ is handled, noise parameters and fix rules.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct EngineConfig {
+    pub method: MethodKind,
+    pub gamma: GammaMode,
+    pub noise: NoiseParams,
+    /// Window M of the least-squares ranging and of adaptive γ, in seconds of data.
+    pub window_s: f64,
+    /// A link counts as fresh for a fix when its last report is at most this old (s).
+    pub link_timeout_s: f64,
+    /// Fewest fresh links for a fix (3 needs an altitude or yields the above-the-nodes solution).
+    pub min_links: usize,
+    /// P0 (dBm) assumed for a node whose `p0_dbm` is unknown.
+    pub default_p0_dbm: f64,
+    /// γ assumed for a node whose `gamma` is unknown.
+    pub default_gamma: f64,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        Self {
+            method: MethodKind::Tight,
+            gamma: GammaMode::Fixed,
+            noise: NoiseParams::default(),
+            window_s: 1.0,
+            link_timeout_s: 1.0,
+            min_links: 3,
+            default_p0_dbm: -40.0,
+            default_gamma: 2.0,
+        }
+    }
+}
+
+/// One input, in time order.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Input {
+    /// Node `node` heard UAV `uav` at `t` with `rssi_dbm`.
+    Rssi { t: f64, uav: UavIx, node: NodeIx, rssi_dbm: f64 },
+    /// The UAV's inertial velocity (ENU m/s) and optional barometric altitude (m).
+    Imu { t: f64, uav: UavIx, vel: Vector3<f64>, alt: Option<f64> },
+    /// A moving reference node's position.
+    NodePos { t: f64, node: NodeIx, pos: Vector3<f64> },
+    /// A trusted position of the UAV (GPS still working; `evaluate --calibrate-seconds`).
+    Gps { t: f64, uav: UavIx, pos: Vector3<f64> },
+}
+
+impl Input {
+    pub fn t(&self) -> f64 {
+        match *self {
+            Input::Rssi { t, .. } | Input::Imu { t, .. } | Input::NodePos { t, .. } | Input::Gps { t, .. } => t,
+        }
+    }
+}
+
+/// The range estimate of one link after a report.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RangeEstimate {
+    pub t: f64,
+    pub uav: UavIx,
+    pub node: NodeIx,
+    pub d_m: f64,
+    pub sigma_m: f64,
+}
+
+/// A position fix of one UAV.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fix {
+    pub t: f64,
+    pub uav: UavIx,
+    /// ENU position (m).
+    pub pos: Vector3<f64>,
+    /// Position covariance (m²), symmetric positive (semi-)definite.
+    pub cov: Matrix3<f64>,
+    /// Number of links that contributed.
+    pub links: u32,
+    /// Geometric dilution of precision of those links (NaN-free; `f64::INFINITY` never stored).
+    pub gdop: f64,
+    pub method: MethodKind,
+}
+
+impl Fix {
+    /// Covariance as API.md's `[sxx, syy, szz, sxy, sxz, syz]`.
+    pub fn cov6(&self) -> [f64; 6] {
+        let c = &self.cov;
+        [c[(0, 0)], c[(1, 1)], c[(2, 2)], c[(0, 1)], c[(0, 2)], c[(1, 2)]]
+    }
+}
+
+/// Why a UAV has no fix at a given time: a reason, never a made-up position.
+#[derive(Debug, Clone, PartialEq, Error, Serialize)]
+#[serde(tag = "reason", rename_all = "snake_case")]
+pub enum NoFix {
+    #[error("too few fresh links: {have} of {need}")]
+    TooFewLinks { have: usize, need: usize },
+    #[error("geometry is singular or degenerate")]
+    SingularGeometry,
+    #[error("solver did not converge")]
+    NotConverged,
+    #[error("filter not yet initialised")]
+    NotInitialised,
+    #[error("numerical failure: {0}")]
+    Numerical(String),
+    #[error("method {0} is not available")]
+    Unavailable(&'static str),
+}
+
+/// Errors in using the engine (as opposed to [`NoFix`], which is a normal outcome).
+#[derive(Debug, Clone, PartialEq, Error)]
+pub enum EngineError {
+    #[error("unknown node index {0}")]
+    UnknownNode(NodeIx),
+    #[error("unknown UAV index {0}")]
+    UnknownUav(UavIx),
+    #[error("node {node:?}: {problem}")]
+    BadNode { node: String, problem: String },
+}
+
+/// Per-UAV filter: one implementation per method family. Object-safe; one box per UAV.
+pub trait UavFilter: Send {
+    /// Apply one RSSI report; return the link's range estimate after it (implied range for
+    /// filters without range states), or `None` when the link has none yet.
+    fn on_rssi(&mut self, nodes: &NodeTable, t: f64, node: NodeIx, rssi_dbm: f64) -> Option<RangeEstimate>;
+    /// Apply an inertial velocity / barometric altitude sample.
+    fn on_imu(&mut self, nodes: &NodeTable, t: f64, vel: Vector3<f64>, alt: Option<f64>);
+    /// Apply a trusted position (GPS working): used to calibrate links / initialise.
+    fn on_gps(&mut self, nodes: &NodeTable, t: f64, pos: Vector3<f64>);
+    /// The position at time `t` from everything pushed so far (never from later data).
+    fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix>;
+}
+
+/// Owns the node table and one filter per UAV; the causal streaming API.
+pub struct Engine {
+    config: EngineConfig,
+    nodes: NodeTable,
+    uav_names: Vec<String>,
+    uav_index: HashMap<String, UavIx>,
+    uavs: Vec<Box<dyn UavFilter>>,
+}
+
+impl Engine {
+    /// Build an engine over the given nodes.
+    pub fn new(config: EngineConfig, nodes: &[NodeSpec]) -> Result<Self, EngineError> {
+        let table = NodeTable::new(nodes, &config)?;
+        Ok(Self { config, nodes: table, uav_names: Vec::new(), uav_index: HashMap::new(), uavs: Vec::new() })
+    }
+
+    pub fn config(&self) -> &EngineConfig {
+        &self.config
+    }
+
+    pub fn nodes(&self) -> &NodeTable {
+        &self.nodes
+    }
+
+    /// Add or replace a node (server: `PUT /api/v1/nodes/{node}`); returns its index.
+    pub fn upsert_node(&mut self, spec: &NodeSpec) -> Result<NodeIx, EngineError> {
+        self.nodes.upsert(spec, &self.config)
+    }
+
+    pub fn node_ix(&self, name: &str) -> Option<NodeIx> {
+        self.nodes.index(name)
+    }
+
+    /// The index of UAV `name`, registering it (with a fresh filter) on first sight.
+    pub fn uav_ix(&mut self, name: &str) -> UavIx {
+        if let Some(&ix) = self.uav_index.get(name) {
+            return ix;
+        }
+        let ix = self.uavs.len() as UavIx;
+        self.uav_names.push(name.to_owned());
+        self.uav_index.insert(name.to_owned(), ix);
+        self.uavs.push(method::new_filter(&self.config, ix));
+        ix
+    }
+
+    pub fn uav_name(&self, ix: UavIx) -> Option<&str> {
+        self.uav_names.get(ix as usize).map(String::as_str)
+    }
+
+    pub fn uav_count(&self) -> usize {
+        self.uavs.len()
+    }
+
+    /// Push one input (in time order). Returns the range estimate an RSSI report produced.
+    pub fn push(&mut self, input: &Input) -> Result<Option<RangeEstimate>, EngineError> {
+        match *input {
+            Input::Rssi { t, uav, node, rssi_dbm } => {
+                if node as usize >= self.nodes.len() {
+                    return Err(EngineError::UnknownNode(node));
+                }
+                let f = self.uavs.get_mut(uav as usize).ok_or(EngineError::UnknownUav(uav))?;
+                Ok(f.on_rssi(&self.nodes, t, node, rssi_dbm))
+            }
+            Input::Imu { t, uav, vel, alt } => {
+                let f = self.uavs.get_mut(uav as usize).ok_or(EngineError::UnknownUav(uav))?;
+                f.on_imu(&self.nodes, t, vel, alt);
+                Ok(None)
+            }
+            Input::NodePos { t, node, pos } => {
+                self.nodes.push_position(node, t, pos)?;
+                Ok(None)
+            }
+            Input::Gps { t, uav, pos } => {
+                let f = self.uavs.get_mut(uav as usize).ok_or(EngineError::UnknownUav(uav))?;
+                f.on_gps(&self.nodes, t, pos);
+                Ok(None)
+            }
+        }
+    }
+
+    /// The fix of `uav` at time `t` from everything pushed so far.
+    pub fn fix(&mut self, uav: UavIx, t: f64) -> Result<Fix, NoFix> {
+        match self.uavs.get_mut(uav as usize) {
+            Some(f) => f.fix(&self.nodes, t),
+            None => Err(NoFix::NotInitialised),
+        }
+    }
+}

@@ -1,0 +1,160 @@
+//! The reference-node table: positions (static, or a moving node's track interpolated linearly in
+//! time from what has been pushed so far) and calibrated channel parameters.
+
+use std::collections::HashMap;
+
+use nalgebra::Vector3;
+
+use super::{EngineConfig, EngineError};
+use crate::estimation::channel::Channel;
+use crate::model::NodeSpec;
+
+/// Index of a node inside one engine.
+pub type NodeIx = u32;
+
+/// How many recent positions of a moving node are kept for interpolation.
+const TRACK_KEEP: usize = 256;
+
+#[derive(Debug, Clone)]
+pub struct NodeEntry {
+    pub name: String,
+    /// Fixed position, or `None` for a moving node.
+    pub fixed: Option<Vector3<f64>>,
+    /// Recent (t, position) of a moving node, in time order.
+    pub track: Vec<(f64, Vector3<f64>)>,
+    /// Channel with configured defaults substituted for unknown values.
+    pub channel: Channel,
+    /// Whether P0 / γ were given (calibrated) rather than defaulted.
+    pub p0_known: bool,
+    pub gamma_known: bool,
+}
+
+impl NodeEntry {
+    /// Position at time `t` (causal: beyond the last known sample the last position is held).
+    pub fn position_at(&self, t: f64) -> Option<Vector3<f64>> {
+        if let Some(p) = self.fixed {
+            return Some(p);
+        }
+        let tr = &self.track;
+        let last = tr.last()?;
+        if t >= last.0 {
+            return Some(last.1);
+        }
+        let i = tr.partition_point(|(ti, _)| *ti <= t);
+        if i == 0 {
+            return Some(tr[0].1);
+        }
+        let (t0, p0) = tr[i - 1];
+        let (t1, p1) = tr[i];
+        let w = if t1 > t0 { (t - t0) / (t1 - t0) } else { 1.0 };
+        Some(p0 + (p1 - p0) * w)
+    }
+}
+
+/// All reference nodes of one engine.
+#[derive(Debug, Clone, Default)]
+pub struct NodeTable {
+    entries: Vec<NodeEntry>,
+    index: HashMap<String, NodeIx>,
+}
+
+impl NodeTable {
+    pub fn new(specs: &[NodeSpec], config: &EngineConfig) -> Result<Self, EngineError> {
+        let mut t = NodeTable::default();
+        for s in specs {
+            t.upsert(s, config)?;
+        }
+        Ok(t)
+    }
+
+    fn entry_from(spec: &NodeSpec, config: &EngineConfig) -> Result<NodeEntry, EngineError> {
+        let bad = |problem: &str| EngineError::BadNode { node: spec.node.clone(), problem: problem.into() };
+        let fixed = match spec.pos {
+            Some(p) if p.iter().all(|v| v.is_finite()) => Some(Vector3::new(p[0], p[1], p[2])),
+            Some(_) => return Err(bad("position must be finite")),
+            None => None,
+        };
+        if let Some(g) = spec.gamma
+            && !(g.is_finite() && g > 0.0)
+        {
+            return Err(bad("gamma must be a positive finite number"));
+        }
+        if let Some(p0) = spec.p0_dbm
+            && !p0.is_finite()
+        {
+            return Err(bad("p0_dbm must be finite"));
+        }
+        Ok(NodeEntry {
+            name: spec.node.clone(),
+            fixed,
+            track: Vec::new(),
+            channel: Channel::new(
+                spec.p0_dbm.unwrap_or(config.default_p0_dbm),
+                spec.gamma.unwrap_or(config.default_gamma),
+            ),
+            p0_known: spec.p0_dbm.is_some(),
+            gamma_known: spec.gamma.is_some(),
+        })
+    }
+
+    /// Add a node or replace its declaration (its track so far is kept).
+    pub fn upsert(&mut self, spec: &NodeSpec, config: &EngineConfig) -> Result<NodeIx, EngineError> {
+        let mut entry = Self::entry_from(spec, config)?;
+        if let Some(&ix) = self.index.get(&spec.node) {
+            entry.track = std::mem::take(&mut self.entries[ix as usize].track);
+            self.entries[ix as usize] = entry;
+            return Ok(ix);
+        }
+        let ix = self.entries.len() as NodeIx;
+        self.index.insert(spec.node.clone(), ix);
+        self.entries.push(entry);
+        Ok(ix)
+    }
+
+    pub fn push_position(&mut self, node: NodeIx, t: f64, pos: Vector3<f64>) -> Result<(), EngineError> {
+        let e = self.entries.get_mut(node as usize).ok_or(EngineError::UnknownNode(node))?;
+        if let Some(last) = e.track.last()
+            && t < last.0
+        {
+            // Out of order: insert in place (rare; the server's reorder window handles most).
+            let i = e.track.partition_point(|(ti, _)| *ti <= t);
+            e.track.insert(i, (t, pos));
+            return Ok(());
+        }
+        if e.track.len() >= 2 * TRACK_KEEP {
+            e.track.drain(..TRACK_KEEP);
+        }
+        e.track.push((t, pos));
+        Ok(())
+    }
+
+    pub fn index(&self, name: &str) -> Option<NodeIx> {
+        self.index.get(name).copied()
+    }
+
+    pub fn len(&self) -> usize {
+        self.entries.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.entries.is_empty()
+    }
+
+    pub fn get(&self, ix: NodeIx) -> Option<&NodeEntry> {
+        self.entries.get(ix as usize)
+    }
+
+    pub fn entries(&self) -> &[NodeEntry] {
+        &self.entries
+    }
+
+    /// Position of node `ix` at time `t`, if known.
+    pub fn position_at(&self, ix: NodeIx, t: f64) -> Option<Vector3<f64>> {
+        self.entries.get(ix as usize)?.position_at(t)
+    }
+
+    /// Channel of node `ix` (configured defaults substituted for unknowns).
+    pub fn channel(&self, ix: NodeIx) -> Channel {
+        self.entries[ix as usize].channel
+    }
+}

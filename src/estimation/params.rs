@@ -1,0 +1,39 @@
+//! Noise parameters of the channel and motion models (NOTES.md eq. 8–13), with documented defaults.
+//!
+//! They come from configuration or from `swarmloc allan`'s fit of NOTES.md eq. 6–11.
+
+use serde::{Deserialize, Serialize};
+
+/// Noise parameters shared by the range filters and the tight filter.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct NoiseParams {
+    /// White RSS noise standard deviation σv (dB), per sample.
+    pub sigma_v_db: f64,
+    /// Stationary standard deviation σφ (dB) of the Gauss–Markov shadowing φ.
+    pub sigma_phi_db: f64,
+    /// Correlation time T = 1/β (s) of φ.
+    pub tau_s: f64,
+    /// Range random-walk intensity q_d (m²/s): `Var[w] = q_d·Δ` (NOTES.md eq. 12).
+    pub q_d: f64,
+}
+
+impl Default for NoiseParams {
+    /// Defaults: see the README section "Noise parameters" for where each value comes from.
+    fn default() -> Self {
+        Self { sigma_v_db: 2.0, sigma_phi_db: 4.0, tau_s: 5.0, q_d: 4.0 }
+    }
+}
+
+impl NoiseParams {
+    /// Total RSS variance when φ is folded into the white noise (the paper's "white-noise model").
+    pub fn folded_variance_db2(&self) -> f64 {
+        self.sigma_v_db * self.sigma_v_db + self.sigma_phi_db * self.sigma_phi_db
+    }
+
+    /// Gauss–Markov coefficient a = e^{−Δ/T} and driving-noise variance σφ²(1 − a²) for step Δ.
+    pub fn gauss_markov_step(&self, dt: f64) -> (f64, f64) {
+        let a = (-dt.max(0.0) / self.tau_s.max(1e-9)).exp();
+        (a, self.sigma_phi_db * self.sigma_phi_db * (1.0 - a * a))
+    }
+}

@@ -1,0 +1,1 @@
+//! Tokens, roles, rate limits and the bind policy. (Skeleton: to be written.)

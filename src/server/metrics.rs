@@ -1,0 +1,1 @@
+//! Prometheus metrics. (Skeleton: to be written.)

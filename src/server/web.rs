@@ -1,0 +1,1 @@
+//! The embedded web map (files of `static/`). (Skeleton: to be written.)
