@@ -22,6 +22,7 @@ pub use method::{GammaMode, MethodKind};
 pub use nodes::{NodeIx, NodeTable};
 
 use crate::estimation::params::NoiseParams;
+use crate::estimation::tight::TightParams;
 use crate::model::NodeSpec;
 
 /// Index of a UAV inside one [`Engine`].
@@ -44,6 +45,9 @@ pub struct EngineConfig {
     pub default_p0_dbm: f64,
     /// γ assumed for a node whose `gamma` is unknown.
     pub default_gamma: f64,
+    /// Tuning of the `tight` filter (motion model, gates, IMU/baro models); documented defaults.
+    #[serde(default)]
+    pub tight: TightParams,
 }
 
 impl Default for EngineConfig {
@@ -57,6 +61,7 @@ impl Default for EngineConfig {
             min_links: 3,
             default_p0_dbm: -40.0,
             default_gamma: 2.0,
+            tight: TightParams::default(),
         }
     }
 }

@@ -1,27 +1,288 @@
-//! The `tight` method: one filter per UAV on position and velocity plus a coloured bias per link,
-//! updated directly by every RSSI report. (Skeleton: to be written.)
+//! The `tight` method's adapter: owns one [`TightFilter`] per UAV, assigns link-bias slots to
+//! nodes, initialises the filter from the first reports, applies the silence rule and answers
+//! fixes (propagated to the requested time without touching the state). The math is in
+//! `crate::estimation::tight` (NOTES.md eq. 4–5, 8–11 in one position filter).
+//!
+//! Slots: a node gets a bias slot on first sight. When more than [`MAX_LINKS`] nodes are heard,
+//! the slot unheard for longest is recycled: its bias restarts at zero with the stationary
+//! variance (so a UAV hearing more than `MAX_LINKS` nodes keeps the most recent ones).
 
-use nalgebra::Vector3;
+use nalgebra::{Matrix3, Vector3};
 
-use super::{EngineConfig, Fix, NoFix, NodeIx, NodeTable, RangeEstimate, UavFilter, UavIx};
+use super::{EngineConfig, Fix, MethodKind, NoFix, NodeIx, NodeTable, RangeEstimate, UavFilter, UavIx};
+use crate::estimation::channel::Channel;
+use crate::estimation::params::NoiseParams;
+use crate::estimation::tight::{InitLink, MAX_LINKS, TightFilter, TightParams, multilaterate};
+
+/// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
+pub const GDOP_CAP: f64 = 1e6;
+
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    node: Option<NodeIx>,
+    last_t: f64,
+    /// Initialisation accumulator: sum of RSS and count since the window began.
+    sum: f64,
+    n: u32,
+}
+
+const EMPTY: Slot = Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0 };
 
 pub struct TightUav {
-    _uav: UavIx,
+    uav: UavIx,
+    params: TightParams,
+    noise: NoiseParams,
+    link_timeout_s: f64,
+    min_links: usize,
+    filter: Option<Box<TightFilter>>,
+    slots: [Slot; MAX_LINKS],
+    /// Start of the initialisation window.
+    window_start: Option<f64>,
+    /// Time of the last RSSI report or GPS position.
+    last_obs_t: f64,
+    /// Last barometric altitude (t, alt).
+    baro: Option<(f64, f64)>,
+    /// Why the last filter was dropped, until a new one is initialised.
+    failure: Option<String>,
 }
 
 impl TightUav {
-    pub fn new(_config: &EngineConfig, uav: UavIx) -> Self {
-        Self { _uav: uav }
+    pub fn new(config: &EngineConfig, uav: UavIx) -> Self {
+        Self {
+            uav,
+            params: config.tight,
+            noise: config.noise,
+            link_timeout_s: config.link_timeout_s,
+            min_links: config.min_links.max(1),
+            filter: None,
+            slots: [EMPTY; MAX_LINKS],
+            window_start: None,
+            last_obs_t: f64::NEG_INFINITY,
+            baro: None,
+            failure: None,
+        }
+    }
+
+    /// White RSS variance per report: σv² plus integer-dBm quantisation (1/12 dB²).
+    fn r_db2(&self) -> f64 {
+        self.noise.sigma_v_db.powi(2) + 1.0 / 12.0
+    }
+
+    /// The slot of `node`, assigning (or recycling the longest-unheard) one on first sight.
+    fn slot_for(&mut self, node: NodeIx) -> usize {
+        if let Some(i) = self.slots.iter().position(|s| s.node == Some(node)) {
+            return i;
+        }
+        let i = match self.slots.iter().position(|s| s.node.is_none()) {
+            Some(i) => i,
+            None => {
+                let mut oldest = 0;
+                for (i, s) in self.slots.iter().enumerate() {
+                    if s.last_t < self.slots[oldest].last_t {
+                        oldest = i;
+                    }
+                }
+                if let Some(f) = self.filter.as_mut() {
+                    f.reset_link(oldest);
+                }
+                oldest
+            }
+        };
+        self.slots[i] = Slot { node: Some(node), ..EMPTY };
+        i
+    }
+
+    fn drop_filter(&mut self, why: Option<String>) {
+        self.filter = None;
+        self.window_start = None;
+        for s in &mut self.slots {
+            s.sum = 0.0;
+            s.n = 0;
+        }
+        if why.is_some() {
+            self.failure = why;
+        }
+    }
+
+    fn fresh_baro(&self, t: f64) -> Option<f64> {
+        self.baro.filter(|(tb, _)| t - tb <= self.params.silence_s).map(|(_, a)| a)
+    }
+
+    /// Initialise from the accumulated window when it is long enough and has enough links.
+    fn try_init(&mut self, nodes: &NodeTable, t: f64) {
+        let Some(start) = self.window_start else { return };
+        let mut links = [None; MAX_LINKS];
+        let mut count = 0;
+        for (i, s) in self.slots.iter().enumerate() {
+            let (Some(node), true) = (s.node, s.n > 0) else { continue };
+            let (Some(pos), Some(entry)) = (nodes.position_at(node, t), nodes.get(node)) else { continue };
+            let sigma_db = (self.noise.sigma_v_db.powi(2) / s.n as f64 + self.noise.sigma_phi_db.powi(2) + 1.0 / 12.0).sqrt();
+            links[i] = Some(InitLink { node: pos, channel: entry.channel, rssi_dbm: s.sum / s.n as f64, sigma_db });
+            count += 1;
+        }
+        if count < self.min_links || t - start < self.params.init_window_s {
+            // A window that has run far too long without enough links starts over.
+            if t - start > 2.0 * self.params.init_window_s + self.link_timeout_s {
+                self.drop_filter(None);
+            }
+            return;
+        }
+        let mut buf = [InitLink { node: Vector3::zeros(), channel: Channel::new(0.0, 2.0), rssi_dbm: 0.0, sigma_db: 1.0 }; MAX_LINKS];
+        let mut m = 0;
+        for l in links.iter().flatten() {
+            buf[m] = *l;
+            m += 1;
+        }
+        let baro = self.fresh_baro(t);
+        let alt = baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
+        // Weak prior: anywhere within a few hundred metres of the nodes.
+        let prior = 300.0;
+        match multilaterate(&buf[..m], alt, prior, self.params.min_distance_m) {
+            Ok(sol) => {
+                let floor = self.params.init_pos_sigma_floor_m.powi(2);
+                let mut cov = sol.cov * 2.0;
+                for i in 0..3 {
+                    cov[(i, i)] = cov[(i, i)].max(floor);
+                }
+                let mut f = TightFilter::new(t, sol.pos, cov, self.params, self.noise);
+                if let Some(a) = baro
+                    && let Err(e) = f.update_altitude(a)
+                {
+                    self.drop_filter(Some(e.to_string()));
+                    return;
+                }
+                self.filter = Some(Box::new(f));
+                self.failure = None;
+            }
+            Err(e) => self.drop_filter(Some(format!("initialisation: {e}"))),
+        }
+    }
+
+    fn fresh_links(&self, t: f64) -> usize {
+        self.slots.iter().filter(|s| s.node.is_some() && t - s.last_t <= self.link_timeout_s && s.last_t <= t).count()
+    }
+
+    /// GDOP of the fresh links' lines of sight (plus the vertical when a baro is fresh).
+    fn gdop(&self, nodes: &NodeTable, t: f64, pos: &Vector3<f64>) -> f64 {
+        let mut g = Matrix3::zeros();
+        for s in &self.slots {
+            let Some(node) = s.node else { continue };
+            if !(t - s.last_t <= self.link_timeout_s && s.last_t <= t) {
+                continue;
+            }
+            let Some(r) = nodes.position_at(node, t) else { continue };
+            let d = pos - r;
+            let n = d.norm();
+            if n > 1e-9 {
+                let u = d / n;
+                g += u * u.transpose();
+            }
+        }
+        if self.fresh_baro(t).is_some() {
+            g[(2, 2)] += 1.0;
+        }
+        match g.try_inverse() {
+            Some(inv) if inv.trace().is_finite() && inv.trace() >= 0.0 => inv.trace().sqrt().min(GDOP_CAP),
+            _ => GDOP_CAP,
+        }
     }
 }
 
 impl UavFilter for TightUav {
-    fn on_rssi(&mut self, _nodes: &NodeTable, _t: f64, _node: NodeIx, _rssi_dbm: f64) -> Option<RangeEstimate> {
-        None
+    fn on_rssi(&mut self, nodes: &NodeTable, t: f64, node: NodeIx, rssi_dbm: f64) -> Option<RangeEstimate> {
+        // Non-finite values are rejected by trace/API validation before they reach the engine.
+        if !(t.is_finite() && rssi_dbm.is_finite()) {
+            return None;
+        }
+        let (pos, entry) = (nodes.position_at(node, t)?, nodes.get(node)?);
+        if t - self.last_obs_t > self.params.silence_s && self.filter.is_some() {
+            self.drop_filter(None);
+        }
+        let slot = self.slot_for(node);
+        self.slots[slot].last_t = t;
+        self.last_obs_t = self.last_obs_t.max(t);
+        if self.filter.is_none() {
+            self.window_start.get_or_insert(t);
+            self.slots[slot].sum += rssi_dbm;
+            self.slots[slot].n += 1;
+            self.try_init(nodes, t);
+            let f = self.filter.as_ref()?;
+            let (d, sigma) = f.implied_range(&pos);
+            return Some(RangeEstimate { t, uav: self.uav, node, d_m: d, sigma_m: sigma });
+        }
+        let r = self.r_db2();
+        let f = self.filter.as_mut()?;
+        let res = f.predict(t).and_then(|_| f.update_rssi(slot, &pos, &entry.channel, rssi_dbm, r));
+        if let Err(e) = res {
+            self.drop_filter(Some(e.to_string()));
+            return None;
+        }
+        let (d, sigma) = f.implied_range(&pos);
+        Some(RangeEstimate { t, uav: self.uav, node, d_m: d, sigma_m: sigma })
     }
-    fn on_imu(&mut self, _nodes: &NodeTable, _t: f64, _vel: Vector3<f64>, _alt: Option<f64>) {}
-    fn on_gps(&mut self, _nodes: &NodeTable, _t: f64, _pos: Vector3<f64>) {}
-    fn fix(&mut self, _nodes: &NodeTable, _t: f64) -> Result<Fix, NoFix> {
-        Err(NoFix::Unavailable("tight"))
+
+    fn on_imu(&mut self, _nodes: &NodeTable, t: f64, vel: Vector3<f64>, alt: Option<f64>) {
+        if let Some(a) = alt.filter(|a| a.is_finite())
+            && t.is_finite()
+        {
+            self.baro = Some((t, a));
+        }
+        let Some(f) = self.filter.as_mut() else { return };
+        let mut res = f.predict(t);
+        if res.is_ok() && vel.iter().all(|v| v.is_finite()) {
+            res = f.update_velocity(&vel);
+        }
+        if let (Ok(()), Some(a)) = (&res, alt.filter(|a| a.is_finite())) {
+            res = f.update_altitude(a);
+        }
+        if let Err(e) = res {
+            self.drop_filter(Some(e.to_string()));
+        }
+    }
+
+    fn on_gps(&mut self, _nodes: &NodeTable, t: f64, pos: Vector3<f64>) {
+        if !(t.is_finite() && pos.iter().all(|v| v.is_finite())) {
+            return;
+        }
+        if t - self.last_obs_t > self.params.silence_s {
+            self.drop_filter(None);
+        }
+        self.last_obs_t = self.last_obs_t.max(t);
+        match self.filter.as_mut() {
+            None => {
+                let cov = Matrix3::identity() * self.params.gps_sigma_m.powi(2);
+                self.filter = Some(Box::new(TightFilter::new(t, pos, cov, self.params, self.noise)));
+                self.window_start = None;
+                self.failure = None;
+            }
+            Some(f) => {
+                if let Err(e) = f.predict(t).and_then(|_| f.update_position(&pos)) {
+                    self.drop_filter(Some(e.to_string()));
+                }
+            }
+        }
+    }
+
+    fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix> {
+        let fresh = self.fresh_links(t);
+        let Some(f) = self.filter.as_ref() else {
+            if let Some(why) = &self.failure {
+                return Err(NoFix::Numerical(why.clone()));
+            }
+            let heard = self.slots.iter().filter(|s| s.n > 0).count();
+            if heard < self.min_links {
+                return Err(NoFix::TooFewLinks { have: heard, need: self.min_links });
+            }
+            return Err(NoFix::NotInitialised);
+        };
+        if !(t.is_finite() && t - self.last_obs_t <= self.params.silence_s) {
+            return Err(NoFix::TooFewLinks { have: fresh, need: self.min_links });
+        }
+        let (pos, cov) = f.position_at(t);
+        if !(pos.iter().all(|v| v.is_finite()) && cov.iter().all(|v| v.is_finite())) {
+            return Err(NoFix::Numerical("non-finite position".into()));
+        }
+        let gdop = self.gdop(nodes, t, &pos);
+        Ok(Fix { t, uav: self.uav, pos, cov, links: fresh as u32, gdop, method: MethodKind::Tight })
     }
 }

@@ -1,1 +1,345 @@
-//! (to be written)
+//! The `tight` filter: one extended Kalman filter per UAV on position and velocity plus a coloured
+//! bias per link, updated directly with every RSS report (no intermediate range).
+//!
+//! State (`NX` = 10 + [`MAX_LINKS`]):
+//! ```text
+//!   x = [ p (3) | v (3) | b_imu (3) | z_off (1) | b_1 … b_MAX_LINKS ]
+//! ```
+//! - Motion: nearly-constant velocity driven by white acceleration of PSD q (per axis,
+//!   `TightParams::accel_psd_h/v`): `p ← p + Δ·v`, `Q_pp = qΔ³/3, Q_pv = qΔ²/2, Q_vv = qΔ`.
+//! - Link bias b_j: first-order Gauss–Markov in dB, NOTES.md eq. 8–11: `b ← a·b + w`,
+//!   `a = e^{−Δ/T}`, `Var w = σφ²(1 − a²)` (σφ, T from [`NoiseParams`]).
+//! - IMU velocity bias b_imu and barometric offset z_off: Gauss–Markov too, with long correlation
+//!   times (a slow drift that stays bounded when the sensor is absent).
+//! - RSS measurement, NOTES.md eq. 4–5 with φ as a state:
+//!   `y = P0_j − 10γ_j·log10 ‖p − r_j‖ + b_j + v`, `H = [−10γ/(ln10·d²)·(p − r_j)ᵀ, 0…, 1 (b_j)]`,
+//!   `R = σv² + 1/12` (integer-dBm quantisation).
+//! - IMU: `v_imu = v + b_imu + n`; baro: `alt = p_z + z_off + n`; GPS: `pos = p + n`.
+//!
+//! Every measurement is a scalar update with a sparse row `H` (≤ 4 non-zeros), done as the
+//! symmetric rank-1 form `P ← P − (PHᵀ)(PHᵀ)ᵀ/S` (equal to the Joseph form for the optimal gain,
+//! and exactly symmetric in floating point); the predict applies the structured `F` as row and
+//! column operations. No heap allocation anywhere. After each step the state is checked finite and
+//! the covariance diagonal positive; a failure is a [`NumError`], never a NaN.
+//!
+//! Gating (NOTES.md "pitfalls"): deep fades are one-sided, so only innovations far *below* the
+//! prediction are rejected, and never more than `fade_max_consecutive` in a row on one link (then
+//! they are used down-weighted to the gate); high innovations are Huber down-weighted, never
+//! rejected.
+
+mod init;
+mod params;
+
+pub use init::{InitLink, InitSolution, multilaterate};
+pub use params::TightParams;
+
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+
+use super::NumError;
+use super::channel::{Channel, LN10};
+use super::params::NoiseParams;
+
+/// Number of link-bias slots (≥ 12: the real traces have 12 nodes).
+pub const MAX_LINKS: usize = 16;
+/// Index of p in the state.
+pub const IP: usize = 0;
+/// Index of v.
+pub const IV: usize = 3;
+/// Index of the IMU velocity bias.
+pub const IB: usize = 6;
+/// Index of the barometric offset.
+pub const IZ: usize = 9;
+/// Index of the first link bias.
+pub const IL: usize = 10;
+/// State dimension.
+pub const NX: usize = IL + MAX_LINKS;
+
+pub type StateVec = SVector<f64, NX>;
+#[allow(non_snake_case)]
+pub type StateCov = SMatrix<f64, NX, NX>;
+
+/// What the gate did with a report.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Gate {
+    Accepted,
+    /// Used with an inflated R (Huber), so its normalised innovation equals the gate.
+    Downweighted,
+    /// Treated as a deep fade and not used.
+    Rejected,
+}
+
+/// The filter state of one UAV.
+#[allow(non_snake_case)]
+#[derive(Debug, Clone)]
+pub struct TightFilter {
+    /// Time of the state (s).
+    pub t: f64,
+    pub x: StateVec,
+    pub P: StateCov,
+    params: TightParams,
+    noise: NoiseParams,
+    /// Consecutive fade rejections per link slot.
+    rejects: [u32; MAX_LINKS],
+}
+
+#[allow(non_snake_case)]
+impl TightFilter {
+    /// A filter at time `t`, position `pos` with covariance `pos_cov`, velocity zero with
+    /// `init_vel_sigma_mps`, every bias at zero with its stationary variance.
+    pub fn new(t: f64, pos: Vector3<f64>, pos_cov: Matrix3<f64>, params: TightParams, noise: NoiseParams) -> Self {
+        let mut x = StateVec::zeros();
+        x.fixed_rows_mut::<3>(IP).copy_from(&pos);
+        let mut P = StateCov::zeros();
+        P.fixed_view_mut::<3, 3>(IP, IP).copy_from(&(0.5 * (pos_cov + pos_cov.transpose())));
+        let sv2 = params.init_vel_sigma_mps.powi(2);
+        let sb2 = params.imu_bias_sigma_mps.powi(2);
+        for i in 0..3 {
+            P[(IV + i, IV + i)] = sv2;
+            P[(IB + i, IB + i)] = sb2;
+        }
+        P[(IZ, IZ)] = params.baro_offset_sigma_m.powi(2);
+        for j in 0..MAX_LINKS {
+            P[(IL + j, IL + j)] = noise.sigma_phi_db.powi(2);
+        }
+        Self { t, x, P, params, noise, rejects: [0; MAX_LINKS] }
+    }
+
+    pub fn params(&self) -> &TightParams {
+        &self.params
+    }
+
+    pub fn position(&self) -> Vector3<f64> {
+        self.x.fixed_rows::<3>(IP).into_owned()
+    }
+
+    pub fn velocity(&self) -> Vector3<f64> {
+        self.x.fixed_rows::<3>(IV).into_owned()
+    }
+
+    /// Propagate the state to `t` (no-op when `t` is not after the state's time).
+    pub fn predict(&mut self, t: f64) -> Result<(), NumError> {
+        if !t.is_finite() {
+            return Err(NumError::NonFinite("prediction time"));
+        }
+        let dt = t - self.t;
+        if dt <= 0.0 {
+            return Ok(());
+        }
+        // x ← F x
+        let v = self.velocity();
+        self.x.fixed_rows_mut::<3>(IP).axpy(dt, &v, 1.0);
+        let (a_l, q_l) = self.noise.gauss_markov_step(dt);
+        let (a_b, q_b) = gm_step(dt, self.params.imu_bias_tau_s, self.params.imu_bias_sigma_mps);
+        let (a_z, q_z) = gm_step(dt, self.params.baro_offset_tau_s, self.params.baro_offset_sigma_m);
+        let mut s = StateVec::repeat(1.0);
+        s.fixed_rows_mut::<3>(IB).fill(a_b);
+        s[IZ] = a_z;
+        s.fixed_rows_mut::<MAX_LINKS>(IL).fill(a_l);
+        self.x.component_mul_assign(&s);
+        // P ← F P Fᵀ, F = S·(I + Δ·E_pv): rows then columns of p get Δ× those of v, then scale.
+        for j in 0..NX {
+            for i in 0..3 {
+                let pv = self.P[(IV + i, j)];
+                self.P[(IP + i, j)] += dt * pv;
+            }
+        }
+        for j in 0..3 {
+            for i in 0..NX {
+                let pv = self.P[(i, IV + j)];
+                self.P[(i, IP + j)] += dt * pv;
+            }
+        }
+        for j in 0..NX {
+            for i in 0..NX {
+                self.P[(i, j)] *= s[i] * s[j];
+            }
+        }
+        self.P = 0.5 * (self.P + self.P.transpose());
+        // + Q
+        let (q_h, q_v) = (self.params.accel_psd_h, self.params.accel_psd_v);
+        for (i, q) in [(0, q_h), (1, q_h), (2, q_v)] {
+            self.P[(IP + i, IP + i)] += q * dt * dt * dt / 3.0;
+            self.P[(IP + i, IV + i)] += q * dt * dt / 2.0;
+            self.P[(IV + i, IP + i)] += q * dt * dt / 2.0;
+            self.P[(IV + i, IV + i)] += q * dt;
+            self.P[(IB + i, IB + i)] += q_b;
+        }
+        self.P[(IZ, IZ)] += q_z;
+        for j in 0..MAX_LINKS {
+            self.P[(IL + j, IL + j)] += q_l;
+        }
+        self.t = t;
+        self.check("predict")
+    }
+
+    /// Position and its covariance propagated to `t` (held at the state's time for an earlier
+    /// `t`), without changing the filter.
+    pub fn position_at(&self, t: f64) -> (Vector3<f64>, Matrix3<f64>) {
+        let dt = if t.is_finite() { (t - self.t).max(0.0) } else { 0.0 };
+        let p = self.position() + self.velocity() * dt;
+        let ppp = self.P.fixed_view::<3, 3>(IP, IP);
+        let ppv = self.P.fixed_view::<3, 3>(IP, IV);
+        let pvv = self.P.fixed_view::<3, 3>(IV, IV);
+        let mut c = ppp + (ppv + ppv.transpose()) * dt + pvv * (dt * dt);
+        for (i, q) in [(0, self.params.accel_psd_h), (1, self.params.accel_psd_h), (2, self.params.accel_psd_v)] {
+            c[(i, i)] += q * dt * dt * dt / 3.0;
+        }
+        (p, 0.5 * (c + c.transpose()))
+    }
+
+    /// Expected RSS of link `slot` to a node at `node`, and the gradient of the mean RSS with
+    /// respect to p. `d` is floored at `min_distance_m`.
+    fn rssi_model(&self, slot: usize, node: &Vector3<f64>, ch: &Channel) -> (f64, Vector3<f64>) {
+        let diff = self.position() - node;
+        let d = diff.norm().max(self.params.min_distance_m);
+        let pred = ch.p0_dbm - 10.0 * ch.gamma * d.log10() + self.x[IL + slot];
+        let grad = diff * (-10.0 * ch.gamma / (LN10 * d * d));
+        (pred, grad)
+    }
+
+    /// Apply one RSS report `rssi_dbm` of the link in bias slot `slot` (node at `node`, channel
+    /// `ch`) with white variance `r_db2`. The filter must already be predicted to the report.
+    pub fn update_rssi(
+        &mut self,
+        slot: usize,
+        node: &Vector3<f64>,
+        ch: &Channel,
+        rssi_dbm: f64,
+        r_db2: f64,
+    ) -> Result<Gate, NumError> {
+        if slot >= MAX_LINKS {
+            return Err(NumError::Singular("link slot out of range"));
+        }
+        if !(rssi_dbm.is_finite() && node.iter().all(|v| v.is_finite())) {
+            return Err(NumError::NonFinite("RSSI report"));
+        }
+        let (pred, g) = self.rssi_model(slot, node, ch);
+        let b = IL + slot;
+        let ppp = self.P.fixed_view::<3, 3>(IP, IP);
+        let ppb = self.P.fixed_view::<3, 1>(IP, b);
+        let hph = (g.transpose() * ppp * g)[0] + 2.0 * g.dot(&ppb) + self.P[(b, b)];
+        let s = hph + r_db2;
+        let nu = rssi_dbm - pred;
+        let e = nu / s.sqrt();
+        let mut gate = Gate::Accepted;
+        let mut r = r_db2;
+        let low = self.params.fade_gate_sigma;
+        let high = self.params.huber_high_sigma;
+        if e < -low {
+            if self.rejects[slot] < self.params.fade_max_consecutive {
+                self.rejects[slot] += 1;
+                return Ok(Gate::Rejected);
+            }
+            r = nu * nu / (low * low) - hph;
+            gate = Gate::Downweighted;
+        } else if e > high {
+            r = nu * nu / (high * high) - hph;
+            gate = Gate::Downweighted;
+        }
+        self.rejects[slot] = 0;
+        self.update_sparse([IP, IP + 1, IP + 2, b], [g.x, g.y, g.z, 1.0], nu, r.max(r_db2))?;
+        Ok(gate)
+    }
+
+    /// Apply an IMU velocity `vel` (ENU m/s): `vel = v + b_imu + n`, n ~ N(0, imu_sigma²).
+    pub fn update_velocity(&mut self, vel: &Vector3<f64>) -> Result<(), NumError> {
+        if !vel.iter().all(|v| v.is_finite()) {
+            return Err(NumError::NonFinite("IMU velocity"));
+        }
+        let r = self.params.imu_sigma_mps.powi(2);
+        for i in 0..3 {
+            let nu = vel[i] - self.x[IV + i] - self.x[IB + i];
+            self.update_sparse([IV + i, IB + i], [1.0, 1.0], nu, r)?;
+        }
+        Ok(())
+    }
+
+    /// Apply a barometric altitude (m): `alt = p_z + z_off + n`, n ~ N(0, baro_sigma²).
+    pub fn update_altitude(&mut self, alt: f64) -> Result<(), NumError> {
+        if !alt.is_finite() {
+            return Err(NumError::NonFinite("barometric altitude"));
+        }
+        let nu = alt - self.x[IP + 2] - self.x[IZ];
+        self.update_sparse([IP + 2, IZ], [1.0, 1.0], nu, self.params.baro_sigma_m.powi(2))
+    }
+
+    /// Apply a trusted position (GPS) with σ `gps_sigma_m` per axis.
+    pub fn update_position(&mut self, pos: &Vector3<f64>) -> Result<(), NumError> {
+        if !pos.iter().all(|v| v.is_finite()) {
+            return Err(NumError::NonFinite("GPS position"));
+        }
+        let r = self.params.gps_sigma_m.powi(2);
+        for i in 0..3 {
+            let nu = pos[i] - self.x[IP + i];
+            self.update_sparse([IP + i], [1.0], nu, r)?;
+        }
+        Ok(())
+    }
+
+    /// Forget link slot `slot` (it is reassigned to another node): bias zero with its stationary
+    /// variance, no correlation with the rest.
+    pub fn reset_link(&mut self, slot: usize) {
+        if slot >= MAX_LINKS {
+            return;
+        }
+        let b = IL + slot;
+        self.x[b] = 0.0;
+        self.P.row_mut(b).fill(0.0);
+        self.P.column_mut(b).fill(0.0);
+        self.P[(b, b)] = self.noise.sigma_phi_db.powi(2);
+        self.rejects[slot] = 0;
+    }
+
+    /// The range implied by the state to a node at `node` and its σ (the position covariance
+    /// projected on the line of sight).
+    pub fn implied_range(&self, node: &Vector3<f64>) -> (f64, f64) {
+        let diff = self.position() - node;
+        let d = diff.norm();
+        if d < 1e-9 {
+            let tr = self.P.fixed_view::<3, 3>(IP, IP).trace() / 3.0;
+            return (d, tr.max(0.0).sqrt());
+        }
+        let u = diff / d;
+        let var = (u.transpose() * self.P.fixed_view::<3, 3>(IP, IP) * u)[0];
+        (d, var.max(0.0).sqrt())
+    }
+
+    /// Scalar update with a sparse measurement row: `H[idx[k]] = h[k]`, innovation `nu`, noise `r`.
+    /// Symmetric rank-1 form `P ← P − u uᵀ / S`, `u = P Hᵀ`.
+    fn update_sparse<const M: usize>(&mut self, idx: [usize; M], h: [f64; M], nu: f64, r: f64) -> Result<(), NumError> {
+        let mut u = StateVec::zeros();
+        for k in 0..M {
+            u.axpy(h[k], &self.P.column(idx[k]), 1.0);
+        }
+        let mut s = r;
+        for k in 0..M {
+            s += h[k] * u[idx[k]];
+        }
+        if !(s.is_finite() && s > 0.0 && nu.is_finite()) {
+            return Err(NumError::NotPositiveDefinite("innovation variance"));
+        }
+        self.x.axpy(nu / s, &u, 1.0);
+        self.P.ger(-1.0 / s, &u, &u, 1.0);
+        self.check("update")
+    }
+
+    /// State finite, covariance diagonal positive.
+    fn check(&self, what: &'static str) -> Result<(), NumError> {
+        if !self.x.iter().all(|v| v.is_finite()) {
+            return Err(NumError::NonFinite(what));
+        }
+        for i in 0..NX {
+            let d = self.P[(i, i)];
+            if !(d.is_finite() && d > 0.0) {
+                return Err(NumError::NotPositiveDefinite(what));
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Gauss–Markov step of correlation time `tau` and stationary σ `sigma`: (a, σ²(1 − a²)).
+fn gm_step(dt: f64, tau: f64, sigma: f64) -> (f64, f64) {
+    let a = (-dt.max(0.0) / tau.max(1e-9)).exp();
+    (a, sigma * sigma * (1.0 - a * a))
+}

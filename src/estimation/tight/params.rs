@@ -1,0 +1,86 @@
+//! Tuning of the `tight` filter that is not a channel noise parameter (those are
+//! [`crate::estimation::params::NoiseParams`], NOTES.md eq. 8–13): motion model, gating, IMU and
+//! barometer models, initialisation and silence rules. Every default is argued from physics or the
+//! sensor, not fitted to a scored trace.
+
+use serde::{Deserialize, Serialize};
+
+/// Tuning of the `tight` filter (`EngineConfig::tight`, TOML/JSON table `tight`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct TightParams {
+    /// Horizontal white-acceleration power spectral density q_h (m²/s³) of the nearly-constant
+    /// velocity model: per axis `Q_pp = q·Δ³/3, Q_pv = q·Δ²/2, Q_vv = q·Δ`.
+    /// Default 1.0: an RMS velocity change of 1 m/s over 1 s — a person walking and turning, or a
+    /// multirotor cruising between waypoints (both change velocity by ~1 m/s per second).
+    pub accel_psd_h: f64,
+    /// Vertical white-acceleration PSD q_v (m²/s³). Default 0.25: climbs and descents are
+    /// gentler than horizontal manoeuvres (½ m/s per second RMS), and height is the weakly observed
+    /// axis with nodes near the ground, so a smaller q_v keeps it from wandering.
+    pub accel_psd_v: f64,
+    /// One-sided deep-fade gate (in σ of the innovation): a report whose RSS is more than this
+    /// many σ *below* the prediction is rejected (deep fades only ever lower the RSS). Default 3.
+    pub fade_gate_sigma: f64,
+    /// A link whose reports were rejected this many times in a row is no longer treated as fading
+    /// but as a filter that is off: its next low report is used, down-weighted to the gate
+    /// (Huber), so the gate cannot lock the filter out of the truth. Default 3 (a fade lasts a few
+    /// reports at 10 Hz).
+    pub fade_max_consecutive: u32,
+    /// Above-prediction innovations beyond this many σ are down-weighted (Huber), never rejected.
+    /// Default 4.
+    pub huber_high_sigma: f64,
+    /// White noise σ of each IMU velocity component (m/s). Default 0.1 (a consumer INS).
+    pub imu_sigma_mps: f64,
+    /// Stationary σ of the IMU velocity bias (m/s), a Gauss–Markov state per axis. Default 0.3.
+    pub imu_bias_sigma_mps: f64,
+    /// Correlation time of the IMU velocity bias (s): a slow drift, close to a random walk over
+    /// a flight. Default 300.
+    pub imu_bias_tau_s: f64,
+    /// White noise σ of the barometric altitude (m). Default 0.5.
+    pub baro_sigma_m: f64,
+    /// Stationary σ of the barometric offset state (m): a barometer's absolute altitude is off by
+    /// metres (weather, reference pressure). Default 3. Correlation time below.
+    pub baro_offset_sigma_m: f64,
+    /// Correlation time of the barometric offset (s). Default 3600 (weather changes slowly).
+    pub baro_offset_tau_s: f64,
+    /// σ of a trusted GPS position (m) per axis. Default 0.5.
+    pub gps_sigma_m: f64,
+    /// Prior σ of the velocity at initialisation (m/s). Default 3 (unknown heading at walking to
+    /// moderate flying speed).
+    pub init_vel_sigma_mps: f64,
+    /// Floor on the initial position σ per axis (m): the multilateration covariance is raised to
+    /// at least this (a few reports through a shadowed channel never locate to better). Default 2.
+    pub init_pos_sigma_floor_m: f64,
+    /// Reports are collected for this long (s) after the first one before the filter is
+    /// initialised (the mean RSS per link over the window is multilaterated). Default 1.
+    pub init_window_s: f64,
+    /// After this long (s) without any RSSI report the UAV has no fix (not a stale
+    /// extrapolation) and the next reports initialise the filter afresh. Default 3.
+    pub silence_s: f64,
+    /// Positive distance floor (m) where the channel is linearised. Default 0.5.
+    pub min_distance_m: f64,
+}
+
+impl Default for TightParams {
+    fn default() -> Self {
+        Self {
+            accel_psd_h: 1.0,
+            accel_psd_v: 0.25,
+            fade_gate_sigma: 3.0,
+            fade_max_consecutive: 3,
+            huber_high_sigma: 4.0,
+            imu_sigma_mps: 0.1,
+            imu_bias_sigma_mps: 0.3,
+            imu_bias_tau_s: 300.0,
+            baro_sigma_m: 0.5,
+            baro_offset_sigma_m: 3.0,
+            baro_offset_tau_s: 3600.0,
+            gps_sigma_m: 0.5,
+            init_vel_sigma_mps: 3.0,
+            init_pos_sigma_floor_m: 2.0,
+            init_window_s: 1.0,
+            silence_s: 3.0,
+            min_distance_m: 0.5,
+        }
+    }
+}
