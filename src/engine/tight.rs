@@ -26,6 +26,9 @@ struct Slot {
     n: u32,
 }
 
+const BLANK_LINK: InitLink =
+    InitLink { node: Vector3::new(0.0, 0.0, 0.0), channel: Channel::new(0.0, 2.0), rssi_dbm: 0.0, sigma_db: 1.0 };
+
 const EMPTY: Slot = Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0 };
 
 pub struct TightUav {
@@ -44,6 +47,9 @@ pub struct TightUav {
     baro: Option<(f64, f64)>,
     /// Why the last filter was dropped, until a new one is initialised.
     failure: Option<String>,
+    /// Time of the last consistency check, and how many of them widened the covariance.
+    last_check_t: f64,
+    inflations: u64,
 }
 
 impl TightUav {
@@ -60,6 +66,59 @@ impl TightUav {
             last_obs_t: f64::NEG_INFINITY,
             baro: None,
             failure: None,
+            last_check_t: f64::NEG_INFINITY,
+            inflations: 0,
+        }
+    }
+
+    /// How many consistency checks widened the covariance so far (diagnostics).
+    pub fn inflations(&self) -> u64 {
+        self.inflations
+    }
+
+    /// The mean RSS per link since the last check/initialisation, as multilateration input.
+    fn window_links(&self, nodes: &NodeTable, t: f64, buf: &mut [InitLink; MAX_LINKS]) -> usize {
+        let mut m = 0;
+        for s in &self.slots {
+            let (Some(node), true) = (s.node, s.n > 0) else { continue };
+            let (Some(pos), Some(entry)) = (nodes.position_at(node, t), nodes.get(node)) else { continue };
+            let sigma_db =
+                (self.noise.sigma_v_db.powi(2) / s.n as f64 + self.noise.sigma_phi_db.powi(2) + 1.0 / 12.0).sqrt();
+            buf[m] = InitLink { node: pos, channel: entry.channel, rssi_dbm: s.sum / s.n as f64, sigma_db };
+            m += 1;
+        }
+        m
+    }
+
+    fn clear_window(&mut self) {
+        for s in &mut self.slots {
+            s.sum = 0.0;
+            s.n = 0;
+        }
+    }
+
+    /// The consistency check of `TightParams::consistency_check_s`.
+    fn check_consistency(&mut self, nodes: &NodeTable, t: f64) {
+        let mut buf = [BLANK_LINK; MAX_LINKS];
+        let m = self.window_links(nodes, t, &mut buf);
+        self.clear_window();
+        self.last_check_t = t;
+        let baro = self.fresh_baro(t);
+        if m < self.min_links.max(if baro.is_some() { 3 } else { 4 }) {
+            return;
+        }
+        let alt = baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
+        let Some(f) = self.filter.as_mut() else { return };
+        let Ok(sol) = multilaterate(&buf[..m], alt, 300.0, self.params.min_distance_m, self.params.ground_z_m) else { return };
+        let (p, c) = f.position_at(t);
+        let d = p - sol.pos;
+        let Some(inv) = (c + sol.cov).try_inverse() else { return };
+        let m2 = (d.transpose() * inv * d)[0];
+        if m2.is_finite() && m2 > self.params.consistency_chi2 {
+            self.inflations += 1;
+            if let Err(e) = f.inflate(&(d * d.transpose()), self.params.init_vel_sigma_mps.powi(2)) {
+                self.drop_filter(Some(e.to_string()));
+            }
         }
     }
 
@@ -111,33 +170,20 @@ impl TightUav {
     /// Initialise from the accumulated window when it is long enough and has enough links.
     fn try_init(&mut self, nodes: &NodeTable, t: f64) {
         let Some(start) = self.window_start else { return };
-        let mut links = [None; MAX_LINKS];
-        let mut count = 0;
-        for (i, s) in self.slots.iter().enumerate() {
-            let (Some(node), true) = (s.node, s.n > 0) else { continue };
-            let (Some(pos), Some(entry)) = (nodes.position_at(node, t), nodes.get(node)) else { continue };
-            let sigma_db = (self.noise.sigma_v_db.powi(2) / s.n as f64 + self.noise.sigma_phi_db.powi(2) + 1.0 / 12.0).sqrt();
-            links[i] = Some(InitLink { node: pos, channel: entry.channel, rssi_dbm: s.sum / s.n as f64, sigma_db });
-            count += 1;
-        }
-        if count < self.min_links || t - start < self.params.init_window_s {
+        let mut buf = [BLANK_LINK; MAX_LINKS];
+        let m = self.window_links(nodes, t, &mut buf);
+        if m < self.min_links || t - start < self.params.init_window_s {
             // A window that has run far too long without enough links starts over.
             if t - start > 2.0 * self.params.init_window_s + self.link_timeout_s {
                 self.drop_filter(None);
             }
             return;
         }
-        let mut buf = [InitLink { node: Vector3::zeros(), channel: Channel::new(0.0, 2.0), rssi_dbm: 0.0, sigma_db: 1.0 }; MAX_LINKS];
-        let mut m = 0;
-        for l in links.iter().flatten() {
-            buf[m] = *l;
-            m += 1;
-        }
         let baro = self.fresh_baro(t);
         let alt = baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
         // Weak prior: anywhere within a few hundred metres of the nodes.
         let prior = 300.0;
-        match multilaterate(&buf[..m], alt, prior, self.params.min_distance_m) {
+        match multilaterate(&buf[..m], alt, prior, self.params.min_distance_m, self.params.ground_z_m) {
             Ok(sol) => {
                 let floor = self.params.init_pos_sigma_floor_m.powi(2);
                 let mut cov = sol.cov * 2.0;
@@ -153,6 +199,8 @@ impl TightUav {
                 }
                 self.filter = Some(Box::new(f));
                 self.failure = None;
+                self.clear_window();
+                self.last_check_t = t;
             }
             Err(e) => self.drop_filter(Some(format!("initialisation: {e}"))),
         }
@@ -210,14 +258,23 @@ impl UavFilter for TightUav {
             let (d, sigma) = f.implied_range(&pos);
             return Some(RangeEstimate { t, uav: self.uav, node, d_m: d, sigma_m: sigma });
         }
+        self.slots[slot].sum += rssi_dbm;
+        self.slots[slot].n += 1;
         let r = self.r_db2();
         let f = self.filter.as_mut()?;
-        let res = f.predict(t).and_then(|_| f.update_rssi(slot, &pos, &entry.channel, rssi_dbm, r));
+        let ground = self.params.ground_z_m;
+        let res = f
+            .predict(t)
+            .and_then(|_| f.update_rssi(slot, &pos, &entry.channel, rssi_dbm, r))
+            .and_then(|_| ground.map_or(Ok(()), |g| f.constrain_above(g)));
         if let Err(e) = res {
             self.drop_filter(Some(e.to_string()));
             return None;
         }
         let (d, sigma) = f.implied_range(&pos);
+        if self.params.consistency_check_s > 0.0 && t - self.last_check_t >= self.params.consistency_check_s {
+            self.check_consistency(nodes, t);
+        }
         Some(RangeEstimate { t, uav: self.uav, node, d_m: d, sigma_m: sigma })
     }
 
@@ -278,7 +335,10 @@ impl UavFilter for TightUav {
         if !(t.is_finite() && t - self.last_obs_t <= self.params.silence_s) {
             return Err(NoFix::TooFewLinks { have: fresh, need: self.min_links });
         }
-        let (pos, cov) = f.position_at(t);
+        let (mut pos, cov) = f.position_at(t);
+        if let Some(g) = self.params.ground_z_m {
+            pos.z = pos.z.max(g);
+        }
         if !(pos.iter().all(|v| v.is_finite()) && cov.iter().all(|v| v.is_finite())) {
             return Err(NoFix::Numerical("non-finite position".into()));
         }

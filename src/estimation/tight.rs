@@ -215,8 +215,13 @@ impl TightFilter {
         }
         let (pred, g) = self.rssi_model(slot, node, ch);
         let b = IL + slot;
-        let ppp = self.P.fixed_view::<3, 3>(IP, IP);
+        let ppp = self.P.fixed_view::<3, 3>(IP, IP).into_owned();
         let ppb = self.P.fixed_view::<3, 1>(IP, b);
+        let r_db2 = if self.params.second_order {
+            r_db2 + second_order_variance(&ppp, &(self.position() - node), ch.gamma, self.params.min_distance_m)
+        } else {
+            r_db2
+        };
         let hph = (g.transpose() * ppp * g)[0] + 2.0 * g.dot(&ppb) + self.P[(b, b)];
         let s = hph + r_db2;
         let nu = rssi_dbm - pred;
@@ -274,6 +279,36 @@ impl TightFilter {
             self.update_sparse([IP + i], [1.0], nu, r)?;
         }
         Ok(())
+    }
+
+    /// Keep the UAV above the ground plane `z = floor` (removes the mirror solution below the
+    /// nodes when no barometer is present): when the estimate is below it, the state is projected
+    /// onto the constraint along its covariance (`x ← x + P_{·z}·(floor − z)/P_zz`, the update with
+    /// R = 0 applied to the mean only); P is kept, which is the conservative choice.
+    pub fn constrain_above(&mut self, floor: f64) -> Result<(), NumError> {
+        let z = self.x[IP + 2];
+        if !(floor.is_finite() && z < floor) {
+            return Ok(());
+        }
+        let pzz = self.P[(IP + 2, IP + 2)];
+        let u = self.P.column(IP + 2).into_owned();
+        self.x.axpy((floor - z) / pzz, &u, 1.0);
+        self.x[IP + 2] = floor;
+        self.check("ground constraint")
+    }
+
+    /// Widen the position covariance by `add` (symmetric PSD) and the velocity variance by
+    /// `vel_var` per axis: the response to a detected inconsistency (see the adapter's check),
+    /// which lets the next reports move the estimate instead of being absorbed by the biases.
+    /// Adding a PSD block-diagonal keeps P positive definite.
+    pub fn inflate(&mut self, add: &Matrix3<f64>, vel_var: f64) -> Result<(), NumError> {
+        let sym = 0.5 * (add + add.transpose());
+        let mut block = self.P.fixed_view_mut::<3, 3>(IP, IP);
+        block += sym;
+        for i in 0..3 {
+            self.P[(IV + i, IV + i)] += vel_var.max(0.0);
+        }
+        self.check("inflate")
     }
 
     /// Forget link slot `slot` (it is reassigned to another node): bias zero with its stationary
@@ -342,4 +377,19 @@ impl TightFilter {
 fn gm_step(dt: f64, tau: f64, sigma: f64) -> (f64, f64) {
     let a = (-dt.max(0.0) / tau.max(1e-9)).exp();
     (a, sigma * sigma * (1.0 - a * a))
+}
+
+/// Second-order variance of the RSS model in p (the variance term of the Gaussian second-order
+/// filter): with `h = −k·ln d`, `k = 10γ/ln10`, the Hessian is `−k·(I − 2uuᵀ)/d²` and the
+/// predicted RSS has the extra variance `½ tr(∇²h·P·∇²h·P)`. It matters when the position σ is not
+/// small against the distance (near a node, a fresh filter) and keeps the EKF from taking the
+/// curvature of the log-distance law for information. (The matching mean shift `½ tr(∇²h·P)` is
+/// left out: on the in-test simulator it made the errors larger, see the `tight` report.)
+fn second_order_variance(ppp: &Matrix3<f64>, diff: &Vector3<f64>, gamma: f64, min_d: f64) -> f64 {
+    let d = diff.norm().max(min_d);
+    let u = diff / d;
+    let k = 10.0 * gamma / LN10;
+    let hess = (Matrix3::identity() - 2.0 * u * u.transpose()) * (-k / (d * d));
+    let hp = hess * ppp;
+    0.5 * (hp * hp).trace()
 }

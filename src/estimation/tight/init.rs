@@ -36,11 +36,14 @@ const MAX_ITER: usize = 60;
 ///
 /// Without an altitude, the descent starts from the node plane and from above and below it; the
 /// lowest cost wins, and when two solutions fit equally well (within 2 %) the highest one.
+/// Solutions below `floor` (the ground) are discarded; if every one is below, the best is lifted
+/// to the floor.
 pub fn multilaterate(
     links: &[InitLink],
     alt: Option<(f64, f64)>,
     prior_sigma_m: f64,
     min_d: f64,
+    floor: Option<f64>,
 ) -> Result<InitSolution, NumError> {
     if links.is_empty() {
         return Err(NumError::TooFew { have: 0, need: 1 });
@@ -56,12 +59,20 @@ pub fn multilaterate(
         Some((z, _)) => [Some(z), None, None],
         None => [Some(centroid.z), Some(centroid.z + lift), Some(centroid.z - lift)],
     };
+    let floor = floor.unwrap_or(f64::NEG_INFINITY);
     let mut best: Option<InitSolution> = None;
+    let mut below: Option<InitSolution> = None;
     for z0 in starts.into_iter().flatten() {
-        let start = Vector3::new(centroid.x, centroid.y, z0);
+        let start = Vector3::new(centroid.x, centroid.y, z0.max(floor));
         let Ok(sol) = descend(links, alt, &centroid, prior_sigma_m, min_d, start) else {
             continue;
         };
+        if sol.pos.z < floor {
+            if below.is_none_or(|b| sol.cost < b.cost) {
+                below = Some(sol);
+            }
+            continue;
+        }
         best = Some(match best {
             None => sol,
             Some(b) => {
@@ -70,7 +81,8 @@ pub fn multilaterate(
             }
         });
     }
-    best.ok_or(NumError::NotConverged(MAX_ITER))
+    best.or_else(|| below.map(|b| InitSolution { pos: Vector3::new(b.pos.x, b.pos.y, floor), ..b }))
+        .ok_or(NumError::NotConverged(MAX_ITER))
 }
 
 /// Cost, gradient-side vector Jᵀ W r and normal matrix Jᵀ W J (prior included) at `p`.

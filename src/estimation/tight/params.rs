@@ -59,6 +59,23 @@ pub struct TightParams {
     pub silence_s: f64,
     /// Positive distance floor (m) where the channel is linearised. Default 0.5.
     pub min_distance_m: f64,
+    /// Every this many seconds (0 = never) the mean RSS per link over the interval is
+    /// multilaterated on its own, and when the filter's position disagrees with that snapshot
+    /// beyond `consistency_chi2` (Mahalanobis², both covariances), the position covariance is
+    /// widened by the disagreement (and the velocity variance by `init_vel_sigma_mps²`): a guard
+    /// against a filter that has drifted into a wrong mode where the link biases explain the data.
+    /// Default 1 s.
+    pub consistency_check_s: f64,
+    /// χ² threshold (3 degrees of freedom) of that check. Default 16.3 (99.9 %).
+    pub consistency_chi2: f64,
+    /// Height of the ground in the trace frame (m), or `None` for no constraint. The UAV is kept
+    /// at or above it; this removes the mirror solution below nodes that stand near the ground.
+    /// Default `Some(0.0)`: this project's traces (simulated and the real ones) put the floor or
+    /// ground at z = 0.
+    pub ground_z_m: Option<f64>,
+    /// Use the second-order terms of the channel in p (mean shift and extra variance of the
+    /// predicted RSS, Gaussian second-order filter). Default on.
+    pub second_order: bool,
 }
 
 impl Default for TightParams {
@@ -81,6 +98,10 @@ impl Default for TightParams {
             init_window_s: 1.0,
             silence_s: 3.0,
             min_distance_m: 0.5,
+            second_order: true,
+            ground_z_m: Some(0.0),
+            consistency_check_s: 1.0,
+            consistency_chi2: 16.3,
         }
     }
 }
