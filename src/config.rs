@@ -20,10 +20,12 @@ pub fn apply_config_file(argv: &[OsString]) -> anyhow::Result<()> {
     let Some(path) = config_path(argv) else {
         return Ok(());
     };
-    let subcommand =
-        argv.iter().skip(1).filter_map(|a| a.to_str()).find(|a| {
-            matches!(*a, "serve" | "demo" | "simulate" | "evaluate" | "calibrate" | "allan" | "export" | "load")
-        });
+    let subcommand = argv.iter().skip(1).filter_map(|a| a.to_str()).find(|a| {
+        matches!(
+            *a,
+            "serve" | "demo" | "simulate" | "evaluate" | "calibrate" | "allan" | "export" | "load" | "healthcheck"
+        )
+    });
     for (k, v) in read_config(&path, subcommand)? {
         let name = env_name(&k);
         if std::env::var_os(&name).is_none() {

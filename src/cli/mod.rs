@@ -9,6 +9,7 @@ pub mod calibrate;
 pub mod demo;
 pub mod evaluate;
 pub mod export;
+pub mod healthcheck;
 pub mod load;
 pub mod serve;
 pub mod simulate;
@@ -55,6 +56,8 @@ pub enum Command {
     Export(export::ExportArgs),
     /// Drive a running server with a simulated swarm and report its capacity.
     Load(load::LoadArgs),
+    /// Exit 0 when a server's /healthz answers 200 (for container health checks).
+    Healthcheck(healthcheck::HealthcheckArgs),
 }
 
 /// Entry point of the binary: config file, logging, dispatch; errors are printed, exit code 1.
@@ -86,6 +89,7 @@ pub fn run(command: Command) -> anyhow::Result<()> {
         Command::Allan(a) => allan::run(a),
         Command::Export(a) => export::run(a),
         Command::Load(a) => load::run(a),
+        Command::Healthcheck(a) => healthcheck::run(a),
     }
 }
 

@@ -1,0 +1,27 @@
+# docker compose -f docker/compose.yaml up --build
+# Put one `role:token` per line in docker/tokens.txt first (roles: read, ingest, admin; tokens of
+# at least 16 characters), e.g.:  printf 'admin:%s\n' "$(openssl rand -hex 24)" > docker/tokens.txt
+name: swarmloc
+services:
+  swarmloc:
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+    image: swarmloc:latest
+    ports:
+      - "8080:8080"
+    environment:
+      SWARMLOC_TOKENS_FILE: /run/secrets/swarmloc_tokens
+      RUST_LOG: info
+      SWARMLOC_LOG_FORMAT: json
+    secrets:
+      - swarmloc_tokens
+    volumes:
+      - swarmloc-data:/data
+    restart: unless-stopped
+    stop_grace_period: 30s
+volumes:
+  swarmloc-data:
+secrets:
+  swarmloc_tokens:
+    file: ./tokens.txt
