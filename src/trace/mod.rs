@@ -5,6 +5,7 @@
 //! `nodes` in this order gives node `i` the same `NodeIx`. `uavs[k]` is UAV `k` (order of first
 //! appearance in `rssi.csv`).
 
+mod csv;
 pub mod read;
 pub mod simulate;
 pub mod write;
@@ -53,6 +54,51 @@ pub struct Trace {
     pub truth: Vec<PosRow>,
     /// `trace.json`, or `null`.
     pub meta: serde_json::Value,
+}
+
+impl Trace {
+    /// Index of the node named `name`.
+    pub fn node_index(&self, name: &str) -> Option<u32> {
+        self.nodes.iter().position(|n| n.node == name).map(|i| i as u32)
+    }
+
+    /// Index of the UAV named `name`.
+    pub fn uav_index(&self, name: &str) -> Option<u32> {
+        self.uavs.iter().position(|u| u == name).map(|i| i as u32)
+    }
+
+    /// The rows of `rows` (truth or node track) that belong to `id`, in their (time) order.
+    pub fn rows_of(rows: &[PosRow], id: u32) -> Vec<PosRow> {
+        rows.iter().filter(|r| r.id == id).copied().collect()
+    }
+
+    /// Position of node `node` at time `t`: its fixed position, or its track interpolated
+    /// linearly in time (held constant before the first and after the last row). `None` for an
+    /// unknown node or a moving node without track rows. Scans the whole track: for tests and
+    /// one-off look-ups; hot loops should use [`interpolate`] on [`Trace::rows_of`].
+    pub fn node_position_at(&self, node: u32, t: f64) -> Option<[f64; 3]> {
+        let spec = self.nodes.get(node as usize)?;
+        if let Some(p) = spec.pos {
+            return Some(p);
+        }
+        interpolate(&Self::rows_of(&self.node_track, node), t)
+    }
+}
+
+/// Linear interpolation in time of one id's rows (sorted by time, as `load` guarantees), held
+/// constant outside their time span; `None` when `track` is empty.
+pub fn interpolate(track: &[PosRow], t: f64) -> Option<[f64; 3]> {
+    let first = track.first()?;
+    let i = track.partition_point(|r| r.t <= t);
+    if i == 0 {
+        return Some(first.pos);
+    }
+    if i == track.len() {
+        return Some(track[i - 1].pos);
+    }
+    let (a, b) = (&track[i - 1], &track[i]);
+    let w = if b.t > a.t { (t - a.t) / (b.t - a.t) } else { 1.0 };
+    Some(std::array::from_fn(|k| a.pos[k] + (b.pos[k] - a.pos[k]) * w))
 }
 
 pub use read::{TraceError, load};

@@ -1,20 +1,292 @@
-//! Reading trace folders. (Skeleton: to be written.)
+//! Reading trace folders (`TRACE_FORMAT.md`) into a [`Trace`] with interned ids.
+//!
+//! Checks, each an error naming the file, the line and the column: required files (`nodes.csv`,
+//! `rssi.csv`) and columns present; every number finite; no empty file; no duplicate node; no
+//! unknown node id (in `rssi.csv`, `node_track.csv`) or UAV id (in `imu.csv`, `truth.csv`: a UAV
+//! must appear in `rssi.csv`); times non-decreasing within a link of `rssi.csv` (rows need not be
+//! sorted across links), within a node of `node_track.csv` and within a UAV of `imu.csv` and
+//! `truth.csv`; every moving node (empty `x,y,z`) has `node_track.csv` rows and no fixed node
+//! has any. Unknown files and columns are ignored. `p0_dbm` and `gamma` are optional columns.
 
+use std::collections::HashMap;
 use std::path::Path;
 
 use thiserror::Error;
 
-use super::Trace;
+use super::csv::{CsvFile, Row, Table};
+use super::{ImuRow, PosRow, RssiRow, Trace};
+use crate::model::NodeSpec;
 
-/// A trace that cannot be read: always names the file, and the line and column where there is one.
+/// A trace that cannot be read or written: always names the file, and the line and column
+/// (1-based index and header name) where there is one.
 #[derive(Debug, Error)]
 pub enum TraceError {
     #[error("{file}: {problem}")]
     File { file: String, problem: String },
-    #[error("{file}:{line}:{column}: {problem}")]
-    At { file: String, line: u64, column: String, problem: String },
+    #[error("{file}:{line}: {problem}")]
+    Line { file: String, line: u64, problem: String },
+    #[error("{file}:{line}:{col} ({column}): {problem}")]
+    At { file: String, line: u64, col: usize, column: String, problem: String },
+    #[error("{file}: {source}")]
+    Io { file: String, source: std::io::Error },
 }
 
+impl TraceError {
+    /// The file the error is about.
+    pub fn file(&self) -> &str {
+        match self {
+            TraceError::File { file, .. }
+            | TraceError::Line { file, .. }
+            | TraceError::At { file, .. }
+            | TraceError::Io { file, .. } => file,
+        }
+    }
+}
+
+/// Ids seen so far, interned in order of first appearance, with a one-entry cache (rows of one
+/// id usually come in runs).
+struct Interner<'a> {
+    map: HashMap<&'a str, u32>,
+    last: Option<(&'a str, u32)>,
+}
+
+impl<'a> Interner<'a> {
+    fn new() -> Self {
+        Self { map: HashMap::new(), last: None }
+    }
+
+    #[inline]
+    fn get(&mut self, id: &str) -> Option<u32> {
+        if let Some((s, ix)) = self.last
+            && s == id
+        {
+            return Some(ix);
+        }
+        let (&key, &ix) = self.map.get_key_value(id)?;
+        self.last = Some((key, ix));
+        Some(ix)
+    }
+
+    fn insert(&mut self, id: &'a str) -> u32 {
+        let ix = self.map.len() as u32;
+        self.map.insert(id, ix);
+        ix
+    }
+}
+
+/// Last time and line seen per key, for the "times must not decrease" checks.
+struct LastSeen(Vec<(f64, u64)>);
+
+impl LastSeen {
+    fn check(&mut self, key: usize, t: f64, row: &Row<'_, '_>, t_col: usize, what: &str) -> Result<(), TraceError> {
+        if key >= self.0.len() {
+            self.0.resize(key + 1, (f64::NEG_INFINITY, 0));
+        }
+        let (last_t, last_line) = self.0[key];
+        if t < last_t {
+            return Err(
+                row.err(t_col, format!("time {t} is before time {last_t} on line {last_line} of the same {what}"))
+            );
+        }
+        self.0[key] = (t, row.line);
+        Ok(())
+    }
+}
+
+/// Read the trace folder `dir`.
 pub fn load(dir: &Path) -> Result<Trace, TraceError> {
-    Err(TraceError::File { file: dir.display().to_string(), problem: "trace reading is not yet available".into() })
+    let nodes_file = CsvFile::open(dir, "nodes.csv", true)?.ok_or_else(|| missing(dir, "nodes.csv"))?;
+    let rssi_file = CsvFile::open(dir, "rssi.csv", true)?.ok_or_else(|| missing(dir, "rssi.csv"))?;
+
+    let (nodes, node_lines) = read_nodes(&nodes_file.table()?)?;
+    let mut node_ix: Interner<'_> = Interner::new();
+    for n in &nodes {
+        node_ix.insert(&n.node);
+    }
+
+    let mut uav_ix = Interner::new();
+    let rssi_table = rssi_file.table()?;
+    let rssi = read_rssi(&rssi_table, &mut node_ix, &mut uav_ix, nodes.len())?;
+    let mut uavs = vec![String::new(); uav_ix.map.len()];
+    for (name, &ix) in &uav_ix.map {
+        uavs[ix as usize] = (*name).to_string();
+    }
+
+    let track_file = CsvFile::open(dir, "node_track.csv", false)?;
+    let node_track = match &track_file {
+        Some(f) => read_track(&f.table()?, &mut node_ix, &nodes)?,
+        None => Vec::new(),
+    };
+    let mut tracked = vec![false; nodes.len()];
+    for r in &node_track {
+        tracked[r.id as usize] = true;
+    }
+    for (i, n) in nodes.iter().enumerate() {
+        if n.pos.is_none() && !tracked[i] {
+            let why =
+                if track_file.is_some() { "node_track.csv has no rows for it" } else { "there is no node_track.csv" };
+            return Err(TraceError::At {
+                file: nodes_file.file.clone(),
+                line: node_lines[i],
+                col: 2,
+                column: "x".into(),
+                problem: format!("node {:?} has no position (a moving node), but {why}", n.node),
+            });
+        }
+    }
+
+    let imu = match CsvFile::open(dir, "imu.csv", false)? {
+        Some(f) => read_imu(&f.table()?, &mut uav_ix)?,
+        None => Vec::new(),
+    };
+    let truth = match CsvFile::open(dir, "truth.csv", false)? {
+        Some(f) => read_truth(&f.table()?, &mut uav_ix)?,
+        None => Vec::new(),
+    };
+    let meta = read_meta(dir)?;
+
+    Ok(Trace { dir: dir.to_path_buf(), nodes, uavs, node_track, rssi, imu, truth, meta })
+}
+
+fn missing(dir: &Path, name: &str) -> TraceError {
+    TraceError::File { file: dir.join(name).display().to_string(), problem: "required file is missing".into() }
+}
+
+fn read_nodes(t: &Table<'_>) -> Result<(Vec<NodeSpec>, Vec<u64>), TraceError> {
+    let (c_node, c_x, c_y, c_z) = (t.require("node")?, t.require("x")?, t.require("y")?, t.require("z")?);
+    let (c_p0, c_gamma) = (t.col("p0_dbm"), t.col("gamma"));
+    let mut nodes: Vec<NodeSpec> = Vec::new();
+    let mut lines = Vec::new();
+    let mut seen: HashMap<String, u64> = HashMap::new();
+    t.for_each_row(|r| {
+        let node = r.id(c_node)?;
+        if let Some(first) = seen.get(node) {
+            return Err(r.err(c_node, format!("duplicate node {node:?} (first declared on line {first})")));
+        }
+        let xyz = [r.opt_num(c_x)?, r.opt_num(c_y)?, r.opt_num(c_z)?];
+        let pos = match xyz {
+            [Some(x), Some(y), Some(z)] => Some([x, y, z]),
+            [None, None, None] => None,
+            _ => {
+                let empty = [c_x, c_y, c_z][xyz.iter().position(Option::is_none).unwrap_or(0)];
+                return Err(r.err(empty, "x, y and z must all be given (a fixed node) or all be empty (a moving node)"));
+            }
+        };
+        let p0_dbm = r.opt_col_num(c_p0)?;
+        let gamma = r.opt_col_num(c_gamma)?;
+        if let (Some(g), Some(c)) = (gamma, c_gamma)
+            && g <= 0.0
+        {
+            return Err(r.err(c, format!("path-loss exponent {g} must be positive")));
+        }
+        seen.insert(node.to_string(), r.line);
+        lines.push(r.line);
+        nodes.push(NodeSpec { node: node.to_string(), pos, p0_dbm, gamma });
+        Ok(())
+    })?;
+    Ok((nodes, lines))
+}
+
+fn read_rssi<'a>(
+    t: &Table<'a>,
+    node_ix: &mut Interner<'_>,
+    uav_ix: &mut Interner<'a>,
+    n_nodes: usize,
+) -> Result<Vec<RssiRow>, TraceError> {
+    let (c_t, c_uav, c_node, c_rssi) = (t.require("t")?, t.require("uav")?, t.require("node")?, t.require("rssi_dbm")?);
+    let mut rows = Vec::with_capacity(t.row_estimate(16));
+    let mut last = LastSeen(Vec::new());
+    t.for_each_row(|r| {
+        let time = r.num(c_t)?;
+        let uav_id = r.id(c_uav)?;
+        let uav = match uav_ix.get(uav_id) {
+            Some(u) => u,
+            None => uav_ix.insert(uav_id),
+        };
+        let node_id = r.id(c_node)?;
+        let node = node_ix
+            .get(node_id)
+            .ok_or_else(|| r.err(c_node, format!("unknown node {node_id:?} (not in nodes.csv)")))?;
+        let rssi_dbm = r.num(c_rssi)?;
+        last.check(uav as usize * n_nodes + node as usize, time, r, c_t, "link (uav, node)")?;
+        rows.push(RssiRow { t: time, uav, node, rssi_dbm });
+        Ok(())
+    })?;
+    Ok(rows)
+}
+
+fn known_uav(r: &Row<'_, '_>, col: usize, uav_ix: &mut Interner<'_>) -> Result<u32, TraceError> {
+    let id = r.id(col)?;
+    uav_ix.get(id).ok_or_else(|| r.err(col, format!("unknown UAV {id:?} (never heard in rssi.csv)")))
+}
+
+fn read_track(t: &Table<'_>, node_ix: &mut Interner<'_>, nodes: &[NodeSpec]) -> Result<Vec<PosRow>, TraceError> {
+    let (c_t, c_node) = (t.require("t")?, t.require("node")?);
+    let (c_x, c_y, c_z) = (t.require("x")?, t.require("y")?, t.require("z")?);
+    let mut rows = Vec::with_capacity(t.row_estimate(16));
+    let mut last = LastSeen(Vec::new());
+    t.for_each_row(|r| {
+        let time = r.num(c_t)?;
+        let id = r.id(c_node)?;
+        let node = node_ix.get(id).ok_or_else(|| r.err(c_node, format!("unknown node {id:?} (not in nodes.csv)")))?;
+        if nodes[node as usize].pos.is_some() {
+            return Err(r.err(
+                c_node,
+                format!("node {id:?} has a fixed position in nodes.csv; only moving nodes have a track"),
+            ));
+        }
+        let pos = [r.num(c_x)?, r.num(c_y)?, r.num(c_z)?];
+        last.check(node as usize, time, r, c_t, "node")?;
+        rows.push(PosRow { t: time, id: node, pos });
+        Ok(())
+    })?;
+    Ok(rows)
+}
+
+fn read_imu(t: &Table<'_>, uav_ix: &mut Interner<'_>) -> Result<Vec<ImuRow>, TraceError> {
+    let (c_t, c_uav) = (t.require("t")?, t.require("uav")?);
+    let (c_vx, c_vy, c_vz) = (t.require("vx")?, t.require("vy")?, t.require("vz")?);
+    let c_alt = t.col("alt");
+    let mut rows = Vec::with_capacity(t.row_estimate(16));
+    let mut last = LastSeen(Vec::new());
+    t.for_each_row(|r| {
+        let time = r.num(c_t)?;
+        let uav = known_uav(r, c_uav, uav_ix)?;
+        let vel = [r.num(c_vx)?, r.num(c_vy)?, r.num(c_vz)?];
+        let alt = r.opt_col_num(c_alt)?;
+        last.check(uav as usize, time, r, c_t, "UAV")?;
+        rows.push(ImuRow { t: time, uav, vel, alt });
+        Ok(())
+    })?;
+    Ok(rows)
+}
+
+fn read_truth(t: &Table<'_>, uav_ix: &mut Interner<'_>) -> Result<Vec<PosRow>, TraceError> {
+    let (c_t, c_uav) = (t.require("t")?, t.require("uav")?);
+    let (c_x, c_y, c_z) = (t.require("x")?, t.require("y")?, t.require("z")?);
+    let mut rows = Vec::with_capacity(t.row_estimate(16));
+    let mut last = LastSeen(Vec::new());
+    t.for_each_row(|r| {
+        let time = r.num(c_t)?;
+        let uav = known_uav(r, c_uav, uav_ix)?;
+        let pos = [r.num(c_x)?, r.num(c_y)?, r.num(c_z)?];
+        last.check(uav as usize, time, r, c_t, "UAV")?;
+        rows.push(PosRow { t: time, id: uav, pos });
+        Ok(())
+    })?;
+    Ok(rows)
+}
+
+fn read_meta(dir: &Path) -> Result<serde_json::Value, TraceError> {
+    let path = dir.join("trace.json");
+    let file = path.display().to_string();
+    match std::fs::read(&path) {
+        Ok(bytes) => serde_json::from_slice(&bytes).map_err(|e| TraceError::Line {
+            file,
+            line: e.line() as u64,
+            problem: format!("invalid JSON: {e}"),
+        }),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(serde_json::Value::Null),
+        Err(source) => Err(TraceError::Io { file, source }),
+    }
 }

@@ -1,0 +1,202 @@
+//! A small, fast CSV scanner for the trace format (`TRACE_FORMAT.md`): header row, comma
+//! separated, no quoting. The whole file is read into memory, lines are found with the standard
+//! library's `memchr`-based byte search, and each value is parsed only when a reader asks for it.
+//! Every error names the file, the line and the column (1-based index and header name).
+//!
+//! Accepted: CRLF or LF line ends, a missing final newline, blank lines, a UTF-8 byte-order mark,
+//! spaces around values. Not accepted: quoted fields (ids are free text without commas).
+
+use std::path::Path;
+
+use super::TraceError;
+
+/// One CSV file of a trace, held in memory.
+pub(crate) struct CsvFile {
+    /// The path as shown in errors.
+    pub file: String,
+    text: String,
+}
+
+impl CsvFile {
+    /// Read `dir/name`. `Ok(None)` when the file does not exist and is not `required`.
+    pub fn open(dir: &Path, name: &str, required: bool) -> Result<Option<CsvFile>, TraceError> {
+        let path = dir.join(name);
+        let file = path.display().to_string();
+        let bytes = match std::fs::read(&path) {
+            Ok(b) => b,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return if required {
+                    Err(TraceError::File { file, problem: "required file is missing".into() })
+                } else {
+                    Ok(None)
+                };
+            }
+            Err(source) => return Err(TraceError::Io { file, source }),
+        };
+        let text = match String::from_utf8(bytes) {
+            Ok(t) => t,
+            Err(e) => {
+                let at = e.utf8_error().valid_up_to();
+                let line = 1 + e.as_bytes()[..at].iter().filter(|&&b| b == b'\n').count() as u64;
+                return Err(TraceError::Line { file, line, problem: "text is not valid UTF-8".into() });
+            }
+        };
+        Ok(Some(CsvFile { file, text }))
+    }
+
+    /// The header and the body. An empty file (no header) is an error.
+    pub fn table(&self) -> Result<Table<'_>, TraceError> {
+        let text = self.text.strip_prefix('\u{feff}').unwrap_or(&self.text);
+        let mut line = 0u64;
+        let mut rest = text;
+        while !rest.is_empty() {
+            line += 1;
+            let (head, tail) = match rest.find('\n') {
+                Some(i) => (&rest[..i], &rest[i + 1..]),
+                None => (rest, ""),
+            };
+            rest = tail;
+            let head = head.strip_suffix('\r').unwrap_or(head);
+            if head.trim_ascii().is_empty() {
+                continue;
+            }
+            let header: Vec<&str> = head.split(',').map(str::trim_ascii).collect();
+            return Ok(Table { file: &self.file, header, body: rest, first_line: line + 1 });
+        }
+        Err(TraceError::File { file: self.file.clone(), problem: "empty file: no header row".into() })
+    }
+}
+
+/// The parsed header of a CSV file and its unparsed body.
+pub(crate) struct Table<'a> {
+    pub file: &'a str,
+    header: Vec<&'a str>,
+    body: &'a str,
+    first_line: u64,
+}
+
+impl<'a> Table<'a> {
+    /// Index of an optional column.
+    pub fn col(&self, name: &str) -> Option<usize> {
+        self.header.iter().position(|h| *h == name)
+    }
+
+    /// Index of a required column, or an error naming the file and the missing column.
+    pub fn require(&self, name: &str) -> Result<usize, TraceError> {
+        self.col(name).ok_or_else(|| TraceError::Line {
+            file: self.file.to_string(),
+            line: self.first_line - 1,
+            problem: format!("required column `{name}` is missing from the header"),
+        })
+    }
+
+    /// A rough upper bound of the number of data rows, for `Vec::with_capacity`.
+    pub fn row_estimate(&self, min_row_bytes: usize) -> usize {
+        self.body.len() / min_row_bytes.max(1) + 1
+    }
+
+    /// Call `f` on every non-blank data row in file order. A table without data rows is an error.
+    pub fn for_each_row<F>(&self, mut f: F) -> Result<(), TraceError>
+    where
+        F: FnMut(&Row<'_, 'a>) -> Result<(), TraceError>,
+    {
+        let mut fields: Vec<&'a str> = Vec::with_capacity(self.header.len());
+        let mut line = self.first_line;
+        let mut rows = 0usize;
+        let mut rest = self.body;
+        while !rest.is_empty() {
+            let (raw, tail) = match rest.find('\n') {
+                Some(i) => (&rest[..i], &rest[i + 1..]),
+                None => (rest, ""),
+            };
+            rest = tail;
+            let raw = raw.strip_suffix('\r').unwrap_or(raw);
+            if !raw.trim_ascii().is_empty() {
+                fields.clear();
+                fields.extend(raw.split(','));
+                if fields.len() != self.header.len() {
+                    return Err(TraceError::Line {
+                        file: self.file.to_string(),
+                        line,
+                        problem: format!("{} values, but the header has {} columns", fields.len(), self.header.len()),
+                    });
+                }
+                f(&Row { table: self, line, fields: &fields })?;
+                rows += 1;
+            }
+            line += 1;
+        }
+        if rows == 0 {
+            return Err(TraceError::File { file: self.file.to_string(), problem: "empty file: no data rows".into() });
+        }
+        Ok(())
+    }
+}
+
+/// One data row: its line number and its raw values.
+pub(crate) struct Row<'t, 'a> {
+    table: &'t Table<'a>,
+    pub line: u64,
+    fields: &'t [&'a str],
+}
+
+impl<'a> Row<'_, 'a> {
+    /// An error at column `col` of this row.
+    pub fn err(&self, col: usize, problem: impl Into<String>) -> TraceError {
+        TraceError::At {
+            file: self.table.file.to_string(),
+            line: self.line,
+            col: col + 1,
+            column: self.table.header[col].to_string(),
+            problem: problem.into(),
+        }
+    }
+
+    /// The trimmed raw value of column `col`.
+    #[inline]
+    pub fn raw(&self, col: usize) -> &'a str {
+        self.fields[col].trim_ascii()
+    }
+
+    /// A non-empty id.
+    #[inline]
+    pub fn id(&self, col: usize) -> Result<&'a str, TraceError> {
+        let v = self.raw(col);
+        if v.is_empty() {
+            return Err(self.err(col, "empty id"));
+        }
+        Ok(v)
+    }
+
+    /// A required finite number.
+    #[inline]
+    pub fn num(&self, col: usize) -> Result<f64, TraceError> {
+        match self.opt_num(col)? {
+            Some(v) => Ok(v),
+            None => Err(self.err(col, "empty value: a number is required")),
+        }
+    }
+
+    /// An optional finite number: empty = `None`.
+    #[inline]
+    pub fn opt_num(&self, col: usize) -> Result<Option<f64>, TraceError> {
+        let v = self.raw(col);
+        if v.is_empty() {
+            return Ok(None);
+        }
+        match v.parse::<f64>() {
+            Ok(x) if x.is_finite() => Ok(Some(x)),
+            Ok(_) => Err(self.err(col, format!("{v:?} is not a finite number"))),
+            Err(_) => Err(self.err(col, format!("{v:?} is not a number"))),
+        }
+    }
+
+    /// An optional column's optional number (`None` when the column is absent or the value empty).
+    #[inline]
+    pub fn opt_col_num(&self, col: Option<usize>) -> Result<Option<f64>, TraceError> {
+        match col {
+            Some(c) => self.opt_num(c),
+            None => Ok(None),
+        }
+    }
+}
