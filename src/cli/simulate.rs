@@ -1,11 +1,157 @@
-//! `swarmloc simulate`. (Skeleton: to be written.)
+//! `swarmloc simulate OUT`: run the flight simulator (`trace::simulate`, NOTES.md eq. 4–11) on a
+//! preset, with any flag overriding the preset's value, and write the trace folder.
 
-use clap::Args;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, ValueEnum};
+
+use crate::trace::simulate::{SimConfig, simulate};
+
+/// Starting point of the settings; every other option overrides one of its values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Preset {
+    /// The paper's set-up: one UAV, four corner nodes, 2.462 GHz at 5 dBm, range < 60 m, 10 Hz.
+    Paper,
+    /// A small swarm: 4 UAVs, 5 ground nodes and a relay UAV, 120 s at 10 Hz over 150 m.
+    Swarm,
+}
 
 /// Options of `swarmloc simulate`.
 #[derive(Debug, Args)]
-pub struct SimulateArgs {}
+pub struct SimulateArgs {
+    /// Folder to write the trace into (created if missing; files of the format are replaced).
+    #[arg(value_name = "OUT")]
+    pub out: PathBuf,
+    /// Preset to start from (see `SimConfig::paper` / `SimConfig::default` for every value and
+    /// its justification).
+    #[arg(long, env = "SWARMLOC_PRESET", value_enum, default_value_t = Preset::Swarm)]
+    pub preset: Preset,
+    /// Overrides of the preset's values (boxed: keeps the `Command` enum small).
+    #[command(flatten)]
+    pub set: Box<SimOverrides>,
+}
 
-pub fn run(_args: SimulateArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`swarmloc simulate` is not yet available")
+/// Options that override one value of the preset each.
+#[derive(Debug, Args)]
+pub struct SimOverrides {
+    /// Number of UAVs.
+    #[arg(long, env = "SWARMLOC_UAVS")]
+    pub uavs: Option<usize>,
+    /// Number of reference nodes, the moving relay included.
+    #[arg(long, env = "SWARMLOC_NODES")]
+    pub nodes: Option<usize>,
+    /// Flight length in seconds.
+    #[arg(long, env = "SWARMLOC_DURATION", value_name = "S")]
+    pub duration: Option<f64>,
+    /// Broadcast rate of each UAV in Hz (every node hears every broadcast unless it is lost).
+    #[arg(long, env = "SWARMLOC_RATE", value_name = "HZ")]
+    pub rate: Option<f64>,
+    /// Random seed: the same seed and settings give the same trace.
+    #[arg(long, env = "SWARMLOC_SEED", value_name = "K")]
+    pub seed: Option<u64>,
+    /// White RSS noise σv per report (dB).
+    #[arg(long, env = "SWARMLOC_SIGMA_V_DB", value_name = "X")]
+    pub sigma_v_db: Option<f64>,
+    /// Stationary standard deviation σφ of the Gauss–Markov shadowing per link (dB).
+    #[arg(long, env = "SWARMLOC_SIGMA_PHI_DB", value_name = "X")]
+    pub sigma_phi_db: Option<f64>,
+    /// Correlation time T of the shadowing (s).
+    #[arg(long, env = "SWARMLOC_TAU_S", value_name = "X")]
+    pub tau_s: Option<f64>,
+    /// Mean path-loss exponent γ of the nodes.
+    #[arg(long, env = "SWARMLOC_GAMMA", value_name = "X")]
+    pub gamma: Option<f64>,
+    /// Stationary standard deviation of the slow drift of γ on each link (0 = none).
+    #[arg(long, env = "SWARMLOC_GAMMA_DRIFT", value_name = "X")]
+    pub gamma_drift: Option<f64>,
+    /// Mean RSS at 1 m of the nodes (dBm).
+    #[arg(long, env = "SWARMLOC_P0_DBM", value_name = "X", allow_negative_numbers = true)]
+    pub p0_dbm: Option<f64>,
+    /// Side of the square flight area (m).
+    #[arg(long, env = "SWARMLOC_AREA", value_name = "M")]
+    pub area: Option<f64>,
+    /// Probability that a report is in a deep (one-sided) fade.
+    #[arg(long, env = "SWARMLOC_FADE_PROB", value_name = "P")]
+    pub fade_prob: Option<f64>,
+    /// Probability that a report is lost.
+    #[arg(long, env = "SWARMLOC_LOSS_PROB", value_name = "P")]
+    pub loss_prob: Option<f64>,
+    /// IMU rate (Hz).
+    #[arg(long, env = "SWARMLOC_IMU_RATE", value_name = "HZ")]
+    pub imu_rate: Option<f64>,
+    /// Rate of the truth rows (Hz).
+    #[arg(long, env = "SWARMLOC_TRUTH_RATE", value_name = "HZ")]
+    pub truth_rate: Option<f64>,
+    /// Make the last node a relay UAV that knows its position (writes node_track.csv).
+    #[arg(long, env = "SWARMLOC_MOVING_NODE", conflicts_with = "no_moving_node")]
+    pub moving_node: bool,
+    /// No moving node: every node stands on the ground.
+    #[arg(long, env = "SWARMLOC_NO_MOVING_NODE")]
+    pub no_moving_node: bool,
+    /// Leave the barometric altitude (`alt` of imu.csv) empty.
+    #[arg(long, env = "SWARMLOC_NO_BARO")]
+    pub no_baro: bool,
+    /// Write no imu.csv at all (no velocity, no altitude).
+    #[arg(long, env = "SWARMLOC_NO_IMU")]
+    pub no_imu: bool,
+    /// Leave p0_dbm and gamma empty in nodes.csv (an uncalibrated deployment).
+    #[arg(long, env = "SWARMLOC_UNCALIBRATED")]
+    pub uncalibrated: bool,
+    /// Report RSS as floats instead of whole dBm.
+    #[arg(long, env = "SWARMLOC_NO_QUANTIZE")]
+    pub no_quantize: bool,
+}
+
+impl SimulateArgs {
+    /// The preset with every given option applied.
+    pub fn config(&self) -> SimConfig {
+        let mut c = match self.preset {
+            Preset::Paper => SimConfig::paper(),
+            Preset::Swarm => SimConfig::default(),
+        };
+        let o = &self.set;
+        macro_rules! set {
+            ($($arg:ident => $field:ident),* $(,)?) => { $(if let Some(v) = o.$arg { c.$field = v; })* };
+        }
+        set!(uavs => uavs, nodes => nodes, duration => duration_s, rate => rate_hz, seed => seed,
+             sigma_v_db => sigma_v_db, sigma_phi_db => sigma_phi_db, tau_s => tau_s, gamma => gamma,
+             gamma_drift => gamma_drift, p0_dbm => p0_dbm, area => area_m, fade_prob => fade_prob,
+             loss_prob => loss_prob, imu_rate => imu_rate_hz, truth_rate => truth_rate_hz);
+        if o.moving_node {
+            c.moving_node = true;
+        }
+        if o.no_moving_node {
+            c.moving_node = false;
+        }
+        c.baro &= !o.no_baro;
+        c.imu &= !o.no_imu;
+        c.calibrated &= !o.uncalibrated;
+        c.quantize &= !o.no_quantize;
+        c
+    }
+}
+
+pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
+    let cfg = args.config();
+    let trace = simulate(&cfg).context("simulating")?;
+    crate::trace::write(&args.out, &trace).context("writing the trace")?;
+    let broadcasts = trace.uavs.len() as f64 * cfg.nodes as f64 * (cfg.duration_s * cfg.rate_hz).floor().max(1.0);
+    eprintln!(
+        "simulate: wrote {} ({:?} preset, seed {}): {} UAV(s), {} node(s){}, {} s at {} Hz: {} RSSI reports \
+         ({:.1} % of broadcasts), {} IMU rows, {} truth rows",
+        args.out.display(),
+        args.preset,
+        cfg.seed,
+        trace.uavs.len(),
+        trace.nodes.len(),
+        if cfg.moving_node { " incl. 1 moving" } else { "" },
+        cfg.duration_s,
+        cfg.rate_hz,
+        trace.rssi.len(),
+        100.0 * trace.rssi.len() as f64 / broadcasts,
+        trace.imu.len(),
+        trace.truth.len(),
+    );
+    Ok(())
 }

@@ -6,7 +6,9 @@
 //! appearance in `rssi.csv`).
 
 mod csv;
+mod flight;
 pub mod read;
+mod sim_config;
 pub mod simulate;
 pub mod write;
 
