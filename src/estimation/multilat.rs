@@ -1,1 +1,238 @@
-//! (to be written)
+//! Weighted multilateration by Levenberg–Marquardt (NOTES.md "Problem": from ≥ 3 distances, or 3
+//! plus an altitude, solve the position).
+//!
+//! Minimises `Σ_j w_j·(d_j − ‖x − r_j‖)² + w_a·(alt − x_z)²` with `w = 1/σ²`. The normal matrix
+//! `JᵀWJ` is accumulated row by row (no Jacobian is stored: the caller's slice is the only
+//! storage, nothing is allocated). At the solution: covariance `(JᵀWJ)⁻¹` (formal, from the given
+//! σ; not rescaled by the residual), GDOP `√tr((GᵀG)⁻¹)` with G the unit line-of-sight rows (plus
+//! `e_z` for the altitude), χ² of the weighted residuals.
+//!
+//! **Mirror.** Ground nodes are nearly coplanar, and a solution mirrored through their plane fits
+//! the ranges as well. The first guess is the previous fix, or the nodes' centroid raised by the
+//! mean range (the UAVs fly above the nodes), or at the barometric altitude when given. If the
+//! residual is poor (χ²/dof above `mirror_chi2`) or, without altitude, the solution lies below the
+//! nodes' plane, the mirror image is solved too and the better one kept (ties: the upper one).
+//!
+//! **Failures** are errors, never NaN: fewer than 3 constraints (`TooFew`), non-finite input
+//! (`NonFinite`), degenerate geometry — collinear nodes, or coplanar nodes with the UAV in their
+//! plane and no altitude (`Singular`, from `λ_min/λ_max` of GᵀG) —, no convergence
+//! (`NotConverged`), covariance not positive definite (`NotPositiveDefinite`).
+
+use nalgebra::{Matrix3, Vector3};
+
+use super::NumError;
+
+/// Capacity of link arrays the engine hands to [`solve`] (a caller-provided slice of any length
+/// works; the engine keeps the best-σ `MAX_LINKS` fresh links).
+pub const MAX_LINKS: usize = 16;
+
+/// One range to one reference node.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct RangeObs {
+    pub node: Vector3<f64>,
+    pub d: f64,
+    pub sigma: f64,
+}
+
+/// A barometric altitude constraint `x_z = alt ± sigma`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AltConstraint {
+    pub alt: f64,
+    pub sigma: f64,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct MultilatOptions {
+    pub max_iter: usize,
+    /// Stop when the step is below this (m).
+    pub tol_m: f64,
+    /// Try the mirror image when χ²/dof exceeds this.
+    pub mirror_chi2: f64,
+    /// Singular when λ_min/λ_max of GᵀG is below this.
+    pub min_conditioning: f64,
+}
+
+impl Default for MultilatOptions {
+    /// 50 iterations, 1 mm, χ²/dof 4 (2σ per link on average), conditioning 1e-8.
+    fn default() -> Self {
+        Self { max_iter: 50, tol_m: 1e-3, mirror_chi2: 4.0, min_conditioning: 1e-8 }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Solution {
+    pub pos: Vector3<f64>,
+    /// `(JᵀWJ)⁻¹` (m²).
+    pub cov: Matrix3<f64>,
+    pub gdop: f64,
+    /// Weighted residual sum of squares.
+    pub chi2: f64,
+    /// Constraints minus 3.
+    pub dof: usize,
+    pub iterations: usize,
+}
+
+struct Normal {
+    jtwj: Matrix3<f64>,
+    jtwr: Vector3<f64>,
+    chi2: f64,
+}
+
+fn normal(obs: &[RangeObs], alt: Option<AltConstraint>, x: &Vector3<f64>) -> Normal {
+    let mut jtwj = Matrix3::zeros();
+    let mut jtwr = Vector3::zeros();
+    let mut chi2 = 0.0;
+    for o in obs {
+        let diff = x - o.node;
+        let r = diff.norm().max(1e-9);
+        let u = diff / r;
+        let w = 1.0 / (o.sigma * o.sigma);
+        let res = o.d - r;
+        jtwj += u * u.transpose() * w;
+        jtwr += u * (w * res);
+        chi2 += w * res * res;
+    }
+    if let Some(a) = alt {
+        let w = 1.0 / (a.sigma * a.sigma);
+        let res = a.alt - x.z;
+        jtwj[(2, 2)] += w;
+        jtwr.z += w * res;
+        chi2 += w * res * res;
+    }
+    Normal { jtwj, jtwr, chi2 }
+}
+
+fn lm(
+    obs: &[RangeObs],
+    alt: Option<AltConstraint>,
+    x0: Vector3<f64>,
+    opt: &MultilatOptions,
+) -> Result<(Vector3<f64>, usize), NumError> {
+    let mut x = x0;
+    let mut ne = normal(obs, alt, &x);
+    let mut lambda = 1e-3;
+    for it in 1..=opt.max_iter {
+        let mut a = ne.jtwj;
+        let scale = a.diagonal().max().max(1e-12);
+        for i in 0..3 {
+            a[(i, i)] += lambda * (a[(i, i)] + 1e-9 * scale);
+        }
+        let Some(ch) = a.cholesky() else {
+            lambda *= 10.0;
+            continue;
+        };
+        let step = ch.solve(&ne.jtwr);
+        let xn = x + step;
+        let nn = normal(obs, alt, &xn);
+        if nn.chi2.is_finite() && nn.chi2 <= ne.chi2 {
+            x = xn;
+            ne = nn;
+            lambda = (lambda / 3.0).max(1e-9);
+            if step.norm() < opt.tol_m {
+                return Ok((x, it));
+            }
+        } else {
+            lambda *= 4.0;
+            if lambda > 1e12 {
+                // No descent from here: a minimum (the step is below what the data resolve).
+                return Ok((x, it));
+            }
+        }
+    }
+    Err(NumError::NotConverged(opt.max_iter))
+}
+
+/// The unit normal and a point of the nodes' best-fit plane.
+fn node_plane(obs: &[RangeObs]) -> (Vector3<f64>, Vector3<f64>) {
+    let n = obs.len() as f64;
+    let c = obs.iter().fold(Vector3::zeros(), |a, o| a + o.node) / n;
+    let mut s = Matrix3::zeros();
+    for o in obs {
+        let e = o.node - c;
+        s += e * e.transpose();
+    }
+    let eig = s.symmetric_eigen();
+    let i = eig.eigenvalues.imin();
+    let mut nrm: Vector3<f64> = eig.eigenvectors.column(i).into_owned();
+    if nrm.z < 0.0 {
+        nrm = -nrm;
+    }
+    // Nodes not close to a plane: "above" means +z.
+    if eig.eigenvalues[i] > 0.1 * eig.eigenvalues.max() {
+        nrm = Vector3::z();
+    }
+    (nrm, c)
+}
+
+/// Solve the position from `obs` (and `alt`), starting at `guess` when given.
+pub fn solve(
+    obs: &[RangeObs],
+    alt: Option<AltConstraint>,
+    guess: Option<Vector3<f64>>,
+    opt: &MultilatOptions,
+) -> Result<Solution, NumError> {
+    let m = obs.len() + usize::from(alt.is_some());
+    if m < 3 || obs.is_empty() {
+        return Err(NumError::TooFew { have: m, need: 3 });
+    }
+    for o in obs {
+        if !(o.node.iter().all(|v| v.is_finite()) && o.d.is_finite() && o.sigma.is_finite() && o.sigma > 0.0) {
+            return Err(NumError::NonFinite("multilateration range or node"));
+        }
+    }
+    if let Some(a) = alt
+        && !(a.alt.is_finite() && a.sigma.is_finite() && a.sigma > 0.0)
+    {
+        return Err(NumError::NonFinite("multilateration altitude"));
+    }
+    let (nrm, c) = node_plane(obs);
+    let mean_d = obs.iter().map(|o| o.d).sum::<f64>() / obs.len() as f64;
+    let x0 = match (guess.filter(|g| g.iter().all(|v| v.is_finite())), alt) {
+        (Some(g), _) => g,
+        (None, Some(a)) => Vector3::new(c.x, c.y, a.alt),
+        (None, None) => c + nrm * mean_d.max(1.0),
+    };
+    let (mut x, mut iters) = lm(obs, alt, x0, opt)?;
+    let dof = m - 3;
+    let mut chi2 = normal(obs, alt, &x).chi2;
+    let below = (x - c).dot(&nrm) < 0.0;
+    let poor = dof > 0 && chi2 / dof as f64 > opt.mirror_chi2;
+    if poor || (alt.is_none() && below) {
+        let mirror = x - nrm * (2.0 * (x - c).dot(&nrm));
+        if let Ok((xm, im)) = lm(obs, alt, mirror, opt) {
+            let chi2m = normal(obs, alt, &xm).chi2;
+            let tie = (chi2m - chi2).abs() <= 1e-9 * (1.0 + chi2);
+            if chi2m < chi2 && !tie || tie && (xm - c).dot(&nrm) > (x - c).dot(&nrm) {
+                x = xm;
+                chi2 = chi2m;
+            }
+            iters += im;
+        }
+    }
+    // Geometry and covariance at the solution.
+    let mut g = Matrix3::zeros();
+    for o in obs {
+        let diff = x - o.node;
+        let u = diff / diff.norm().max(1e-9);
+        g += u * u.transpose();
+    }
+    if alt.is_some() {
+        g[(2, 2)] += 1.0;
+    }
+    let ev = g.symmetric_eigenvalues();
+    let (lmin, lmax) = (ev.min(), ev.max());
+    if !(lmax > 0.0 && lmin / lmax >= opt.min_conditioning) {
+        return Err(NumError::Singular("multilateration geometry"));
+    }
+    let gdop = g.cholesky().ok_or(NumError::Singular("multilateration geometry"))?.inverse().trace().sqrt();
+    let ne = normal(obs, alt, &x);
+    let cov = ne.jtwj.cholesky().ok_or(NumError::NotPositiveDefinite("multilateration covariance"))?.inverse();
+    if !(x.iter().all(|v| v.is_finite()) && cov.iter().all(|v| v.is_finite()) && gdop.is_finite() && chi2.is_finite()) {
+        return Err(NumError::NonFinite("multilateration solution"));
+    }
+    Ok(Solution { pos: x, cov: 0.5 * (cov + cov.transpose()), gdop, chi2, dof, iterations: iters })
+}
+
+#[cfg(test)]
+#[path = "multilat_tests.rs"]
+mod tests;
