@@ -44,8 +44,10 @@ pub struct AltConstraint {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MultilatOptions {
     pub max_iter: usize,
-    /// Stop when the step is below this (m).
+    /// Stop when the step is below this (m) ...
     pub tol_m: f64,
+    /// ... or below this many standard deviations of the solution (Mahalanobis length).
+    pub tol_sigma: f64,
     /// Try the mirror image when χ²/dof exceeds this.
     pub mirror_chi2: f64,
     /// Singular when λ_min/λ_max of GᵀG is below this.
@@ -53,9 +55,9 @@ pub struct MultilatOptions {
 }
 
 impl Default for MultilatOptions {
-    /// 50 iterations, 1 mm, χ²/dof 4 (2σ per link on average), conditioning 1e-8.
+    /// 200 iterations, 1 mm or 0.01σ or a χ² change below 1e-9·(1+χ²), χ²/dof 4 (2σ per link on average), conditioning 1e-8.
     fn default() -> Self {
-        Self { max_iter: 50, tol_m: 1e-3, mirror_chi2: 4.0, min_conditioning: 1e-8 }
+        Self { max_iter: 200, tol_m: 1e-3, tol_sigma: 1e-2, mirror_chi2: 4.0, min_conditioning: 1e-8 }
     }
 }
 
@@ -124,19 +126,23 @@ fn lm(
         let step = ch.solve(&ne.jtwr);
         let xn = x + step;
         let nn = normal(obs, alt, &xn);
+        // Converged when the step is below `tol_m`, or below `tol_sigma` standard deviations of the
+        // solution (large-residual problems creep along a flat valley far below the noise).
+        let small = step.norm() < opt.tol_m || step.dot(&(ne.jtwj * step)) < opt.tol_sigma * opt.tol_sigma;
         if nn.chi2.is_finite() && nn.chi2 <= ne.chi2 {
+            // ... or when χ² no longer decreases measurably.
+            let small = small || ne.chi2 - nn.chi2 <= 1e-9 * (1.0 + ne.chi2);
             x = xn;
             ne = nn;
             lambda = (lambda / 3.0).max(1e-9);
-            if step.norm() < opt.tol_m {
+            if small {
                 return Ok((x, it));
             }
+        } else if small || lambda > 1e12 {
+            // No descent even by a step below the tolerance: x is the minimum to that precision.
+            return Ok((x, it));
         } else {
             lambda *= 4.0;
-            if lambda > 1e12 {
-                // No descent from here: a minimum (the step is below what the data resolve).
-                return Ok((x, it));
-            }
         }
     }
     Err(NumError::NotConverged(opt.max_iter))

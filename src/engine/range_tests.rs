@@ -1,0 +1,157 @@
+//! Tests of `engine/range.rs` through the `UavFilter` interface on small synthetic flights.
+
+use super::*;
+use crate::estimation::channel::Channel;
+use crate::model::NodeSpec;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+const NODES: [[f64; 3]; 4] = [[0.0, 0.0, 0.0], [40.0, 0.0, 0.0], [40.0, 40.0, 1.0], [0.0, 40.0, 0.5]];
+
+fn table(config: &EngineConfig, gamma_declared: f64) -> NodeTable {
+    let specs: Vec<NodeSpec> = NODES
+        .iter()
+        .enumerate()
+        .map(|(i, p)| NodeSpec {
+            node: format!("n{i}"),
+            pos: Some(*p),
+            p0_dbm: Some(-40.0),
+            gamma: Some(gamma_declared),
+        })
+        .collect();
+    NodeTable::new(&specs, config).unwrap()
+}
+
+fn config(method: MethodKind) -> EngineConfig {
+    EngineConfig { method, ..EngineConfig::default() }
+}
+
+/// Fly a circle at 15 m height, 10 Hz per link; RSS with true γ `gamma` plus white noise `sv`.
+/// Returns every fix error after 5 s (∞ for no fix).
+fn fly(f: &mut RangeUav, nodes: &NodeTable, gamma: f64, sv: f64, secs: f64, gps_until: f64) -> Vec<f64> {
+    fly_at(f, nodes, gamma, sv, secs, gps_until, 0.1)
+}
+
+fn fly_at(f: &mut RangeUav, nodes: &NodeTable, gamma: f64, sv: f64, secs: f64, gps_until: f64, w: f64) -> Vec<f64> {
+    let ch = Channel::new(-40.0, gamma);
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let nz = Normal::new(0.0, sv.max(1e-12)).unwrap();
+    let mut errs = Vec::new();
+    let steps = (secs * 10.0) as usize;
+    for k in 0..steps {
+        let t = k as f64 * 0.1;
+        let pos = Vector3::new(20.0 + 10.0 * (w * t).cos(), 20.0 + 10.0 * (w * t).sin(), 15.0);
+        let vel = Vector3::new(-w * 10.0 * (w * t).sin(), w * 10.0 * (w * t).cos(), 0.0);
+        f.on_imu(nodes, t, vel, Some(15.0));
+        if t < gps_until {
+            f.on_gps(nodes, t, pos);
+        }
+        for (j, r) in NODES.iter().enumerate() {
+            let tj = t + 0.01 * j as f64;
+            let d = (pos - Vector3::from(*r)).norm();
+            let est = f.on_rssi(nodes, tj, j as NodeIx, ch.rssi(d) + nz.sample(&mut rng)).unwrap();
+            assert!(est.d_m.is_finite() && est.sigma_m > 0.0);
+        }
+        if t >= 5.0 {
+            // A failed fix (a reason, no position) counts as an infinite error.
+            errs.push(f.fix(nodes, t + 0.04).map_or(f64::INFINITY, |fix| (fix.pos - pos).norm()));
+        }
+    }
+    errs
+}
+
+#[test]
+fn every_method_positions_a_noiseless_flight() {
+    for m in
+        [MethodKind::Baseline, MethodKind::Ls, MethodKind::EkfWhite, MethodKind::EkfColored, MethodKind::EkfColoredImu]
+    {
+        let c = config(m);
+        let nodes = table(&c, 2.0);
+        let mut f = RangeUav::new(&c, 0, m);
+        // Hovering (w = 0): noiseless ranges must give the position to solver precision.
+        let errs = fly_at(&mut f, &nodes, 2.0, 0.0, 10.0, 0.0, 0.0);
+        let worst = errs.iter().cloned().fold(0.0, f64::max);
+        assert!(worst < 0.01, "{m}: worst error {worst} m");
+        assert_eq!(f.numerical_resets(), 0);
+    }
+}
+
+#[test]
+fn too_few_and_stale_links_give_a_reason_not_a_position() {
+    let c = config(MethodKind::EkfColored);
+    let nodes = table(&c, 2.0);
+    let mut f = RangeUav::new(&c, 0, MethodKind::EkfColored);
+    assert_eq!(f.fix(&nodes, 0.0), Err(NoFix::TooFewLinks { have: 0, need: 3 }));
+    // ≈ 32 m from every node: the point (20, 20, 15).
+    f.on_rssi(&nodes, 0.0, 0, -70.0).unwrap();
+    f.on_rssi(&nodes, 0.0, 1, -70.0).unwrap();
+    assert_eq!(f.fix(&nodes, 0.1), Err(NoFix::TooFewLinks { have: 2, need: 3 }));
+    f.on_rssi(&nodes, 0.2, 2, -70.0).unwrap();
+    f.on_rssi(&nodes, 0.2, 3, -70.0).unwrap();
+    assert!(f.fix(&nodes, 0.3).is_ok());
+    // 1 s later links 0 and 1 are stale (timeout 1 s).
+    assert_eq!(f.fix(&nodes, 1.15), Err(NoFix::TooFewLinks { have: 2, need: 3 }));
+    // An unknown node index yields no estimate, and NaN RSS is refused.
+    assert!(f.on_rssi(&nodes, 1.2, 9, -60.0).is_none());
+    assert!(f.on_rssi(&nodes, 1.2, 0, f64::NAN).is_none());
+}
+
+#[test]
+fn deterministic_for_every_method() {
+    for m in
+        [MethodKind::Baseline, MethodKind::Ls, MethodKind::EkfWhite, MethodKind::EkfColored, MethodKind::EkfColoredImu]
+    {
+        let c = EngineConfig { gamma: GammaMode::Adaptive, ..config(m) };
+        let nodes = table(&c, 2.0);
+        let mut a = RangeUav::new(&c, 0, m);
+        let mut b = RangeUav::new(&c, 0, m);
+        let ea = fly(&mut a, &nodes, 2.4, 2.0, 12.0, 4.0);
+        let eb = fly(&mut b, &nodes, 2.4, 2.0, 12.0, 4.0);
+        assert_eq!(ea, eb, "{m}");
+    }
+}
+
+#[test]
+fn adaptive_gamma_learns_the_true_exponent_during_gps() {
+    // Nodes declare γ = 2.0, the channel has 2.8; with GPS for 20 s every link's γ is learnt.
+    let c = EngineConfig { gamma: GammaMode::Adaptive, window_s: 2.0, ..config(MethodKind::Ls) };
+    let nodes = table(&c, 2.0);
+    let mut f = RangeUav::new(&c, 0, MethodKind::Ls);
+    fly(&mut f, &nodes, 2.8, 1.0, 20.0, 20.0);
+    for (j, l) in f.links.iter().enumerate() {
+        let g = l.gamma.expect("γ fitted");
+        assert!((g - 2.8).abs() < 0.1, "link {j}: γ {g}");
+    }
+    // Fixed γ keeps the declared (wrong) exponent and is clearly worse after GPS is gone.
+    let fixed = EngineConfig { gamma: GammaMode::Fixed, ..c.clone() };
+    let mut g = RangeUav::new(&fixed, 0, MethodKind::Ls);
+    let e_fixed = fly(&mut g, &nodes, 2.8, 1.0, 40.0, 20.0);
+    let mut h = RangeUav::new(&c, 0, MethodKind::Ls);
+    let e_adapt = fly(&mut h, &nodes, 2.8, 1.0, 40.0, 20.0);
+    // Median error over the last 15 s (no GPS since 20 s).
+    let median = |v: &[f64]| {
+        let mut w = v[v.len() - 150..].to_vec();
+        w.sort_by(f64::total_cmp);
+        w[75]
+    };
+    let (ma, mf) = (median(&e_adapt), median(&e_fixed));
+    assert!(ma < 0.5 * mf, "adaptive {ma} vs fixed {mf}");
+}
+
+#[test]
+fn imu_control_input_follows_the_line_of_sight() {
+    let c = config(MethodKind::EkfColoredImu);
+    let nodes = table(&c, 2.0);
+    let mut f = RangeUav::new(&c, 0, MethodKind::EkfColoredImu);
+    // No velocity, no position: ψ = 0.
+    assert_eq!(f.control_input(Some(Vector3::zeros()), 0.0, 0.1), 0.0);
+    let pos = Vector3::new(30.0, 0.0, 0.0);
+    f.on_gps(&nodes, 0.0, pos);
+    f.on_imu(&nodes, 0.0, Vector3::new(2.0, 1.0, 0.0), None);
+    // Node 0 at the origin: line of sight +x, so ψ = 2 m/s × 0.5 s.
+    assert!((f.control_input(Some(Vector3::zeros()), 0.0, 0.5) - 1.0).abs() < 1e-12);
+    // Other methods never use ψ.
+    let g = RangeUav::new(&config(MethodKind::EkfColored), 0, MethodKind::EkfColored);
+    assert_eq!(g.control_input(Some(Vector3::zeros()), 0.0, 0.5), 0.0);
+}
