@@ -51,9 +51,10 @@ pub const GPS_MAX_AGE_S: f64 = 0.5;
 pub const NAV_MAX_AGE_S: f64 = 2.0;
 /// Refresh period of the internal fix (s).
 pub const NAV_REFRESH_S: f64 = 0.1;
-/// Range random-walk intensity (m²/s) left when ψ predicts the motion: ~0.5 m/s of IMU velocity
-/// error decorrelating over ~1 s.
-pub const IMU_Q_D: f64 = 0.25;
+/// Range random-walk intensity (m²/s) left when ψ predicts the motion (IMU velocity error only).
+/// Tuned on the single-link series of `tests/range_paper_claim.rs` with seeds 11–15 (q_d sweep
+/// 0.05…64: best 1.0), which are not the seeds the claim is measured on (1–5).
+pub const IMU_Q_D: f64 = 1.0;
 
 #[derive(Debug, Clone, Copy)]
 enum LinkFilter {

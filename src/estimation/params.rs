@@ -14,14 +14,18 @@ pub struct NoiseParams {
     pub sigma_phi_db: f64,
     /// Correlation time T = 1/β (s) of φ.
     pub tau_s: f64,
-    /// Range random-walk intensity q_d (m²/s): `Var[w] = q_d·Δ` (NOTES.md eq. 12).
+    /// Range random-walk intensity q_d (m²/s): `Var[w] = q_d·Δ` (NOTES.md eq. 12). Default 16: a
+    /// UAV at a few m/s whose radial speed (≈ 2 m/s rms) persists for seconds moves its range by
+    /// ≈ 4 m in 1 s; on the single-link series of `tests/range_paper_claim.rs` (tuning seeds 11–15,
+    /// σφ 4 dB, T 5 s) the q_d sweep 0.05…64 gave the lowest `ekf-colored` range p80 at 16 (white:
+    /// 4, within 10 % of 16). The IMU-aided filter uses `engine::range::IMU_Q_D` instead.
     pub q_d: f64,
 }
 
 impl Default for NoiseParams {
     /// Defaults: see the README section "Noise parameters" for where each value comes from.
     fn default() -> Self {
-        Self { sigma_v_db: 2.0, sigma_phi_db: 4.0, tau_s: 5.0, q_d: 4.0 }
+        Self { sigma_v_db: 2.0, sigma_phi_db: 4.0, tau_s: 5.0, q_d: 16.0 }
     }
 }
 
