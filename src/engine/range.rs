@@ -13,7 +13,7 @@
 //!   velocity. Without a position or an IMU sample no older than [`IMU_MAX_AGE_S`], ψ = 0, and the
 //!   filter then runs on the configured `q_d`; with ψ it runs on `min(q_d, IMU_Q_D)`, because the
 //!   motion is predicted and only the IMU's velocity error is left to the random walk.
-//! * The internal fix (for ψ and adaptive γ) is refreshed at most every [`NAV_REFRESH_S`] inside
+//! * The internal fix (for ψ's line of sight) is refreshed at most every [`NAV_REFRESH_S`] inside
 //!   `on_rssi`, so results do not depend on how often a caller asks `fix`.
 //! * `GammaMode::Adaptive`: per link, a window of `(y, d_ref)` over `window_s`, `d_ref` the true
 //!   distance from the GPS position while it is fresh (≤ [`GPS_MAX_AGE_S`]); γ refitted by
@@ -79,8 +79,6 @@ struct Link {
 struct Nav {
     t: f64,
     pos: Vector3<f64>,
-    /// Over-determined (≥ 4 constraints): its distances carry information on one link's γ.
-    redundant: bool,
 }
 
 /// The per-UAV filter of every range method.
@@ -175,21 +173,17 @@ impl RangeUav {
         if self.nav.is_some_and(|n| t - n.t < NAV_REFRESH_S) {
             return;
         }
-        if let Ok((fix, constraints)) = self.solve(nodes, t) {
-            self.nav = Some(Nav { t, pos: fix.pos, redundant: constraints >= 4 });
+        if let Ok((fix, _)) = self.solve(nodes, t) {
+            self.nav = Some(Nav { t, pos: fix.pos });
             self.last_pos = Some(fix.pos);
         }
     }
 
-    /// Reference distance of a link for adaptive γ, if any.
+    /// Reference distance of a link for adaptive γ: the true one while GPS is fresh, else none
+    /// (module doc: a fix's distances do not identify a per-link γ).
     fn reference_distance(&self, node_pos: Vector3<f64>, t: f64) -> Option<f64> {
-        if let Some((tg, p)) = self.gps
-            && (t - tg).abs() <= GPS_MAX_AGE_S
-        {
-            return Some((p - node_pos).norm());
-        }
-        let _ = t;
-        None
+        let (tg, p) = self.gps?;
+        ((t - tg).abs() <= GPS_MAX_AGE_S).then(|| (p - node_pos).norm())
     }
 
     /// Multilateration at `t`; also returns the number of constraints used.
@@ -277,8 +271,7 @@ impl UavFilter for RangeUav {
     fn on_rssi(&mut self, nodes: &NodeTable, t: f64, node: NodeIx, rssi_dbm: f64) -> Option<RangeEstimate> {
         let mut ch = nodes.get(node)?.channel;
         let node_pos = nodes.position_at(node, t);
-        let needs_nav = self.method == MethodKind::EkfColoredImu || self.gamma_mode == GammaMode::Adaptive;
-        if needs_nav {
+        if self.method == MethodKind::EkfColoredImu {
             self.refresh_nav(nodes, t);
         }
         if self.gamma_mode == GammaMode::Adaptive {
@@ -337,7 +330,7 @@ impl UavFilter for RangeUav {
             return;
         }
         self.gps = Some((t, pos));
-        self.nav = Some(Nav { t, pos, redundant: true });
+        self.nav = Some(Nav { t, pos });
         self.last_pos = Some(pos);
         let var = GPS_SIGMA_M * GPS_SIGMA_M;
         for (i, l) in self.links.iter_mut().enumerate() {
