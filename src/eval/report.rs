@@ -1,0 +1,152 @@
+//! Output of `evaluate`: the JSON document (shape fixed by issue 3, more fields allowed), the
+//! readable table, and the `ranges.csv` / `positions.csv` / SVG files of `--out DIR`.
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::Path;
+
+use serde_json::{Map, Value, json};
+
+use super::score::ErrorStats;
+use super::{EvalError, Evaluation, figures};
+use crate::trace::Trace;
+
+fn stats_json(s: &ErrorStats) -> Map<String, Value> {
+    let mut m = Map::new();
+    m.insert("p50_m".into(), json!(s.p50_m));
+    m.insert("p80_m".into(), json!(s.p80_m));
+    m.insert("p95_m".into(), json!(s.p95_m));
+    m.insert("rmse_m".into(), json!(s.rmse_m));
+    m.insert("n".into(), json!(s.n));
+    m
+}
+
+/// `{"trace": .., "methods": {"<name>": {"range": {..}, "position": {.., "availability": ..},
+/// "reports_per_s": ..}}}` plus extra fields (NEES, reasons for missing fixes, counters).
+pub fn to_json(ev: &Evaluation) -> Value {
+    let mut methods = Map::new();
+    for m in &ev.methods {
+        let range = stats_json(&m.scores.range);
+        let mut position = stats_json(&m.scores.position);
+        position.insert("availability".into(), json!(m.scores.availability));
+        position.insert("nees_mean".into(), json!(m.scores.nees_mean));
+        position.insert("nees_failed".into(), json!(m.scores.nees_failed));
+        methods.insert(
+            m.method.name().into(),
+            json!({
+                "range": range,
+                "position": position,
+                "reports_per_s": m.reports_per_s,
+                "no_fix": m.scores.no_fix,
+                "reports": m.stats.reports,
+                "fix_requests": m.stats.fix_requests,
+                "wall_s": m.stats.wall_s,
+            }),
+        );
+    }
+    json!({
+        "trace": ev.trace,
+        "methods": methods,
+        "t_start": ev.t_start,
+        "calibrate_until": ev.calibrate_until,
+        "fix_rate_hz": ev.fix_rate_hz,
+    })
+}
+
+fn cell(v: Option<f64>) -> String {
+    v.map_or("-".into(), |v| format!("{v:.2}"))
+}
+
+/// A readable table of every method.
+pub fn table(ev: &Evaluation) -> String {
+    let mut s = String::new();
+    writeln!(s, "trace {}  (scored from t = {:.3} s, fixes at {} Hz)", ev.trace, ev.calibrate_until, ev.fix_rate_hz).ok();
+    writeln!(
+        s,
+        "{:<16} {:>7} {:>7} {:>7} {:>7} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} | {:>10}",
+        "method", "rng p50", "p80", "p95", "rmse", "n", "pos p50", "p80", "p95", "rmse", "n", "avail", "NEES", "reports/s"
+    )
+    .ok();
+    for m in &ev.methods {
+        let (r, p) = (&m.scores.range, &m.scores.position);
+        writeln!(
+            s,
+            "{:<16} {:>7} {:>7} {:>7} {:>7} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} | {:>10.0}",
+            m.method.name(),
+            cell(r.p50_m),
+            cell(r.p80_m),
+            cell(r.p95_m),
+            cell(r.rmse_m),
+            r.n,
+            cell(p.p50_m),
+            cell(p.p80_m),
+            cell(p.p95_m),
+            cell(p.rmse_m),
+            p.n,
+            m.scores.availability.map_or("-".into(), |a| format!("{:.1}%", 100.0 * a)),
+            cell(m.scores.nees_mean),
+            m.reports_per_s
+        )
+        .ok();
+    }
+    s.push_str("errors in metres; avail = share of truth time with a fix ≤ 1 s old; NEES ≈ 3 when the covariance is consistent\n");
+    s
+}
+
+fn create(dir: &Path, name: &str) -> Result<std::io::BufWriter<std::fs::File>, EvalError> {
+    let p = dir.join(name);
+    Ok(std::io::BufWriter::new(std::fs::File::create(&p).map_err(|e| EvalError::io(&p, e))?))
+}
+
+/// Write `ranges.csv`, `positions.csv`, `cdf.svg` and `tracks.svg` into `dir` (created). Needs an
+/// evaluation run with `record`.
+pub fn write_out(dir: &Path, trace: &Trace, ev: &Evaluation) -> Result<(), EvalError> {
+    std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
+    let io = |name: &str| {
+        let p = dir.join(name);
+        move |e: std::io::Error| EvalError::io(&p, e)
+    };
+    let uav = |i: u32| trace.uavs.get(i as usize).map_or("?", String::as_str);
+    let node = |i: u32| trace.nodes.get(i as usize).map_or("?", |n| n.node.as_str());
+
+    let mut w = create(dir, "ranges.csv")?;
+    writeln!(w, "t,uav,node,method,d_m,sigma_m").map_err(io("ranges.csv"))?;
+    for m in &ev.methods {
+        for r in &m.ranges {
+            writeln!(w, "{},{},{},{},{},{}", r.t, uav(r.uav), node(r.node), m.method.name(), r.d_m, r.sigma_m).map_err(io("ranges.csv"))?;
+        }
+    }
+    w.flush().map_err(io("ranges.csv"))?;
+
+    let mut w = create(dir, "positions.csv")?;
+    writeln!(w, "t,uav,method,x,y,z,sxx,syy,szz,sxy,sxz,syz").map_err(io("positions.csv"))?;
+    for m in &ev.methods {
+        for f in &m.fixes {
+            let c = f.cov6();
+            writeln!(
+                w,
+                "{},{},{},{},{},{},{},{},{},{},{},{}",
+                f.t,
+                uav(f.uav),
+                m.method.name(),
+                f.pos.x,
+                f.pos.y,
+                f.pos.z,
+                c[0],
+                c[1],
+                c[2],
+                c[3],
+                c[4],
+                c[5]
+            )
+            .map_err(io("positions.csv"))?;
+        }
+    }
+    w.flush().map_err(io("positions.csv"))?;
+
+    let cdf = dir.join("cdf.svg");
+    std::fs::write(&cdf, figures::cdf_svg(ev)).map_err(|e| EvalError::io(&cdf, e))?;
+    let tracks = dir.join("tracks.svg");
+    std::fs::write(&tracks, figures::tracks_svg(trace, ev, 4)).map_err(|e| EvalError::io(&tracks, e))?;
+    Ok(())
+}

@@ -1,0 +1,235 @@
+//! Scoring a replay against truth (`TRACE_FORMAT.md`, "Scoring").
+//!
+//! - Range error: `|d̂ − ‖u(t) − r_j(t)‖|` for every range estimate at report time `t`, with the
+//!   UAV's truth interpolated to `t` (where truth covers `t`, see [`super::truth`]) and the node at
+//!   its position at `t`.
+//! - Position error: `‖p̂ − u(g)‖` for every fix at its grid time `g`, where truth covers `g`.
+//! - Availability: the share of grid points `g` (per UAV, where truth covers `g`) with a fix at
+//!   some grid time in `[g − 1 s, g]`.
+//! - NEES of position: `eᵀ P⁻¹ e` per fix (≈ 3 on average for a consistent 3-D covariance).
+//!
+//! Only times `≥ calibrate_until` count. Quantiles interpolate linearly between order statistics.
+
+use nalgebra::Vector3;
+use serde::Serialize;
+
+use super::replay::ReplaySink;
+use super::truth::TruthTable;
+use crate::engine::{Fix, NoFix, RangeEstimate, UavIx};
+
+/// A fix counts as available at a grid point when it is at most this old (s).
+pub const MAX_FIX_AGE_S: f64 = 1.0;
+
+/// Quantiles and RMSE of a set of errors; `None` fields when there are no errors.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ErrorStats {
+    pub p50_m: Option<f64>,
+    pub p80_m: Option<f64>,
+    pub p95_m: Option<f64>,
+    pub rmse_m: Option<f64>,
+    pub n: usize,
+}
+
+/// Linear-interpolation quantile of sorted data (type 7), `None` when empty.
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> Option<f64> {
+    let n = sorted.len();
+    if n == 0 {
+        return None;
+    }
+    let h = (n - 1) as f64 * q.clamp(0.0, 1.0);
+    let (lo, hi) = (h.floor() as usize, h.ceil() as usize);
+    Some(sorted[lo] + (sorted[hi] - sorted[lo]) * (h - lo as f64))
+}
+
+impl ErrorStats {
+    /// Statistics of `errors` (sorted in place).
+    pub fn from_errors(errors: &mut [f64]) -> Self {
+        errors.sort_by(f64::total_cmp);
+        let n = errors.len();
+        let rmse = (n > 0).then(|| (errors.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt());
+        ErrorStats {
+            p50_m: quantile_sorted(errors, 0.5),
+            p80_m: quantile_sorted(errors, 0.8),
+            p95_m: quantile_sorted(errors, 0.95),
+            rmse_m: rmse,
+            n,
+        }
+    }
+}
+
+/// Counts of the reasons fix requests failed (over all grid points, calibration included).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct NoFixCounts {
+    pub too_few_links: usize,
+    pub singular_geometry: usize,
+    pub not_converged: usize,
+    pub not_initialised: usize,
+    pub numerical: usize,
+    pub unavailable: usize,
+}
+
+impl NoFixCounts {
+    fn add(&mut self, e: &NoFix) {
+        match e {
+            NoFix::TooFewLinks { .. } => self.too_few_links += 1,
+            NoFix::SingularGeometry => self.singular_geometry += 1,
+            NoFix::NotConverged => self.not_converged += 1,
+            NoFix::NotInitialised => self.not_initialised += 1,
+            NoFix::Numerical(_) => self.numerical += 1,
+            NoFix::Unavailable(_) => self.unavailable += 1,
+        }
+    }
+}
+
+/// A [`ReplaySink`] that scores on the fly (and optionally records what it scored).
+pub struct Scorer<'a> {
+    truth: &'a TruthTable,
+    from_t: f64,
+    range_err: Vec<f64>,
+    pos_err: Vec<f64>,
+    /// Per-error (t, error) pairs are not kept; NEES values of fixes with an invertible P.
+    nees: Vec<f64>,
+    nees_failed: usize,
+    last_fix: Vec<f64>,
+    avail_points: usize,
+    avail_hits: usize,
+    no_fix: NoFixCounts,
+    record: bool,
+    pub recorded_ranges: Vec<RangeEstimate>,
+    pub recorded_fixes: Vec<Fix>,
+}
+
+/// What a [`Scorer`] measured.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Scores {
+    pub range: ErrorStats,
+    pub position: ErrorStats,
+    /// Share of truth-covered grid points with a fix no older than [`MAX_FIX_AGE_S`]; `None` when
+    /// there are no such points.
+    pub availability: Option<f64>,
+    pub nees_mean: Option<f64>,
+    /// Fixes whose covariance could not be inverted for the NEES.
+    pub nees_failed: usize,
+    pub no_fix: NoFixCounts,
+    /// Sorted errors, for the CDF figures.
+    #[serde(skip)]
+    pub range_errors: Vec<f64>,
+    #[serde(skip)]
+    pub position_errors: Vec<f64>,
+}
+
+impl<'a> Scorer<'a> {
+    /// Score against `truth` from time `from_t` on, for `n_uavs` UAVs; `record` keeps every range
+    /// estimate and successful fix (for `--out`).
+    pub fn new(truth: &'a TruthTable, n_uavs: usize, from_t: f64, record: bool) -> Self {
+        Scorer {
+            truth,
+            from_t,
+            range_err: Vec::new(),
+            pos_err: Vec::new(),
+            nees: Vec::new(),
+            nees_failed: 0,
+            last_fix: vec![f64::NEG_INFINITY; n_uavs],
+            avail_points: 0,
+            avail_hits: 0,
+            no_fix: NoFixCounts::default(),
+            record,
+            recorded_ranges: Vec::new(),
+            recorded_fixes: Vec::new(),
+        }
+    }
+
+    pub fn finish(mut self) -> (Scores, Vec<RangeEstimate>, Vec<Fix>) {
+        let range = ErrorStats::from_errors(&mut self.range_err);
+        let position = ErrorStats::from_errors(&mut self.pos_err);
+        let scores = Scores {
+            range,
+            position,
+            availability: (self.avail_points > 0).then(|| self.avail_hits as f64 / self.avail_points as f64),
+            nees_mean: (!self.nees.is_empty()).then(|| self.nees.iter().sum::<f64>() / self.nees.len() as f64),
+            nees_failed: self.nees_failed,
+            no_fix: self.no_fix,
+            range_errors: self.range_err,
+            position_errors: self.pos_err,
+        };
+        (scores, self.recorded_ranges, self.recorded_fixes)
+    }
+}
+
+/// `eᵀ P⁻¹ e` through a Cholesky factorisation; `None` when P is not positive definite.
+pub fn nees(e: &Vector3<f64>, cov: &nalgebra::Matrix3<f64>) -> Option<f64> {
+    let ch = cov.cholesky()?;
+    let v = e.dot(&ch.solve(e));
+    v.is_finite().then_some(v)
+}
+
+impl ReplaySink for Scorer<'_> {
+    fn range(&mut self, est: &RangeEstimate) {
+        if self.record {
+            self.recorded_ranges.push(*est);
+        }
+        if est.t < self.from_t || !est.d_m.is_finite() {
+            return;
+        }
+        if let Some(d) = self.truth.distance(est.uav, est.node, est.t) {
+            self.range_err.push((est.d_m - d).abs());
+        }
+    }
+
+    fn fix(&mut self, t: f64, uav: UavIx, result: &Result<Fix, NoFix>) {
+        match result {
+            Ok(f) => {
+                if let Some(last) = self.last_fix.get_mut(uav as usize) {
+                    *last = t;
+                }
+                if self.record {
+                    self.recorded_fixes.push(*f);
+                }
+            }
+            Err(e) => self.no_fix.add(e),
+        }
+        if t < self.from_t {
+            return;
+        }
+        let Some(truth) = self.truth.uav_at(uav, t) else { return };
+        self.avail_points += 1;
+        let last = self.last_fix.get(uav as usize).copied().unwrap_or(f64::NEG_INFINITY);
+        if t - last <= MAX_FIX_AGE_S + 1e-9 {
+            self.avail_hits += 1;
+        }
+        if let Ok(f) = result {
+            let e = f.pos - truth;
+            let err = e.norm();
+            if err.is_finite() {
+                self.pos_err.push(err);
+                match nees(&e, &f.cov) {
+                    Some(v) => self.nees.push(v),
+                    None => self.nees_failed += 1,
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_of_a_known_sample() {
+        let mut e: Vec<f64> = (1..=11).rev().map(f64::from).collect();
+        let s = ErrorStats::from_errors(&mut e);
+        assert_eq!(s.p50_m, Some(6.0));
+        assert_eq!(s.p80_m, Some(9.0));
+        assert!((s.p95_m.unwrap() - 10.5).abs() < 1e-12);
+        assert!((s.rmse_m.unwrap() - (506.0f64 / 11.0).sqrt()).abs() < 1e-12);
+        assert_eq!(ErrorStats::from_errors(&mut []).p50_m, None);
+    }
+
+    #[test]
+    fn nees_of_identity_covariance_is_squared_norm() {
+        let e = Vector3::new(1.0, 2.0, 2.0);
+        assert!((nees(&e, &nalgebra::Matrix3::identity()).unwrap() - 9.0).abs() < 1e-12);
+        assert!(nees(&e, &nalgebra::Matrix3::zeros()).is_none());
+    }
+}
