@@ -1,11 +1,108 @@
-//! `swarmloc allan`. (Skeleton: to be written.)
+//! `swarmloc allan`: Allan deviation of the channel-model residual per link and pooled, with χ²
+//! intervals (NOTES.md eq. 6–7), and the fit of σv, σφ and T (eq. 8–11); `crate::eval::noise`.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
 
 use clap::Args;
 
+use crate::eval::noise::{self, LinkNoise};
+use crate::eval::{calibration, figures, nodes_file};
+
 /// Options of `swarmloc allan`.
 #[derive(Debug, Args)]
-pub struct AllanArgs {}
+pub struct AllanArgs {
+    /// Trace folder with truth.csv (residuals need the true distance).
+    #[arg(value_name = "TRACE")]
+    pub trace: PathBuf,
 
-pub fn run(_args: AllanArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`swarmloc allan` is not yet available")
+    /// A nodes.csv with p0_dbm and gamma (from `swarmloc calibrate`). Without it the trace's
+    /// nodes.csv is used, and nodes it leaves uncalibrated are fitted on this same trace.
+    #[arg(long, env = "SWARMLOC_NODES", value_name = "FILE")]
+    pub nodes: Option<PathBuf>,
+
+    /// Write allan.csv and allan.svg into this folder.
+    #[arg(long, env = "SWARMLOC_OUT", value_name = "DIR")]
+    pub out: Option<PathBuf>,
+
+    /// Confidence level of the χ² intervals.
+    #[arg(long, env = "SWARMLOC_CONFIDENCE", default_value_t = 0.95, value_name = "P")]
+    pub confidence: f64,
+
+    /// Print the analysis as JSON instead of a table.
+    #[arg(long, env = "SWARMLOC_JSON")]
+    pub json: bool,
+}
+
+fn row(l: &LinkNoise) -> String {
+    let link = format!("{}/{}", l.uav, l.node);
+    match &l.fit {
+        Ok(f) => format!(
+            "{:<34} {:>8} {:>8.3} {:>7.2} {:>7.2} {:>7.2} {:>9.3}{}",
+            link,
+            l.n,
+            l.dt_s,
+            l.residual_sd_db,
+            f.sigma_v,
+            f.sigma_phi,
+            f.tau_s,
+            if f.t_at_bound { "  (T at search bound: not identified)" } else { "" }
+        ),
+        Err(e) => format!("{:<34} {:>8} {:>8.3} {:>7.2}  no fit: {e}", link, l.n, l.dt_s, l.residual_sd_db),
+    }
+}
+
+fn csv(a: &noise::NoiseAnalysis) -> String {
+    let mut s = String::from("uav,node,m,tau_s,adev_db,adev_lo_db,adev_hi_db,dof,fit_adev_db\n");
+    for l in std::iter::once(&a.pooled).chain(&a.links) {
+        for p in &l.points {
+            let fit = match &l.fit {
+                Ok(f) => crate::estimation::allan::fit::model_avar(p.tau_s, l.dt_s, f.sigma_v.powi(2), f.sigma_phi.powi(2), f.tau_s)
+                    .sqrt()
+                    .to_string(),
+                Err(_) => String::new(),
+            };
+            writeln!(s, "{},{},{},{},{},{},{},{},{}", l.uav, l.node, p.m, p.tau_s, p.adev(), p.lo.sqrt(), p.hi.sqrt(), p.dof, fit).ok();
+        }
+    }
+    s
+}
+
+pub fn run(args: AllanArgs) -> anyhow::Result<()> {
+    let mut trace = crate::trace::load(&args.trace)?;
+    if let Some(path) = &args.nodes {
+        let file_nodes = nodes_file::read_nodes_file(path)?;
+        nodes_file::apply_calibration(&mut trace.nodes, &file_nodes, &path.display().to_string())?;
+    }
+    let nodes = if trace.nodes.iter().all(|n| n.p0_dbm.is_some() && n.gamma.is_some()) {
+        trace.nodes.clone()
+    } else {
+        if !args.json {
+            eprintln!("note: fitting P0 and γ of uncalibrated nodes on this same trace");
+        }
+        let cal = calibration::calibrate_trace(&trace)?;
+        let fitted = calibration::calibrated_nodes(&trace, &cal);
+        trace.nodes.iter().zip(fitted).map(|(n, f)| if n.p0_dbm.is_some() && n.gamma.is_some() { n.clone() } else { f }).collect()
+    };
+    let residuals = calibration::link_residuals(&trace, &nodes)?;
+    let analysis = noise::analyse(&trace, &residuals, args.confidence)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&analysis)?);
+    } else {
+        println!("{:<34} {:>8} {:>8} {:>7} {:>7} {:>7} {:>9}", "link (uav/node)", "n", "Δ (s)", "sd dB", "σv dB", "σφ dB", "T (s)");
+        for l in &analysis.links {
+            println!("{}", row(l));
+        }
+        println!("{}", row(&analysis.pooled));
+    }
+    if let Some(dir) = &args.out {
+        std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+        let (c, s) = (dir.join("allan.csv"), dir.join("allan.svg"));
+        std::fs::write(&c, csv(&analysis)).map_err(|e| anyhow::anyhow!("{}: {e}", c.display()))?;
+        std::fs::write(&s, figures::allan_svg(&analysis)).map_err(|e| anyhow::anyhow!("{}: {e}", s.display()))?;
+        if !args.json {
+            println!("wrote {} and {}", c.display(), s.display());
+        }
+    }
+    Ok(())
 }

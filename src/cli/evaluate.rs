@@ -1,11 +1,139 @@
-//! `swarmloc evaluate`. (Skeleton: to be written.)
+//! `swarmloc evaluate`: replay a trace causally through each method and score it against truth
+//! (`crate::eval`; TRACE_FORMAT.md "Scoring").
 
+use std::io::IsTerminal as _;
+use std::path::PathBuf;
+
+use anyhow::Context as _;
 use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::engine::{EngineConfig, GammaMode, MethodKind};
+use crate::estimation::params::NoiseParams;
+use crate::eval::{self, EvalOptions, nodes_file, report};
 
 /// Options of `swarmloc evaluate`.
 #[derive(Debug, Args)]
-pub struct EvaluateArgs {}
+pub struct EvaluateArgs {
+    /// Trace folder (TRACE_FORMAT.md) with a truth.csv to score against.
+    #[arg(value_name = "TRACE")]
+    pub trace: PathBuf,
 
-pub fn run(_args: EvaluateArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`swarmloc evaluate` is not yet available")
+    /// Methods to run, comma-separated (default: all): baseline, ls, ekf-white, ekf-colored,
+    /// ekf-colored-imu, tight.
+    #[arg(long, env = "SWARMLOC_METHODS", value_delimiter = ',', value_name = "A,B,..")]
+    pub methods: Vec<MethodKind>,
+
+    /// A nodes.csv (e.g. from `swarmloc calibrate`) whose p0_dbm and gamma replace the trace's.
+    #[arg(long, env = "SWARMLOC_NODES", value_name = "FILE")]
+    pub nodes: Option<PathBuf>,
+
+    /// Path-loss exponent: `fixed` (from nodes.csv) or `adaptive` (damped Gauss–Newton, NOTES.md
+    /// eq. 24–29).
+    #[arg(long, env = "SWARMLOC_GAMMA", default_value = "fixed", value_name = "fixed|adaptive")]
+    pub gamma: GammaMode,
+
+    /// Truth is given to the methods as GPS for the first N seconds (GPS worked, then failed);
+    /// scoring starts after them.
+    #[arg(long, env = "SWARMLOC_CALIBRATE_SECONDS", default_value_t = 0.0, value_name = "N")]
+    pub calibrate_seconds: f64,
+
+    /// Rate of the fix grid (Hz): every UAV's fix is requested at t = k/R as soon as the stream
+    /// passes t.
+    #[arg(long, env = "SWARMLOC_FIX_RATE_HZ", default_value_t = 10.0, value_name = "R")]
+    pub fix_rate_hz: f64,
+
+    /// Print the result as JSON on stdout (no table, no progress bar).
+    #[arg(long, env = "SWARMLOC_JSON")]
+    pub json: bool,
+
+    /// Write ranges.csv, positions.csv, cdf.svg and tracks.svg into this folder.
+    #[arg(long, env = "SWARMLOC_OUT", value_name = "DIR")]
+    pub out: Option<PathBuf>,
+
+    /// White RSS noise σv (dB) [default: the engine's, see README "Noise parameters"].
+    #[arg(long, env = "SWARMLOC_SIGMA_V_DB", value_name = "DB")]
+    pub sigma_v_db: Option<f64>,
+
+    /// Stationary σφ (dB) of the Gauss–Markov shadowing.
+    #[arg(long, env = "SWARMLOC_SIGMA_PHI_DB", value_name = "DB")]
+    pub sigma_phi_db: Option<f64>,
+
+    /// Correlation time T (s) of the shadowing.
+    #[arg(long, env = "SWARMLOC_TAU_S", value_name = "S")]
+    pub tau_s: Option<f64>,
+
+    /// Range random-walk intensity q_d (m²/s).
+    #[arg(long, env = "SWARMLOC_Q_D", value_name = "M2_PER_S")]
+    pub q_d: Option<f64>,
+
+    /// Worker threads (default: the available cores, at most one per method).
+    #[arg(long, env = "SWARMLOC_THREADS", value_name = "N")]
+    pub threads: Option<usize>,
+}
+
+/// The noise parameters: defaults with the given overrides (each must be finite and positive).
+pub fn noise_params(
+    sigma_v_db: Option<f64>,
+    sigma_phi_db: Option<f64>,
+    tau_s: Option<f64>,
+    q_d: Option<f64>,
+) -> anyhow::Result<NoiseParams> {
+    let mut n = NoiseParams::default();
+    for (flag, v, slot) in [
+        ("--sigma-v-db", sigma_v_db, &mut n.sigma_v_db),
+        ("--sigma-phi-db", sigma_phi_db, &mut n.sigma_phi_db),
+        ("--tau-s", tau_s, &mut n.tau_s),
+        ("--q-d", q_d, &mut n.q_d),
+    ] {
+        if let Some(v) = v {
+            anyhow::ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number, not {v}");
+            *slot = v;
+        }
+    }
+    Ok(n)
+}
+
+pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
+    let noise = noise_params(args.sigma_v_db, args.sigma_phi_db, args.tau_s, args.q_d)?;
+    let mut trace = crate::trace::load(&args.trace)?;
+    if let Some(path) = &args.nodes {
+        let file_nodes = nodes_file::read_nodes_file(path)?;
+        nodes_file::apply_calibration(&mut trace.nodes, &file_nodes, &path.display().to_string())?;
+    }
+    let methods = if args.methods.is_empty() { MethodKind::ALL.to_vec() } else { args.methods.clone() };
+    let opts = EvalOptions {
+        methods,
+        engine: EngineConfig { gamma: args.gamma, noise, ..EngineConfig::default() },
+        calibrate_seconds: args.calibrate_seconds,
+        fix_rate_hz: args.fix_rate_hz,
+        record: args.out.is_some(),
+        threads: args.threads,
+    };
+    let stream = eval::input_stream(&trace, opts.calibrate_seconds)?;
+    let total = (stream.inputs.len() * opts.methods.len()) as u64;
+    let bar = if args.json || !std::io::stderr().is_terminal() {
+        ProgressBar::hidden()
+    } else {
+        let b = ProgressBar::new(total);
+        if let Ok(style) = ProgressStyle::with_template("{msg} [{bar:40}] {percent}% {elapsed_precise} eta {eta}") {
+            b.set_style(style.progress_chars("=> "));
+        }
+        b.set_message(format!("evaluating {} method(s)", opts.methods.len()));
+        b
+    };
+    let ev = eval::evaluate_stream(&trace, &stream, &opts, &|n| bar.inc(n))?;
+    bar.finish_and_clear();
+    if let Some(dir) = &args.out {
+        report::write_out(dir, &trace, &ev).with_context(|| format!("writing results to {}", dir.display()))?;
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report::to_json(&ev))?);
+    } else {
+        print!("{}", report::table(&ev));
+        if let Some(dir) = &args.out {
+            println!("wrote ranges.csv, positions.csv, cdf.svg, tracks.svg to {}", dir.display());
+        }
+    }
+    Ok(())
 }

@@ -1,0 +1,86 @@
+//! The real binary on real data (small copies under tests/data): calibrate → evaluate --nodes,
+//! the --json shape, --out files, allan.
+
+mod common;
+
+use std::process::{Command, Output};
+
+use swarmloc::engine::MethodKind;
+
+fn swarmloc(args: &[&std::ffi::OsStr]) -> Output {
+    let out = Command::new(env!("CARGO_BIN_EXE_swarmloc")).args(args).output().unwrap();
+    assert!(out.status.success(), "swarmloc {args:?} failed: {}", String::from_utf8_lossy(&out.stderr));
+    out
+}
+
+fn os<S: AsRef<std::ffi::OsStr> + ?Sized>(s: &S) -> &std::ffi::OsStr {
+    s.as_ref()
+}
+
+#[test]
+fn calibrate_then_evaluate_then_allan() {
+    let tmp = tempfile::tempdir().unwrap();
+    let nodes = tmp.path().join("nodes.csv");
+    let static_trace = common::data("danis-static-30s");
+    let out = swarmloc(&[os("calibrate"), os(&static_trace), os("--out"), os(&nodes)]);
+    let table = String::from_utf8_lossy(&out.stdout);
+    assert!(table.contains("sensor10"), "{table}");
+    let cal = swarmloc::eval::nodes_file::read_nodes_file(&nodes).unwrap();
+    assert_eq!(cal.len(), 12);
+    for n in &cal {
+        let g = n.gamma.unwrap_or_else(|| panic!("{} not calibrated", n.node));
+        assert!(g.is_finite() && n.p0_dbm.unwrap().is_finite(), "{n:?}");
+    }
+
+    // evaluate with the calibration: JSON of the documented shape, identical twice (timing aside).
+    let track = common::data("danis-straight-01");
+    let run = || {
+        let out = swarmloc(&[os("evaluate"), os(&track), os("--nodes"), os(&nodes), os("--json")]);
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).unwrap()
+    };
+    let (a, b) = (run(), run());
+    common::assert_shape(&a, &MethodKind::ALL);
+    let strip = |mut v: serde_json::Value| {
+        for (_, m) in v["methods"].as_object_mut().unwrap() {
+            m.as_object_mut().unwrap().remove("reports_per_s");
+            m.as_object_mut().unwrap().remove("wall_s");
+        }
+        v
+    };
+    assert_eq!(strip(a.clone()), strip(b));
+    // Every report of every link is scored by each method that produces ranges.
+    let reports = std::fs::read_to_string(track.join("rssi.csv")).unwrap().lines().count() - 1;
+    assert_eq!(a["methods"]["ekf-colored"]["reports"], reports);
+
+    // --out writes the CSVs and the figures.
+    let dir = tmp.path().join("out");
+    swarmloc(&[os("evaluate"), os(&track), os("--nodes"), os(&nodes), os("--methods"), os("ls,tight"), os("--out"), os(&dir)]);
+    let ranges = std::fs::read_to_string(dir.join("ranges.csv")).unwrap();
+    assert!(ranges.starts_with("t,uav,node,method,d_m,sigma_m\n"));
+    let positions = std::fs::read_to_string(dir.join("positions.csv")).unwrap();
+    assert!(positions.starts_with("t,uav,method,x,y,z,sxx,syy,szz,sxy,sxz,syz\n"));
+    for svg in ["cdf.svg", "tracks.svg"] {
+        let s = std::fs::read_to_string(dir.join(svg)).unwrap();
+        assert!(s.starts_with("<svg") && s.trim_end().ends_with("</svg>"), "{svg}");
+    }
+
+    // allan on the static subset with the calibration.
+    let adir = tmp.path().join("allan");
+    let out = swarmloc(&[os("allan"), os(&static_trace), os("--nodes"), os(&nodes), os("--out"), os(&adir), os("--json")]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert!(v["pooled"]["points"].as_array().is_some_and(|p| p.len() >= 4), "{}", v["pooled"]);
+    assert!(v["pooled"]["fit"]["sigma_v"].is_number(), "{}", v["pooled"]["fit"]);
+    assert!(v["links"].as_array().is_some_and(|l| l.len() > 12));
+    let csv = std::fs::read_to_string(adir.join("allan.csv")).unwrap();
+    assert!(csv.starts_with("uav,node,m,tau_s,adev_db,adev_lo_db,adev_hi_db,dof,fit_adev_db\n"));
+    assert!(std::fs::read_to_string(adir.join("allan.svg")).unwrap().contains("<polyline"));
+}
+
+#[test]
+fn table_output_lists_every_method() {
+    let out = swarmloc(&[os("evaluate"), os(&common::data("danis-straight-01"))]);
+    let s = String::from_utf8_lossy(&out.stdout);
+    for m in MethodKind::ALL {
+        assert!(s.lines().any(|l| l.starts_with(m.name())), "{m} missing from:\n{s}");
+    }
+}
