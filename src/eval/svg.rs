@@ -191,8 +191,11 @@ fn panel(s: &mut String, p: &Panel, ox: f64, oy: f64) {
     // Legend, top right of the plot area.
     let named: Vec<&Series> = p.series.iter().filter(|x| x.name.is_some()).collect();
     if !named.is_empty() {
-        let (lx, mut ly) = (ox + ML + pw - 150.0, oy + MT + 10.0);
-        writeln!(s, r##"<rect x="{:.1}" y="{:.1}" width="144" height="{:.1}" fill="white" fill-opacity="0.85" stroke="#999"/>"##, lx - 6.0, ly - 6.0, 16.0 * named.len() as f64 + 6.0).ok();
+        // Width from the longest entry (about 6.6 px per character at font-size 12).
+        let chars = named.iter().map(|x| x.name.as_deref().map_or(0, |n| n.chars().count())).max().unwrap_or(0);
+        let lw = (6.6 * chars as f64 + 40.0).clamp(80.0, pw - 8.0);
+        let (lx, mut ly) = (ox + ML + pw - lw, oy + MT + 10.0);
+        writeln!(s, r##"<rect x="{:.1}" y="{:.1}" width="{lw:.1}" height="{:.1}" fill="white" fill-opacity="0.85" stroke="#999"/>"##, lx - 6.0, ly - 6.0, 16.0 * named.len() as f64 + 6.0).ok();
         for se in named {
             writeln!(s, r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="3"/>"#, ly + 4.0, lx + 20.0, ly + 4.0, se.color).ok();
             writeln!(s, r#"<text x="{:.1}" y="{:.1}">{}</text>"#, lx + 26.0, ly + 8.0, esc(se.name.as_deref().unwrap_or(""))).ok();
