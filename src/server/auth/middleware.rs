@@ -1,0 +1,266 @@
+//! The role-checking middlewares (use with `axum::middleware::from_fn_with_state(auth, ..)`).
+//!
+//! Where tokens are configured, the token is taken from the first of these that is present:
+//! 1. `Authorization: Bearer <token>`;
+//! 2. the query parameter `token` (percent-encoded; it is removed from the URI before the request
+//!    goes on, so inner layers and handlers never see it);
+//! 3. a `Sec-WebSocket-Protocol` entry `bearer.<token>` (browsers cannot set headers on a
+//!    WebSocket). The offered entry is then put in the extensions as [`BearerSubprotocol`]; the
+//!    WebSocket handler must echo it (`ws.set_selected_protocol(p.0.clone())`) or the browser drops
+//!    the connection.
+//!
+//! The candidate is compared in constant time with every configured token (all of them, no early
+//! exit; tokens are padded to one length). Answers: 401 + `WWW-Authenticate: Bearer` when the
+//! token is missing or wrong, 403 when its role is too low, 429 + `Retry-After` when its bucket is
+//! empty — each with the API error body `{"error": "...", "details": []}`. On success the
+//! [`Role`] is in the request extensions (`Role::Admin` when auth is disabled).
+
+use std::net::SocketAddr;
+use std::time::Instant;
+
+use axum::Json;
+use axum::extract::{ConnectInfo, Request, State};
+use axum::http::{HeaderMap, HeaderValue, StatusCode, Uri, header};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use subtle::{ConditionallySelectable, ConstantTimeEq};
+
+use super::tokens::{MAX_TOKEN_LEN, pad};
+use super::{Auth, Role};
+
+/// The `Sec-WebSocket-Protocol` entry (`bearer.<token>`) that carried the token; the WebSocket
+/// handler must select it in its upgrade answer. Marked sensitive, so `Debug` does not show it.
+#[derive(Clone)]
+pub struct BearerSubprotocol(pub HeaderValue);
+
+impl std::fmt::Debug for BearerSubprotocol {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("BearerSubprotocol(redacted)")
+    }
+}
+
+/// Middleware: the request needs a token of at least [`Role::Read`].
+pub async fn require_read(State(auth): State<Auth>, req: Request, next: Next) -> Response {
+    require(auth, Role::Read, req, next).await
+}
+
+/// Middleware: the request needs a token of at least [`Role::Ingest`].
+pub async fn require_ingest(State(auth): State<Auth>, req: Request, next: Next) -> Response {
+    require(auth, Role::Ingest, req, next).await
+}
+
+/// Middleware: the request needs a token of [`Role::Admin`].
+pub async fn require_admin(State(auth): State<Auth>, req: Request, next: Next) -> Response {
+    require(auth, Role::Admin, req, next).await
+}
+
+async fn require(auth: Auth, needed: Role, mut req: Request, next: Next) -> Response {
+    match auth.authorize(needed, &mut req, Instant::now()) {
+        Ok(()) => next.run(req).await,
+        Err(rejection) => rejection.into_response(),
+    }
+}
+
+/// Why a request was refused.
+#[derive(Debug, PartialEq)]
+pub(super) enum Rejection {
+    Missing,
+    Invalid,
+    Forbidden { have: Role, needed: Role },
+    Limited { retry_after_s: u64 },
+}
+
+/// Where the token came from.
+enum Carrier {
+    Header,
+    Query,
+    Subprotocol(HeaderValue),
+}
+
+impl Auth {
+    /// The whole check: token, role, rate; on success the request carries its role.
+    pub(super) fn authorize(&self, needed: Role, req: &mut Request, now: Instant) -> Result<(), Rejection> {
+        if !self.enabled() {
+            if let Some(ConnectInfo(peer)) = req.extensions().get::<ConnectInfo<SocketAddr>>() {
+                let ip = peer.ip();
+                self.inner
+                    .per_ip
+                    .take(ip, &self.inner.rate, now)
+                    .map_err(|retry_after_s| Rejection::Limited { retry_after_s })?;
+            }
+            req.extensions_mut().insert(Role::Admin);
+            return Ok(());
+        }
+        let (candidate, carrier) = find_token(req.headers(), req.uri())?;
+        let index = self.lookup(candidate.as_bytes()).ok_or(Rejection::Invalid)?;
+        let entry = &self.inner.entries[index];
+        if entry.role < needed {
+            return Err(Rejection::Forbidden { have: entry.role, needed });
+        }
+        entry
+            .bucket
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .take(&self.inner.rate, now)
+            .map_err(|retry_after_s| Rejection::Limited { retry_after_s })?;
+        match carrier {
+            Carrier::Header => {}
+            Carrier::Query => {
+                let stripped = strip_token_param(req.uri());
+                *req.uri_mut() = stripped;
+            }
+            Carrier::Subprotocol(value) => {
+                req.extensions_mut().insert(BearerSubprotocol(value));
+            }
+        }
+        req.extensions_mut().insert(entry.role);
+        Ok(())
+    }
+
+    /// The index of the configured token equal to `candidate`, compared in constant time.
+    pub(super) fn lookup(&self, candidate: &[u8]) -> Option<usize> {
+        self.lookup_counted(candidate).0
+    }
+
+    /// [`Auth::lookup`] and how many configured tokens were compared (always all of them).
+    pub(super) fn lookup_counted(&self, candidate: &[u8]) -> (Option<usize>, usize) {
+        if candidate.len() > MAX_TOKEN_LEN {
+            return (None, 0); // no configured token is this long; says nothing about them
+        }
+        let (buf, len) = pad(candidate);
+        let mut found = subtle::Choice::from(0u8);
+        let mut index = 0u64;
+        let mut compared = 0;
+        for (i, entry) in self.inner.entries.iter().enumerate() {
+            let same = entry.secret[..].ct_eq(&buf[..]) & entry.len.ct_eq(&len);
+            index.conditional_assign(&(i as u64), same);
+            found |= same;
+            compared += 1;
+        }
+        (bool::from(found).then_some(index as usize), compared)
+    }
+}
+
+/// The presented token and its carrier, or `Missing`/`Invalid`.
+fn find_token(headers: &HeaderMap, uri: &Uri) -> Result<(String, Carrier), Rejection> {
+    if let Some(value) = headers.get(header::AUTHORIZATION) {
+        let value = value.to_str().map_err(|_| Rejection::Invalid)?.trim();
+        let (scheme, token) = value.split_once(' ').ok_or(Rejection::Invalid)?;
+        if !scheme.eq_ignore_ascii_case("bearer") {
+            return Err(Rejection::Invalid);
+        }
+        return Ok((token.trim().to_string(), Carrier::Header));
+    }
+    let mut in_query = query_pairs(uri).filter(|(k, _)| k == b"token").map(|(_, v)| v);
+    if let Some(token) = in_query.next() {
+        if in_query.next().is_some() {
+            return Err(Rejection::Invalid); // two tokens: refuse rather than guess
+        }
+        let token = String::from_utf8(token).map_err(|_| Rejection::Invalid)?;
+        return Ok((token, Carrier::Query));
+    }
+    for value in headers.get_all(header::SEC_WEBSOCKET_PROTOCOL) {
+        let Ok(list) = value.to_str() else { continue };
+        for proto in list.split(',').map(str::trim) {
+            if let Some(token) = proto.strip_prefix("bearer.") {
+                let mut echoed = HeaderValue::from_str(proto).map_err(|_| Rejection::Invalid)?;
+                echoed.set_sensitive(true);
+                return Ok((token.to_string(), Carrier::Subprotocol(echoed)));
+            }
+        }
+    }
+    Err(Rejection::Missing)
+}
+
+/// The decoded `(key, value)` pairs of the query string.
+fn query_pairs(uri: &Uri) -> impl Iterator<Item = (Vec<u8>, Vec<u8>)> + '_ {
+    uri.query().unwrap_or("").split('&').filter(|p| !p.is_empty()).map(|pair| {
+        let (k, v) = pair.split_once('=').unwrap_or((pair, ""));
+        (percent_decode(k), percent_decode(v))
+    })
+}
+
+/// `application/x-www-form-urlencoded` decoding: `+` is a space, `%XX` a byte; a malformed
+/// escape is kept as written.
+fn percent_decode(s: &str) -> Vec<u8> {
+    let b = s.as_bytes();
+    let mut out = Vec::with_capacity(b.len());
+    let mut i = 0;
+    while i < b.len() {
+        let hex = |c: u8| (c as char).to_digit(16).map(|d| d as u8);
+        match b[i] {
+            b'+' => out.push(b' '),
+            b'%' if i + 2 < b.len() => match (hex(b[i + 1]), hex(b[i + 2])) {
+                (Some(h), Some(l)) => {
+                    out.push(h * 16 + l);
+                    i += 2;
+                }
+                _ => out.push(b'%'),
+            },
+            c => out.push(c),
+        }
+        i += 1;
+    }
+    out
+}
+
+/// `uri` without its `token` query parameter(s).
+fn strip_token_param(uri: &Uri) -> Uri {
+    let Some(query) = uri.query() else { return uri.clone() };
+    let kept: Vec<&str> = query
+        .split('&')
+        .filter(|p| !p.is_empty() && percent_decode(p.split_once('=').map_or(*p, |(k, _)| k)) != b"token")
+        .collect();
+    let path_and_query =
+        if kept.is_empty() { uri.path().to_string() } else { format!("{}?{}", uri.path(), kept.join("&")) };
+    let mut parts = uri.clone().into_parts();
+    match path_and_query.parse() {
+        Ok(pq) => {
+            parts.path_and_query = Some(pq);
+            Uri::from_parts(parts).unwrap_or_else(|_| uri.clone())
+        }
+        Err(_) => uri.clone(),
+    }
+}
+
+impl IntoResponse for Rejection {
+    fn into_response(self) -> Response {
+        let (status, message, challenge) = match self {
+            Rejection::Missing => (
+                StatusCode::UNAUTHORIZED,
+                "a token is required: send `Authorization: Bearer <token>` (or, for WebSockets, the query \
+                 parameter `token` or the subprotocol `bearer.<token>`)"
+                    .to_string(),
+                Some(r#"Bearer realm="swarmloc""#),
+            ),
+            Rejection::Invalid => (
+                StatusCode::UNAUTHORIZED,
+                "the token is not valid for this server".to_string(),
+                Some(r#"Bearer realm="swarmloc", error="invalid_token""#),
+            ),
+            Rejection::Forbidden { have, needed } => (
+                StatusCode::FORBIDDEN,
+                format!("this token has the role `{have}`; this request needs `{needed}`"),
+                Some(r#"Bearer realm="swarmloc", error="insufficient_scope""#),
+            ),
+            Rejection::Limited { retry_after_s } => {
+                let body = Json(serde_json::json!({
+                    "error": format!("too many requests for this client; retry in {retry_after_s} s"),
+                    "details": [],
+                }));
+                return (StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, retry_after_s.to_string())], body)
+                    .into_response();
+            }
+        };
+        let body = Json(serde_json::json!({ "error": message, "details": [] }));
+        let mut response = (status, body).into_response();
+        if let Some(challenge) = challenge {
+            response.headers_mut().insert(header::WWW_AUTHENTICATE, HeaderValue::from_static(challenge));
+        }
+        response
+    }
+}
+
+#[cfg(test)]
+#[path = "middleware_tests.rs"]
+mod tests;
