@@ -1,29 +1,242 @@
-//! Prometheus metrics. (Skeleton: the interface the server relies on; to be written.)
+//! Prometheus metrics of one server, kept in atomics and rendered by hand in the text exposition
+//! format 0.0.4 at `GET /metrics` (issue 5; no `NOTES.md` equations here).
+//!
+//! | metric | type | source |
+//! | --- | --- | --- |
+//! | `swarmloc_reports_accepted_total` | counter | [`Metrics::reports_accepted`] |
+//! | `swarmloc_reports_rejected_total{reason}` | counter | [`Metrics::reports_rejected`] |
+//! | `swarmloc_batch_commit_seconds`, `swarmloc_batch_items` | histogram | [`Metrics::batch_committed`] |
+//! | `swarmloc_engine_queue_depth` | gauge (set) | [`Metrics::engine_queue_depth`] |
+//! | `swarmloc_fixes_emitted_total` | counter | [`Metrics::fixes_emitted`] |
+//! | `swarmloc_live_subscribers` | gauge (add delta) | [`Metrics::live_subscribers`] |
+//! | `swarmloc_live_dropped_total` | counter | [`Metrics::live_dropped`] |
+//! | `swarmloc_node_reports_total{node}`, `swarmloc_node_last_heard_timestamp_seconds{node}`, `swarmloc_node_last_heard_age_seconds{node}`, `swarmloc_node_report_rate{node}` | counter, gauges | [`Metrics::node_heard`] |
+//! | `swarmloc_node_reports_untracked_total` | counter | reports of nodes beyond the 10 000 tracked |
+//! | `swarmloc_database_bytes` | gauge (set) | [`Metrics::database_bytes`] |
+//! | `process_resident_memory_bytes` | gauge | `VmRSS` of `/proc/self/status`, read at render |
+//!
+//! The age is the server's wall clock minus the last report time, clamped at 0; the rate is
+//! reports per second over the last 10 whole seconds of server time.
+
+mod histogram;
+mod nodes;
+mod render;
+
+use std::collections::BTreeMap;
+use std::fmt::Write;
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering::Relaxed};
+use std::sync::{Arc, Mutex};
+use std::time::{SystemTime, UNIX_EPOCH};
 
 use axum::Router;
+use axum::extract::State;
+use axum::http::header;
+use axum::response::IntoResponse;
+use axum::routing::get;
 
-/// Counters, gauges and histograms of one server (cheap to clone).
-#[derive(Debug, Clone, Default)]
-pub struct Metrics {}
+use histogram::{BATCH_ITEMS, COMMIT_SECONDS, Histogram};
+pub use nodes::{NodeStat, RATE_WINDOW_S};
+use render::{escape_label, fmt_f64, header, single};
 
-impl Metrics {
-    pub fn reports_accepted(&self, _n: u64) {}
-    pub fn reports_rejected(&self, _reason: &'static str, _n: u64) {}
-    pub fn batch_committed(&self, _items: u64, _seconds: f64) {}
-    pub fn engine_queue_depth(&self, _depth: i64) {}
-    pub fn fixes_emitted(&self, _n: u64) {}
-    pub fn live_subscribers(&self, _delta: i64) {}
-    pub fn live_dropped(&self, _n: u64) {}
-    pub fn node_heard(&self, _node: &str, _t: f64) {}
-    pub fn database_bytes(&self, _bytes: u64) {}
+/// The content type of `GET /metrics`.
+pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
 
-    /// The Prometheus text exposition of every metric.
-    pub fn render(&self) -> String {
-        String::new()
+#[derive(Debug)]
+struct Inner {
+    accepted: AtomicU64,
+    rejected: Mutex<BTreeMap<&'static str, u64>>,
+    commit_seconds: Histogram,
+    batch_items: Histogram,
+    queue_depth: AtomicI64,
+    fixes: AtomicU64,
+    subscribers: AtomicI64,
+    dropped: AtomicU64,
+    nodes: nodes::Nodes,
+    database_bytes: AtomicU64,
+}
+
+impl Default for Inner {
+    fn default() -> Self {
+        Inner {
+            accepted: AtomicU64::new(0),
+            rejected: Mutex::new(BTreeMap::new()),
+            commit_seconds: Histogram::new(COMMIT_SECONDS),
+            batch_items: Histogram::new(BATCH_ITEMS),
+            queue_depth: AtomicI64::new(0),
+            fixes: AtomicU64::new(0),
+            subscribers: AtomicI64::new(0),
+            dropped: AtomicU64::new(0),
+            nodes: nodes::Nodes::default(),
+            database_bytes: AtomicU64::new(0),
+        }
     }
 }
 
-/// `GET /metrics`.
-pub fn router(_metrics: Metrics) -> Router {
-    Router::new()
+/// Counters, gauges and histograms of one server (cheap to clone).
+#[derive(Debug, Clone, Default)]
+pub struct Metrics {
+    inner: Arc<Inner>,
 }
+
+fn now() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
+}
+
+impl Metrics {
+    /// `n` reports (or IMU samples, node positions) committed.
+    pub fn reports_accepted(&self, n: u64) {
+        self.inner.accepted.fetch_add(n, Relaxed);
+    }
+    /// `n` items refused for `reason` (a short fixed word such as `validation`, `too_late`).
+    pub fn reports_rejected(&self, reason: &'static str, n: u64) {
+        *self.inner.rejected.lock().unwrap_or_else(|e| e.into_inner()).entry(reason).or_insert(0) += n;
+    }
+    /// One transaction of `items` items committed in `seconds`.
+    pub fn batch_committed(&self, items: u64, seconds: f64) {
+        self.inner.commit_seconds.observe(seconds);
+        self.inner.batch_items.observe(items as f64);
+    }
+    /// Sets the number of reports waiting for the engine.
+    pub fn engine_queue_depth(&self, depth: i64) {
+        self.inner.queue_depth.store(depth, Relaxed);
+    }
+    pub fn fixes_emitted(&self, n: u64) {
+        self.inner.fixes.fetch_add(n, Relaxed);
+    }
+    /// Adds `delta` (+1 on connect, −1 on disconnect) to the live subscriber count.
+    pub fn live_subscribers(&self, delta: i64) {
+        self.inner.subscribers.fetch_add(delta, Relaxed);
+    }
+    /// `n` live messages dropped for a lagging subscriber.
+    pub fn live_dropped(&self, n: u64) {
+        self.inner.dropped.fetch_add(n, Relaxed);
+    }
+    /// One report of `node` at time `t` accepted (hot path; see `metrics/nodes.rs`).
+    pub fn node_heard(&self, node: &str, t: f64) {
+        self.node_heard_n(node, 1, t);
+    }
+    /// `n` reports of `node`, the latest at time `t`: one call per node per batch.
+    pub fn node_heard_n(&self, node: &str, n: u64, t: f64) {
+        self.inner.nodes.heard(node, n, t, now() as u64);
+    }
+    /// Sets the size of the database files in bytes.
+    pub fn database_bytes(&self, bytes: u64) {
+        self.inner.database_bytes.store(bytes, Relaxed);
+    }
+
+    /// Statistics of every node heard, sorted by name (for `GET /api/v1/nodes`).
+    pub fn node_stats(&self) -> Vec<NodeStat> {
+        self.inner.nodes.snapshot(now() as u64)
+    }
+    /// Statistics of one node, if it has been heard.
+    pub fn node_stat(&self, node: &str) -> Option<NodeStat> {
+        self.inner.nodes.get(node, now() as u64)
+    }
+
+    /// The Prometheus text exposition of every metric.
+    pub fn render(&self) -> String {
+        self.render_at(now())
+    }
+
+    fn render_at(&self, now: f64) -> String {
+        let m = &*self.inner;
+        let mut out = String::with_capacity(4096);
+        single(
+            &mut out,
+            "swarmloc_reports_accepted_total",
+            "Items accepted and committed.",
+            "counter",
+            m.accepted.load(Relaxed),
+        );
+        header(&mut out, "swarmloc_reports_rejected_total", "Items refused, by reason.", "counter");
+        for (reason, n) in m.rejected.lock().unwrap_or_else(|e| e.into_inner()).iter() {
+            let _ = writeln!(out, "swarmloc_reports_rejected_total{{reason=\"{}\"}} {n}", escape_label(reason));
+        }
+        m.commit_seconds.render(&mut out, "swarmloc_batch_commit_seconds", "Time to commit one batch transaction.");
+        m.batch_items.render(&mut out, "swarmloc_batch_items", "Items per committed batch transaction.");
+        single(
+            &mut out,
+            "swarmloc_engine_queue_depth",
+            "Reports waiting for the engine.",
+            "gauge",
+            m.queue_depth.load(Relaxed),
+        );
+        single(&mut out, "swarmloc_fixes_emitted_total", "Position fixes emitted.", "counter", m.fixes.load(Relaxed));
+        single(
+            &mut out,
+            "swarmloc_live_subscribers",
+            "Connected live WebSocket subscribers.",
+            "gauge",
+            m.subscribers.load(Relaxed),
+        );
+        single(
+            &mut out,
+            "swarmloc_live_dropped_total",
+            "Live messages dropped for lagging subscribers.",
+            "counter",
+            m.dropped.load(Relaxed),
+        );
+
+        let stats = m.nodes.snapshot(now as u64);
+        let labelled = |out: &mut String, name: &str, help: &str, kind: &str, value: &dyn Fn(&NodeStat) -> String| {
+            header(out, name, help, kind);
+            for s in &stats {
+                let _ = writeln!(out, "{name}{{node=\"{}\"}} {}", escape_label(&s.node), value(s));
+            }
+        };
+        labelled(&mut out, "swarmloc_node_reports_total", "Reports heard from each node.", "counter", &|s| {
+            s.reports.to_string()
+        });
+        labelled(
+            &mut out,
+            "swarmloc_node_last_heard_timestamp_seconds",
+            "Time of the last report of each node (Unix seconds).",
+            "gauge",
+            &|s| fmt_f64(s.last_heard_t),
+        );
+        labelled(
+            &mut out,
+            "swarmloc_node_last_heard_age_seconds",
+            "Seconds since the last report of each node.",
+            "gauge",
+            &|s| fmt_f64((now - s.last_heard_t).max(0.0)),
+        );
+        labelled(
+            &mut out,
+            "swarmloc_node_report_rate",
+            "Reports per second of each node over the last 10 s.",
+            "gauge",
+            &|s| fmt_f64(s.reports_per_s),
+        );
+        single(
+            &mut out,
+            "swarmloc_node_reports_untracked_total",
+            "Reports of nodes beyond the tracked maximum.",
+            "counter",
+            m.nodes.overflow.load(Relaxed),
+        );
+        single(
+            &mut out,
+            "swarmloc_database_bytes",
+            "Size of the database files.",
+            "gauge",
+            m.database_bytes.load(Relaxed),
+        );
+        if let Some(rss) = render::resident_memory_bytes() {
+            single(&mut out, "process_resident_memory_bytes", "Resident memory of the server process.", "gauge", rss);
+        }
+        out
+    }
+}
+
+async fn serve_metrics(State(metrics): State<Metrics>) -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, CONTENT_TYPE)], metrics.render())
+}
+
+/// `GET /metrics`.
+pub fn router(metrics: Metrics) -> Router {
+    Router::new().route("/metrics", get(serve_metrics)).with_state(metrics)
+}
+
+#[cfg(test)]
+mod tests;
