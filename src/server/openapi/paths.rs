@@ -1,0 +1,158 @@
+//! `paths` of the OpenAPI document: one operation per route of API.md, with its role.
+
+use serde_json::{Map, Value, json};
+
+use super::ROUTE_ROLES;
+use crate::server::auth::Role;
+
+fn schema_ref(name: &str) -> Value {
+    json!({ "$ref": format!("#/components/schemas/{name}") })
+}
+
+fn json_body(name: &str) -> Value {
+    json!({ "required": true, "content": { "application/json": { "schema": schema_ref(name) } } })
+}
+
+fn ok_json(description: &str, schema: Value) -> Value {
+    json!({ "description": description, "content": { "application/json": { "schema": schema } } })
+}
+
+fn path_param(name: &str, description: &str) -> Value {
+    json!({ "name": name, "in": "path", "required": true, "description": description,
+            "schema": { "type": "string", "minLength": 1, "maxLength": 64 } })
+}
+
+fn query_param(name: &str, description: &str, schema: Value) -> Value {
+    json!({ "name": name, "in": "query", "required": false, "description": description, "schema": schema })
+}
+
+/// The role `ROUTE_ROLES` gives `(method, path)`.
+fn role_of(method: &str, path: &str) -> Option<Role> {
+    ROUTE_ROLES.iter().find(|(m, p, _)| *m == method && *p == path).and_then(|r| r.2)
+}
+
+/// One operation: security and the shared error responses follow from the route's role.
+fn op(
+    method: &str,
+    path: &str,
+    id: &str,
+    summary: &str,
+    success: (&str, Value),
+    errors: &[&str],
+    mut extra: Value,
+) -> Value {
+    let role = role_of(method, path);
+    let mut responses = Map::new();
+    responses.insert(success.0.to_string(), success.1);
+    let mut codes: Vec<&str> = errors.to_vec();
+    if role.is_some() {
+        codes.extend(["401", "403", "429"]);
+    }
+    codes.sort_unstable();
+    codes.dedup();
+    for code in codes {
+        let name = match code {
+            "400" => "BadRequest",
+            "401" => "Unauthorized",
+            "403" => "Forbidden",
+            "404" => "NotFound",
+            "413" => "PayloadTooLarge",
+            "422" => "Unprocessable",
+            "429" => "TooManyRequests",
+            _ => "Unavailable",
+        };
+        responses.insert(code.to_string(), json!({ "$ref": format!("#/components/responses/{name}") }));
+    }
+    let (security, needs) = match role {
+        Some(r) => (
+            json!([{ "bearerAuth": [] }, { "tokenQuery": [] }]),
+            format!(" Needs a token of role `{r}` or higher where tokens are configured."),
+        ),
+        None => (json!([]), " No token needed.".to_string()),
+    };
+    let mut o = json!({
+        "operationId": id, "summary": summary, "tags": [path.split('/').nth(3).unwrap_or("server")],
+        "security": security, "x-swarmloc-role": role.map(Role::as_str), "responses": responses,
+    });
+    let description = extra.get("description").and_then(Value::as_str).unwrap_or(summary).to_string() + &needs;
+    if let (Some(o), Some(extra)) = (o.as_object_mut(), extra.as_object_mut()) {
+        extra.insert("description".into(), Value::String(description));
+        o.append(extra);
+    }
+    o
+}
+
+fn websocket_headers() -> Vec<Value> {
+    vec![
+        json!({ "name": "Upgrade", "in": "header", "required": true, "schema": { "type": "string", "enum": ["websocket"] } }),
+        json!({ "name": "Sec-WebSocket-Protocol", "in": "header", "required": false,
+                "description": "May offer `bearer.<token>` instead of the Authorization header (browsers); the server then selects it.",
+                "schema": { "type": "string" } }),
+    ]
+}
+
+/// `paths`.
+pub(super) fn paths() -> Value {
+    let accepted = || ("200", ok_json("The batch is committed.", schema_ref("Accepted")));
+    let batch_errors = ["400", "413", "422", "503"];
+    let node_param = path_param("node", "Reference node id.");
+    let mut live_params = websocket_headers();
+    live_params.push(query_param(
+        "uav",
+        "Comma-separated UAV ids; without it, every UAV.",
+        json!({ "type": "string" }),
+    ));
+    let ingest_params = websocket_headers();
+    json!({
+        "/api/v1/reports": { "post": op("POST", "/api/v1/reports", "postReports", "Ingest a batch of RSSI reports",
+            accepted(), &batch_errors,
+            json!({ "description": "Ingest RSSI reports; all or nothing; answered after the commit.", "requestBody": json_body("ReportBatch") })) },
+        "/api/v1/imu": { "post": op("POST", "/api/v1/imu", "postImu", "Ingest a batch of IMU samples",
+            accepted(), &batch_errors, json!({ "requestBody": json_body("ImuBatch") })) },
+        "/api/v1/nodes": { "get": op("GET", "/api/v1/nodes", "getNodes", "List the reference nodes with their status",
+            ("200", ok_json("Every node.", json!({ "type": "array", "items": schema_ref("Node") }))), &[], json!({})) },
+        "/api/v1/nodes/{node}": { "put": op("PUT", "/api/v1/nodes/{node}", "putNode", "Declare or change a reference node",
+            ("200", ok_json("The stored node.", schema_ref("Node"))), &["400", "413", "422", "503"],
+            json!({ "parameters": [node_param.clone()], "requestBody": json_body("NodeDeclaration") })) },
+        "/api/v1/nodes/{node}/positions": { "post": op("POST", "/api/v1/nodes/{node}/positions", "postNodePositions",
+            "Ingest positions of a moving reference node", accepted(), &batch_errors,
+            json!({ "parameters": [node_param], "requestBody": json_body("PositionBatch") })) },
+        "/api/v1/uavs": { "get": op("GET", "/api/v1/uavs", "getUavs", "The latest fix of every UAV",
+            ("200", ok_json("Latest fix per UAV.", json!({ "type": "array", "items": schema_ref("Fix") }))), &[], json!({})) },
+        "/api/v1/uavs/{uav}/track": { "get": op("GET", "/api/v1/uavs/{uav}/track", "getTrack", "The stored fixes of one UAV in a time window",
+            ("200", json!({ "description": "The fixes in time order.", "content": {
+                "application/json": { "schema": { "type": "array", "items": schema_ref("Fix") } },
+                "text/csv": { "schema": { "type": "string" } },
+                "application/geo+json": { "schema": schema_ref("GeoJsonTrack") } } })),
+            &["400", "404", "422"],
+            json!({ "parameters": [
+                path_param("uav", "UAV id."),
+                query_param("from", "Start of the window, Unix s (default: the beginning).", json!({ "type": "number" })),
+                query_param("to", "End of the window, Unix s (default: now).", json!({ "type": "number" })),
+                query_param("format", "Answer format.", json!({ "type": "string", "enum": ["json", "csv", "geojson"], "default": "json" })),
+            ] })) },
+        "/api/v1/live": { "get": op("GET", "/api/v1/live", "live", "Live fixes over a WebSocket",
+            ("101", json!({ "description": "Switching to the WebSocket protocol. Server text frames are `LiveFrame`s: `{\"type\": \"fix\", ...}` per new fix, `{\"type\": \"lagged\", \"missed\": n}` when the client fell behind (then the latest fix of each UAV).",
+                "content": { "application/json": { "schema": schema_ref("LiveFrame") } } })),
+            &["400", "422"],
+            json!({ "description": "WebSocket upgrade; the server sends fixes as they are made.", "parameters": live_params })) },
+        "/api/v1/ingest": { "get": op("GET", "/api/v1/ingest", "ingest", "Ingest batches over a WebSocket",
+            ("101", json!({ "description": "Switching to the WebSocket protocol. Each client text frame is an `IngestFrame`; the server answers each with an `IngestAck` once the batch is committed. Frames above the size limit close the connection (1009).",
+                "content": { "application/json": { "schema": schema_ref("IngestAck") } } })),
+            &["400"],
+            json!({ "description": "WebSocket upgrade for sustained ingestion; same validation and durability as the REST batches.",
+                    "parameters": ingest_params,
+                    "x-websocket-client-frames": schema_ref("IngestFrame") })) },
+        "/healthz": { "get": op("GET", "/healthz", "healthz", "Health check",
+            ("200", json!({ "description": "The database and the engine are up." })), &["503"], json!({})) },
+        "/metrics": { "get": op("GET", "/metrics", "metrics", "Prometheus metrics",
+            ("200", json!({ "description": "The text exposition format 0.0.4.",
+                "content": { "text/plain; version=0.0.4": { "schema": { "type": "string" } } } })), &[], json!({})) },
+        "/api/v1/openapi.json": { "get": op("GET", "/api/v1/openapi.json", "openapi", "This OpenAPI document",
+            ("200", ok_json("OpenAPI 3.0 document.", json!({ "type": "object" }))), &[], json!({})) },
+        "/api/v1/docs": { "get": op("GET", "/api/v1/docs", "docs", "A page listing this API (self-contained, no downloads)",
+            ("200", json!({ "description": "HTML page.", "content": { "text/html": { "schema": { "type": "string" } } } })), &[], json!({})) },
+        "/": { "get": op("GET", "/", "webMap", "The live web map",
+            ("200", json!({ "description": "HTML page of the map; its assets are served beside it.", "content": { "text/html": { "schema": { "type": "string" } } } })), &[], json!({})) },
+    })
+}
