@@ -245,3 +245,67 @@ fn strip_and_decode_helpers() {
     assert_eq!(strip_token_param(&u), "/x");
     assert_eq!(percent_decode("a+b%2Bc%zz%4"), b"a b+c%zz%4");
 }
+
+/// A real server on an ephemeral port with a WebSocket route wired the way the server should:
+/// the handler echoes the [`BearerSubprotocol`] when there is one.
+async fn ws_server(auth: Auth, echo_protocol: bool) -> (SocketAddr, tokio::task::JoinHandle<()>) {
+    use axum::extract::ws::{Message, WebSocketUpgrade};
+    use axum::response::IntoResponse;
+    let handler = move |mut ws: WebSocketUpgrade, req: axum::http::Extensions| async move {
+        if echo_protocol && let Some(p) = req.get::<BearerSubprotocol>() {
+            ws.set_selected_protocol(p.0.clone());
+        }
+        let role = req.get::<Role>().copied();
+        ws.on_upgrade(move |mut socket| async move {
+            let _ = socket.send(Message::Text(format!("{role:?}").into())).await;
+        })
+        .into_response()
+    };
+    let app = Router::new().route("/ws", get(handler)).layer(from_fn_with_state(auth, require_read));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let task = tokio::spawn(async move {
+        axum::serve(listener, app.into_make_service_with_connect_info::<SocketAddr>()).await.unwrap();
+    });
+    (addr, task)
+}
+
+async fn ws_connect(
+    url: String,
+    protocols: Option<String>,
+) -> Result<(String, Option<String>), tokio_tungstenite::tungstenite::Error> {
+    use futures_util::StreamExt;
+    use tokio_tungstenite::tungstenite::client::IntoClientRequest;
+    let mut req = url.into_client_request().unwrap();
+    if let Some(p) = protocols {
+        req.headers_mut().insert(header::SEC_WEBSOCKET_PROTOCOL, p.parse().unwrap());
+    }
+    let (mut ws, res) = tokio_tungstenite::connect_async(req).await?;
+    let chosen = res.headers().get(header::SEC_WEBSOCKET_PROTOCOL).map(|v| v.to_str().unwrap().to_string());
+    let first = ws.next().await.unwrap()?.into_text()?.to_string();
+    Ok((first, chosen))
+}
+
+#[tokio::test]
+async fn websocket_tokens_over_a_real_socket() {
+    let (addr, task) = ws_server(auth(RateLimit::default()), true).await;
+    // subprotocol: the server selects the offered `bearer.<token>`, as browsers require
+    let (first, chosen) = ws_connect(format!("ws://{addr}/ws"), Some(format!("bearer.{INGEST}"))).await.unwrap();
+    assert_eq!((first.as_str(), chosen), ("Some(Ingest)", Some(format!("bearer.{INGEST}"))));
+    // query parameter
+    let (first, chosen) = ws_connect(format!("ws://{addr}/ws?token={READ}"), None).await.unwrap();
+    assert_eq!((first.as_str(), chosen), ("Some(Read)", None));
+    // wrong token: the upgrade is refused with 401
+    let err = ws_connect(format!("ws://{addr}/ws?token=wrong-wrong-wrong-wrong"), None).await.unwrap_err();
+    match err {
+        tokio_tungstenite::tungstenite::Error::Http(res) => assert_eq!(res.status(), StatusCode::UNAUTHORIZED),
+        e => panic!("expected an HTTP 401, got {e}"),
+    }
+    task.abort();
+
+    // a handler that forgets the echo: the client (like a browser) drops the connection
+    let (addr, task) = ws_server(auth(RateLimit::default()), false).await;
+    let err = ws_connect(format!("ws://{addr}/ws"), Some(format!("bearer.{READ}"))).await.unwrap_err();
+    assert!(matches!(err, tokio_tungstenite::tungstenite::Error::Protocol(_)), "{err}");
+    task.abort();
+}
