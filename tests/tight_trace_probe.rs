@@ -27,6 +27,9 @@ fn probe_trace() {
         ("QH", &mut t.accel_psd_h),
         ("QV", &mut t.accel_psd_v),
         ("GATE", &mut t.fade_gate_sigma),
+        ("HUBER", &mut t.huber_high_sigma),
+        ("FH", &mut t.fade_huber_sigma),
+        ("Q2", &mut t.consistency_chi2),
         ("CHK", &mut t.consistency_check_s),
         ("BOFF", &mut t.baro_offset_sigma_m),
         ("IMUB", &mut t.imu_bias_sigma_mps),
@@ -35,6 +38,12 @@ fn probe_trace() {
         if let Some(v) = env_f(name) {
             *slot = v;
         }
+    }
+    if let Some(v) = env_f("ADR") {
+        t.adaptive_r = v > 0.0;
+    }
+    if let Some(v) = env_f("ADRN") {
+        t.adaptive_r_reports = v;
     }
     if let Some(v) = env_f("SO") {
         t.second_order = v > 0.0;

@@ -12,7 +12,7 @@ use nalgebra::{Matrix3, Vector3};
 use super::{EngineConfig, Fix, MethodKind, NoFix, NodeIx, NodeTable, RangeEstimate, UavFilter, UavIx};
 use crate::estimation::channel::Channel;
 use crate::estimation::params::NoiseParams;
-use crate::estimation::tight::{InitLink, MAX_LINKS, TightFilter, TightParams, multilaterate};
+use crate::estimation::tight::{Gate, InitLink, MAX_LINKS, TightFilter, TightParams, multilaterate};
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
 pub const GDOP_CAP: f64 = 1e6;
@@ -258,19 +258,27 @@ impl UavFilter for TightUav {
             let (d, sigma) = f.implied_range(&pos);
             return Some(RangeEstimate { t, uav: self.uav, node, d_m: d, sigma_m: sigma });
         }
-        self.slots[slot].sum += rssi_dbm;
-        self.slots[slot].n += 1;
         let r = self.r_db2();
         let f = self.filter.as_mut()?;
         let ground = self.params.ground_z_m;
-        let res = f
-            .predict(t)
-            .and_then(|_| f.update_rssi(slot, &pos, &entry.channel, rssi_dbm, r))
-            .and_then(|_| ground.map_or(Ok(()), |g| f.constrain_above(g)));
-        if let Err(e) = res {
-            self.drop_filter(Some(e.to_string()));
-            return None;
+        let res = f.predict(t).and_then(|_| f.update_rssi(slot, &pos, &entry.channel, rssi_dbm, r)).and_then(|gate| {
+            ground.map_or(Ok(()), |g| f.constrain_above(g))?;
+            Ok(gate)
+        });
+        match res {
+            // Only reports the gate took at face value feed the consistency snapshot: a fade in
+            // a mean of dB values would drag the snapshot away.
+            Ok(Gate::Accepted) => {
+                self.slots[slot].sum += rssi_dbm;
+                self.slots[slot].n += 1;
+            }
+            Ok(_) => {}
+            Err(e) => {
+                self.drop_filter(Some(e.to_string()));
+                return None;
+            }
         }
+        let f = self.filter.as_ref()?;
         let (d, sigma) = f.implied_range(&pos);
         if self.params.consistency_check_s > 0.0 && t - self.last_check_t >= self.params.consistency_check_s {
             self.check_consistency(nodes, t);

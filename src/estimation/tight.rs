@@ -80,6 +80,9 @@ pub struct TightFilter {
     noise: NoiseParams,
     /// Consecutive fade rejections per link slot.
     rejects: [u32; MAX_LINKS],
+    /// Adaptive white RSS variance (dB²): running mean of `ν² − H P Hᵀ` (covariance matching),
+    /// `NaN` until the first report seeds it with the configured value.
+    r_adapt: f64,
 }
 
 #[allow(non_snake_case)]
@@ -101,7 +104,7 @@ impl TightFilter {
         for j in 0..MAX_LINKS {
             P[(IL + j, IL + j)] = noise.sigma_phi_db.powi(2);
         }
-        Self { t, x, P, params, noise, rejects: [0; MAX_LINKS] }
+        Self { t, x, P, params, noise, rejects: [0; MAX_LINKS], r_adapt: f64::NAN }
     }
 
     pub fn params(&self) -> &TightParams {
@@ -197,8 +200,17 @@ impl TightFilter {
         (pred, grad)
     }
 
+    /// The white RSS variance in use (dB²): the configured one, or its adaptive estimate.
+    pub fn rssi_variance(&self, configured: f64) -> f64 {
+        if self.params.adaptive_r && self.r_adapt.is_finite() { self.r_adapt } else { configured }
+    }
+
     /// Apply one RSS report `rssi_dbm` of the link in bias slot `slot` (node at `node`, channel
-    /// `ch`) with white variance `r_db2`. The filter must already be predicted to the report.
+    /// `ch`) with configured white variance `r_db2`. The filter must already be predicted to the
+    /// report. With `adaptive_r`, the white variance used is a running covariance-matching
+    /// estimate `mean(ν² − H P Hᵀ)` over about `adaptive_r_reports` reports (rejected fades left
+    /// out, the others clipped to the Huber corners), kept within `[r_db2/4, 25·r_db2]`: the filter's own check that σv is
+    /// right, which keeps it honest when the configured σv is too small.
     pub fn update_rssi(
         &mut self,
         slot: usize,
@@ -217,15 +229,26 @@ impl TightFilter {
         let b = IL + slot;
         let ppp = self.P.fixed_view::<3, 3>(IP, IP).into_owned();
         let ppb = self.P.fixed_view::<3, 1>(IP, b);
+        let r_cfg = r_db2;
+        let r_white = self.rssi_variance(r_cfg);
         let r_db2 = if self.params.second_order {
-            r_db2 + second_order_variance(&ppp, &(self.position() - node), ch.gamma, self.params.min_distance_m)
+            r_white + second_order_variance(&ppp, &(self.position() - node), ch.gamma, self.params.min_distance_m)
         } else {
-            r_db2
+            r_white
         };
         let hph = (g.transpose() * ppp * g)[0] + 2.0 * g.dot(&ppb) + self.P[(b, b)];
         let s = hph + r_db2;
         let nu = rssi_dbm - pred;
         let e = nu / s.sqrt();
+        // Rejected fades never feed the estimate (they would inflate R, widen the gate and let
+        // the next fades through); the rest enter clipped to the Huber corners.
+        if self.params.adaptive_r && e >= -self.params.fade_gate_sigma {
+            let nu_c = nu.clamp(-self.params.fade_huber_sigma * s.sqrt(), self.params.huber_high_sigma * s.sqrt());
+            let sample = nu_c * nu_c - (s - r_white);
+            let prev = if self.r_adapt.is_finite() { self.r_adapt } else { r_cfg };
+            let w = 1.0 / self.params.adaptive_r_reports.max(1.0);
+            self.r_adapt = ((1.0 - w) * prev + w * sample).clamp(0.25 * r_cfg, 25.0 * r_cfg);
+        }
         let mut gate = Gate::Accepted;
         let mut r = r_db2;
         let low = self.params.fade_gate_sigma;
@@ -236,6 +259,10 @@ impl TightFilter {
                 return Ok(Gate::Rejected);
             }
             r = nu * nu / (low * low) - hph;
+            gate = Gate::Downweighted;
+        } else if e < -self.params.fade_huber_sigma {
+            let k = self.params.fade_huber_sigma;
+            r = nu * nu / (k * k) - hph;
             gate = Gate::Downweighted;
         } else if e > high {
             r = nu * nu / (high * high) - hph;

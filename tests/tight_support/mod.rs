@@ -21,8 +21,9 @@ pub struct SimCfg {
     pub sigma_v_db: f64,
     pub sigma_phi_db: f64,
     pub tau_s: f64,
-    /// Deep fades: probability per report, depth uniform in [10, 10 + fade_extra_db] dB.
+    /// Deep fades: probability per report, depth uniform in [fade_min_db, fade_min_db + fade_extra_db].
     pub fade_prob: f64,
+    pub fade_min_db: f64,
     pub fade_extra_db: f64,
     pub loss: f64,
     pub quantise: bool,
@@ -49,6 +50,7 @@ impl Default for SimCfg {
             sigma_phi_db: 2.0,
             tau_s: 20.0,
             fade_prob: 0.0,
+            fade_min_db: 10.0,
             fade_extra_db: 15.0,
             loss: 0.02,
             quantise: true,
@@ -130,7 +132,7 @@ pub fn simulate(cfg: SimCfg) -> Sim {
             // Fades drawn from their own stream, so a run with and without fades shares the rest.
             let (u, depth) = (fade_rng.random::<f64>(), fade_rng.random::<f64>());
             if u < cfg.fade_prob {
-                y -= 10.0 + cfg.fade_extra_db * depth;
+                y -= cfg.fade_min_db + cfg.fade_extra_db * depth;
             }
             if cfg.quantise {
                 y = y.round();
@@ -153,6 +155,20 @@ pub fn simulate(cfg: SimCfg) -> Sim {
 
 /// The engine configuration matched to the simulator's noise (σ floored at 0.3 dB).
 pub fn config(cfg: &SimCfg) -> EngineConfig {
+    let mut c = config_inner(cfg);
+    if let Ok(v) = std::env::var("TIGHT_PROBE_ADR") {
+        c.tight.adaptive_r = v == "1";
+    }
+    if let Ok(v) = std::env::var("TIGHT_PROBE_GATE") {
+        c.tight.fade_gate_sigma = v.parse().unwrap();
+    }
+    if let Ok(v) = std::env::var("TIGHT_PROBE_FH") {
+        c.tight.fade_huber_sigma = v.parse().unwrap();
+    }
+    c
+}
+
+fn config_inner(cfg: &SimCfg) -> EngineConfig {
     EngineConfig {
         method: MethodKind::Tight,
         noise: NoiseParams {

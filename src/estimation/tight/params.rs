@@ -21,6 +21,10 @@ pub struct TightParams {
     /// One-sided deep-fade gate (in σ of the innovation): a report whose RSS is more than this
     /// many σ *below* the prediction is rejected (deep fades only ever lower the RSS). Default 3.
     pub fade_gate_sigma: f64,
+    /// Below-prediction innovations between this many σ and the gate are down-weighted (Huber,
+    /// one-sided): shallow fades are common and would otherwise pull the estimate away from the
+    /// node. Default 2.
+    pub fade_huber_sigma: f64,
     /// A link whose reports were rejected this many times in a row is no longer treated as fading
     /// but as a filter that is off: its next low report is used, down-weighted to the gate
     /// (Huber), so the gate cannot lock the filter out of the truth. Default 3 (a fade lasts a few
@@ -68,6 +72,14 @@ pub struct TightParams {
     pub consistency_check_s: f64,
     /// χ² threshold (3 degrees of freedom) of that check. Default 16.3 (99.9 %).
     pub consistency_chi2: f64,
+    /// Estimate the white RSS variance online (covariance matching on the innovations) instead of
+    /// trusting σv from the configuration; see `TightFilter::update_rssi`. Default on: σv is the
+    /// noise parameter most often misconfigured, and an understated σv makes the filter
+    /// overconfident.
+    pub adaptive_r: bool,
+    /// Memory of that estimate, in reports. Default 200 (20 s of one link at 10 Hz, a few seconds
+    /// of all links).
+    pub adaptive_r_reports: f64,
     /// Height of the ground in the trace frame (m), or `None` for no constraint. The UAV is kept
     /// at or above it; this removes the mirror solution below nodes that stand near the ground.
     /// Default `Some(0.0)`: this project's traces (simulated and the real ones) put the floor or
@@ -84,6 +96,7 @@ impl Default for TightParams {
             accel_psd_h: 1.0,
             accel_psd_v: 0.25,
             fade_gate_sigma: 3.0,
+            fade_huber_sigma: 2.0,
             fade_max_consecutive: 3,
             huber_high_sigma: 4.0,
             imu_sigma_mps: 0.1,
@@ -100,6 +113,8 @@ impl Default for TightParams {
             min_distance_m: 0.5,
             second_order: true,
             ground_z_m: Some(0.0),
+            adaptive_r: true,
+            adaptive_r_reports: 200.0,
             consistency_check_s: 1.0,
             consistency_chi2: 16.3,
         }
