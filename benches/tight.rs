@@ -36,12 +36,18 @@ fn bench(c: &mut Criterion) {
         })
         .collect();
     c.bench_function("tight filter: predict + RSS update, 8 nodes", |b| {
-        let mut f = TightFilter::new(0.0, truth(0.0), Matrix3::identity() * 4.0, TightParams::default(), NoiseParams::default());
+        let mut f = TightFilter::new(
+            0.0,
+            truth(0.0),
+            Matrix3::identity() * 4.0,
+            TightParams::default(),
+            NoiseParams::default(),
+        );
         let mut k = 0usize;
         let mut t0 = 0.0;
         b.iter(|| {
             let (t, j, y) = reports[k % reports.len()];
-            if k % reports.len() == 0 && k > 0 {
+            if k.is_multiple_of(reports.len()) && k > 0 {
                 t0 += 100.0;
             }
             k += 1;
@@ -52,7 +58,12 @@ fn bench(c: &mut Criterion) {
     let specs: Vec<NodeSpec> = nodes
         .iter()
         .enumerate()
-        .map(|(j, p)| NodeSpec { node: format!("n{j}"), pos: Some([p.x, p.y, p.z]), p0_dbm: Some(-40.0), gamma: Some(2.0) })
+        .map(|(j, p)| NodeSpec {
+            node: format!("n{j}"),
+            pos: Some([p.x, p.y, p.z]),
+            p0_dbm: Some(-40.0),
+            gamma: Some(2.0),
+        })
         .collect();
     c.bench_function("tight engine: push one RSSI report, 8 nodes", |b| {
         let mut e = Engine::new(EngineConfig::default(), &specs).unwrap();
@@ -61,7 +72,7 @@ fn bench(c: &mut Criterion) {
         let mut t0 = 0.0;
         b.iter(|| {
             let (t, j, y) = reports[k % reports.len()];
-            if k % reports.len() == 0 && k > 0 {
+            if k.is_multiple_of(reports.len()) && k > 0 {
                 t0 += 100.0;
             }
             k += 1;

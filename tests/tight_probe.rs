@@ -38,9 +38,23 @@ fn probe_grid() {
         let fixes = run(&sim, c, &sim.inputs);
         let mut n: Vec<f64> = fixes.iter().filter(|(t, _)| *t > 10.0).filter_map(|(_, s)| s.map(|s| s.nees)).collect();
         let (p80, nees, avail) = score(&fixes, 10.0);
-        let mut h: Vec<f64> = fixes.iter().filter(|(t, _)| *t > 10.0).filter_map(|(t, s)| s.map(|s| (s.pos - truth(*t, 1.0)).xy().norm())).collect();
-        let mut v: Vec<f64> = fixes.iter().filter(|(t, _)| *t > 10.0).filter_map(|(t, s)| s.map(|s| (s.pos - truth(*t, 1.0)).z)).collect();
-        println!("   horizontal p80 {:.2}, vertical error p10 {:.2} p50 {:.2} p90 {:.2}", quantile(&mut h, 0.8), quantile(&mut v, 0.1), quantile(&mut v, 0.5), quantile(&mut v, 0.9));
+        let mut h: Vec<f64> = fixes
+            .iter()
+            .filter(|(t, _)| *t > 10.0)
+            .filter_map(|(t, s)| s.map(|s| (s.pos - truth(*t, 1.0)).xy().norm()))
+            .collect();
+        let mut v: Vec<f64> = fixes
+            .iter()
+            .filter(|(t, _)| *t > 10.0)
+            .filter_map(|(t, s)| s.map(|s| (s.pos - truth(*t, 1.0)).z))
+            .collect();
+        println!(
+            "   horizontal p80 {:.2}, vertical error p10 {:.2} p50 {:.2} p90 {:.2}",
+            quantile(&mut h, 0.8),
+            quantile(&mut v, 0.1),
+            quantile(&mut v, 0.5),
+            quantile(&mut v, 0.9)
+        );
         println!(
             "seed {seed}: tight p80 {p80:.2} m  NEES mean {nees:.2} median {:.2}  avail {avail:.3}  baseline p80 {:.2} m",
             quantile(&mut n, 0.5),

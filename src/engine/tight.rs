@@ -107,9 +107,12 @@ impl TightUav {
         if m < self.min_links.max(if baro.is_some() { 3 } else { 4 }) {
             return;
         }
-        let alt = baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
+        let alt =
+            baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
         let Some(f) = self.filter.as_mut() else { return };
-        let Ok(sol) = multilaterate(&buf[..m], alt, 300.0, self.params.min_distance_m, self.params.ground_z_m) else { return };
+        let Ok(sol) = multilaterate(&buf[..m], alt, 300.0, self.params.min_distance_m, self.params.ground_z_m) else {
+            return;
+        };
         let (p, c) = f.position_at(t);
         let d = p - sol.pos;
         let Some(inv) = (c + sol.cov).try_inverse() else { return };
@@ -180,7 +183,8 @@ impl TightUav {
             return;
         }
         let baro = self.fresh_baro(t);
-        let alt = baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
+        let alt =
+            baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
         // Weak prior: anywhere within a few hundred metres of the nodes.
         let prior = 300.0;
         match multilaterate(&buf[..m], alt, prior, self.params.min_distance_m, self.params.ground_z_m) {

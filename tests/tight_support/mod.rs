@@ -128,7 +128,9 @@ pub fn simulate(cfg: SimCfg) -> Sim {
             let pt = truth(t, cfg.speed_scale);
             let r = Vector3::from(s.pos.unwrap());
             let d = (pt - r).norm();
-            let mut y = s.p0_dbm.unwrap() - 10.0 * s.gamma.unwrap() * d.log10() + phi[j] + cfg.sigma_v_db * std.sample(&mut rng);
+            let mut y = s.p0_dbm.unwrap() - 10.0 * s.gamma.unwrap() * d.log10()
+                + phi[j]
+                + cfg.sigma_v_db * std.sample(&mut rng);
             // Fades drawn from their own stream, so a run with and without fades shares the rest.
             let (u, depth) = (fade_rng.random::<f64>(), fade_rng.random::<f64>());
             if u < cfg.fade_prob {

@@ -85,8 +85,9 @@ pub struct TightParams {
     /// Default `Some(0.0)`: this project's traces (simulated and the real ones) put the floor or
     /// ground at z = 0.
     pub ground_z_m: Option<f64>,
-    /// Use the second-order terms of the channel in p (mean shift and extra variance of the
-    /// predicted RSS, Gaussian second-order filter). Default on.
+    /// Add the second-order variance of the channel in p to R (Gaussian second-order filter).
+    /// Default off: measured on kolakowski-robot-calibration (distances of 1–9 m) it feeds back —
+    /// a large P inflates R, the reports stop correcting, P grows — p80 20.6 m on vs 4.8 m off.
     pub second_order: bool,
 }
 
@@ -111,7 +112,7 @@ impl Default for TightParams {
             init_window_s: 1.0,
             silence_s: 3.0,
             min_distance_m: 0.5,
-            second_order: true,
+            second_order: false,
             ground_z_m: Some(0.0),
             adaptive_r: true,
             adaptive_r_reports: 200.0,
