@@ -232,7 +232,10 @@ impl TightFilter {
         let r_cfg = r_db2;
         let r_white = self.rssi_variance(r_cfg);
         let r_db2 = if self.params.second_order {
-            r_white + second_order_variance(&ppp, &(self.position() - node), ch.gamma, self.params.min_distance_m)
+            // Capped at the white variance: uncapped, a large P inflates R until the reports no
+            // longer correct anything and P grows further (measured on short indoor ranges).
+            let r2 = second_order_variance(&ppp, &(self.position() - node), ch.gamma, self.params.min_distance_m);
+            r_white + r2.min(r_white)
         } else {
             r_white
         };

@@ -85,9 +85,11 @@ pub struct TightParams {
     /// Default `Some(0.0)`: this project's traces (simulated and the real ones) put the floor or
     /// ground at z = 0.
     pub ground_z_m: Option<f64>,
-    /// Add the second-order variance of the channel in p to R (Gaussian second-order filter).
-    /// Default off: measured on kolakowski-robot-calibration (distances of 1–9 m) it feeds back —
-    /// a large P inflates R, the reports stop correcting, P grows — p80 20.6 m on vs 4.8 m off.
+    /// Add the second-order variance of the channel in p to R (Gaussian second-order filter),
+    /// capped at the white variance. Default on. Uncapped it fed back on short indoor ranges (a
+    /// large P inflates R, the reports stop correcting, P grows: p80 20.6 m vs 4.8 m off on
+    /// kolakowski-robot-calibration); capped, p80 4.70 m there and 6.87 m on danis-static
+    /// (off: 4.76 / 6.97).
     pub second_order: bool,
 }
 
@@ -112,7 +114,7 @@ impl Default for TightParams {
             init_window_s: 1.0,
             silence_s: 3.0,
             min_distance_m: 0.5,
-            second_order: false,
+            second_order: true,
             ground_z_m: Some(0.0),
             adaptive_r: true,
             adaptive_r_reports: 200.0,
