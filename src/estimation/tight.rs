@@ -152,12 +152,22 @@ impl TightFilter {
                 self.P[(i, IP + j)] += dt * pv;
             }
         }
+        // Only rows/columns from IB on are scaled (s = 1 on p and v).
         for j in 0..NX {
-            for i in 0..NX {
-                self.P[(i, j)] *= s[i] * s[j];
+            let sj = s[j];
+            let start = if j < IB { IB } else { 0 };
+            for i in start..NX {
+                self.P[(i, j)] *= s[i] * sj;
             }
         }
-        self.P = 0.5 * (self.P + self.P.transpose());
+        // Re-symmetrise what the row/column operations touched (the p rows and columns).
+        for i in 0..3 {
+            for j in 0..NX {
+                let m = 0.5 * (self.P[(IP + i, j)] + self.P[(j, IP + i)]);
+                self.P[(IP + i, j)] = m;
+                self.P[(j, IP + i)] = m;
+            }
+        }
         // + Q
         let (q_h, q_v) = (self.params.accel_psd_h, self.params.accel_psd_v);
         for (i, q) in [(0, q_h), (1, q_h), (2, q_v)] {
