@@ -86,3 +86,16 @@ fn ids_that_cannot_be_written_are_an_error() {
     let msg = trace::write(dir.path(), &t).unwrap_err().to_string();
     assert!(msg.contains("rssi.csv") && msg.contains("\"a,b\""), "{msg}");
 }
+
+#[test]
+fn simulated_trace_round_trips_and_its_config_is_recorded() {
+    use swarmloc::trace::simulate::{SimConfig, simulate};
+    let cfg = SimConfig { duration_s: 20.0, seed: 5, ..SimConfig::default() };
+    let t = simulate(&cfg).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    trace::write(dir.path(), &t).unwrap();
+    let back = trace::load(dir.path()).unwrap();
+    assert_same(&t, &back);
+    let recorded: SimConfig = serde_json::from_value(back.meta["config"].clone()).unwrap();
+    assert_eq!(recorded, cfg);
+}

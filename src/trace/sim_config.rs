@@ -4,7 +4,7 @@
 //!
 //! The noise parameters are those of NOTES.md eq. 4–11: σv (white), σφ and T (Gauss–Markov).
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::simulate::SimError;
 
@@ -18,7 +18,10 @@ pub fn free_space_p0_dbm(tx_power_dbm: f64, freq_hz: f64) -> f64 {
 }
 
 /// Everything the simulator needs. Distances in metres, times in seconds, levels in dB/dBm.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+/// Serialises into `trace.json` (`config`); deserialises with missing fields taken from
+/// [`SimConfig::default`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
 pub struct SimConfig {
     /// Number of UAVs.
     pub uavs: usize,
@@ -285,9 +288,50 @@ impl SimConfig {
             return bad("relay_alt_m", "must be finite");
         }
         let rows = self.uavs as f64 * self.nodes as f64 * self.duration_s * self.rate_hz;
-        if rows > 5e8 {
-            return bad("duration_s", "uavs × nodes × duration × rate exceeds 5·10⁸ reports");
+        if rows > 1e8 {
+            return bad("duration_s", "uavs × nodes × duration × rate exceeds 10⁸ reports");
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// σv²/(fτ) + AVAR_GM(τ) (NOTES.md eq. 11), quantisation (1/12 dB²) counted as white.
+    fn avar(c: &SimConfig, tau: f64) -> f64 {
+        let t = c.tau_s;
+        let x = tau / t;
+        let white = (c.sigma_v_db.powi(2) + 1.0 / 12.0) / (c.rate_hz * tau);
+        let gm = 2.0 * c.sigma_phi_db.powi(2) * t / tau
+            * (1.0 - t / (2.0 * tau) * (3.0 - 4.0 * (-x).exp() + (-2.0 * x).exp()));
+        white + gm
+    }
+
+    #[test]
+    fn paper_p0_is_five_dbm_minus_free_space_loss_at_one_metre() {
+        assert!((free_space_p0_dbm(0.0, 2.462e9) + 40.27).abs() < 0.005);
+        assert_eq!(SimConfig::paper().p0_dbm, free_space_p0_dbm(5.0, 2.462e9));
+    }
+
+    /// The justification of σv, σφ, T in `SimConfig::paper`: the Allan variance leaves slope −1,
+    /// has its minimum at lg τ ≈ 0.46 and rises over the right half-decade up to lg τ = 1.
+    #[test]
+    fn paper_noise_reproduces_the_shape_of_the_papers_allan_figure() {
+        let c = SimConfig::paper();
+        let grid: Vec<f64> = (-100..=100).map(|k| 10f64.powf(k as f64 / 100.0)).collect();
+        let (i_min, _) = grid.iter().enumerate().min_by(|a, b| avar(&c, *a.1).total_cmp(&avar(&c, *b.1))).unwrap();
+        let lg_min = grid[i_min].log10();
+        assert!((0.35..0.6).contains(&lg_min), "minimum at lg τ = {lg_min}");
+        let slope = |tau: f64| (avar(&c, tau * 1.1).ln() - avar(&c, tau).ln()) / 1.1f64.ln();
+        assert!(slope(0.1) < -0.8, "white-noise slope at 0.1 s: {}", slope(0.1));
+        assert!(slope(8.0) > 0.2, "slope at 8 s: {}", slope(8.0));
+    }
+
+    #[test]
+    fn both_presets_are_valid() {
+        SimConfig::paper().validate().unwrap();
+        SimConfig::default().validate().unwrap();
     }
 }
