@@ -116,7 +116,7 @@ fn fades_are_one_sided_losses_and_quantisation_as_configured() {
 
     let lossy = SimConfig { loss_prob: 0.1, quantize: true, ..cfg.clone() };
     let t = simulate(&lossy).unwrap();
-    let broadcasts = (lossy.duration_s * lossy.rate_hz) as f64 * (lossy.uavs * lossy.nodes) as f64;
+    let broadcasts = lossy.duration_s * lossy.rate_hz * (lossy.uavs * lossy.nodes) as f64;
     let kept = t.rssi.len() as f64 / broadcasts;
     assert!((kept - 0.9).abs() < 0.005, "kept share {kept}");
     assert!(t.rssi.iter().all(|r| r.rssi_dbm.fract() == 0.0), "reports must be whole dBm");
