@@ -50,7 +50,9 @@ pub struct SimOverrides {
     /// Random seed: the same seed and settings give the same trace.
     #[arg(long, env = "SWARMLOC_SEED", value_name = "K")]
     pub seed: Option<u64>,
-    /// White RSS noise σv per report (dB).
+    /// White RSS noise σv per report (dB). Like `--sigma-phi-db` and `--tau-s`, this is the
+    /// simulated truth; `evaluate`'s options of the same name (and environment variable) are the
+    /// filter's assumption — set them per subcommand (`[simulate]` table) in a config file.
     #[arg(long, env = "SWARMLOC_SIGMA_V_DB", value_name = "X")]
     pub sigma_v_db: Option<f64>,
     /// Stationary standard deviation σφ of the Gauss–Markov shadowing per link (dB).
@@ -59,9 +61,10 @@ pub struct SimOverrides {
     /// Correlation time T of the shadowing (s).
     #[arg(long, env = "SWARMLOC_TAU_S", value_name = "X")]
     pub tau_s: Option<f64>,
-    /// Mean path-loss exponent γ of the nodes.
-    #[arg(long, env = "SWARMLOC_GAMMA", value_name = "X")]
-    pub gamma: Option<f64>,
+    /// Mean path-loss exponent γ of the nodes (not `--gamma`: that is evaluate's
+    /// `fixed|adaptive` choice, and both would read `SWARMLOC_GAMMA`).
+    #[arg(long, env = "SWARMLOC_PATH_LOSS_EXPONENT", value_name = "X")]
+    pub path_loss_exponent: Option<f64>,
     /// Stationary standard deviation of the slow drift of γ on each link (0 = none).
     #[arg(long, env = "SWARMLOC_GAMMA_DRIFT", value_name = "X")]
     pub gamma_drift: Option<f64>,
@@ -115,7 +118,7 @@ impl SimulateArgs {
             ($($arg:ident => $field:ident),* $(,)?) => { $(if let Some(v) = o.$arg { c.$field = v; })* };
         }
         set!(uavs => uavs, nodes => nodes, duration => duration_s, rate => rate_hz, seed => seed,
-             sigma_v_db => sigma_v_db, sigma_phi_db => sigma_phi_db, tau_s => tau_s, gamma => gamma,
+             sigma_v_db => sigma_v_db, sigma_phi_db => sigma_phi_db, tau_s => tau_s, path_loss_exponent => gamma,
              gamma_drift => gamma_drift, p0_dbm => p0_dbm, area => area_m, fade_prob => fade_prob,
              loss_prob => loss_prob, imu_rate => imu_rate_hz, truth_rate => truth_rate_hz);
         if o.moving_node {

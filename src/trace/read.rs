@@ -43,16 +43,19 @@ impl TraceError {
     }
 }
 
-/// Ids seen so far, interned in order of first appearance, with a one-entry cache (rows of one
-/// id usually come in runs).
+/// Ids seen so far, interned in order of first appearance. A one-entry cache catches runs of
+/// one id; up to `LINEAR_MAX` ids a linear scan of short strings beats hashing them.
 struct Interner<'a> {
+    ids: Vec<&'a str>,
     map: HashMap<&'a str, u32>,
     last: Option<(&'a str, u32)>,
 }
 
+const LINEAR_MAX: usize = 16;
+
 impl<'a> Interner<'a> {
     fn new() -> Self {
-        Self { map: HashMap::new(), last: None }
+        Self { ids: Vec::new(), map: HashMap::new(), last: None }
     }
 
     #[inline]
@@ -62,13 +65,20 @@ impl<'a> Interner<'a> {
         {
             return Some(ix);
         }
-        let (&key, &ix) = self.map.get_key_value(id)?;
+        let (key, ix) = if self.ids.len() <= LINEAR_MAX {
+            let ix = self.ids.iter().position(|s| *s == id)?;
+            (self.ids[ix], ix as u32)
+        } else {
+            let (&key, &ix) = self.map.get_key_value(id)?;
+            (key, ix)
+        };
         self.last = Some((key, ix));
         Some(ix)
     }
 
     fn insert(&mut self, id: &'a str) -> u32 {
-        let ix = self.map.len() as u32;
+        let ix = self.ids.len() as u32;
+        self.ids.push(id);
         self.map.insert(id, ix);
         ix
     }
@@ -107,10 +117,7 @@ pub fn load(dir: &Path) -> Result<Trace, TraceError> {
     let mut uav_ix = Interner::new();
     let rssi_table = rssi_file.table()?;
     let rssi = read_rssi(&rssi_table, &mut node_ix, &mut uav_ix, nodes.len())?;
-    let mut uavs = vec![String::new(); uav_ix.map.len()];
-    for (name, &ix) in &uav_ix.map {
-        uavs[ix as usize] = (*name).to_string();
-    }
+    let uavs: Vec<String> = uav_ix.ids.iter().map(|s| (*s).to_string()).collect();
 
     let track_file = CsvFile::open(dir, "node_track.csv", false)?;
     let node_track = match &track_file {

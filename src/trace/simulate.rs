@@ -42,9 +42,14 @@ pub enum SimError {
     Unheard { uav: usize },
 }
 
-/// Round a time to the microsecond, so that trace files stay short and exact.
-fn round_us(t: f64) -> f64 {
-    (t * 1e6).round() / 1e6
+/// Round to 10⁻⁶ (µs, µm, µm/s, µdB): far below anything measured, and it keeps the trace
+/// files short and fast to parse while `write` → `load` stays exact.
+fn micro(x: f64) -> f64 {
+    (x * 1e6).round() / 1e6
+}
+
+fn micro3(p: [f64; 3]) -> [f64; 3] {
+    p.map(micro)
 }
 
 fn normal(rng: &mut ChaCha8Rng) -> f64 {
@@ -80,14 +85,14 @@ impl Layout {
         let mut specs = Vec::with_capacity(cfg.nodes);
         let mut channel = Vec::with_capacity(cfg.nodes);
         for j in 0..cfg.nodes {
-            let p0 = cfg.p0_dbm + cfg.p0_spread_db * normal(&mut rng);
-            let gamma = (cfg.gamma + cfg.gamma_spread * normal(&mut rng)).max(1.0);
+            let p0 = micro(cfg.p0_dbm + cfg.p0_spread_db * normal(&mut rng));
+            let gamma = micro((cfg.gamma + cfg.gamma_spread * normal(&mut rng)).max(1.0));
             let angle = std::f64::consts::FRAC_PI_4
                 + std::f64::consts::TAU * (j as f64 + 0.1 * rng.random_range(-1.0..1.0)) / n_ground.max(1) as f64;
             let radius = half * std::f64::consts::SQRT_2 * rng.random_range(0.9..1.0);
             let z = rng.random_range(cfg.node_height_min_m..=cfg.node_height_max_m);
             let (name, pos) = if j < n_ground {
-                (format!("gnd-{:02}", j + 1), Some([radius * angle.cos(), radius * angle.sin(), z]))
+                (format!("gnd-{:02}", j + 1), Some(micro3([radius * angle.cos(), radius * angle.sin(), z])))
             } else {
                 ("relay".to_string(), None)
             };
@@ -148,16 +153,16 @@ pub fn simulate(cfg: &SimConfig) -> Result<Trace, SimError> {
         let mut last_b: Option<f64> = None;
         let mut last_i: Option<f64> = None;
         loop {
-            let tb = round_us(phase + kb as f64 / cfg.rate_hz);
-            let ti = if cfg.imu { round_us(ki as f64 / cfg.imu_rate_hz) } else { f64::INFINITY };
-            let tt = round_us(kt as f64 / cfg.truth_rate_hz);
+            let tb = micro(phase + kb as f64 / cfg.rate_hz);
+            let ti = if cfg.imu { micro(ki as f64 / cfg.imu_rate_hz) } else { f64::INFINITY };
+            let tt = micro(kt as f64 / cfg.truth_rate_hz);
             let t = tb.min(ti).min(tt);
             if t > cfg.duration_s {
                 break;
             }
             flight.advance_to(t, &mut fly_rng);
             if tt == t {
-                truth.push(PosRow { t, id: uav, pos: flight.pos });
+                truth.push(PosRow { t, id: uav, pos: micro3(flight.pos) });
                 kt += 1;
             }
             if ti == t {
@@ -168,7 +173,7 @@ pub fn simulate(cfg: &SimConfig) -> Result<Trace, SimError> {
                 }
                 let vel = std::array::from_fn(|k| flight.vel[k] + bias[k] + cfg.imu_noise_mps * normal(&mut imu_rng));
                 let baro = flight.pos[2] + baro_offset + cfg.baro_noise_m * normal(&mut imu_rng);
-                imu.push(ImuRow { t, uav, vel, alt: cfg.baro.then_some(baro) });
+                imu.push(ImuRow { t, uav, vel: micro3(vel), alt: cfg.baro.then_some(micro(baro)) });
                 last_i = Some(t);
                 ki += 1;
             }
@@ -189,9 +194,7 @@ pub fn simulate(cfg: &SimConfig) -> Result<Trace, SimError> {
                     if u_fade < cfg.fade_prob {
                         y -= cfg.fade_min_db + (cfg.fade_max_db - cfg.fade_min_db) * fade_depth;
                     }
-                    if cfg.quantize {
-                        y = y.round();
-                    }
+                    y = if cfg.quantize { y.round() } else { micro(y) };
                     if y >= cfg.sensitivity_dbm && u_loss >= cfg.loss_prob {
                         rssi.push(RssiRow { t, uav, node: j as u32, rssi_dbm: y });
                     }
@@ -207,11 +210,11 @@ pub fn simulate(cfg: &SimConfig) -> Result<Trace, SimError> {
         let j = (n_node - 1) as u32;
         let mut k = 0u64;
         loop {
-            let t = round_us(k as f64 / cfg.track_rate_hz);
+            let t = micro(k as f64 / cfg.track_rate_hz);
             if t > cfg.duration_s {
                 break;
             }
-            node_track.push(PosRow { t, id: j, pos: o.position(t) });
+            node_track.push(PosRow { t, id: j, pos: micro3(o.position(t)) });
             k += 1;
         }
     }
