@@ -196,3 +196,31 @@ fn wrong_number_of_values_and_bad_json() {
     assert!(e.file().ends_with("trace.json"));
     assert!(msg.contains("trace.json:2: invalid JSON"), "{msg}");
 }
+
+#[test]
+fn many_ids_with_a_shared_prefix_are_interned_correctly() {
+    // 20 nodes (beyond the linear-scan size) whose ids share their first 8 bytes.
+    let dir = tempfile::tempdir().unwrap();
+    let mut nodes = String::from("node,x,y,z\n");
+    let mut rssi = String::from("t,uav,node,rssi_dbm\n");
+    for j in 0..20 {
+        nodes.push_str(&format!("shared-prefix-{j:02},{j},0,1\n"));
+    }
+    for k in 0..60 {
+        let (u, j) = (k % 7, (k * 13) % 20);
+        rssi.push_str(&format!("{k},long-uav-name-{u},shared-prefix-{j:02},-{}\n", 40 + j));
+    }
+    write_trace(dir.path(), &[("nodes.csv", &nodes), ("rssi.csv", &rssi)]);
+    let t = trace::load(dir.path()).unwrap();
+    assert_eq!(t.uavs.len(), 7);
+    for (k, r) in t.rssi.iter().enumerate() {
+        let (u, j) = (k % 7, (k * 13) % 20);
+        assert_eq!(t.nodes[r.node as usize].node, format!("shared-prefix-{j:02}"));
+        assert_eq!(t.uavs[r.uav as usize], format!("long-uav-name-{u}"));
+        assert_eq!(r.rssi_dbm, -(40.0 + j as f64));
+    }
+    let bad = rssi.replace("shared-prefix-07", "shared-prefix-7x");
+    write_trace(dir.path(), &[("rssi.csv", &bad)]);
+    let msg = trace::load(dir.path()).unwrap_err().to_string();
+    assert!(msg.contains("unknown node \"shared-prefix-7x\""), "{msg}");
+}

@@ -3,6 +3,11 @@
 //! library's `memchr`-based byte search, and each value is parsed only when a reader asks for it.
 //! Every error names the file, the line and the column (1-based index and header name).
 //!
+//! Numbers of the common plain form `[-]digits[.digits]` with at most 15 digits are converted by
+//! Clinger's fast path (an integer below 2⁵³ divided by an exact power of ten: one correctly
+//! rounded IEEE division, so the result is bit-identical to `str::parse`); everything else goes
+//! to `str::parse::<f64>`.
+//!
 //! Accepted: CRLF or LF line ends, a missing final newline, blank lines, a UTF-8 byte-order mark,
 //! spaces around values. Not accepted: quoted fields (ids are free text without commas).
 
@@ -101,29 +106,38 @@ impl<'a> Table<'a> {
         F: FnMut(&Row<'_, 'a>) -> Result<(), TraceError>,
     {
         let mut fields: Vec<&'a str> = Vec::with_capacity(self.header.len());
+        let (body, bytes) = (self.body, self.body.as_bytes());
         let mut line = self.first_line;
         let mut rows = 0usize;
-        let mut rest = self.body;
-        while !rest.is_empty() {
-            let (raw, tail) = match rest.find('\n') {
-                Some(i) => (&rest[..i], &rest[i + 1..]),
-                None => (rest, ""),
-            };
-            rest = tail;
-            let raw = raw.strip_suffix('\r').unwrap_or(raw);
-            if !raw.trim_ascii().is_empty() {
-                fields.clear();
-                fields.extend(raw.split(','));
-                if fields.len() != self.header.len() {
-                    return Err(TraceError::Line {
-                        file: self.file.to_string(),
-                        line,
-                        problem: format!("{} values, but the header has {} columns", fields.len(), self.header.len()),
-                    });
+        let mut i = 0;
+        // One pass over the bytes: `,` ends a value, `\n` a line (both ASCII, so every slice
+        // below falls on a character boundary).
+        while i < bytes.len() {
+            fields.clear();
+            let mut start = i;
+            while i < bytes.len() && bytes[i] != b'\n' {
+                if bytes[i] == b',' {
+                    fields.push(&body[start..i]);
+                    start = i + 1;
                 }
-                f(&Row { table: self, line, fields: &fields })?;
-                rows += 1;
+                i += 1;
             }
+            let last = &body[start..i];
+            fields.push(last.strip_suffix('\r').unwrap_or(last));
+            i += 1;
+            if fields.len() == 1 && fields[0].trim_ascii().is_empty() {
+                line += 1;
+                continue;
+            }
+            if fields.len() != self.header.len() {
+                return Err(TraceError::Line {
+                    file: self.file.to_string(),
+                    line,
+                    problem: format!("{} values, but the header has {} columns", fields.len(), self.header.len()),
+                });
+            }
+            f(&Row { table: self, line, fields: &fields })?;
+            rows += 1;
             line += 1;
         }
         if rows == 0 {
@@ -184,6 +198,9 @@ impl<'a> Row<'_, 'a> {
         if v.is_empty() {
             return Ok(None);
         }
+        if let Some(x) = parse_plain_decimal(v.as_bytes()) {
+            return Ok(Some(x));
+        }
         match v.parse::<f64>() {
             Ok(x) if x.is_finite() => Ok(Some(x)),
             Ok(_) => Err(self.err(col, format!("{v:?} is not a finite number"))),
@@ -197,6 +214,87 @@ impl<'a> Row<'_, 'a> {
         match col {
             Some(c) => self.opt_num(c),
             None => Ok(None),
+        }
+    }
+}
+
+/// Exact powers of ten up to 10¹⁵ (all exactly representable as `f64`).
+const POW10: [f64; 16] = [1e0, 1e1, 1e2, 1e3, 1e4, 1e5, 1e6, 1e7, 1e8, 1e9, 1e10, 1e11, 1e12, 1e13, 1e14, 1e15];
+
+/// `[-]d*[.d*]` with 1–15 digits in all, converted exactly; `None` for anything else (which
+/// `str::parse` then handles or rejects).
+#[inline]
+fn parse_plain_decimal(b: &[u8]) -> Option<f64> {
+    let (neg, digits) = match b.first()? {
+        b'-' => (true, &b[1..]),
+        _ => (false, b),
+    };
+    let (mut m, mut n_digits, mut frac, mut seen_dot) = (0u64, 0usize, 0usize, false);
+    for &c in digits {
+        match c {
+            b'0'..=b'9' => {
+                if n_digits == 15 {
+                    return None;
+                }
+                m = m * 10 + u64::from(c - b'0');
+                n_digits += 1;
+                frac += usize::from(seen_dot);
+            }
+            b'.' if !seen_dot => seen_dot = true,
+            _ => return None,
+        }
+    }
+    if n_digits == 0 {
+        return None;
+    }
+    let x = m as f64 / POW10[frac];
+    Some(if neg { -x } else { x })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::parse_plain_decimal;
+
+    #[test]
+    fn fast_path_is_bit_identical_to_str_parse() {
+        let cases = [
+            "0",
+            "-0",
+            "-68",
+            "0.087639",
+            "123456789012345",
+            "-1.5",
+            "1.",
+            ".5",
+            "0.1",
+            "0.30000000000000",
+            "16.083819",
+            "-35.508391",
+            "99999.9999999999",
+            "4.000000000000001",
+        ];
+        for s in cases {
+            let want: f64 = s.parse().unwrap();
+            match parse_plain_decimal(s.as_bytes()) {
+                Some(x) => assert_eq!(x.to_bits(), want.to_bits(), "{s}"),
+                None => assert!(s.len() > 15, "{s} should take the fast path"),
+            }
+        }
+        let long = "1".repeat(40);
+        for s in ["", "-", ".", "1e5", "+1", "1.2.3", "nan", "inf", "1,5", "12345678901234567", &long] {
+            assert_eq!(parse_plain_decimal(s.as_bytes()), None, "{s}");
+        }
+        // A pseudo-random sweep of 6-decimal values like the simulator writes.
+        let mut x = 0x2545f4914f6cdd1du64;
+        for _ in 0..100_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let s = format!("{}", ((x % 2_000_000_000) as f64 - 1e9) / 1e6);
+            let want: f64 = s.parse().unwrap();
+            if let Some(v) = parse_plain_decimal(s.as_bytes()) {
+                assert_eq!(v.to_bits(), want.to_bits(), "{s}");
+            }
         }
     }
 }

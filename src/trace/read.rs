@@ -43,15 +43,34 @@ impl TraceError {
     }
 }
 
-/// Ids seen so far, interned in order of first appearance. A one-entry cache catches runs of
-/// one id; up to `LINEAR_MAX` ids a linear scan of short strings beats hashing them.
+/// Ids seen so far, interned in order of first appearance.
+///
+/// Each id is keyed by its length and first 8 bytes, which for ids of up to 8 bytes is the id
+/// itself (no string comparison needed). A one-entry cache catches runs of one id; up to
+/// `LINEAR_MAX` ids a linear scan of keys beats hashing.
 struct Interner<'a> {
-    ids: Vec<&'a str>,
+    ids: Vec<(Key, &'a str)>,
     map: HashMap<&'a str, u32>,
-    last: Option<(&'a str, u32)>,
+    last: Option<(Key, &'a str, u32)>,
 }
 
+type Key = (u64, usize);
+
 const LINEAR_MAX: usize = 16;
+
+#[inline]
+fn key(id: &str) -> Key {
+    let b = id.as_bytes();
+    let mut head = [0u8; 8];
+    let n = b.len().min(8);
+    head[..n].copy_from_slice(&b[..n]);
+    (u64::from_le_bytes(head), b.len())
+}
+
+#[inline]
+fn same(k: Key, s: &str, kid: Key, id: &str) -> bool {
+    k == kid && (kid.1 <= 8 || s == id)
+}
 
 impl<'a> Interner<'a> {
     fn new() -> Self {
@@ -60,25 +79,25 @@ impl<'a> Interner<'a> {
 
     #[inline]
     fn get(&mut self, id: &str) -> Option<u32> {
-        if let Some((s, ix)) = self.last
-            && s == id
+        let kid = key(id);
+        if let Some((k, s, ix)) = self.last
+            && same(k, s, kid, id)
         {
             return Some(ix);
         }
-        let (key, ix) = if self.ids.len() <= LINEAR_MAX {
-            let ix = self.ids.iter().position(|s| *s == id)?;
-            (self.ids[ix], ix as u32)
+        let ix = if self.ids.len() <= LINEAR_MAX {
+            self.ids.iter().position(|&(k, s)| same(k, s, kid, id))? as u32
         } else {
-            let (&key, &ix) = self.map.get_key_value(id)?;
-            (key, ix)
+            *self.map.get(id)?
         };
-        self.last = Some((key, ix));
+        let (k, s) = self.ids[ix as usize];
+        self.last = Some((k, s, ix));
         Some(ix)
     }
 
     fn insert(&mut self, id: &'a str) -> u32 {
         let ix = self.ids.len() as u32;
-        self.ids.push(id);
+        self.ids.push((key(id), id));
         self.map.insert(id, ix);
         ix
     }
@@ -117,7 +136,7 @@ pub fn load(dir: &Path) -> Result<Trace, TraceError> {
     let mut uav_ix = Interner::new();
     let rssi_table = rssi_file.table()?;
     let rssi = read_rssi(&rssi_table, &mut node_ix, &mut uav_ix, nodes.len())?;
-    let uavs: Vec<String> = uav_ix.ids.iter().map(|s| (*s).to_string()).collect();
+    let uavs: Vec<String> = uav_ix.ids.iter().map(|(_, s)| (*s).to_string()).collect();
 
     let track_file = CsvFile::open(dir, "node_track.csv", false)?;
     let node_track = match &track_file {
