@@ -178,35 +178,39 @@ impl Metrics {
         );
 
         let stats = m.nodes.snapshot(now as u64);
-        let labelled = |out: &mut String, name: &str, help: &str, kind: &str, value: &dyn Fn(&NodeStat) -> String| {
-            header(out, name, help, kind);
-            for s in &stats {
-                let _ = writeln!(out, "{name}{{node=\"{}\"}} {}", escape_label(&s.node), value(s));
-            }
-        };
+        // A node whose value is `None` (no finite report time yet) has no sample in that family.
+        let labelled =
+            |out: &mut String, name: &str, help: &str, kind: &str, value: &dyn Fn(&NodeStat) -> Option<String>| {
+                header(out, name, help, kind);
+                for s in &stats {
+                    if let Some(v) = value(s) {
+                        let _ = writeln!(out, "{name}{{node=\"{}\"}} {v}", escape_label(&s.node));
+                    }
+                }
+            };
         labelled(&mut out, "swarmloc_node_reports_total", "Reports heard from each node.", "counter", &|s| {
-            s.reports.to_string()
+            Some(s.reports.to_string())
         });
         labelled(
             &mut out,
             "swarmloc_node_last_heard_timestamp_seconds",
             "Time of the last report of each node (Unix seconds).",
             "gauge",
-            &|s| fmt_f64(s.last_heard_t),
+            &|s| s.last_heard_t.map(fmt_f64),
         );
         labelled(
             &mut out,
             "swarmloc_node_last_heard_age_seconds",
             "Seconds since the last report of each node.",
             "gauge",
-            &|s| fmt_f64((now - s.last_heard_t).max(0.0)),
+            &|s| s.last_heard_t.map(|t| fmt_f64((now - t).max(0.0))),
         );
         labelled(
             &mut out,
             "swarmloc_node_report_rate",
             "Reports per second of each node over the last 10 s.",
             "gauge",
-            &|s| fmt_f64(s.reports_per_s),
+            &|s| Some(fmt_f64(s.reports_per_s)),
         );
         single(
             &mut out,

@@ -21,8 +21,9 @@ pub struct NodeStat {
     pub node: String,
     /// Reports heard since the server started.
     pub reports: u64,
-    /// The largest report time `t` heard (Unix seconds on the nodes' clock).
-    pub last_heard_t: f64,
+    /// The largest report time `t` heard (Unix seconds on the nodes' clock); `None` until a
+    /// finite time is heard.
+    pub last_heard_t: Option<f64>,
     /// Reports per second over the last [`RATE_WINDOW_S`] whole seconds of server time (fewer
     /// if the node was first heard more recently; 0 within its first second).
     pub reports_per_s: f64,
@@ -78,8 +79,8 @@ impl NodeStats {
         total as f64 / seconds as f64
     }
 
-    fn last_t(&self) -> f64 {
-        f64::from_bits(self.last_t_bits.load(Relaxed))
+    fn last_t(&self) -> Option<f64> {
+        Some(f64::from_bits(self.last_t_bits.load(Relaxed))).filter(|t| t.is_finite())
     }
 }
 
@@ -153,7 +154,7 @@ mod tests {
         }
         let snap = nodes.get("gs-a", t0 + 20).unwrap();
         assert_eq!(snap.reports, 100);
-        assert_eq!(snap.last_heard_t, (t0 + 19) as f64 + 0.8);
+        assert_eq!(snap.last_heard_t, Some((t0 + 19) as f64 + 0.8));
         assert_eq!(snap.reports_per_s, 5.0);
         // half a second into the next second, the current partial second is not counted
         nodes.heard("gs-a", 3, (t0 + 20) as f64, t0 + 20);
@@ -173,7 +174,9 @@ mod tests {
         assert_eq!(nodes.get("b", 102).unwrap().reports_per_s, 10.0);
         assert!(nodes.get("nope", 102).is_none());
         nodes.heard("b", 1, f64::NAN, 102);
-        assert_eq!(nodes.get("b", 102).unwrap().last_heard_t, 2.0, "a NaN time is not a last-heard time");
+        assert_eq!(nodes.get("b", 102).unwrap().last_heard_t, Some(2.0), "a NaN time is not a last-heard time");
+        nodes.heard("c", 1, f64::NAN, 102);
+        assert_eq!(nodes.get("c", 102).unwrap().last_heard_t, None);
     }
 
     #[test]

@@ -227,7 +227,7 @@ fn node_stats_for_the_nodes_endpoint() {
     let stats = m.node_stats();
     assert_eq!(
         stats.iter().map(|s| (s.node.as_str(), s.reports, s.last_heard_t)).collect::<Vec<_>>(),
-        [("a", 2, 12.0), ("b", 1, 10.0)]
+        [("a", 2, Some(12.0)), ("b", 1, Some(10.0))]
     );
     assert_eq!(m.node_stat("a").unwrap().reports, 2);
 }
@@ -264,4 +264,13 @@ async fn endpoint_serves_text_format() {
     let body = String::from_utf8(to_bytes(res.into_body(), 1 << 20).await.unwrap().to_vec()).unwrap();
     let samples = parse_exposition(&body);
     assert_eq!(value(&samples, "swarmloc_reports_accepted_total", &[]), 11.0);
+}
+
+#[test]
+fn a_node_without_a_finite_time_has_no_timestamp_or_age() {
+    let m = Metrics::default();
+    m.node_heard("n", f64::NAN);
+    let samples = parse_exposition(&m.render());
+    assert_eq!(value(&samples, "swarmloc_node_reports_total", &[("node", "n")]), 1.0);
+    assert!(!samples.iter().any(|s| s.name.starts_with("swarmloc_node_last_heard")));
 }
