@@ -25,7 +25,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 pub use bind::check_bind;
-pub use middleware::{BearerSubprotocol, require_admin, require_ingest, require_read};
+pub use middleware::{BearerSubprotocol, Caller, require_admin, require_ingest, require_read};
 pub use rate::RateLimit;
 pub use tokens::{MAX_TOKEN_LEN, MIN_TOKEN_LEN, TokenSource};
 

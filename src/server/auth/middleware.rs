@@ -13,9 +13,10 @@
 //! exit; tokens are padded to one length). Answers: 401 + `WWW-Authenticate: Bearer` when the
 //! token is missing or wrong, 403 when its role is too low, 429 + `Retry-After` when its bucket is
 //! empty — each with the API error body `{"error": "...", "details": []}`. On success the
-//! [`Role`] is in the request extensions (`Role::Admin` when auth is disabled).
+//! [`Role`] and the [`Caller`] are in the request extensions (`Role::Admin` when auth is
+//! disabled); a WebSocket handler can charge each frame with [`Auth::charge`]`(&caller)`.
 
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::time::Instant;
 
 use axum::Json;
@@ -77,32 +78,53 @@ enum Carrier {
     Subprotocol(HeaderValue),
 }
 
+/// Who made a request, put in the request extensions next to its [`Role`]: a WebSocket handler
+/// keeps it to charge each frame to the same rate-limit bucket with [`Auth::charge`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Caller {
+    /// The token's role (`Admin` when auth is disabled).
+    pub role: Role,
+    /// Index of the token in the configuration (not the token).
+    token: Option<usize>,
+    /// The client IP, used as the bucket key when auth is disabled.
+    ip: Option<IpAddr>,
+}
+
 impl Auth {
-    /// The whole check: token, role, rate; on success the request carries its role.
+    /// Takes one request from `caller`'s bucket (its token's, or its IP's when auth is disabled),
+    /// or says how many whole seconds (≥ 1) to wait: for per-frame limits of a WebSocket.
+    pub fn charge(&self, caller: &Caller) -> Result<(), u64> {
+        self.charge_at(caller, Instant::now())
+    }
+
+    fn charge_at(&self, caller: &Caller, now: Instant) -> Result<(), u64> {
+        let rate = &self.inner.rate;
+        match (caller.token.and_then(|i| self.inner.entries.get(i)), caller.ip) {
+            (Some(entry), _) => entry.bucket.lock().unwrap_or_else(|e| e.into_inner()).take(rate, now),
+            (None, Some(ip)) if !self.enabled() => self.inner.per_ip.take(ip, rate, now),
+            _ => Ok(()),
+        }
+    }
+
+    /// The whole check: token, role, rate; on success the request carries its role and caller.
     pub(super) fn authorize(&self, needed: Role, req: &mut Request, now: Instant) -> Result<(), Rejection> {
+        let ip = req.extensions().get::<ConnectInfo<SocketAddr>>().map(|ConnectInfo(peer)| peer.ip());
+        let limited = |retry_after_s| Rejection::Limited { retry_after_s };
         if !self.enabled() {
-            if let Some(ConnectInfo(peer)) = req.extensions().get::<ConnectInfo<SocketAddr>>() {
-                let ip = peer.ip();
-                self.inner
-                    .per_ip
-                    .take(ip, &self.inner.rate, now)
-                    .map_err(|retry_after_s| Rejection::Limited { retry_after_s })?;
-            }
+            let caller = Caller { role: Role::Admin, token: None, ip };
+            self.charge_at(&caller, now).map_err(limited)?;
+            req.extensions_mut().insert(caller);
             req.extensions_mut().insert(Role::Admin);
             return Ok(());
         }
         let (candidate, carrier) = find_token(req.headers(), req.uri())?;
         let index = self.lookup(candidate.as_bytes()).ok_or(Rejection::Invalid)?;
-        let entry = &self.inner.entries[index];
-        if entry.role < needed {
-            return Err(Rejection::Forbidden { have: entry.role, needed });
+        let role = self.inner.entries[index].role;
+        if role < needed {
+            return Err(Rejection::Forbidden { have: role, needed });
         }
-        entry
-            .bucket
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .take(&self.inner.rate, now)
-            .map_err(|retry_after_s| Rejection::Limited { retry_after_s })?;
+        let caller = Caller { role, token: Some(index), ip };
+        self.charge_at(&caller, now).map_err(limited)?;
         match carrier {
             Carrier::Header => {}
             Carrier::Query => {
@@ -113,7 +135,8 @@ impl Auth {
                 req.extensions_mut().insert(BearerSubprotocol(value));
             }
         }
-        req.extensions_mut().insert(entry.role);
+        req.extensions_mut().insert(caller);
+        req.extensions_mut().insert(role);
         Ok(())
     }
 

@@ -309,3 +309,23 @@ async fn websocket_tokens_over_a_real_socket() {
     assert!(matches!(err, tokio_tungstenite::tungstenite::Error::Protocol(_)), "{err}");
     task.abort();
 }
+
+#[tokio::test]
+async fn websocket_frames_are_charged_to_the_callers_bucket() {
+    let auth = auth(RateLimit { requests_per_s: 0.01, burst: 3 });
+    let mut req = bearer("/read", READ);
+    auth.authorize(Role::Read, &mut req, std::time::Instant::now()).unwrap();
+    let caller = *req.extensions().get::<Caller>().unwrap();
+    assert_eq!(caller.role, Role::Read);
+    // the upgrade took one request of 3: two frames more, then the limit
+    assert_eq!(auth.charge(&caller), Ok(()));
+    assert_eq!(auth.charge(&caller), Ok(()));
+    assert_eq!(auth.charge(&caller), Err(100));
+    assert_eq!(call(&app(auth.clone()), bearer("/read", READ)).await.status, StatusCode::TOO_MANY_REQUESTS);
+
+    let disabled = Auth::disabled_with_rate(RateLimit { requests_per_s: 0.01, burst: 1 }).unwrap();
+    let mut req = from_peer("/read", "10.9.9.9:1");
+    disabled.authorize(Role::Read, &mut req, std::time::Instant::now()).unwrap();
+    let caller = *req.extensions().get::<Caller>().unwrap();
+    assert_eq!(disabled.charge(&caller), Err(100), "same per-IP bucket as the upgrade");
+}
