@@ -168,6 +168,7 @@ impl Auth {
         if let Some(path) = file {
             let text = std::fs::read_to_string(path)
                 .map_err(|source| AuthError::ReadFile { path: path.to_path_buf(), source })?;
+            warn_if_readable_by_others(path);
             let from_file = tokens::parse_file(path, &text)?;
             if from_file.is_empty() {
                 return Err(AuthError::EmptyFile { path: path.to_path_buf() });
@@ -203,6 +204,26 @@ impl Auth {
         let count = |r| self.inner.entries.iter().filter(|e| e.role == r).count();
         (count(Role::Read), count(Role::Ingest), count(Role::Admin))
     }
+}
+
+/// Logs a warning when the tokens file may be read by other users (Unix permissions).
+fn warn_if_readable_by_others(path: &Path) {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        if let Ok(meta) = std::fs::metadata(path) {
+            let mode = meta.permissions().mode() & 0o777;
+            if mode & 0o077 != 0 {
+                tracing::warn!(
+                    path = %path.display(),
+                    mode = format!("{mode:o}"),
+                    "the tokens file is readable by other users; consider `chmod 600`"
+                );
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = path;
 }
 
 impl fmt::Debug for Auth {
