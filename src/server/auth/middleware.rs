@@ -107,7 +107,16 @@ impl Auth {
     }
 
     /// The whole check: token, role, rate; on success the request carries its role and caller.
+    /// A request already checked by an outer middleware (it carries a [`Caller`], which only the
+    /// server can insert) is only checked for its role again, not charged twice.
     pub(super) fn authorize(&self, needed: Role, req: &mut Request, now: Instant) -> Result<(), Rejection> {
+        if let Some(caller) = req.extensions().get::<Caller>() {
+            return if caller.role >= needed {
+                Ok(())
+            } else {
+                Err(Rejection::Forbidden { have: caller.role, needed })
+            };
+        }
         let ip = req.extensions().get::<ConnectInfo<SocketAddr>>().map(|ConnectInfo(peer)| peer.ip());
         let limited = |retry_after_s| Rejection::Limited { retry_after_s };
         if !self.enabled() {

@@ -329,3 +329,17 @@ async fn websocket_frames_are_charged_to_the_callers_bucket() {
     let caller = *req.extensions().get::<Caller>().unwrap();
     assert_eq!(disabled.charge(&caller), Err(100), "same per-IP bucket as the upgrade");
 }
+
+#[tokio::test]
+async fn nested_middlewares_check_once_and_charge_once() {
+    let auth = auth(RateLimit { requests_per_s: 0.01, burst: 2 });
+    let inner = Router::new().route("/x", get(echo)).layer(from_fn_with_state(auth.clone(), require_ingest));
+    let app = inner.layer(from_fn_with_state(auth, require_read));
+    // the outer layer strips the query token; the inner one must not then answer 401
+    let a = call(&app, Request::get(format!("/x?token={INGEST}")).body(Body::empty()).unwrap()).await;
+    assert_eq!((a.status, a.body.as_str()), (StatusCode::OK, "ingest /x -"));
+    assert_eq!(call(&app, bearer("/x", INGEST)).await.status, StatusCode::OK, "second request of the burst of 2");
+    assert_eq!(call(&app, bearer("/x", INGEST)).await.status, StatusCode::TOO_MANY_REQUESTS);
+    // the inner layer still enforces its role
+    assert_eq!(call(&app, bearer("/x", READ)).await.status, StatusCode::FORBIDDEN);
+}
