@@ -7,8 +7,9 @@
 //!   variable (comma-separated `role:token`); see [`Auth::load`]. A token is never logged and
 //!   never printed by `Debug`.
 //! - The middlewares [`require_read`], [`require_ingest`] and [`require_admin`] check the token in
-//!   constant time, enforce the role and the per-token rate limit, and put the [`Role`] into the
-//!   request extensions (`middleware.rs`).
+//!   constant time, enforce the role and the per-token rate limit, and put the [`Role`] and the
+//!   [`Caller`] into the request extensions (`middleware.rs`); [`Auth::charge`] applies the same
+//!   limit to each frame of a WebSocket.
 //! - [`check_bind`] refuses a non-loopback bind without tokens unless `--insecure` (`bind.rs`).
 //!
 //! With no token configured ([`Auth::disabled`]) every request is allowed with [`Role::Admin`]; the
