@@ -7,8 +7,9 @@
 //!   variable (comma-separated `role:token`); see [`Auth::load`]. A token is never logged and
 //!   never printed by `Debug`.
 //! - The middlewares [`require_read`], [`require_ingest`] and [`require_admin`] check the token in
-//!   constant time, enforce the role and the per-token rate limit, and put the [`Role`] into the
-//!   request extensions (`middleware.rs`).
+//!   constant time, enforce the role and the per-token rate limit, and put the [`Role`] and the
+//!   [`Caller`] into the request extensions (`middleware.rs`); [`Auth::charge`] applies the same
+//!   limit to each frame of a WebSocket.
 //! - [`check_bind`] refuses a non-loopback bind without tokens unless `--insecure` (`bind.rs`).
 //!
 //! With no token configured ([`Auth::disabled`]) every request is allowed with [`Role::Admin`]; the
@@ -25,7 +26,7 @@ use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
 pub use bind::check_bind;
-pub use middleware::{BearerSubprotocol, require_admin, require_ingest, require_read};
+pub use middleware::{BearerSubprotocol, Caller, require_admin, require_ingest, require_read};
 pub use rate::RateLimit;
 pub use tokens::{MAX_TOKEN_LEN, MIN_TOKEN_LEN, TokenSource};
 
@@ -168,6 +169,7 @@ impl Auth {
         if let Some(path) = file {
             let text = std::fs::read_to_string(path)
                 .map_err(|source| AuthError::ReadFile { path: path.to_path_buf(), source })?;
+            warn_if_readable_by_others(path);
             let from_file = tokens::parse_file(path, &text)?;
             if from_file.is_empty() {
                 return Err(AuthError::EmptyFile { path: path.to_path_buf() });
@@ -203,6 +205,26 @@ impl Auth {
         let count = |r| self.inner.entries.iter().filter(|e| e.role == r).count();
         (count(Role::Read), count(Role::Ingest), count(Role::Admin))
     }
+}
+
+/// Logs a warning when the tokens file may be read by other users (Unix permissions).
+fn warn_if_readable_by_others(path: &Path) {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        if let Ok(meta) = std::fs::metadata(path) {
+            let mode = meta.permissions().mode() & 0o777;
+            if mode & 0o077 != 0 {
+                tracing::warn!(
+                    path = %path.display(),
+                    mode = format!("{mode:o}"),
+                    "the tokens file is readable by other users; consider `chmod 600`"
+                );
+            }
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = path;
 }
 
 impl fmt::Debug for Auth {
