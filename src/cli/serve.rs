@@ -1,11 +1,204 @@
-//! `swarmloc serve`. (Skeleton: to be written.)
+//! `swarmloc serve`: the options of the ground-station server, mapped onto
+//! [`crate::server::ServerConfig`]. Every option is also an environment variable
+//! (`SWARMLOC_<FLAG>`) and a key of the TOML config file (`[serve]` table).
 
+use std::net::SocketAddr;
+use std::path::PathBuf;
+
+use anyhow::bail;
 use clap::Args;
 
-/// Options of `swarmloc serve`.
-#[derive(Debug, Args)]
-pub struct ServeArgs {}
+use crate::engine::{EngineConfig, GammaMode, MethodKind};
+use crate::estimation::params::NoiseParams;
+use crate::model::Origin;
+use crate::server::{ServerConfig, auth::Auth};
+use crate::storage::SyncMode;
 
-pub fn run(_args: ServeArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`swarmloc serve` is not yet available")
+/// Options of `swarmloc serve`.
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// Address to listen on. Without tokens only a loopback address is accepted (see --insecure).
+    #[arg(long, env = "SWARMLOC_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: SocketAddr,
+
+    /// SQLite database file; created and migrated at start-up.
+    #[arg(long, env = "SWARMLOC_DB", default_value = "./swarmloc.db")]
+    pub db: PathBuf,
+
+    /// Durability of each commit: `full` fsyncs every group commit (survives power loss);
+    /// `normal` (WAL) survives a crash of the process but not of the machine.
+    #[arg(long, env = "SWARMLOC_SYNC", default_value = "full")]
+    pub sync: SyncMode,
+
+    #[command(flatten)]
+    pub engine: EngineArgs,
+
+    /// Engine worker threads (UAVs are sharded over them); 0 = one per CPU core.
+    #[arg(long, env = "SWARMLOC_SHARDS", default_value_t = 0)]
+    pub shards: usize,
+
+    /// Reorder window (s): reports are applied in time order once the newest report is this much
+    /// newer; reports later than that are stored and counted, not applied.
+    #[arg(long, env = "SWARMLOC_REORDER_WINDOW_S", default_value_t = 0.5)]
+    pub reorder_window_s: f64,
+
+    /// Fixes per second per UAV, on the clock-aligned grid t = k / rate.
+    #[arg(long, env = "SWARMLOC_FIX_RATE_HZ", default_value_t = 5.0)]
+    pub fix_rate_hz: f64,
+
+    /// Keep raw reports, IMU samples and node positions this long (s); 0 keeps them forever.
+    #[arg(long, env = "SWARMLOC_RETENTION_S", default_value_t = 604_800.0)]
+    pub retention_s: f64,
+
+    /// Seconds of stored inputs replayed into the engine at start-up so tracks continue.
+    #[arg(long, env = "SWARMLOC_RESUME_S", default_value_t = 30.0)]
+    pub resume_s: f64,
+
+    /// Largest request body (bytes); larger ones get 413.
+    #[arg(long, env = "SWARMLOC_MAX_BODY_BYTES", default_value_t = 4 << 20)]
+    pub max_body_bytes: usize,
+
+    /// Largest WebSocket frame or message (bytes); larger ones close the connection with 1009.
+    #[arg(long, env = "SWARMLOC_MAX_WS_MESSAGE_BYTES", default_value_t = 4 << 20)]
+    pub max_ws_message_bytes: usize,
+
+    /// Reject data whose time is more than this (s) ahead of the server clock.
+    #[arg(long, env = "SWARMLOC_FUTURE_MARGIN_S", default_value_t = 5.0)]
+    pub future_margin_s: f64,
+
+    /// Reject data older than this (s).
+    #[arg(long, env = "SWARMLOC_MAX_AGE_S", default_value_t = 3600.0)]
+    pub max_age_s: f64,
+
+    /// Time limit of one HTTP request (s); 408 beyond.
+    #[arg(long, env = "SWARMLOC_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
+    pub request_timeout_s: f64,
+
+    /// Live fixes buffered per WebSocket client before it is told it lagged and resynchronised.
+    #[arg(long, env = "SWARMLOC_LIVE_BUFFER", default_value_t = 1024)]
+    pub live_buffer: usize,
+
+    /// WGS84 origin `lat,lon,alt` of the local ENU frame: fixes then also carry lat/lon/alt.
+    #[arg(long, env = "SWARMLOC_ORIGIN", value_parser = parse_origin)]
+    pub origin: Option<Origin>,
+
+    /// Serve on a non-loopback address without tokens (anyone on the network may write).
+    #[arg(long, env = "SWARMLOC_INSECURE")]
+    pub insecure: bool,
+
+    /// File of access tokens with their roles (read, ingest, admin).
+    #[arg(long, env = "SWARMLOC_TOKENS_FILE", value_name = "FILE")]
+    pub tokens_file: Option<PathBuf>,
+
+    /// Access tokens with their roles, given inline (never logged).
+    #[arg(long, env = "SWARMLOC_TOKENS", hide_env_values = true)]
+    pub tokens: Option<String>,
+}
+
+/// Engine options shared by the server (method, γ, noise, fix rules).
+#[derive(Debug, Clone, Args)]
+pub struct EngineArgs {
+    /// Positioning method: baseline, ls, ekf-white, ekf-colored, ekf-colored-imu or tight.
+    #[arg(long, env = "SWARMLOC_METHOD", default_value = "tight")]
+    pub method: MethodKind,
+    /// Path-loss exponent γ: `fixed` (from the node registry) or `adaptive` (estimated online).
+    #[arg(long, env = "SWARMLOC_GAMMA", default_value = "fixed")]
+    pub gamma: GammaMode,
+    /// White RSS noise σv (dB).
+    #[arg(long, env = "SWARMLOC_SIGMA_V_DB", default_value_t = NoiseParams::default().sigma_v_db)]
+    pub sigma_v_db: f64,
+    /// Stationary σφ (dB) of the Gauss–Markov shadowing.
+    #[arg(long, env = "SWARMLOC_SIGMA_PHI_DB", default_value_t = NoiseParams::default().sigma_phi_db)]
+    pub sigma_phi_db: f64,
+    /// Correlation time T (s) of the shadowing.
+    #[arg(long, env = "SWARMLOC_TAU_S", default_value_t = NoiseParams::default().tau_s)]
+    pub tau_s: f64,
+    /// Range random-walk intensity q_d (m²/s).
+    #[arg(long, env = "SWARMLOC_Q_D", default_value_t = NoiseParams::default().q_d)]
+    pub q_d: f64,
+    /// Window M (s) of least-squares ranging and adaptive γ.
+    #[arg(long, env = "SWARMLOC_WINDOW_S", default_value_t = EngineConfig::default().window_s)]
+    pub window_s: f64,
+    /// A link is fresh for a fix when its last report is at most this old (s); a UAV with no
+    /// input for this long gets no fixes.
+    #[arg(long, env = "SWARMLOC_LINK_TIMEOUT_S", default_value_t = EngineConfig::default().link_timeout_s)]
+    pub link_timeout_s: f64,
+    /// Fewest fresh links for a fix.
+    #[arg(long, env = "SWARMLOC_MIN_LINKS", default_value_t = EngineConfig::default().min_links)]
+    pub min_links: usize,
+    /// P0 (dBm at 1 m) assumed for a node without calibration.
+    #[arg(long, env = "SWARMLOC_DEFAULT_P0_DBM", default_value_t = EngineConfig::default().default_p0_dbm)]
+    pub default_p0_dbm: f64,
+    /// γ assumed for a node without calibration.
+    #[arg(long, env = "SWARMLOC_DEFAULT_GAMMA", default_value_t = EngineConfig::default().default_gamma)]
+    pub default_gamma: f64,
+}
+
+impl EngineArgs {
+    pub fn config(&self) -> EngineConfig {
+        EngineConfig {
+            method: self.method,
+            gamma: self.gamma,
+            noise: NoiseParams {
+                sigma_v_db: self.sigma_v_db,
+                sigma_phi_db: self.sigma_phi_db,
+                tau_s: self.tau_s,
+                q_d: self.q_d,
+            },
+            window_s: self.window_s,
+            link_timeout_s: self.link_timeout_s,
+            min_links: self.min_links,
+            default_p0_dbm: self.default_p0_dbm,
+            default_gamma: self.default_gamma,
+        }
+    }
+}
+
+fn parse_origin(s: &str) -> Result<Origin, String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let nums: Result<Vec<f64>, _> = parts.iter().map(|p| p.parse::<f64>()).collect();
+    match nums.as_deref() {
+        Ok([lat, lon, alt]) if lat.abs() <= 90.0 && lon.abs() <= 180.0 && alt.is_finite() => {
+            Ok(Origin { lat: *lat, lon: *lon, alt: *alt })
+        }
+        _ => Err(format!("expected lat,lon,alt in degrees and metres (e.g. 52.2297,21.0122,110), got {s:?}")),
+    }
+}
+
+impl ServeArgs {
+    /// The server configuration these options describe.
+    pub fn config(&self) -> anyhow::Result<ServerConfig> {
+        // Tokens are parsed by `server::auth`; until its constructor lands a configured token
+        // must not silently leave the server open, so it is an error here.
+        if self.tokens_file.is_some() || self.tokens.is_some() {
+            bail!("access tokens are not supported by this build yet (server::auth has no token loader)");
+        }
+        let d = ServerConfig::default();
+        Ok(ServerConfig {
+            bind: self.bind,
+            db: self.db.clone(),
+            engine: self.engine.config(),
+            auth: Auth::disabled(),
+            insecure: self.insecure,
+            origin: self.origin,
+            sync: self.sync,
+            shards: if self.shards == 0 { d.shards } else { self.shards },
+            reorder_window_s: self.reorder_window_s,
+            fix_rate_hz: self.fix_rate_hz,
+            retention_s: self.retention_s,
+            resume_s: self.resume_s,
+            max_body_bytes: self.max_body_bytes,
+            max_ws_message_bytes: self.max_ws_message_bytes,
+            future_margin_s: self.future_margin_s,
+            max_age_s: self.max_age_s,
+            request_timeout_s: self.request_timeout_s,
+            live_buffer: self.live_buffer,
+        })
+    }
+}
+
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let config = args.config()?;
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(crate::server::serve(config))
 }

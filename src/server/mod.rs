@@ -1,7 +1,421 @@
 //! The ground-station server: axum HTTP + WebSocket transport over the engine and storage.
-//! (Skeleton: to be written.)
+//!
+//! Data path of a report: `ingest.rs` / `ingest_ws.rs` parse and `validate.rs` checks the whole
+//! batch → the group-commit writer (`storage::writer`) commits it, and only then is it
+//! acknowledged → the committed batch goes to `pipeline.rs`, whose shard threads run it through
+//! the reorder window and fix grid (`schedule.rs`) into the engine → fixes are stored (same
+//! writer) and broadcast (`live.rs`).
+//!
+//! [`run`] serves on a given listener until a shutdown future completes (tests bind
+//! `127.0.0.1:0`); [`serve`] binds the configured address and stops on Ctrl-C or SIGTERM.
+//! Shutdown order: stop accepting and close WebSockets (1001), finish in-flight requests, commit
+//! everything queued, flush the engine's window and store the last fixes, checkpoint the WAL.
 
 pub mod auth;
+pub mod error;
+pub mod geo;
+pub mod ingest;
+pub mod ingest_ws;
+pub mod live;
 pub mod metrics;
 pub mod openapi;
+pub mod pipeline;
+pub mod read;
+pub mod registry;
+pub mod schedule;
+pub mod validate;
 pub mod web;
+
+use std::collections::HashMap;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use axum::Router;
+use axum::extract::{DefaultBodyLimit, MatchedPath, Request};
+use axum::http::StatusCode;
+use axum::middleware::from_fn_with_state;
+use axum::routing::{get, post, put};
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+use tokio_util::task::TaskTracker;
+use tower_http::timeout::TimeoutLayer;
+use tower_http::trace::TraceLayer;
+
+use self::live::LiveHub;
+use self::metrics::Metrics;
+use self::pipeline::{Pipeline, PipelineConfig, PipelineStats};
+use self::registry::Registry;
+use self::schedule::Item;
+use crate::engine::EngineConfig;
+use crate::model::{NodeSpec, Origin};
+use crate::storage::writer::{Committed, RETAIN_STEP_ROWS, Writer};
+use crate::storage::{Batch, NodeRecord, Store, SyncMode, WriterHandle};
+
+/// Everything the server is configured with (from `swarmloc serve`'s options).
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Address to listen on (`serve` only; `run` takes a listener).
+    pub bind: SocketAddr,
+    /// SQLite database file (created and migrated at start-up).
+    pub db: PathBuf,
+    pub engine: EngineConfig,
+    pub auth: auth::Auth,
+    /// Allow a non-loopback bind without tokens.
+    pub insecure: bool,
+    /// WGS84 origin of the ENU frame: fixes then also carry lat/lon/alt.
+    pub origin: Option<Origin>,
+    pub sync: SyncMode,
+    /// Engine worker threads (UAVs are sharded over them).
+    pub shards: usize,
+    /// Reorder window (s) in front of the engine.
+    pub reorder_window_s: f64,
+    /// Fixes per second per UAV, on the grid k / fix_rate_hz.
+    pub fix_rate_hz: f64,
+    /// Raw rows older than this (s) are deleted; 0 keeps them forever. Fixes are kept.
+    pub retention_s: f64,
+    /// Seconds of stored inputs replayed into fresh filters at start-up.
+    pub resume_s: f64,
+    pub max_body_bytes: usize,
+    pub max_ws_message_bytes: usize,
+    /// Reject data more than this far (s) ahead of the server clock.
+    pub future_margin_s: f64,
+    /// Reject data older than this (s).
+    pub max_age_s: f64,
+    pub request_timeout_s: f64,
+    /// Live fixes buffered per client before it is told it lagged.
+    pub live_buffer: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            bind: SocketAddr::from(([127, 0, 0, 1], 8080)),
+            db: PathBuf::from("./swarmloc.db"),
+            engine: EngineConfig::default(),
+            auth: auth::Auth::disabled(),
+            insecure: false,
+            origin: None,
+            sync: SyncMode::Full,
+            shards: std::thread::available_parallelism().map_or(2, |n| n.get()),
+            reorder_window_s: 0.5,
+            fix_rate_hz: 5.0,
+            retention_s: 7.0 * 86_400.0,
+            resume_s: 30.0,
+            max_body_bytes: 4 << 20,
+            max_ws_message_bytes: 4 << 20,
+            future_margin_s: 5.0,
+            max_age_s: 3600.0,
+            request_timeout_s: 30.0,
+            live_buffer: 1024,
+        }
+    }
+}
+
+/// Shared state of every handler (cheap to clone).
+#[derive(Clone)]
+pub struct AppState {
+    pub config: Arc<ServerConfig>,
+    pub store: Store,
+    pub writer: WriterHandle,
+    pub registry: Registry,
+    pub live: LiveHub,
+    pub metrics: Metrics,
+    pub auth: auth::Auth,
+    pub engine_stats: Arc<PipelineStats>,
+    /// Cancelled when the server shuts down (closes WebSockets).
+    pub cancel: CancellationToken,
+    /// WebSocket tasks, awaited at shutdown.
+    pub tracker: TaskTracker,
+}
+
+/// The one router factory: every route with its auth middleware, plus web, OpenAPI and metrics.
+pub fn app(state: AppState) -> Router {
+    let a = state.auth.clone();
+    let ingest = Router::new()
+        .route("/api/v1/reports", post(ingest::post_reports))
+        .route("/api/v1/imu", post(ingest::post_imu))
+        .route("/api/v1/nodes/{node}/positions", post(ingest::post_positions))
+        .route("/api/v1/ingest", get(ingest_ws::handler))
+        .route_layer(from_fn_with_state(a.clone(), auth::require_ingest));
+    let read = Router::new()
+        .route("/api/v1/nodes", get(read::nodes))
+        .route("/api/v1/uavs", get(read::uavs))
+        .route("/api/v1/uavs/{uav}/track", get(read::track))
+        .route("/api/v1/live", get(live::handler))
+        .route_layer(from_fn_with_state(a.clone(), auth::require_read));
+    let admin = Router::new()
+        .route("/api/v1/nodes/{node}", put(ingest::put_node))
+        .route_layer(from_fn_with_state(a, auth::require_admin));
+    let timeout = Duration::from_secs_f64(state.config.request_timeout_s);
+    let api = Router::new()
+        .merge(ingest)
+        .merge(read)
+        .merge(admin)
+        .route("/healthz", get(read::healthz))
+        .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
+        .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, timeout))
+        .with_state(state.clone());
+    api.merge(web::router()).merge(openapi::router()).merge(metrics::router(state.metrics.clone())).layer(
+        TraceLayer::new_for_http().make_span_with(|req: &Request| {
+            let route = req.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str());
+            tracing::info_span!("http", method = %req.method(), route)
+        }),
+    )
+}
+
+/// The bind policy: without tokens, only loopback unless `insecure`.
+pub fn check_bind(config: &ServerConfig, addr: SocketAddr) -> anyhow::Result<()> {
+    if !addr.ip().is_loopback() && !config.auth.enabled() && !config.insecure {
+        bail!(
+            "refusing to listen on {addr}: no access tokens are configured, so only a loopback address \
+             (127.0.0.1 or ::1) is allowed; configure tokens (--tokens-file or SWARMLOC_TOKENS) or pass --insecure"
+        );
+    }
+    Ok(())
+}
+
+fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
+    let pos = |v: f64| v.is_finite() && v > 0.0;
+    if !(c.reorder_window_s.is_finite() && c.reorder_window_s >= 0.0) {
+        bail!("--reorder-window-s must be a finite number ≥ 0 (got {})", c.reorder_window_s);
+    }
+    if !(pos(c.fix_rate_hz) && c.fix_rate_hz <= 100.0) {
+        bail!("--fix-rate-hz must be in (0, 100] (got {})", c.fix_rate_hz);
+    }
+    for (name, v) in [("--future-margin-s", c.future_margin_s), ("--max-age-s", c.max_age_s)] {
+        if !pos(v) {
+            bail!("{name} must be a positive number (got {v})");
+        }
+    }
+    for (name, v) in [("--retention-s", c.retention_s), ("--resume-s", c.resume_s)] {
+        if !(v.is_finite() && v >= 0.0) {
+            bail!("{name} must be a finite number ≥ 0 (got {v})");
+        }
+    }
+    if !pos(c.request_timeout_s) {
+        bail!("--request-timeout-s must be positive (got {})", c.request_timeout_s);
+    }
+    if c.max_body_bytes == 0 || c.max_ws_message_bytes == 0 {
+        bail!("--max-body-bytes and --max-ws-message-bytes must be positive");
+    }
+    Ok(())
+}
+
+/// Serve on `listener` until `shutdown` completes, then shut down gracefully.
+pub async fn run(
+    config: ServerConfig,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    let addr = listener.local_addr().context("reading the listener's address")?;
+    check_bind(&config, addr)?;
+    check_config(&config)?;
+    let store = Store::open(&config.db, config.sync)
+        .await
+        .with_context(|| format!("opening database {}", config.db.display()))?;
+    let metrics = Metrics::default();
+    let (committed_tx, committed_rx) = mpsc::channel(64);
+    let (writer, writer_handle, sink) = Writer::connect(&store, 4096, committed_tx).await?;
+    let writer_stop = CancellationToken::new();
+    let writer_task = tokio::spawn(writer.run(writer_stop.clone()));
+
+    let records = store.nodes().await?;
+    let specs: Vec<NodeSpec> = records.iter().map(NodeRecord::spec).collect();
+    let registry = Registry::new(records);
+    let live = LiveHub::new(config.live_buffer, config.origin);
+    for f in store.latest_fixes().await? {
+        live.publish(&f);
+    }
+    let pcfg = PipelineConfig {
+        engine: config.engine.clone(),
+        shards: config.shards.max(1),
+        reorder_window_s: config.reorder_window_s,
+        fix_rate_hz: config.fix_rate_hz,
+        idle_flush: Duration::from_secs_f64((2.0 * config.reorder_window_s).max(0.5)),
+    };
+    let pipeline =
+        Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
+    let engine_stats = pipeline.stats.clone();
+    resume(&store, &config, &registry, &pipeline).await?;
+
+    let cancel = CancellationToken::new();
+    let tracker = TaskTracker::new();
+    let dispatcher = tokio::spawn(dispatch(committed_rx, pipeline, registry.clone(), metrics.clone()));
+    let maint = tokio::spawn(maintenance(
+        writer_handle.clone(),
+        store.clone(),
+        metrics.clone(),
+        config.retention_s,
+        cancel.clone(),
+    ));
+    let auth = config.auth.clone();
+    let state = AppState {
+        config: Arc::new(config),
+        store: store.clone(),
+        writer: writer_handle,
+        registry,
+        live,
+        metrics,
+        auth,
+        engine_stats,
+        cancel: cancel.clone(),
+        tracker: tracker.clone(),
+    };
+    tracing::info!(%addr, db = %state.config.db.display(), "swarmloc server listening");
+    let c = cancel.clone();
+    let served = axum::serve(listener, app(state.clone()))
+        .with_graceful_shutdown(async move {
+            shutdown.await;
+            c.cancel();
+        })
+        .await;
+    cancel.cancel();
+    tracker.close();
+    tracker.wait().await;
+    let _ = maint.await;
+    drop(state);
+    writer_stop.cancel();
+    let _ = writer_task.await;
+    let _ = dispatcher.await;
+    store.close().await;
+    tracing::info!("swarmloc server stopped");
+    served.context("serving HTTP")
+}
+
+/// Bind `config.bind` and [`run`] until Ctrl-C or SIGTERM.
+pub async fn serve(config: ServerConfig) -> anyhow::Result<()> {
+    check_bind(&config, config.bind)?;
+    let listener =
+        tokio::net::TcpListener::bind(config.bind).await.with_context(|| format!("binding {}", config.bind))?;
+    run(config, listener, shutdown_signal()).await
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+    tracing::info!("shutdown requested");
+}
+
+/// Replay the last `resume_s` seconds of stored inputs into the fresh engine.
+async fn resume(store: &Store, config: &ServerConfig, registry: &Registry, pipeline: &Pipeline) -> anyhow::Result<()> {
+    let Some(tmax) = store.latest_report_t().await? else { return Ok(()) };
+    let from = tmax - config.resume_s;
+    for (node, t) in store.last_heard_since(from).await? {
+        registry.set_last_heard(&node, t);
+    }
+    if config.resume_s <= 0.0 {
+        return Ok(());
+    }
+    let raw = store.raw_rows(from, f64::INFINITY).await?;
+    let mut items: Vec<Item> = Vec::with_capacity(raw.rssi.len() + raw.imu.len() + raw.node_positions.len());
+    items.extend(raw.node_positions.into_iter().map(Item::NodePos));
+    items.extend(raw.imu.into_iter().map(Item::Imu));
+    items.extend(raw.rssi.into_iter().map(Item::Rssi));
+    items.sort_by(|a, b| a.t().total_cmp(&b.t()));
+    tracing::info!(inputs = items.len(), from, "resuming the engine from stored inputs");
+    for chunk in items.chunks(10_000) {
+        pipeline.items(chunk.to_vec()).await;
+    }
+    Ok(())
+}
+
+/// Forward committed batches to the engine in commit order; tick the shards; flush at the end.
+async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, registry: Registry, metrics: Metrics) {
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        let c = tokio::select! {
+            c = rx.recv() => match c { Some(c) => c, None => break },
+            _ = tick.tick() => { pipeline.tick(); continue; }
+        };
+        metrics.batch_committed(c.rows, c.seconds);
+        let mut items = Vec::new();
+        let mut heard: HashMap<String, (u64, f64)> = HashMap::new();
+        for b in c.batches {
+            match b {
+                Batch::Node(spec) => {
+                    pipeline.items(std::mem::take(&mut items)).await;
+                    pipeline.node(&spec).await;
+                }
+                Batch::Reports(v) => {
+                    for r in &v {
+                        match heard.get_mut(r.node.as_str()) {
+                            Some(e) => {
+                                e.0 += 1;
+                                e.1 = e.1.max(r.t);
+                            }
+                            None => {
+                                heard.insert(r.node.clone(), (1, r.t));
+                            }
+                        }
+                    }
+                    items.extend(v.into_iter().map(Item::Rssi));
+                }
+                Batch::Imu(v) => items.extend(v.into_iter().map(Item::Imu)),
+                Batch::NodePositions(v) => items.extend(v.into_iter().map(Item::NodePos)),
+            }
+        }
+        pipeline.items(items).await;
+        let per_node: Vec<(String, u64, f64)> = heard.into_iter().map(|(k, (n, t))| (k, n, t)).collect();
+        for (node, _, t) in &per_node {
+            metrics.node_heard(node, *t);
+        }
+        registry.heard(&per_node);
+        metrics.engine_queue_depth(pipeline.queue_depth() as i64);
+    }
+    pipeline.finish().await;
+}
+
+/// Retention of raw rows and the database-size gauge.
+async fn maintenance(
+    writer: WriterHandle,
+    store: Store,
+    metrics: Metrics,
+    retention_s: f64,
+    cancel: CancellationToken,
+) {
+    let period = if retention_s > 0.0 { (retention_s / 4.0).clamp(0.2, 10.0) } else { 10.0 };
+    let mut iv = tokio::time::interval(Duration::from_secs_f64(period));
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => break,
+            _ = iv.tick() => {}
+        }
+        metrics.database_bytes(store.disk_bytes());
+        if retention_s <= 0.0 {
+            continue;
+        }
+        let cutoff = ingest::now() - retention_s;
+        loop {
+            match writer.retain(cutoff).await {
+                Ok(n) if n >= RETAIN_STEP_ROWS as u64 => continue,
+                Ok(_) => break,
+                Err(e) => {
+                    tracing::warn!(error = %e, "retention step failed");
+                    break;
+                }
+            }
+        }
+    }
+}

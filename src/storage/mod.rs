@@ -1,1 +1,166 @@
-//! SQLite storage through sqlx: the one narrow interface the server uses. (Skeleton: to be written.)
+//! SQLite storage through sqlx: the one narrow interface the server uses.
+//!
+//! - [`Store`] opens (creating and migrating) the database and answers the read queries
+//!   ([`queries`]).
+//! - [`writer`] is the single writer task: it gathers every batch waiting into one transaction
+//!   (group commit), commits, and only then acknowledges each batch.
+//!
+//! Durability choice: WAL journal with `synchronous=FULL` by default. In WAL mode, `NORMAL`
+//! already survives a crash of the *process* (`kill -9`): a committed transaction is in the WAL
+//! file in the OS page cache, and the OS writes it out. It can lose the last transactions on a
+//! power cut or kernel crash, because the WAL is then only fsynced at checkpoints. `FULL` fsyncs
+//! the WAL at every commit, so an acknowledged batch survives a power cut as well; group commit
+//! amortises that fsync over every batch waiting, so the cost in throughput is small.
+//! `--sync normal` trades the power-cut guarantee for latency.
+
+pub mod queries;
+pub mod writer;
+
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+use std::time::Duration;
+
+use serde::Serialize;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
+use thiserror::Error;
+
+pub use writer::{Batch, Writer, WriterHandle};
+
+/// Errors of the storage layer. Their text is for logs, never for HTTP clients.
+#[derive(Debug, Error)]
+pub enum StorageError {
+    #[error("database: {0}")]
+    Db(#[from] sqlx::Error),
+    #[error("migrating the database: {0}")]
+    Migrate(#[from] sqlx::migrate::MigrateError),
+    #[error("the database writer has stopped")]
+    WriterGone,
+    #[error("unknown node {0:?} (not in the node table)")]
+    UnknownNode(String),
+}
+
+/// How hard each commit is pushed to disk (see the module documentation).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SyncMode {
+    /// fsync at every commit: acknowledged data survives a power cut.
+    #[default]
+    Full,
+    /// WAL + NORMAL: acknowledged data survives a process crash, not a power cut.
+    Normal,
+}
+
+impl FromStr for SyncMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "full" => Ok(SyncMode::Full),
+            "normal" => Ok(SyncMode::Normal),
+            _ => Err(format!("unknown sync mode {s:?}; expected full or normal")),
+        }
+    }
+}
+
+/// A stored reference node.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NodeRecord {
+    pub node: String,
+    pub x: Option<f64>,
+    pub y: Option<f64>,
+    pub z: Option<f64>,
+    pub p0_dbm: Option<f64>,
+    pub gamma: Option<f64>,
+    pub moving: bool,
+}
+
+impl NodeRecord {
+    pub fn spec(&self) -> crate::model::NodeSpec {
+        let pos = match (self.x, self.y, self.z) {
+            (Some(x), Some(y), Some(z)) => Some([x, y, z]),
+            _ => None,
+        };
+        crate::model::NodeSpec { node: self.node.clone(), pos, p0_dbm: self.p0_dbm, gamma: self.gamma }
+    }
+
+    pub fn from_spec(spec: &crate::model::NodeSpec) -> Self {
+        let p = spec.pos;
+        Self {
+            node: spec.node.clone(),
+            x: p.map(|p| p[0]),
+            y: p.map(|p| p[1]),
+            z: p.map(|p| p[2]),
+            p0_dbm: spec.p0_dbm,
+            gamma: spec.gamma,
+            moving: p.is_none(),
+        }
+    }
+}
+
+/// A stored position fix (ENU metres, covariance in API.md's order).
+#[derive(Debug, Clone, PartialEq)]
+pub struct FixRecord {
+    pub uav: String,
+    pub t: f64,
+    pub pos: [f64; 3],
+    pub cov: [f64; 6],
+    pub method: String,
+    pub links: u32,
+    pub gdop: f64,
+}
+
+/// The database: a small read pool plus the options the writer connects with.
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: SqlitePool,
+    options: SqliteConnectOptions,
+    path: PathBuf,
+}
+
+impl Store {
+    /// Open (creating if missing) and migrate the database at `path`.
+    pub async fn open(path: &Path, sync: SyncMode) -> Result<Self, StorageError> {
+        let options = SqliteConnectOptions::new()
+            .filename(path)
+            .create_if_missing(true)
+            .journal_mode(SqliteJournalMode::Wal)
+            .synchronous(match sync {
+                SyncMode::Full => SqliteSynchronous::Full,
+                SyncMode::Normal => SqliteSynchronous::Normal,
+            })
+            .busy_timeout(Duration::from_secs(10))
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options.clone()).await?;
+        sqlx::migrate!().run(&pool).await?;
+        Ok(Self { pool, options, path: path.to_owned() })
+    }
+
+    pub fn pool(&self) -> &SqlitePool {
+        &self.pool
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// A liveness check of the database (`/healthz`).
+    pub async fn check(&self) -> Result<(), StorageError> {
+        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        Ok(())
+    }
+
+    /// Size on disk of the database with its WAL (bytes).
+    pub fn disk_bytes(&self) -> u64 {
+        let mut total = 0;
+        for suffix in ["", "-wal", "-shm"] {
+            let mut p = self.path.clone().into_os_string();
+            p.push(suffix);
+            total += std::fs::metadata(PathBuf::from(p)).map(|m| m.len()).unwrap_or(0);
+        }
+        total
+    }
+
+    /// Close the read pool (the writer closes its own connection).
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}

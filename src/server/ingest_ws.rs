@@ -1,0 +1,138 @@
+//! WebSocket ingestion `/api/v1/ingest`: each text frame is one batch
+//! (`{"seq": 7, "reports": [...]}`, `{"seq": 8, "imu": [...]}` or
+//! `{"seq": 9, "node": "relay", "positions": [...]}`), answered by `{"ack": 7, "accepted": N}`
+//! once committed, or `{"ack": 7, "error": {"status": 422, "error": .., "details": [..]}}`.
+//!
+//! Frames are pipelined: up to [`IN_FLIGHT`] frames of one connection wait for their commit at
+//! once (all in the same group commits), acks go out in frame order. A frame over the size limit
+//! closes the connection with code 1009 (message too big); a binary frame gets an error ack.
+
+use axum::extract::State;
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::response::Response;
+use futures_util::future::{BoxFuture, FutureExt};
+use futures_util::stream::FuturesOrdered;
+use futures_util::{SinkExt, StreamExt};
+use serde::Deserialize;
+use serde_json::{Value, json};
+
+use super::AppState;
+use super::error::{ApiError, parse_json};
+use super::ingest::{self, PositionIn};
+use crate::model::{ImuSample, RssiReport};
+
+/// Frames of one connection waiting for their commit at once.
+pub const IN_FLIGHT: usize = 64;
+
+#[derive(Debug, Deserialize)]
+struct Frame {
+    #[serde(default)]
+    seq: Value,
+    reports: Option<Vec<RssiReport>>,
+    imu: Option<Vec<ImuSample>>,
+    node: Option<String>,
+    positions: Option<Vec<PositionIn>>,
+}
+
+#[derive(Debug, Deserialize)]
+struct SeqOnly {
+    #[serde(default)]
+    seq: Value,
+}
+
+/// `GET /api/v1/ingest` (WebSocket upgrade).
+pub async fn handler(State(state): State<AppState>, ws: WebSocketUpgrade) -> Response {
+    let max = state.config.max_ws_message_bytes;
+    let tracker = state.tracker.clone();
+    ws.max_message_size(max)
+        .max_frame_size(max)
+        .on_upgrade(move |socket| tracker.track_future(ingest_loop(state, socket)))
+}
+
+fn error_ack(seq: Value, e: &ApiError) -> String {
+    let mut body = e.body();
+    if let Value::Object(m) = &mut body {
+        m.insert("status".into(), json!(e.status().as_u16()));
+    }
+    json!({"ack": seq, "error": body}).to_string()
+}
+
+async fn handle_frame(state: AppState, text: String) -> String {
+    let frame: Frame = match parse_json(text.as_bytes()) {
+        Ok(f) => f,
+        Err(e) => {
+            state.metrics.reports_rejected(e.reason(), 1);
+            let seq = serde_json::from_str::<SeqOnly>(&text).map(|s| s.seq).unwrap_or(Value::Null);
+            return error_ack(seq, &e);
+        }
+    };
+    let seq = frame.seq;
+    let r = match (frame.reports, frame.imu, frame.positions) {
+        (Some(r), None, None) => ingest::reports(&state, r).await,
+        (None, Some(i), None) => ingest::imu(&state, i).await,
+        (None, None, Some(p)) => match frame.node {
+            Some(node) => ingest::positions(&state, node, p).await,
+            None => Err(ApiError::invalid(None, "node", "a positions frame must name its node", "invalid_value")),
+        },
+        _ => Err(ApiError::invalid(
+            None,
+            "reports",
+            "a frame must carry exactly one of reports, imu or positions",
+            "invalid_value",
+        )),
+    };
+    match r {
+        Ok(n) => json!({"ack": seq, "accepted": n}).to_string(),
+        Err(e) => error_ack(seq, &e),
+    }
+}
+
+async fn ingest_loop(state: AppState, socket: WebSocket) {
+    let (mut sink, mut stream) = socket.split();
+    let mut pending: FuturesOrdered<BoxFuture<'static, String>> = FuturesOrdered::new();
+    let cancel = state.cancel.clone();
+    let mut closing: Option<CloseFrame> = None;
+    loop {
+        tokio::select! {
+            biased;
+            Some(ack) = pending.next(), if !pending.is_empty() => {
+                if sink.send(Message::Text(ack.into())).await.is_err() {
+                    return;
+                }
+            }
+            _ = cancel.cancelled(), if closing.is_none() => {
+                closing = Some(CloseFrame { code: 1001, reason: "server shutting down".into() });
+                break;
+            }
+            msg = stream.next(), if pending.len() < IN_FLIGHT => match msg {
+                Some(Ok(Message::Text(t))) => {
+                    let st = state.clone();
+                    pending.push_back(handle_frame(st, t.to_string()).boxed());
+                }
+                Some(Ok(Message::Binary(_))) => {
+                    let e = ApiError::Malformed("binary frames are not accepted; send JSON text frames".into());
+                    pending.push_back(async move { error_ack(Value::Null, &e) }.boxed());
+                }
+                Some(Ok(Message::Close(_))) | None => break,
+                Some(Ok(_)) => {}
+                Some(Err(e)) => {
+                    tracing::debug!(error = %e, "ingest websocket read error");
+                    let text = e.to_string();
+                    closing = Some(if text.contains("too long") || text.contains("too big") {
+                        CloseFrame { code: 1009, reason: "frame or message larger than the server's limit".into() }
+                    } else {
+                        CloseFrame { code: 1002, reason: "unreadable frame".into() }
+                    });
+                    break;
+                }
+            },
+        }
+    }
+    // Answer every frame already received (their batches are being committed) before closing.
+    while let Some(ack) = pending.next().await {
+        if sink.send(Message::Text(ack.into())).await.is_err() {
+            return;
+        }
+    }
+    let _ = sink.send(Message::Close(closing)).await;
+}

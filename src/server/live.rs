@@ -1,0 +1,194 @@
+//! Live fan-out of fixes: the latest fix of each UAV and a `tokio::sync::broadcast` of new ones,
+//! and the `/api/v1/live?uav=a,b` WebSocket.
+//!
+//! A client that falls behind the broadcast buffer gets `{"type": "lagged", "missed": N}` and then
+//! the latest fix of each UAV it follows (a resync); it never holds the others back, because
+//! each client reads the broadcast at its own pace and the buffer overwrites what it missed.
+
+use std::collections::{BTreeMap, HashSet};
+use std::sync::{Arc, Mutex, PoisonError};
+
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::{Query, State};
+use axum::response::Response;
+use futures_util::{SinkExt, StreamExt};
+use serde::{Deserialize, Serialize};
+use tokio::sync::broadcast;
+
+use super::AppState;
+use super::error::ApiError;
+use super::geo::enu_to_wgs84;
+use crate::model::Origin;
+use crate::storage::FixRecord;
+
+/// A fix as the API shows it (`GET /api/v1/uavs`, tracks, live frames).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FixOut {
+    pub uav: String,
+    pub t: f64,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+    pub cov: [f64; 6],
+    pub method: String,
+    pub links: u32,
+    pub gdop: f64,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lat: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lon: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub alt: Option<f64>,
+}
+
+impl FixOut {
+    pub fn new(f: &FixRecord, origin: Option<&Origin>) -> Self {
+        let geo = origin.map(|o| enu_to_wgs84(o, f.pos));
+        Self {
+            uav: f.uav.clone(),
+            t: f.t,
+            x: f.pos[0],
+            y: f.pos[1],
+            z: f.pos[2],
+            cov: f.cov,
+            method: f.method.clone(),
+            links: f.links,
+            gdop: f.gdop,
+            lat: geo.map(|g| g.0),
+            lon: geo.map(|g| g.1),
+            alt: geo.map(|g| g.2),
+        }
+    }
+}
+
+/// One broadcast fix: the record and its live frame, serialised once for every client.
+#[derive(Debug)]
+pub struct LiveFix {
+    pub fix: FixOut,
+    pub frame: String,
+}
+
+#[derive(Serialize)]
+struct Frame<'a> {
+    #[serde(rename = "type")]
+    kind: &'static str,
+    #[serde(flatten)]
+    fix: &'a FixOut,
+}
+
+/// The live hub (cheap to clone).
+#[derive(Debug, Clone)]
+pub struct LiveHub {
+    tx: broadcast::Sender<Arc<LiveFix>>,
+    latest: Arc<Mutex<BTreeMap<String, Arc<LiveFix>>>>,
+    origin: Option<Origin>,
+}
+
+impl LiveHub {
+    pub fn new(capacity: usize, origin: Option<Origin>) -> Self {
+        let (tx, _) = broadcast::channel(capacity.max(1));
+        Self { tx, latest: Arc::default(), origin }
+    }
+
+    /// Publish a fix: it becomes the UAV's latest and goes to every live client.
+    pub fn publish(&self, f: &FixRecord) {
+        let fix = FixOut::new(f, self.origin.as_ref());
+        let frame = serde_json::to_string(&Frame { kind: "fix", fix: &fix }).unwrap_or_default();
+        let live = Arc::new(LiveFix { fix, frame });
+        {
+            let mut latest = self.latest.lock().unwrap_or_else(PoisonError::into_inner);
+            match latest.get(&live.fix.uav) {
+                Some(old) if old.fix.t > live.fix.t => {}
+                _ => {
+                    latest.insert(live.fix.uav.clone(), live.clone());
+                }
+            }
+        }
+        // No receiver is fine: nobody is watching.
+        let _ = self.tx.send(live);
+    }
+
+    /// The latest fix of each UAV, by name.
+    pub fn latest(&self) -> Vec<Arc<LiveFix>> {
+        self.latest.lock().unwrap_or_else(PoisonError::into_inner).values().cloned().collect()
+    }
+
+    pub fn subscribe(&self) -> broadcast::Receiver<Arc<LiveFix>> {
+        self.tx.subscribe()
+    }
+}
+
+#[derive(Debug, Deserialize)]
+pub struct LiveQuery {
+    /// Comma-separated UAV names; absent = every UAV.
+    pub uav: Option<String>,
+}
+
+/// `GET /api/v1/live` (WebSocket).
+pub async fn handler(
+    State(state): State<AppState>,
+    Query(q): Query<LiveQuery>,
+    ws: WebSocketUpgrade,
+) -> Result<Response, ApiError> {
+    let filter: Option<HashSet<String>> = match q.uav.as_deref() {
+        None | Some("") => None,
+        Some(s) => {
+            let set: HashSet<String> = s.split(',').map(str::to_owned).collect();
+            for u in &set {
+                if let Err(p) = super::validate::check_id(u) {
+                    return Err(ApiError::invalid(None, "uav", format!("{u:?} {p}"), "invalid_id"));
+                }
+            }
+            Some(set)
+        }
+    };
+    let tracker = state.tracker.clone();
+    Ok(ws.max_message_size(64 * 1024).on_upgrade(move |socket| tracker.track_future(live_loop(state, socket, filter))))
+}
+
+async fn live_loop(state: AppState, socket: WebSocket, filter: Option<HashSet<String>>) {
+    let wanted = |uav: &str| filter.as_ref().is_none_or(|f| f.contains(uav));
+    let mut rx = state.live.subscribe();
+    let (mut sink, mut stream) = socket.split();
+    state.metrics.live_subscribers(1);
+    let cancel = state.cancel.clone();
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => {
+                let close = CloseFrame { code: 1001, reason: "server shutting down".into() };
+                let _ = sink.send(Message::Close(Some(close))).await;
+                break;
+            }
+            msg = stream.next() => match msg {
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
+                Some(Ok(_)) => {} // pings are answered by axum; anything else is ignored
+            },
+            fix = rx.recv() => match fix {
+                Ok(f) => {
+                    if wanted(&f.fix.uav) && sink.send(Message::Text(f.frame.clone().into())).await.is_err() {
+                        break;
+                    }
+                }
+                Err(broadcast::error::RecvError::Lagged(n)) => {
+                    state.metrics.live_dropped(n);
+                    let lag = serde_json::json!({"type": "lagged", "missed": n}).to_string();
+                    if sink.send(Message::Text(lag.into())).await.is_err() {
+                        break;
+                    }
+                    let mut ok = true;
+                    for f in state.live.latest() {
+                        if wanted(&f.fix.uav) && sink.send(Message::Text(f.frame.clone().into())).await.is_err() {
+                            ok = false;
+                            break;
+                        }
+                    }
+                    if !ok {
+                        break;
+                    }
+                }
+                Err(broadcast::error::RecvError::Closed) => break,
+            },
+        }
+    }
+    state.metrics.live_subscribers(-1);
+}

@@ -1,0 +1,263 @@
+//! The engine behind the server: UAVs sharded over worker threads, fed with committed batches.
+//!
+//! Each shard is a std thread owning a [`Scheduler`] (reorder window + fix grid, see
+//! `schedule.rs`) over its own [`Engine`]. A UAV's reports and IMU samples go to shard
+//! `hash(uav) mod N`; node declarations and node positions go to every shard, so each engine
+//! has the full node table. UAV filters are independent of each other, so a UAV's fixes do not
+//! depend on which shard or how many shards run it. The math never runs on the async runtime:
+//! the dispatcher only moves batches into bounded channels (back-pressure reaches ingestion).
+//!
+//! Fixes are stored through the writer's [`FixSink`] and published on the [`LiveHub`].
+//!
+//! Resume after a restart: `run` replays the last `--resume-s` seconds of stored inputs through
+//! [`Pipeline::items`] before serving, so each filter restarts from the recent data and tracks
+//! continue; recomputed fixes the database already holds are ignored (`INSERT OR IGNORE`).
+
+use std::hash::{Hash, Hasher};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use tokio::sync::mpsc;
+
+use super::live::LiveHub;
+use super::metrics::Metrics;
+use super::schedule::{Item, Scheduler};
+use crate::engine::{Engine, EngineConfig, EngineError, Fix};
+use crate::model::NodeSpec;
+use crate::storage::FixRecord;
+use crate::storage::writer::FixSink;
+
+/// Messages queued per shard before the dispatcher waits.
+const SHARD_QUEUE: usize = 256;
+
+enum ShardMsg {
+    Node(NodeSpec),
+    Items(Vec<Item>),
+    Tick,
+    Flush,
+}
+
+/// Pipeline settings.
+#[derive(Debug, Clone)]
+pub struct PipelineConfig {
+    pub engine: EngineConfig,
+    pub shards: usize,
+    pub reorder_window_s: f64,
+    pub fix_rate_hz: f64,
+    /// Wall-clock quiet time after which a shard applies everything still in its window.
+    pub idle_flush: Duration,
+}
+
+/// Counters shared by the shards (read by `/healthz`).
+#[derive(Debug, Default)]
+pub struct PipelineStats {
+    pub late: AtomicU64,
+    pub refused: AtomicU64,
+    pub fixes: AtomicU64,
+    /// Per shard: milliseconds since the Unix epoch of its last activity.
+    pub heartbeat_ms: Vec<AtomicU64>,
+}
+
+impl PipelineStats {
+    /// Every shard was active in the last `within` (shards are ticked every 250 ms, so a stale
+    /// heartbeat means a thread stopped or is stuck).
+    pub fn healthy(&self, within: Duration) -> bool {
+        let now = now_ms();
+        self.heartbeat_ms.iter().all(|h| now.saturating_sub(h.load(Ordering::Relaxed)) <= within.as_millis() as u64)
+    }
+}
+
+fn now_ms() -> u64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+/// The running shards.
+pub struct Pipeline {
+    txs: Vec<mpsc::Sender<ShardMsg>>,
+    threads: Vec<std::thread::JoinHandle<()>>,
+    pub stats: Arc<PipelineStats>,
+}
+
+/// Stable shard of a UAV name (SipHash with fixed keys).
+pub fn shard_of(uav: &str, shards: usize) -> usize {
+    let mut h = std::hash::DefaultHasher::new();
+    uav.hash(&mut h);
+    (h.finish() % shards.max(1) as u64) as usize
+}
+
+impl Pipeline {
+    pub fn start(
+        cfg: &PipelineConfig,
+        nodes: &[NodeSpec],
+        sink: FixSink,
+        live: LiveHub,
+        metrics: Metrics,
+    ) -> Result<Self, EngineError> {
+        let n = cfg.shards.max(1);
+        let stats = Arc::new(PipelineStats {
+            heartbeat_ms: (0..n).map(|_| AtomicU64::new(now_ms())).collect(),
+            ..Default::default()
+        });
+        let mut txs = Vec::with_capacity(n);
+        let mut threads = Vec::with_capacity(n);
+        for i in 0..n {
+            let engine = Engine::new(cfg.engine.clone(), nodes)?;
+            let sched = Scheduler::new(engine, cfg.reorder_window_s, cfg.fix_rate_hz);
+            let (tx, rx) = mpsc::channel(SHARD_QUEUE);
+            let shard = Shard {
+                i,
+                sched,
+                rx,
+                sink: sink.clone(),
+                live: live.clone(),
+                metrics: metrics.clone(),
+                stats: stats.clone(),
+                idle: cfg.idle_flush,
+            };
+            let handle = std::thread::Builder::new()
+                .name(format!("engine-{i}"))
+                .spawn(move || shard.run())
+                .map_err(|e| EngineError::BadNode { node: String::new(), problem: format!("spawning thread: {e}") })?;
+            txs.push(tx);
+            threads.push(handle);
+        }
+        Ok(Self { txs, threads, stats })
+    }
+
+    /// Declare or replace a node in every shard.
+    pub async fn node(&self, spec: &NodeSpec) {
+        for tx in &self.txs {
+            let _ = tx.send(ShardMsg::Node(spec.clone())).await;
+        }
+    }
+
+    /// Route committed inputs to their shards (node positions to all).
+    pub async fn items(&self, items: Vec<Item>) {
+        let n = self.txs.len();
+        let mut per: Vec<Vec<Item>> = (0..n).map(|_| Vec::new()).collect();
+        for it in items {
+            match &it {
+                Item::Rssi(r) => per[shard_of(&r.uav, n)].push(it),
+                Item::Imu(s) => per[shard_of(&s.uav, n)].push(it),
+                Item::NodePos(_) => {
+                    for p in per.iter_mut() {
+                        p.push(it.clone());
+                    }
+                }
+            }
+        }
+        for (tx, v) in self.txs.iter().zip(per) {
+            if !v.is_empty() {
+                let _ = tx.send(ShardMsg::Items(v)).await;
+            }
+        }
+    }
+
+    /// Nudge every shard (idle flush, heartbeat). Never waits: a busy shard skips the tick.
+    pub fn tick(&self) {
+        for tx in &self.txs {
+            let _ = tx.try_send(ShardMsg::Tick);
+        }
+    }
+
+    /// Messages waiting in the shards' queues.
+    pub fn queue_depth(&self) -> usize {
+        self.txs.iter().map(|t| t.max_capacity() - t.capacity()).sum()
+    }
+
+    /// Apply everything buffered, emit the last fixes, and stop the shards.
+    pub async fn finish(self) {
+        for tx in &self.txs {
+            let _ = tx.send(ShardMsg::Flush).await;
+        }
+        drop(self.txs);
+        let threads = self.threads;
+        let _ = tokio::task::spawn_blocking(move || {
+            for t in threads {
+                let _ = t.join();
+            }
+        })
+        .await;
+    }
+}
+
+struct Shard {
+    i: usize,
+    sched: Scheduler,
+    rx: mpsc::Receiver<ShardMsg>,
+    sink: FixSink,
+    live: LiveHub,
+    metrics: Metrics,
+    stats: Arc<PipelineStats>,
+    idle: Duration,
+}
+
+impl Shard {
+    fn run(mut self) {
+        let mut fixes: Vec<Fix> = Vec::new();
+        let mut last_input = Instant::now();
+        let mut last = self.sched.stats;
+        while let Some(msg) = self.rx.blocking_recv() {
+            self.stats.heartbeat_ms[self.i].store(now_ms(), Ordering::Relaxed);
+            match msg {
+                ShardMsg::Node(spec) => {
+                    if let Err(e) = self.sched.engine_mut().upsert_node(&spec) {
+                        tracing::warn!(error = %e, "engine refused a node declaration");
+                    }
+                }
+                ShardMsg::Items(items) => {
+                    for it in items {
+                        self.sched.offer(it);
+                    }
+                    self.sched.advance(&mut fixes);
+                    last_input = Instant::now();
+                }
+                ShardMsg::Tick => {
+                    if self.sched.pending() > 0 && last_input.elapsed() >= self.idle {
+                        self.sched.flush(&mut fixes);
+                    }
+                }
+                ShardMsg::Flush => self.sched.flush(&mut fixes),
+            }
+            let s = self.sched.stats;
+            self.stats.late.fetch_add(s.late - last.late, Ordering::Relaxed);
+            self.stats.refused.fetch_add(s.refused - last.refused, Ordering::Relaxed);
+            last = s;
+            if !fixes.is_empty() {
+                self.publish(&mut fixes);
+            }
+        }
+    }
+
+    fn publish(&mut self, fixes: &mut Vec<Fix>) {
+        let engine = self.sched.engine();
+        let records: Vec<FixRecord> = fixes
+            .drain(..)
+            .filter_map(|f| {
+                let uav = engine.uav_name(f.uav)?.to_owned();
+                let cov = f.cov6();
+                let finite = f.pos.iter().chain(cov.iter()).all(|v| v.is_finite()) && f.gdop.is_finite();
+                if !finite {
+                    tracing::warn!(uav, t = f.t, "engine produced a non-finite fix; dropped");
+                    return None;
+                }
+                Some(FixRecord {
+                    uav,
+                    t: f.t,
+                    pos: [f.pos.x, f.pos.y, f.pos.z],
+                    cov,
+                    method: f.method.name().to_owned(),
+                    links: f.links,
+                    gdop: f.gdop,
+                })
+            })
+            .collect();
+        self.stats.fixes.fetch_add(records.len() as u64, Ordering::Relaxed);
+        self.metrics.fixes_emitted(records.len() as u64);
+        for r in &records {
+            self.live.publish(r);
+        }
+        self.sink.store(records);
+    }
+}

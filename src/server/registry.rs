@@ -1,0 +1,126 @@
+//! The in-memory node registry: declared nodes (mirror of the `nodes` table, used to validate
+//! reports without a database round trip) and per-node reception statistics for
+//! `GET /api/v1/nodes` (`last_heard_t`, `reports_per_s` over the last [`RATE_WINDOW_S`] seconds).
+
+use std::collections::{BTreeMap, VecDeque};
+use std::sync::{Arc, PoisonError, RwLock};
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::storage::NodeRecord;
+
+/// Seconds of reception history behind `reports_per_s`.
+pub const RATE_WINDOW_S: u64 = 10;
+
+#[derive(Debug)]
+struct NodeState {
+    record: NodeRecord,
+    last_heard_t: Option<f64>,
+    /// (whole second since the registry started, reports committed in it)
+    bins: VecDeque<(u64, u64)>,
+}
+
+/// A node as `GET /api/v1/nodes` shows it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NodeOut {
+    pub node: String,
+    pub x: Option<f64>,
+    pub y: Option<f64>,
+    pub z: Option<f64>,
+    pub p0_dbm: Option<f64>,
+    pub gamma: Option<f64>,
+    pub moving: bool,
+    pub last_heard_t: Option<f64>,
+    pub reports_per_s: f64,
+}
+
+/// The registry (cheap to clone).
+#[derive(Debug, Clone)]
+pub struct Registry {
+    nodes: Arc<RwLock<BTreeMap<String, NodeState>>>,
+    start: Instant,
+}
+
+impl Registry {
+    pub fn new(records: Vec<NodeRecord>) -> Self {
+        let nodes = records
+            .into_iter()
+            .map(|r| (r.node.clone(), NodeState { record: r, last_heard_t: None, bins: VecDeque::new() }))
+            .collect();
+        Self { nodes: Arc::new(RwLock::new(nodes)), start: Instant::now() }
+    }
+
+    /// `None`: unknown; `Some(moving)`.
+    pub fn lookup(&self, node: &str) -> Option<bool> {
+        self.nodes.read().unwrap_or_else(PoisonError::into_inner).get(node).map(|n| n.record.moving)
+    }
+
+    /// Whether every name in `names` is known, answered under one lock.
+    pub fn known_all<'a>(&self, names: impl Iterator<Item = &'a str>) -> impl Fn(&str) -> bool {
+        let guard = self.nodes.read().unwrap_or_else(PoisonError::into_inner);
+        let known: std::collections::HashSet<String> =
+            names.filter(|n| guard.contains_key(*n)).map(str::to_owned).collect();
+        move |n: &str| known.contains(n)
+    }
+
+    pub fn upsert(&self, record: NodeRecord) {
+        let mut g = self.nodes.write().unwrap_or_else(PoisonError::into_inner);
+        match g.get_mut(&record.node) {
+            Some(s) => s.record = record,
+            None => {
+                g.insert(record.node.clone(), NodeState { record, last_heard_t: None, bins: VecDeque::new() });
+            }
+        }
+    }
+
+    /// Record committed reports: `(node, count, latest t)` per node.
+    pub fn heard(&self, per_node: &[(String, u64, f64)]) {
+        let sec = self.start.elapsed().as_secs();
+        let mut g = self.nodes.write().unwrap_or_else(PoisonError::into_inner);
+        for (node, n, t) in per_node {
+            if let Some(s) = g.get_mut(node) {
+                s.last_heard_t = Some(s.last_heard_t.map_or(*t, |l| l.max(*t)));
+                match s.bins.back_mut() {
+                    Some((b, c)) if *b == sec => *c += n,
+                    _ => s.bins.push_back((sec, *n)),
+                }
+                while s.bins.front().is_some_and(|(b, _)| *b + RATE_WINDOW_S <= sec) {
+                    s.bins.pop_front();
+                }
+            }
+        }
+    }
+
+    /// Set `last_heard_t` from the database at start-up.
+    pub fn set_last_heard(&self, node: &str, t: f64) {
+        if let Some(s) = self.nodes.write().unwrap_or_else(PoisonError::into_inner).get_mut(node) {
+            s.last_heard_t = Some(t);
+        }
+    }
+
+    pub fn snapshot(&self) -> Vec<NodeOut> {
+        let now = self.start.elapsed();
+        let sec = now.as_secs();
+        // Average over the window, or over the time since start when shorter.
+        let span = (now.as_secs_f64()).clamp(1.0, RATE_WINDOW_S as f64);
+        let g = self.nodes.read().unwrap_or_else(PoisonError::into_inner);
+        g.values()
+            .map(|s| {
+                let n: u64 = s.bins.iter().filter(|(b, _)| *b + RATE_WINDOW_S > sec).map(|(_, c)| c).sum();
+                let r = &s.record;
+                NodeOut {
+                    node: r.node.clone(),
+                    x: r.x,
+                    y: r.y,
+                    z: r.z,
+                    p0_dbm: r.p0_dbm,
+                    gamma: r.gamma,
+                    moving: r.moving,
+                    last_heard_t: s.last_heard_t,
+                    reports_per_s: n as f64 / span,
+                }
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,265 @@
+//! The reorder window and the fix grid in front of one [`Engine`]: what makes the live server
+//! and a replay of its exported trace produce the same fixes.
+//!
+//! Inputs are offered in arrival (commit) order and buffered. With `W = newest − window` (the
+//! watermark), every buffered input with `t ≤ W` is applied in `(t, arrival)` order; an input that
+//! arrives with `t < W` is *late*: the caller has stored it, the engine never sees it (counted).
+//!
+//! Fixes are taken on the grid `t_k = k / fix_rate_hz` (k integer, so aligned to the clock, the
+//! same for every UAV and every run). A grid time is emitted once `t_k < W`, after every input
+//! with `t ≤ t_k` and before any input with `t > t_k`. A UAV gets a fix at `t_k` when its latest
+//! input (RSSI or IMU) satisfies `t_k − link_timeout_s ≤ t_last ≤ t_k` and the engine gives one.
+//!
+//! Replay rule (what `evaluate` must do to reproduce the live fixes, absent late inputs): sort the
+//! trace's inputs by time (stable, file order on ties), and for each `t_k` apply every input with
+//! `t ≤ t_k`, then call `Engine::fix(uav, t_k)` for each UAV active by the rule above.
+
+use std::cmp::{Ordering, Reverse};
+use std::collections::BinaryHeap;
+
+use nalgebra::Vector3;
+
+use crate::engine::{Engine, Fix, Input};
+use crate::model::{ImuSample, NodePosition, RssiReport};
+
+/// One input of the engine, with names (interned when applied).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Item {
+    Rssi(RssiReport),
+    Imu(ImuSample),
+    NodePos(NodePosition),
+}
+
+impl Item {
+    pub fn t(&self) -> f64 {
+        match self {
+            Item::Rssi(r) => r.t,
+            Item::Imu(s) => s.t,
+            Item::NodePos(p) => p.t,
+        }
+    }
+}
+
+struct Pending {
+    t: f64,
+    seq: u64,
+    item: Item,
+}
+
+impl PartialEq for Pending {
+    fn eq(&self, o: &Self) -> bool {
+        self.cmp(o) == Ordering::Equal
+    }
+}
+impl Eq for Pending {}
+impl PartialOrd for Pending {
+    fn partial_cmp(&self, o: &Self) -> Option<Ordering> {
+        Some(self.cmp(o))
+    }
+}
+impl Ord for Pending {
+    fn cmp(&self, o: &Self) -> Ordering {
+        self.t.total_cmp(&o.t).then(self.seq.cmp(&o.seq))
+    }
+}
+
+/// Counters of one scheduler.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ScheduleStats {
+    /// Inputs that arrived behind the watermark (stored, not applied).
+    pub late: u64,
+    /// Inputs the engine refused (unknown node in this engine, ...).
+    pub refused: u64,
+    /// Grid times where an active UAV had no fix (too few links, not initialised, ...).
+    pub no_fix: u64,
+}
+
+/// Reorder window + fix grid over one engine.
+pub struct Scheduler {
+    engine: Engine,
+    heap: BinaryHeap<Reverse<Pending>>,
+    seq: u64,
+    newest: f64,
+    watermark: f64,
+    window_s: f64,
+    rate_hz: f64,
+    next_k: Option<i64>,
+    /// Latest applied input time per UAV index (NaN: none yet).
+    last_t: Vec<f64>,
+    pub stats: ScheduleStats,
+}
+
+impl Scheduler {
+    /// `window_s ≥ 0`, `rate_hz > 0` (checked by the configuration).
+    pub fn new(engine: Engine, window_s: f64, rate_hz: f64) -> Self {
+        Self {
+            engine,
+            heap: BinaryHeap::new(),
+            seq: 0,
+            newest: f64::NEG_INFINITY,
+            watermark: f64::NEG_INFINITY,
+            window_s,
+            rate_hz,
+            next_k: None,
+            last_t: Vec::new(),
+            stats: ScheduleStats::default(),
+        }
+    }
+
+    pub fn engine(&self) -> &Engine {
+        &self.engine
+    }
+
+    pub fn engine_mut(&mut self) -> &mut Engine {
+        &mut self.engine
+    }
+
+    /// Inputs buffered in the window.
+    pub fn pending(&self) -> usize {
+        self.heap.len()
+    }
+
+    /// Offer one input; `false` when it is late (not applied, counted).
+    pub fn offer(&mut self, item: Item) -> bool {
+        let t = item.t();
+        if t < self.watermark {
+            self.stats.late += 1;
+            return false;
+        }
+        self.newest = self.newest.max(t);
+        self.seq += 1;
+        self.heap.push(Reverse(Pending { t, seq: self.seq, item }));
+        true
+    }
+
+    /// Apply what the window has passed (`newest − window`), emitting grid fixes into `out`.
+    pub fn advance(&mut self, out: &mut Vec<Fix>) {
+        self.release(self.newest - self.window_s, out);
+    }
+
+    /// Apply everything buffered (idle or shutdown), emitting grid fixes into `out`.
+    pub fn flush(&mut self, out: &mut Vec<Fix>) {
+        self.release(self.newest, out);
+    }
+
+    fn release(&mut self, upto: f64, out: &mut Vec<Fix>) {
+        if upto <= self.watermark || upto.is_nan() {
+            return;
+        }
+        while let Some(Reverse(p)) = self.heap.peek() {
+            if p.t > upto {
+                break;
+            }
+            let Some(Reverse(p)) = self.heap.pop() else { break };
+            if self.next_k.is_none() {
+                self.next_k = Some((p.t * self.rate_hz).ceil() as i64);
+            }
+            self.emit_before(p.t, out);
+            self.apply(p.item);
+        }
+        self.watermark = upto;
+        self.emit_before(upto, out);
+    }
+
+    fn apply(&mut self, item: Item) {
+        let e = &mut self.engine;
+        let input = match item {
+            Item::Rssi(r) => {
+                let Some(node) = e.node_ix(&r.node) else {
+                    self.stats.refused += 1;
+                    return;
+                };
+                let uav = e.uav_ix(&r.uav);
+                Input::Rssi { t: r.t, uav, node, rssi_dbm: r.rssi_dbm }
+            }
+            Item::Imu(s) => {
+                let uav = e.uav_ix(&s.uav);
+                Input::Imu { t: s.t, uav, vel: Vector3::new(s.vx, s.vy, s.vz), alt: s.alt }
+            }
+            Item::NodePos(p) => {
+                let Some(node) = e.node_ix(&p.node) else {
+                    self.stats.refused += 1;
+                    return;
+                };
+                Input::NodePos { t: p.t, node, pos: Vector3::new(p.x, p.y, p.z) }
+            }
+        };
+        if e.push(&input).is_err() {
+            self.stats.refused += 1;
+            return;
+        }
+        if let Input::Rssi { t, uav, .. } | Input::Imu { t, uav, .. } = input {
+            let u = uav as usize;
+            if self.last_t.len() <= u {
+                self.last_t.resize(u + 1, f64::NAN);
+            }
+            self.last_t[u] = t;
+        }
+    }
+
+    /// Emit every grid time `t_k < limit` not yet emitted.
+    fn emit_before(&mut self, limit: f64, out: &mut Vec<Fix>) {
+        let Some(mut k) = self.next_k else { return };
+        let stale = self.engine.config().link_timeout_s;
+        loop {
+            let tk = k as f64 / self.rate_hz;
+            if tk >= limit || limit.is_nan() {
+                break;
+            }
+            let mut any = false;
+            for u in 0..self.last_t.len() {
+                let last = self.last_t[u];
+                if last <= tk && tk - last <= stale {
+                    any = true;
+                    match self.engine.fix(u as u32, tk) {
+                        Ok(f) => out.push(f),
+                        Err(_) => self.stats.no_fix += 1,
+                    }
+                }
+            }
+            k += 1;
+            if !any {
+                // No UAV is active now, and none becomes active before the next input: skip to
+                // the first grid time at or after `limit`.
+                let jump = (limit * self.rate_hz).floor() as i64;
+                k = k.max(jump);
+            }
+        }
+        self.next_k = Some(k);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::EngineConfig;
+
+    fn rep(t: f64) -> Item {
+        Item::Rssi(RssiReport { t, uav: "u".into(), node: "a".into(), rssi_dbm: -60.0 })
+    }
+
+    fn sched(window: f64) -> Scheduler {
+        let nodes = [crate::model::NodeSpec { node: "a".into(), pos: Some([0.0; 3]), p0_dbm: None, gamma: None }];
+        Scheduler::new(Engine::new(EngineConfig::default(), &nodes).unwrap(), window, 2.0)
+    }
+
+    #[test]
+    fn window_reorders_and_counts_late_inputs() {
+        let mut s = sched(0.5);
+        let mut out = Vec::new();
+        for t in [10.0, 10.3, 10.1, 10.9] {
+            assert!(s.offer(rep(t)));
+            s.advance(&mut out);
+        }
+        // Watermark is 10.4: 10.0, 10.1, 10.3 applied, 10.9 pending.
+        assert_eq!(s.pending(), 1);
+        assert!(!s.offer(rep(10.2)), "behind the watermark");
+        assert!(s.offer(rep(10.45)));
+        assert_eq!(s.stats.late, 1);
+        s.flush(&mut out);
+        assert_eq!(s.pending(), 0);
+        assert_eq!(s.last_t[0], 10.9);
+        // The stub filters give no fix yet; each active grid time (10.0, 10.5) was asked once.
+        assert_eq!(s.stats.no_fix + out.len() as u64, 2);
+    }
+}

@@ -1,0 +1,227 @@
+//! Validation of every ingested item (API.md, "Ingestion"). A batch is all or nothing: every
+//! problem of the batch is collected (up to [`MAX_DETAILS`]) and the batch is rejected whole.
+//!
+//! Rules:
+//! - ids (`uav`, `node`): non-empty, at most [`MAX_ID_BYTES`] bytes, no comma (the trace format is
+//!   CSV), no control characters;
+//! - numbers finite; `rssi_dbm` within [`RSSI_MIN_DBM`]…[`RSSI_MAX_DBM`];
+//! - `t` at most `future_margin_s` ahead of the server clock and at most `max_age_s` old;
+//! - a report's `node` must be registered (`PUT /api/v1/nodes/{node}`): reports naming an unknown
+//!   node are rejected, never auto-registered, because a node without a position cannot be used
+//!   and a typo would silently create one. UAVs are registered on first sight.
+
+use super::error::{ApiError, MAX_DETAILS, Problem, sentence};
+use crate::model::{ImuSample, NodePosition, NodeSpec, RssiReport};
+
+pub const MAX_ID_BYTES: usize = 64;
+pub const RSSI_MIN_DBM: f64 = -130.0;
+pub const RSSI_MAX_DBM: f64 = 20.0;
+
+/// The time window of accepted data.
+#[derive(Debug, Clone, Copy)]
+pub struct TimeRule {
+    pub now: f64,
+    pub future_margin_s: f64,
+    pub max_age_s: f64,
+}
+
+#[derive(Default)]
+struct Problems(Vec<Problem>);
+
+impl Problems {
+    fn add(&mut self, index: Option<usize>, field: &str, problem: String, reason: &'static str) {
+        if self.0.len() < MAX_DETAILS {
+            self.0.push(Problem { index, field: field.into(), problem, reason });
+        }
+    }
+
+    fn id(&mut self, index: Option<usize>, field: &str, value: &str) {
+        if let Err(p) = check_id(value) {
+            self.add(index, field, p, "invalid_id");
+        }
+    }
+
+    fn finite(&mut self, index: Option<usize>, field: &str, v: f64) {
+        if !v.is_finite() {
+            self.add(index, field, "must be a finite number".into(), "invalid_value");
+        }
+    }
+
+    fn time(&mut self, index: Option<usize>, t: f64, rule: &TimeRule) {
+        if !t.is_finite() {
+            self.add(index, "t", "must be a finite number (Unix seconds)".into(), "invalid_value");
+        } else if t > rule.now + rule.future_margin_s {
+            let p = format!(
+                "{:.3} s ahead of the server clock (limit {} s); check the nodes' clock",
+                t - rule.now,
+                rule.future_margin_s
+            );
+            self.add(index, "t", p, "time");
+        } else if t < rule.now - rule.max_age_s {
+            let p = format!("{:.3} s old (limit {} s)", rule.now - t, rule.max_age_s);
+            self.add(index, "t", p, "time");
+        }
+    }
+
+    fn finish(self) -> Result<(), ApiError> {
+        if self.0.is_empty() {
+            return Ok(());
+        }
+        Err(ApiError::Invalid { message: sentence(&self.0), details: self.0 })
+    }
+}
+
+/// Why `id` is not a valid node or UAV id, if it is not.
+pub fn check_id(id: &str) -> Result<(), String> {
+    if id.is_empty() {
+        return Err("must not be empty".into());
+    }
+    if id.len() > MAX_ID_BYTES {
+        return Err(format!("must be at most {MAX_ID_BYTES} bytes (is {})", id.len()));
+    }
+    if id.contains(',') {
+        return Err("must not contain a comma".into());
+    }
+    if id.chars().any(char::is_control) {
+        return Err("must not contain control characters".into());
+    }
+    Ok(())
+}
+
+/// Validate RSSI reports; `known_node` says whether a node is registered.
+pub fn reports(items: &[RssiReport], rule: &TimeRule, known_node: impl Fn(&str) -> bool) -> Result<(), ApiError> {
+    let mut p = Problems::default();
+    for (i, r) in items.iter().enumerate() {
+        let i = Some(i);
+        p.time(i, r.t, rule);
+        p.id(i, "uav", &r.uav);
+        p.id(i, "node", &r.node);
+        if check_id(&r.node).is_ok() && !known_node(&r.node) {
+            let m = format!("unknown node {:?}; register it first with PUT /api/v1/nodes/{{node}}", r.node);
+            p.add(i, "node", m, "unknown_node");
+        }
+        if !(r.rssi_dbm.is_finite() && (RSSI_MIN_DBM..=RSSI_MAX_DBM).contains(&r.rssi_dbm)) {
+            let m = format!("must be a finite number between {RSSI_MIN_DBM} and {RSSI_MAX_DBM} dBm");
+            p.add(i, "rssi_dbm", m, "invalid_value");
+        }
+    }
+    p.finish()
+}
+
+/// Validate IMU samples.
+pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), ApiError> {
+    let mut p = Problems::default();
+    for (i, s) in items.iter().enumerate() {
+        let i = Some(i);
+        p.time(i, s.t, rule);
+        p.id(i, "uav", &s.uav);
+        p.finite(i, "vx", s.vx);
+        p.finite(i, "vy", s.vy);
+        p.finite(i, "vz", s.vz);
+        if let Some(a) = s.alt {
+            p.finite(i, "alt", a);
+        }
+    }
+    p.finish()
+}
+
+/// Validate positions of a moving node (`moving`: whether the node is declared as moving).
+pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>) -> Result<(), ApiError> {
+    let mut p = Problems::default();
+    if let Some(first) = items.first() {
+        match known {
+            None => p.add(None, "node", format!("unknown node {:?}; register it first", first.node), "unknown_node"),
+            Some(false) => p.add(
+                None,
+                "node",
+                format!("node {:?} has a fixed position; declare it with x, y, z null to send positions", first.node),
+                "invalid_value",
+            ),
+            Some(true) => {}
+        }
+    }
+    for (i, q) in items.iter().enumerate() {
+        let i = Some(i);
+        p.time(i, q.t, rule);
+        p.finite(i, "x", q.x);
+        p.finite(i, "y", q.y);
+        p.finite(i, "z", q.z);
+    }
+    p.finish()
+}
+
+/// Validate a node declaration.
+pub fn node(spec: &NodeSpec, partial_position: bool) -> Result<(), ApiError> {
+    let mut p = Problems::default();
+    p.id(None, "node", &spec.node);
+    if partial_position {
+        p.add(
+            None,
+            "x",
+            "x, y and z must be all numbers (fixed node) or all null (moving node)".into(),
+            "invalid_value",
+        );
+    }
+    if let Some(pos) = spec.pos {
+        for (f, v) in ["x", "y", "z"].into_iter().zip(pos) {
+            p.finite(None, f, v);
+        }
+    }
+    if let Some(v) = spec.p0_dbm
+        && !(v.is_finite() && (RSSI_MIN_DBM..=RSSI_MAX_DBM).contains(&v))
+    {
+        p.add(
+            None,
+            "p0_dbm",
+            format!("must be between {RSSI_MIN_DBM} and {RSSI_MAX_DBM} dBm, or null"),
+            "invalid_value",
+        );
+    }
+    if let Some(g) = spec.gamma
+        && !(g.is_finite() && g > 0.0 && g <= 10.0)
+    {
+        p.add(None, "gamma", "must be a number in (0, 10], or null".into(), "invalid_value");
+    }
+    p.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rule() -> TimeRule {
+        TimeRule { now: 1000.0, future_margin_s: 5.0, max_age_s: 3600.0 }
+    }
+
+    fn r(t: f64, node: &str, rssi: f64) -> RssiReport {
+        RssiReport { t, uav: "u".into(), node: node.into(), rssi_dbm: rssi }
+    }
+
+    #[test]
+    fn every_problem_is_named_with_index_and_field() {
+        let items = [r(999.0, "a", -60.0), r(1006.0, "a", -60.0), r(999.0, "zz", 25.0), r(-3000.0, "a,b", f64::NAN)];
+        let Err(ApiError::Invalid { details, .. }) = reports(&items, &rule(), |n| n == "a") else { panic!() };
+        let got: Vec<_> = details.iter().map(|p| (p.index.unwrap(), p.field.as_str(), p.reason)).collect();
+        assert_eq!(
+            got,
+            vec![
+                (1, "t", "time"),
+                (2, "node", "unknown_node"),
+                (2, "rssi_dbm", "invalid_value"),
+                (3, "t", "time"),
+                (3, "node", "invalid_id"),
+                (3, "rssi_dbm", "invalid_value"),
+            ]
+        );
+        assert!(reports(&items[..1], &rule(), |n| n == "a").is_ok());
+    }
+
+    #[test]
+    fn ids_are_bounded() {
+        assert!(check_id("gs-a").is_ok());
+        assert!(check_id("").is_err());
+        assert!(check_id(&"x".repeat(65)).is_err());
+        assert!(check_id(&"x".repeat(64)).is_ok());
+        assert!(check_id("a\nb").is_err());
+    }
+}
