@@ -41,7 +41,8 @@ fn replace_line(text: &str, line: usize, new: &str) -> String {
 fn the_good_base_trace_is_accepted() {
     // The broken variants below differ from this one in a single place.
     let d = trace_dir(NODES, Some(RSSI), TRUTH);
-    let out = Command::new(env!("CARGO_BIN_EXE_swarmloc")).arg("evaluate").arg(d.path()).arg("--json").output().unwrap();
+    let out =
+        Command::new(env!("CARGO_BIN_EXE_swarmloc")).arg("evaluate").arg(d.path()).arg("--json").output().unwrap();
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
 }
 

@@ -54,7 +54,16 @@ fn calibrate_then_evaluate_then_allan() {
 
     // --out writes the CSVs and the figures.
     let dir = tmp.path().join("out");
-    swarmloc(&[os("evaluate"), os(&track), os("--nodes"), os(&nodes), os("--methods"), os("ls,tight"), os("--out"), os(&dir)]);
+    swarmloc(&[
+        os("evaluate"),
+        os(&track),
+        os("--nodes"),
+        os(&nodes),
+        os("--methods"),
+        os("ls,tight"),
+        os("--out"),
+        os(&dir),
+    ]);
     let ranges = std::fs::read_to_string(dir.join("ranges.csv")).unwrap();
     assert!(ranges.starts_with("t,uav,node,method,d_m,sigma_m\n"));
     let positions = std::fs::read_to_string(dir.join("positions.csv")).unwrap();
@@ -66,7 +75,8 @@ fn calibrate_then_evaluate_then_allan() {
 
     // allan on the static subset with the calibration.
     let adir = tmp.path().join("allan");
-    let out = swarmloc(&[os("allan"), os(&static_trace), os("--nodes"), os(&nodes), os("--out"), os(&adir), os("--json")]);
+    let out =
+        swarmloc(&[os("allan"), os(&static_trace), os("--nodes"), os(&nodes), os("--out"), os(&adir), os("--json")]);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["pooled"]["points"].as_array().is_some_and(|p| p.len() >= 4), "{}", v["pooled"]);
     assert!(v["pooled"]["fit"]["sigma_v"].is_number(), "{}", v["pooled"]["fit"]);

@@ -57,12 +57,31 @@ fn csv(a: &noise::NoiseAnalysis) -> String {
     for l in std::iter::once(&a.pooled).chain(&a.links) {
         for p in &l.points {
             let fit = match &l.fit {
-                Ok(f) => crate::estimation::allan::fit::model_avar(p.tau_s, l.dt_s, f.sigma_v.powi(2), f.sigma_phi.powi(2), f.tau_s)
-                    .sqrt()
-                    .to_string(),
+                Ok(f) => crate::estimation::allan::fit::model_avar(
+                    p.tau_s,
+                    l.dt_s,
+                    f.sigma_v.powi(2),
+                    f.sigma_phi.powi(2),
+                    f.tau_s,
+                )
+                .sqrt()
+                .to_string(),
                 Err(_) => String::new(),
             };
-            writeln!(s, "{},{},{},{},{},{},{},{},{}", l.uav, l.node, p.m, p.tau_s, p.adev(), p.lo.sqrt(), p.hi.sqrt(), p.dof, fit).ok();
+            writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{}",
+                l.uav,
+                l.node,
+                p.m,
+                p.tau_s,
+                p.adev(),
+                p.lo.sqrt(),
+                p.hi.sqrt(),
+                p.dof,
+                fit
+            )
+            .ok();
         }
     }
     s
@@ -82,14 +101,22 @@ pub fn run(args: AllanArgs) -> anyhow::Result<()> {
         }
         let cal = calibration::calibrate_trace(&trace)?;
         let fitted = calibration::calibrated_nodes(&trace, &cal);
-        trace.nodes.iter().zip(fitted).map(|(n, f)| if n.p0_dbm.is_some() && n.gamma.is_some() { n.clone() } else { f }).collect()
+        trace
+            .nodes
+            .iter()
+            .zip(fitted)
+            .map(|(n, f)| if n.p0_dbm.is_some() && n.gamma.is_some() { n.clone() } else { f })
+            .collect()
     };
     let residuals = calibration::link_residuals(&trace, &nodes)?;
     let analysis = noise::analyse(&trace, &residuals, args.confidence)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&analysis)?);
     } else {
-        println!("{:<34} {:>8} {:>8} {:>7} {:>7} {:>7} {:>9}", "link (uav/node)", "n", "Δ (s)", "sd dB", "σv dB", "σφ dB", "T (s)");
+        println!(
+            "{:<34} {:>8} {:>8} {:>7} {:>7} {:>7} {:>9}",
+            "link (uav/node)", "n", "Δ (s)", "sd dB", "σv dB", "σφ dB", "T (s)"
+        );
         for l in &analysis.links {
             println!("{}", row(l));
         }

@@ -37,7 +37,10 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             .collect();
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "trace": args.trace, "nodes": nodes }))?);
     } else {
-        println!("{:<14} {:>8} {:>13} {:>18} {:>14} {:>8}", "node", "n", "d range (m)", "P0 ± se (dBm)", "γ ± se", "σ (dB)");
+        println!(
+            "{:<14} {:>8} {:>13} {:>18} {:>14} {:>8}",
+            "node", "n", "d range (m)", "P0 ± se (dBm)", "γ ± se", "σ (dB)"
+        );
         for c in &cal {
             match &c.fit {
                 Ok(f) => println!(

@@ -5,13 +5,13 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
-use anyhow::bail;
 use clap::Args;
 
 use crate::engine::{EngineConfig, GammaMode, MethodKind};
 use crate::estimation::params::NoiseParams;
 use crate::model::Origin;
-use crate::server::{ServerConfig, auth::Auth};
+use crate::server::ServerConfig;
+use crate::server::auth::{Auth, RateLimit};
 use crate::storage::SyncMode;
 
 /// Options of `swarmloc serve`.
@@ -43,7 +43,7 @@ pub struct ServeArgs {
     pub reorder_window_s: f64,
 
     /// Fixes per second per UAV, on the clock-aligned grid t = k / rate.
-    #[arg(long, env = "SWARMLOC_FIX_RATE_HZ", default_value_t = 5.0)]
+    #[arg(long, env = "SWARMLOC_FIX_RATE_HZ", default_value_t = 10.0)]
     pub fix_rate_hz: f64,
 
     /// Keep raw reports, IMU samples and node positions this long (s); 0 keeps them forever.
@@ -86,13 +86,21 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_INSECURE")]
     pub insecure: bool,
 
-    /// File of access tokens with their roles (read, ingest, admin).
+    /// File of access tokens, one `role:token` per line (roles: read, ingest, admin).
     #[arg(long, env = "SWARMLOC_TOKENS_FILE", value_name = "FILE")]
     pub tokens_file: Option<PathBuf>,
 
-    /// Access tokens with their roles, given inline (never logged).
+    /// Access tokens inline, comma-separated `role:token` (never logged).
     #[arg(long, env = "SWARMLOC_TOKENS", hide_env_values = true)]
     pub tokens: Option<String>,
+
+    /// Requests per second allowed per token (per client IP without tokens); `inf` = no limit.
+    #[arg(long, env = "SWARMLOC_RATE_LIMIT_PER_S", default_value_t = RateLimit::default().requests_per_s)]
+    pub rate_limit_per_s: f64,
+
+    /// Burst of requests allowed above the rate limit.
+    #[arg(long, env = "SWARMLOC_RATE_BURST", default_value_t = RateLimit::default().burst)]
+    pub rate_burst: u32,
 }
 
 /// Engine options shared by the server (method, γ, noise, fix rules).
@@ -150,6 +158,7 @@ impl EngineArgs {
             min_links: self.min_links,
             default_p0_dbm: self.default_p0_dbm,
             default_gamma: self.default_gamma,
+            ..EngineConfig::default()
         }
     }
 }
@@ -168,17 +177,14 @@ fn parse_origin(s: &str) -> Result<Origin, String> {
 impl ServeArgs {
     /// The server configuration these options describe.
     pub fn config(&self) -> anyhow::Result<ServerConfig> {
-        // Tokens are parsed by `server::auth`; until its constructor lands a configured token
-        // must not silently leave the server open, so it is an error here.
-        if self.tokens_file.is_some() || self.tokens.is_some() {
-            bail!("access tokens are not supported by this build yet (server::auth has no token loader)");
-        }
+        let rate = RateLimit { requests_per_s: self.rate_limit_per_s, burst: self.rate_burst };
+        let auth = Auth::load(self.tokens_file.as_deref(), self.tokens.as_deref(), rate)?;
         let d = ServerConfig::default();
         Ok(ServerConfig {
             bind: self.bind,
             db: self.db.clone(),
             engine: self.engine.config(),
-            auth: Auth::disabled(),
+            auth,
             insecure: self.insecure,
             origin: self.origin,
             sync: self.sync,

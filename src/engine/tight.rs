@@ -116,7 +116,8 @@ impl TightUav {
         for (i, s) in self.slots.iter().enumerate() {
             let (Some(node), true) = (s.node, s.n > 0) else { continue };
             let (Some(pos), Some(entry)) = (nodes.position_at(node, t), nodes.get(node)) else { continue };
-            let sigma_db = (self.noise.sigma_v_db.powi(2) / s.n as f64 + self.noise.sigma_phi_db.powi(2) + 1.0 / 12.0).sqrt();
+            let sigma_db =
+                (self.noise.sigma_v_db.powi(2) / s.n as f64 + self.noise.sigma_phi_db.powi(2) + 1.0 / 12.0).sqrt();
             links[i] = Some(InitLink { node: pos, channel: entry.channel, rssi_dbm: s.sum / s.n as f64, sigma_db });
             count += 1;
         }
@@ -127,14 +128,17 @@ impl TightUav {
             }
             return;
         }
-        let mut buf = [InitLink { node: Vector3::zeros(), channel: Channel::new(0.0, 2.0), rssi_dbm: 0.0, sigma_db: 1.0 }; MAX_LINKS];
+        let mut buf =
+            [InitLink { node: Vector3::zeros(), channel: Channel::new(0.0, 2.0), rssi_dbm: 0.0, sigma_db: 1.0 };
+                MAX_LINKS];
         let mut m = 0;
         for l in links.iter().flatten() {
             buf[m] = *l;
             m += 1;
         }
         let baro = self.fresh_baro(t);
-        let alt = baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
+        let alt =
+            baro.map(|a| (a, (self.params.baro_sigma_m.powi(2) + self.params.baro_offset_sigma_m.powi(2)).sqrt()));
         // Weak prior: anywhere within a few hundred metres of the nodes.
         let prior = 300.0;
         match multilaterate(&buf[..m], alt, prior, self.params.min_distance_m) {

@@ -117,7 +117,14 @@ impl AllanAccumulator {
             let q_hi = chi2::chi2_quantile(1.0 - alpha / 2.0, f)?;
             let q_lo = chi2::chi2_quantile(alpha / 2.0, f)?;
             let m = 1usize << i;
-            out.push(AllanPoint { m, tau_s: m as f64 * dt_s, avar, dof: count, lo: f * avar / q_hi, hi: f * avar / q_lo });
+            out.push(AllanPoint {
+                m,
+                tau_s: m as f64 * dt_s,
+                avar,
+                dof: count,
+                lo: f * avar / q_hi,
+                hi: f * avar / q_lo,
+            });
         }
         Ok(out)
     }

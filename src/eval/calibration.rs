@@ -83,7 +83,8 @@ pub fn link_residuals(trace: &Trace, nodes: &[NodeSpec]) -> Result<Vec<LinkResid
         let Some(d) = truth.distance(r.uav, r.node, r.t) else { continue };
         let k = r.uav as usize * n_nodes + r.node as usize;
         let Some(slot) = links.get_mut(k) else { continue };
-        let l = slot.get_or_insert_with(|| LinkResiduals { uav: r.uav, node: r.node, t: Vec::new(), residual: Vec::new() });
+        let l =
+            slot.get_or_insert_with(|| LinkResiduals { uav: r.uav, node: r.node, t: Vec::new(), residual: Vec::new() });
         l.t.push(r.t);
         l.residual.push(r.rssi_dbm - ch.rssi(d));
     }

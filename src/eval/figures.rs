@@ -130,15 +130,34 @@ pub fn tracks_svg(trace: &Trace, ev: &Evaluation, max_uavs: usize) -> String {
             let mut series = Vec::new();
             for (u, v) in per_uav_truth.iter().enumerate() {
                 let name = (u == 0).then(|| "truth".to_string());
-                series.push(Series { name, color: "#888888".into(), style: Style::Line { width: 1.2 }, runs: runs(v, 1.0), bars: Vec::new() });
+                series.push(Series {
+                    name,
+                    color: "#888888".into(),
+                    style: Style::Line { width: 1.2 },
+                    runs: runs(v, 1.0),
+                    bars: Vec::new(),
+                });
             }
             for u in 0..n_uavs as u32 {
-                let fixes: Vec<(f64, f64, f64)> = m.fixes.iter().filter(|f| f.uav == u).map(|f| (f.t, f.pos.x, f.pos.y)).collect();
+                let fixes: Vec<(f64, f64, f64)> =
+                    m.fixes.iter().filter(|f| f.uav == u).map(|f| (f.t, f.pos.x, f.pos.y)).collect();
                 let name = (u == 0).then(|| m.method.name().to_string());
                 let gap = 1.5 / ev.fix_rate_hz.max(1e-9);
-                series.push(Series { name, color: color(i).into(), style: Style::Line { width: 1.0 }, runs: runs(&fixes, gap), bars: Vec::new() });
+                series.push(Series {
+                    name,
+                    color: color(i).into(),
+                    style: Style::Line { width: 1.0 },
+                    runs: runs(&fixes, gap),
+                    bars: Vec::new(),
+                });
             }
-            series.push(Series { name: Some("nodes".into()), color: "#000000".into(), style: Style::Markers, runs: vec![nodes.clone()], bars: Vec::new() });
+            series.push(Series {
+                name: Some("nodes".into()),
+                color: "#000000".into(),
+                style: Style::Markers,
+                runs: vec![nodes.clone()],
+                bars: Vec::new(),
+            });
             Panel {
                 title: format!("{} (x–y)", m.method.name()),
                 x: Axis { label: "x (m)".into(), min: cx - half_w, max: cx + half_w, scale: Scale::Linear },

@@ -129,7 +129,10 @@ pub fn evaluate_stream(
     }
     let truth = TruthTable::new(trace);
     if !truth.has_truth() {
-        return Err(EvalError::BadTrace(format!("{}: no truth.csv rows: nothing to score against", trace.dir.display())));
+        return Err(EvalError::BadTrace(format!(
+            "{}: no truth.csv rows: nothing to score against",
+            trace.dir.display()
+        )));
     }
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     let threads = opts.threads.unwrap_or(cores).clamp(1, opts.methods.len());

@@ -67,7 +67,12 @@ pub fn parse_nodes(file: &str, text: &str) -> Result<Vec<NodeSpec>, EvalError> {
             [None, None, None] => None,
             _ => {
                 let k = xyz.iter().position(Option::is_none).unwrap_or(0);
-                return Err(err(line, req[1 + k] + 1, cols[req[1 + k]], "x, y, z must all be given or all be empty".into()));
+                return Err(err(
+                    line,
+                    req[1 + k] + 1,
+                    cols[req[1 + k]],
+                    "x, y, z must all be given or all be empty".into(),
+                ));
             }
         };
         let p0_dbm = match p0_col {

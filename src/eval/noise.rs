@@ -57,7 +57,14 @@ fn sd(v: &[f64]) -> f64 {
     (v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / (v.len() - 1) as f64).sqrt()
 }
 
-fn finish(uav: String, node: String, acc: &AllanAccumulator, dt: f64, sd_db: f64, confidence: f64) -> Result<LinkNoise, EvalError> {
+fn finish(
+    uav: String,
+    node: String,
+    acc: &AllanAccumulator,
+    dt: f64,
+    sd_db: f64,
+    confidence: f64,
+) -> Result<LinkNoise, EvalError> {
     let points = acc.points(dt, confidence, MIN_DOF)?;
     let fit = fit_noise(&points, dt);
     Ok(LinkNoise { uav, node, n: acc.samples(), dt_s: dt, residual_sd_db: sd_db, points, fit })

@@ -45,11 +45,14 @@ pub struct InputStream {
 /// Build the stream of `trace` (see the module documentation for the order).
 pub fn input_stream(trace: &Trace, calibrate_seconds: f64) -> Result<InputStream, EvalError> {
     if !(calibrate_seconds.is_finite() && calibrate_seconds >= 0.0) {
-        return Err(EvalError::Option(format!("calibrate-seconds must be a finite number ≥ 0, not {calibrate_seconds}")));
+        return Err(EvalError::Option(format!(
+            "calibrate-seconds must be a finite number ≥ 0, not {calibrate_seconds}"
+        )));
     }
     let (n_nodes, n_uavs) = (trace.nodes.len() as u32, trace.uavs.len() as u32);
     let bad = |file: &str, k: usize, what: &str| EvalError::BadTrace(format!("{file} row {k}: {what}"));
-    let check_t = |file: &str, k: usize, t: f64| if t.is_finite() { Ok(()) } else { Err(bad(file, k, "time is not finite")) };
+    let check_t =
+        |file: &str, k: usize, t: f64| if t.is_finite() { Ok(()) } else { Err(bad(file, k, "time is not finite")) };
 
     let mut t_start = f64::INFINITY;
     for t in trace.rssi.iter().map(|r| r.t).chain(trace.imu.iter().map(|r| r.t)) {

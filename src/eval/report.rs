@@ -60,11 +60,25 @@ fn cell(v: Option<f64>) -> String {
 /// A readable table of every method.
 pub fn table(ev: &Evaluation) -> String {
     let mut s = String::new();
-    writeln!(s, "trace {}  (scored from t = {:.3} s, fixes at {} Hz)", ev.trace, ev.calibrate_until, ev.fix_rate_hz).ok();
+    writeln!(s, "trace {}  (scored from t = {:.3} s, fixes at {} Hz)", ev.trace, ev.calibrate_until, ev.fix_rate_hz)
+        .ok();
     writeln!(
         s,
         "{:<16} {:>7} {:>7} {:>7} {:>7} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} | {:>10}",
-        "method", "rng p50", "p80", "p95", "rmse", "n", "pos p50", "p80", "p95", "rmse", "n", "avail", "NEES", "reports/s"
+        "method",
+        "rng p50",
+        "p80",
+        "p95",
+        "rmse",
+        "n",
+        "pos p50",
+        "p80",
+        "p95",
+        "rmse",
+        "n",
+        "avail",
+        "NEES",
+        "reports/s"
     )
     .ok();
     for m in &ev.methods {
@@ -113,7 +127,8 @@ pub fn write_out(dir: &Path, trace: &Trace, ev: &Evaluation) -> Result<(), EvalE
     writeln!(w, "t,uav,node,method,d_m,sigma_m").map_err(io("ranges.csv"))?;
     for m in &ev.methods {
         for r in &m.ranges {
-            writeln!(w, "{},{},{},{},{},{}", r.t, uav(r.uav), node(r.node), m.method.name(), r.d_m, r.sigma_m).map_err(io("ranges.csv"))?;
+            writeln!(w, "{},{},{},{},{},{}", r.t, uav(r.uav), node(r.node), m.method.name(), r.d_m, r.sigma_m)
+                .map_err(io("ranges.csv"))?;
         }
     }
     w.flush().map_err(io("ranges.csv"))?;

@@ -3,7 +3,8 @@
 
 use std::fmt::Write as _;
 
-pub(crate) const PALETTE: [&str; 8] = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
+pub(crate) const PALETTE: [&str; 8] =
+    ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2", "#17becf"];
 
 const W: f64 = 520.0;
 const H: f64 = 380.0;
@@ -142,23 +143,63 @@ fn panel(s: &mut String, p: &Panel, ox: f64, oy: f64) {
     let sx = |v: f64| ox + ML + (fwd(&p.x, v) - x0) / (x1 - x0).max(1e-300) * pw;
     let sy = |v: f64| oy + MT + ph - (fwd(&p.y, v) - y0) / (y1 - y0).max(1e-300) * ph;
     let clip = format!("clip{}_{}", ox as i64, oy as i64);
-    writeln!(s, r#"<defs><clipPath id="{clip}"><rect x="{}" y="{}" width="{pw}" height="{ph}"/></clipPath></defs>"#, ox + ML, oy + MT).ok();
-    writeln!(s, r#"<text x="{}" y="{}" text-anchor="middle" font-size="14">{}</text>"#, ox + W / 2.0, oy + 20.0, esc(&p.title)).ok();
+    writeln!(
+        s,
+        r#"<defs><clipPath id="{clip}"><rect x="{}" y="{}" width="{pw}" height="{ph}"/></clipPath></defs>"#,
+        ox + ML,
+        oy + MT
+    )
+    .ok();
+    writeln!(
+        s,
+        r#"<text x="{}" y="{}" text-anchor="middle" font-size="14">{}</text>"#,
+        ox + W / 2.0,
+        oy + 20.0,
+        esc(&p.title)
+    )
+    .ok();
     // Grid and ticks.
     for t in ticks(&p.x) {
         let x = sx(t);
-        writeln!(s, r##"<line x1="{x:.1}" y1="{:.1}" x2="{x:.1}" y2="{:.1}" stroke="#e0e0e0"/>"##, oy + MT, oy + MT + ph).ok();
-        writeln!(s, r#"<text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"#, oy + MT + ph + 16.0, tick_label(t)).ok();
+        writeln!(
+            s,
+            r##"<line x1="{x:.1}" y1="{:.1}" x2="{x:.1}" y2="{:.1}" stroke="#e0e0e0"/>"##,
+            oy + MT,
+            oy + MT + ph
+        )
+        .ok();
+        writeln!(s, r#"<text x="{x:.1}" y="{:.1}" text-anchor="middle">{}</text>"#, oy + MT + ph + 16.0, tick_label(t))
+            .ok();
     }
     for t in ticks(&p.y) {
         let y = sy(t);
-        writeln!(s, r##"<line x1="{:.1}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#e0e0e0"/>"##, ox + ML, ox + ML + pw).ok();
-        writeln!(s, r#"<text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"#, ox + ML - 6.0, y + 4.0, tick_label(t)).ok();
+        writeln!(
+            s,
+            r##"<line x1="{:.1}" y1="{y:.1}" x2="{:.1}" y2="{y:.1}" stroke="#e0e0e0"/>"##,
+            ox + ML,
+            ox + ML + pw
+        )
+        .ok();
+        writeln!(s, r#"<text x="{:.1}" y="{:.1}" text-anchor="end">{}</text>"#, ox + ML - 6.0, y + 4.0, tick_label(t))
+            .ok();
     }
-    writeln!(s, r#"<rect x="{}" y="{}" width="{pw}" height="{ph}" fill="none" stroke="black"/>"#, ox + ML, oy + MT).ok();
-    writeln!(s, r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"#, ox + ML + pw / 2.0, oy + H - 10.0, esc(&p.x.label)).ok();
+    writeln!(s, r#"<rect x="{}" y="{}" width="{pw}" height="{ph}" fill="none" stroke="black"/>"#, ox + ML, oy + MT)
+        .ok();
+    writeln!(
+        s,
+        r#"<text x="{:.1}" y="{:.1}" text-anchor="middle">{}</text>"#,
+        ox + ML + pw / 2.0,
+        oy + H - 10.0,
+        esc(&p.x.label)
+    )
+    .ok();
     let (lx, ly) = (ox + 16.0, oy + MT + ph / 2.0);
-    writeln!(s, r#"<text x="{lx:.1}" y="{ly:.1}" text-anchor="middle" transform="rotate(-90 {lx:.1} {ly:.1})">{}</text>"#, esc(&p.y.label)).ok();
+    writeln!(
+        s,
+        r#"<text x="{lx:.1}" y="{ly:.1}" text-anchor="middle" transform="rotate(-90 {lx:.1} {ly:.1})">{}</text>"#,
+        esc(&p.y.label)
+    )
+    .ok();
     // Data.
     writeln!(s, r#"<g clip-path="url(#{clip})">"#).ok();
     for se in &p.series {
@@ -170,7 +211,13 @@ fn panel(s: &mut String, p: &Panel, ox: f64, oy: f64) {
                 .collect();
             match se.style {
                 Style::Line { width } if pts.len() >= 2 => {
-                    writeln!(s, r#"<polyline fill="none" stroke="{}" stroke-width="{width}" points="{}"/>"#, se.color, pts.join(" ")).ok();
+                    writeln!(
+                        s,
+                        r#"<polyline fill="none" stroke="{}" stroke-width="{width}" points="{}"/>"#,
+                        se.color,
+                        pts.join(" ")
+                    )
+                    .ok();
                 }
                 _ => {
                     for p in pts {
@@ -183,7 +230,8 @@ fn panel(s: &mut String, p: &Panel, ox: f64, oy: f64) {
         for &(x, lo, hi) in &se.bars {
             if x.is_finite() && lo.is_finite() && hi.is_finite() {
                 let (px, plo, phi) = (sx(x), sy(lo.max(p.y.min.min(p.y.max))), sy(hi));
-                writeln!(s, r#"<line x1="{px:.1}" y1="{plo:.1}" x2="{px:.1}" y2="{phi:.1}" stroke="{}"/>"#, se.color).ok();
+                writeln!(s, r#"<line x1="{px:.1}" y1="{plo:.1}" x2="{px:.1}" y2="{phi:.1}" stroke="{}"/>"#, se.color)
+                    .ok();
             }
         }
     }
@@ -197,8 +245,23 @@ fn panel(s: &mut String, p: &Panel, ox: f64, oy: f64) {
         let (lx, mut ly) = (ox + ML + pw - lw, oy + MT + 10.0);
         writeln!(s, r##"<rect x="{:.1}" y="{:.1}" width="{lw:.1}" height="{:.1}" fill="white" fill-opacity="0.85" stroke="#999"/>"##, lx - 6.0, ly - 6.0, 16.0 * named.len() as f64 + 6.0).ok();
         for se in named {
-            writeln!(s, r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="3"/>"#, ly + 4.0, lx + 20.0, ly + 4.0, se.color).ok();
-            writeln!(s, r#"<text x="{:.1}" y="{:.1}">{}</text>"#, lx + 26.0, ly + 8.0, esc(se.name.as_deref().unwrap_or(""))).ok();
+            writeln!(
+                s,
+                r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="3"/>"#,
+                ly + 4.0,
+                lx + 20.0,
+                ly + 4.0,
+                se.color
+            )
+            .ok();
+            writeln!(
+                s,
+                r#"<text x="{:.1}" y="{:.1}">{}</text>"#,
+                lx + 26.0,
+                ly + 8.0,
+                esc(se.name.as_deref().unwrap_or(""))
+            )
+            .ok();
             ly += 16.0;
         }
     }

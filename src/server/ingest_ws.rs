@@ -7,6 +7,7 @@
 //! once (all in the same group commits), acks go out in frame order. A frame over the size limit
 //! closes the connection with code 1009 (message too big); a binary frame gets an error ack.
 
+use axum::Extension;
 use axum::extract::State;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
@@ -17,6 +18,7 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::AppState;
+use super::auth::BearerSubprotocol;
 use super::error::{ApiError, parse_json};
 use super::ingest::{self, PositionIn};
 use crate::model::{ImuSample, RssiReport};
@@ -41,7 +43,14 @@ struct SeqOnly {
 }
 
 /// `GET /api/v1/ingest` (WebSocket upgrade).
-pub async fn handler(State(state): State<AppState>, ws: WebSocketUpgrade) -> Response {
+pub async fn handler(
+    State(state): State<AppState>,
+    proto: Option<Extension<BearerSubprotocol>>,
+    mut ws: WebSocketUpgrade,
+) -> Response {
+    if let Some(Extension(p)) = proto {
+        ws.set_selected_protocol(p.0);
+    }
     let max = state.config.max_ws_message_bytes;
     let tracker = state.tracker.clone();
     ws.max_message_size(max)

@@ -8,6 +8,7 @@
 use std::collections::{BTreeMap, HashSet};
 use std::sync::{Arc, Mutex, PoisonError};
 
+use axum::Extension;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
 use axum::response::Response;
@@ -16,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use tokio::sync::broadcast;
 
 use super::AppState;
+use super::auth::BearerSubprotocol;
 use super::error::ApiError;
 use super::geo::enu_to_wgs84;
 use crate::model::Origin;
@@ -128,8 +130,12 @@ pub struct LiveQuery {
 pub async fn handler(
     State(state): State<AppState>,
     Query(q): Query<LiveQuery>,
-    ws: WebSocketUpgrade,
+    proto: Option<Extension<BearerSubprotocol>>,
+    mut ws: WebSocketUpgrade,
 ) -> Result<Response, ApiError> {
+    if let Some(Extension(p)) = proto {
+        ws.set_selected_protocol(p.0);
+    }
     let filter: Option<HashSet<String>> = match q.uav.as_deref() {
         None | Some("") => None,
         Some(s) => {

@@ -101,7 +101,7 @@ impl Default for ServerConfig {
             sync: SyncMode::Full,
             shards: std::thread::available_parallelism().map_or(2, |n| n.get()),
             reorder_window_s: 0.5,
-            fix_rate_hz: 5.0,
+            fix_rate_hz: 10.0,
             retention_s: 7.0 * 86_400.0,
             resume_s: 30.0,
             max_body_bytes: 4 << 20,
@@ -168,11 +168,9 @@ pub fn app(state: AppState) -> Router {
 
 /// The bind policy: without tokens, only loopback unless `insecure`.
 pub fn check_bind(config: &ServerConfig, addr: SocketAddr) -> anyhow::Result<()> {
-    if !addr.ip().is_loopback() && !config.auth.enabled() && !config.insecure {
-        bail!(
-            "refusing to listen on {addr}: no access tokens are configured, so only a loopback address \
-             (127.0.0.1 or ::1) is allowed; configure tokens (--tokens-file or SWARMLOC_TOKENS) or pass --insecure"
-        );
+    auth::check_bind(addr, &config.auth, config.insecure)?;
+    if config.insecure && !addr.ip().to_canonical().is_loopback() && !config.auth.enabled() {
+        tracing::warn!(%addr, "serving without tokens on a non-loopback address (--insecure)");
     }
     Ok(())
 }
@@ -266,7 +264,7 @@ pub async fn run(
     };
     tracing::info!(%addr, db = %state.config.db.display(), "swarmloc server listening");
     let c = cancel.clone();
-    let served = axum::serve(listener, app(state.clone()))
+    let served = axum::serve(listener, app(state.clone()).into_make_service_with_connect_info::<SocketAddr>())
         .with_graceful_shutdown(async move {
             shutdown.await;
             c.cancel();
@@ -378,8 +376,8 @@ async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, registr
         }
         pipeline.items(items).await;
         let per_node: Vec<(String, u64, f64)> = heard.into_iter().map(|(k, (n, t))| (k, n, t)).collect();
-        for (node, _, t) in &per_node {
-            metrics.node_heard(node, *t);
+        for (node, n, t) in &per_node {
+            metrics.node_heard_n(node, *n, *t);
         }
         registry.heard(&per_node);
         metrics.engine_queue_depth(pipeline.queue_depth() as i64);

@@ -221,6 +221,10 @@ impl Shard {
                 ShardMsg::Flush => self.sched.flush(&mut fixes),
             }
             let s = self.sched.stats;
+            if s.late > last.late {
+                // Stored but not applied: behind the reorder window.
+                self.metrics.reports_rejected("too_late", s.late - last.late);
+            }
             self.stats.late.fetch_add(s.late - last.late, Ordering::Relaxed);
             self.stats.refused.fetch_add(s.refused - last.refused, Ordering::Relaxed);
             last = s;

@@ -2,17 +2,20 @@
 //! and a replay of its exported trace produce the same fixes.
 //!
 //! Inputs are offered in arrival (commit) order and buffered. With `W = newest − window` (the
-//! watermark), every buffered input with `t ≤ W` is applied in `(t, arrival)` order; an input that
-//! arrives with `t < W` is *late*: the caller has stored it, the engine never sees it (counted).
+//! watermark), every buffered input with `t ≤ W` is applied in the order of `crate::eval::replay`:
+//! by time, ties node positions first, then IMU, then RSSI, then arrival (= commit = export row)
+//! order. An input that arrives with `t < W` is *late*: the caller has stored it, the engine
+//! never sees it (counted in `/healthz` as `late_reports`).
 //!
-//! Fixes are taken on the grid `t_k = k / fix_rate_hz` (k integer, so aligned to the clock, the
-//! same for every UAV and every run). A grid time is emitted once `t_k < W`, after every input
-//! with `t ≤ t_k` and before any input with `t > t_k`. A UAV gets a fix at `t_k` when its latest
-//! input (RSSI or IMU) satisfies `t_k − link_timeout_s ≤ t_last ≤ t_k` and the engine gives one.
-//!
-//! Replay rule (what `evaluate` must do to reproduce the live fixes, absent late inputs): sort the
-//! trace's inputs by time (stable, file order on ties), and for each `t_k` apply every input with
-//! `t ≤ t_k`, then call `Engine::fix(uav, t_k)` for each UAV active by the rule above.
+//! Fixes follow `eval::replay`'s fix-time rule: grid times `g_k = k / fix_rate_hz` (k integer:
+//! aligned to the clock), `Engine::fix(uav, g_k)` requested for every UAV after every input with
+//! `t ≤ g_k` and before any with `t > g_k`; the successful ones are emitted. A grid time is
+//! requested once `g_k < W` (or `≤` the newest input when the window is flushed at idle or
+//! shutdown). So `evaluate` on the exported trace, with the same method, parameters and rate,
+//! reproduces the live fixes. Documented differences: inputs that were late live; a UAV is only
+//! asked for fixes from its first input on (before it the engine has no filter for it, which
+//! gives no fix either way) and not after [`MAX_SILENCE_S`] without input from it (so an idle
+//! UAV costs nothing; a replay keeps asking, which only matters after such a gap).
 
 use std::cmp::{Ordering, Reverse};
 use std::collections::BinaryHeap;
@@ -40,10 +43,23 @@ impl Item {
     }
 }
 
+/// A UAV without input for this long (s) is no longer asked for fixes.
+pub const MAX_SILENCE_S: f64 = 60.0;
+
 struct Pending {
     t: f64,
+    rank: u8,
     seq: u64,
     item: Item,
+}
+
+/// Tie order at equal times, as in `eval::replay`: node positions, IMU, RSSI.
+fn rank(item: &Item) -> u8 {
+    match item {
+        Item::NodePos(_) => 0,
+        Item::Imu(_) => 1,
+        Item::Rssi(_) => 2,
+    }
 }
 
 impl PartialEq for Pending {
@@ -59,7 +75,7 @@ impl PartialOrd for Pending {
 }
 impl Ord for Pending {
     fn cmp(&self, o: &Self) -> Ordering {
-        self.t.total_cmp(&o.t).then(self.seq.cmp(&o.seq))
+        self.t.total_cmp(&o.t).then(self.rank.cmp(&o.rank)).then(self.seq.cmp(&o.seq))
     }
 }
 
@@ -84,6 +100,8 @@ pub struct Scheduler {
     window_s: f64,
     rate_hz: f64,
     next_k: Option<i64>,
+    /// Set when grid times up to and including `watermark` were requested (flush).
+    inclusive: bool,
     /// Latest applied input time per UAV index (NaN: none yet).
     last_t: Vec<f64>,
     pub stats: ScheduleStats,
@@ -101,6 +119,7 @@ impl Scheduler {
             window_s,
             rate_hz,
             next_k: None,
+            inclusive: false,
             last_t: Vec::new(),
             stats: ScheduleStats::default(),
         }
@@ -122,28 +141,28 @@ impl Scheduler {
     /// Offer one input; `false` when it is late (not applied, counted).
     pub fn offer(&mut self, item: Item) -> bool {
         let t = item.t();
-        if t < self.watermark {
+        if t < self.watermark || (self.inclusive && t == self.watermark) {
             self.stats.late += 1;
             return false;
         }
         self.newest = self.newest.max(t);
         self.seq += 1;
-        self.heap.push(Reverse(Pending { t, seq: self.seq, item }));
+        self.heap.push(Reverse(Pending { t, rank: rank(&item), seq: self.seq, item }));
         true
     }
 
     /// Apply what the window has passed (`newest − window`), emitting grid fixes into `out`.
     pub fn advance(&mut self, out: &mut Vec<Fix>) {
-        self.release(self.newest - self.window_s, out);
+        self.release(self.newest - self.window_s, false, out);
     }
 
     /// Apply everything buffered (idle or shutdown), emitting grid fixes into `out`.
     pub fn flush(&mut self, out: &mut Vec<Fix>) {
-        self.release(self.newest, out);
+        self.release(self.newest, true, out);
     }
 
-    fn release(&mut self, upto: f64, out: &mut Vec<Fix>) {
-        if upto <= self.watermark || upto.is_nan() {
+    fn release(&mut self, upto: f64, inclusive: bool, out: &mut Vec<Fix>) {
+        if upto < self.watermark || upto.is_nan() || (upto == self.watermark && (self.inclusive || !inclusive)) {
             return;
         }
         while let Some(Reverse(p)) = self.heap.peek() {
@@ -152,13 +171,18 @@ impl Scheduler {
             }
             let Some(Reverse(p)) = self.heap.pop() else { break };
             if self.next_k.is_none() {
-                self.next_k = Some((p.t * self.rate_hz).ceil() as i64);
+                let mut k = (p.t * self.rate_hz).ceil() as i64;
+                while (k as f64) / self.rate_hz < p.t {
+                    k += 1;
+                }
+                self.next_k = Some(k);
             }
-            self.emit_before(p.t, out);
+            self.emit(p.t, false, out);
             self.apply(p.item);
         }
         self.watermark = upto;
-        self.emit_before(upto, out);
+        self.inclusive = inclusive;
+        self.emit(upto, inclusive, out);
     }
 
     fn apply(&mut self, item: Item) {
@@ -197,21 +221,19 @@ impl Scheduler {
         }
     }
 
-    /// Emit every grid time `t_k < limit` not yet emitted.
-    fn emit_before(&mut self, limit: f64, out: &mut Vec<Fix>) {
+    /// Request every grid time `g_k < limit` (`≤` when `inclusive`) not yet requested.
+    fn emit(&mut self, limit: f64, inclusive: bool, out: &mut Vec<Fix>) {
         let Some(mut k) = self.next_k else { return };
-        let stale = self.engine.config().link_timeout_s;
         loop {
-            let tk = k as f64 / self.rate_hz;
-            if tk >= limit || limit.is_nan() {
+            let g = k as f64 / self.rate_hz;
+            if g > limit || (g == limit && !inclusive) || limit.is_nan() {
                 break;
             }
             let mut any = false;
             for u in 0..self.last_t.len() {
-                let last = self.last_t[u];
-                if last <= tk && tk - last <= stale {
+                if g - self.last_t[u] <= MAX_SILENCE_S {
                     any = true;
-                    match self.engine.fix(u as u32, tk) {
+                    match self.engine.fix(u as u32, g) {
                         Ok(f) => out.push(f),
                         Err(_) => self.stats.no_fix += 1,
                     }
@@ -219,10 +241,8 @@ impl Scheduler {
             }
             k += 1;
             if !any {
-                // No UAV is active now, and none becomes active before the next input: skip to
-                // the first grid time at or after `limit`.
-                let jump = (limit * self.rate_hz).floor() as i64;
-                k = k.max(jump);
+                // No UAV is listened to now, and none is before the next input: skip to `limit`.
+                k = k.max((limit * self.rate_hz).floor() as i64);
             }
         }
         self.next_k = Some(k);

@@ -28,9 +28,9 @@ fn fix_from_row(r: &SqliteRow) -> Result<FixRecord, sqlx::Error> {
 }
 
 impl Store {
-    /// Every declared node, by name.
+    /// Every declared node, in declaration order (the order engines index them).
     pub async fn nodes(&self) -> Result<Vec<NodeRecord>, StorageError> {
-        let rows = sqlx::query("SELECT name, x, y, z, p0_dbm, gamma, moving FROM nodes ORDER BY name")
+        let rows = sqlx::query("SELECT name, x, y, z, p0_dbm, gamma, moving FROM nodes ORDER BY id")
             .fetch_all(self.pool())
             .await?;
         rows.iter()

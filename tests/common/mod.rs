@@ -28,7 +28,8 @@ pub fn synth_trace(uavs: usize, nodes: usize, rate_hz: f64, duration_s: f64, see
             }
         })
         .collect();
-    let mut tr = Trace { nodes: node_specs.clone(), uavs: (0..uavs).map(|i| format!("uav{i}")).collect(), ..Default::default() };
+    let mut tr =
+        Trace { nodes: node_specs.clone(), uavs: (0..uavs).map(|i| format!("uav{i}")).collect(), ..Default::default() };
     let steps = (duration_s * rate_hz) as usize;
     let mut phi = vec![0.0f64; uavs * nodes];
     let pos = |i: usize, t: f64| {
@@ -95,4 +96,3 @@ pub fn assert_shape(v: &serde_json::Value, methods: &[swarmloc::engine::MethodKi
         assert!(e["reports_per_s"].as_f64().is_some_and(|r| r > 0.0), "{m}: {e}");
     }
 }
-

@@ -86,7 +86,8 @@ fn solve_fixed_t(points: &[AllanPoint], dt_s: f64, t_corr: f64) -> (f64, f64, f6
 
 /// Fit σv, σφ and T to an Allan curve of a series sampled every `dt_s` seconds.
 pub fn fit_noise(points: &[AllanPoint], dt_s: f64) -> Result<NoiseFit, NumError> {
-    let pts: Vec<AllanPoint> = points.iter().copied().filter(|p| p.avar > 0.0 && p.avar.is_finite() && p.dof > 0).collect();
+    let pts: Vec<AllanPoint> =
+        points.iter().copied().filter(|p| p.avar > 0.0 && p.avar.is_finite() && p.dof > 0).collect();
     if pts.len() < 3 {
         return Err(NumError::TooFew { have: pts.len(), need: 3 });
     }
@@ -142,10 +143,7 @@ pub fn fit_noise(points: &[AllanPoint], dt_s: f64) -> Result<NoiseFit, NumError>
         }
         sv2 = (ay / aa).max(0.0);
         sp2 = 0.0;
-        ssr = pts
-            .iter()
-            .map(|p| p.dof as f64 * (p.avar - sv2 * dt_s / p.tau_s).powi(2) / (p.avar * p.avar))
-            .sum();
+        ssr = pts.iter().map(|p| p.dof as f64 * (p.avar - sv2 * dt_s / p.tau_s).powi(2) / (p.avar * p.avar)).sum();
     }
     let fit = NoiseFit {
         sigma_v: sv2.sqrt(),
