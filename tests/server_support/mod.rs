@@ -1,0 +1,226 @@
+//! Shared helpers of the `server_*` integration tests: a real server on `127.0.0.1:0` with a
+//! temporary database, stopped through its shutdown future; a simulated flight rebased to now;
+//! polling with a timeout instead of sleeps.
+#![allow(dead_code)]
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use swarmloc::server::{ServerConfig, run};
+use swarmloc::trace::Trace;
+use swarmloc::trace::simulate::{SimConfig, simulate};
+use tokio::sync::oneshot;
+
+pub struct TestServer {
+    pub addr: SocketAddr,
+    pub base: String,
+    pub db: PathBuf,
+    pub dir: tempfile::TempDir,
+    pub client: reqwest::Client,
+    stop: Option<oneshot::Sender<()>>,
+    task: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
+}
+
+pub fn now() -> f64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64()
+}
+
+pub fn test_config(db: PathBuf) -> ServerConfig {
+    ServerConfig { db, shards: 2, ..ServerConfig::default() }
+}
+
+impl TestServer {
+    /// Start a server on a fresh temporary database, with `tweak` applied to the configuration.
+    pub async fn start(tweak: impl FnOnce(&mut ServerConfig)) -> Self {
+        let dir = tempfile::tempdir().unwrap();
+        let db = dir.path().join("test.db");
+        Self::start_in(dir, db, tweak).await
+    }
+
+    pub async fn start_in(dir: tempfile::TempDir, db: PathBuf, tweak: impl FnOnce(&mut ServerConfig)) -> Self {
+        let mut config = test_config(db.clone());
+        tweak(&mut config);
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let addr = listener.local_addr().unwrap();
+        let (tx, rx) = oneshot::channel::<()>();
+        let task = tokio::spawn(run(config, listener, async move {
+            let _ = rx.await;
+        }));
+        let s = TestServer {
+            addr,
+            base: format!("http://{addr}"),
+            db,
+            dir,
+            client: reqwest::Client::new(),
+            stop: Some(tx),
+            task: Some(task),
+        };
+        let c = s.client.clone();
+        let url = s.url("/healthz");
+        wait_for("server health", Duration::from_secs(20), || {
+            let c = c.clone();
+            let url = url.clone();
+            async move { c.get(&url).send().await.ok().filter(|r| r.status() == 200).map(|_| ()) }
+        })
+        .await;
+        s
+    }
+
+    pub fn url(&self, path: &str) -> String {
+        format!("{}{}", self.base, path)
+    }
+
+    pub fn ws_url(&self, path: &str) -> String {
+        format!("ws://{}{}", self.addr, path)
+    }
+
+    /// Graceful stop; returns the temp dir (keeping the database) for a restart.
+    pub async fn stop(mut self) -> tempfile::TempDir {
+        self.stop.take().unwrap().send(()).unwrap();
+        let r = tokio::time::timeout(Duration::from_secs(30), self.task.take().unwrap()).await;
+        r.expect("server stops within 30 s").unwrap().unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        std::mem::replace(&mut self.dir, dir)
+    }
+
+    pub async fn post(&self, path: &str, body: &Value) -> (u16, Value) {
+        let r = self.client.post(self.url(path)).json(body).send().await.unwrap();
+        let status = r.status().as_u16();
+        let text = r.text().await.unwrap();
+        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    }
+
+    pub async fn post_raw(&self, path: &str, body: impl Into<reqwest::Body>) -> (u16, Value) {
+        let r = self
+            .client
+            .post(self.url(path))
+            .header("content-type", "application/json")
+            .body(body)
+            .send()
+            .await
+            .unwrap();
+        let status = r.status().as_u16();
+        let text = r.text().await.unwrap();
+        (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
+    }
+
+    pub async fn put_node(&self, node: &str, body: &Value) -> (u16, Value) {
+        let r = self.client.put(self.url(&format!("/api/v1/nodes/{node}"))).json(body).send().await.unwrap();
+        let status = r.status().as_u16();
+        (status, r.json().await.unwrap_or(Value::Null))
+    }
+
+    pub async fn get(&self, path: &str) -> Value {
+        let r = self.client.get(self.url(path)).send().await.unwrap();
+        assert_eq!(r.status(), 200, "GET {path}");
+        r.json().await.unwrap()
+    }
+
+    /// A scalar query on the server's database (read-only connection).
+    pub async fn db_scalar(&self, sql: &str) -> i64 {
+        db_scalar(&self.db, sql).await
+    }
+}
+
+pub async fn db_scalar(db: &std::path::Path, sql: &str) -> i64 {
+    use sqlx::ConnectOptions;
+    let mut c = sqlx::sqlite::SqliteConnectOptions::new().filename(db).read_only(true).connect().await.unwrap();
+    sqlx::query_scalar::<_, i64>(sqlx::AssertSqlSafe(sql.to_owned())).fetch_one(&mut c).await.unwrap()
+}
+
+/// Poll `f` until it gives `Some`, at most `timeout`; panics naming `what` otherwise.
+pub async fn wait_for<T, F, Fut>(what: &str, timeout: Duration, mut f: F) -> T
+where
+    F: FnMut() -> Fut,
+    Fut: Future<Output = Option<T>>,
+{
+    let start = Instant::now();
+    loop {
+        if let Some(v) = f().await {
+            return v;
+        }
+        assert!(start.elapsed() < timeout, "timed out after {timeout:?} waiting for {what}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// A simulated flight (`SimConfig::default()` shortened), every time shifted so that it ends
+/// one second before now.
+pub fn flight(uavs: usize, duration_s: f64, seed: u64) -> Trace {
+    let cfg = SimConfig { uavs, duration_s, seed, ..SimConfig::default() };
+    let mut tr = simulate(&cfg).unwrap();
+    let t_end = tr.rssi.iter().map(|r| r.t).fold(f64::MIN, f64::max);
+    let off = now() - 1.0 - t_end;
+    for r in &mut tr.rssi {
+        r.t += off;
+    }
+    for r in &mut tr.imu {
+        r.t += off;
+    }
+    for r in tr.node_track.iter_mut().chain(tr.truth.iter_mut()) {
+        r.t += off;
+    }
+    tr
+}
+
+/// Declare every node of `tr` (moving nodes with x, y, z null).
+pub async fn declare_nodes(s: &TestServer, tr: &Trace) {
+    for n in &tr.nodes {
+        let body = match n.pos {
+            Some([x, y, z]) => json!({"x": x, "y": y, "z": z, "p0_dbm": n.p0_dbm, "gamma": n.gamma}),
+            None => json!({"x": null, "y": null, "z": null, "p0_dbm": n.p0_dbm, "gamma": n.gamma}),
+        };
+        let (st, b) = s.put_node(&n.node, &body).await;
+        assert_eq!(st, 200, "{b}");
+    }
+}
+
+/// The JSON ingestion bodies of `tr` in time slices of `slice_s`: per slice, the node positions,
+/// the IMU samples and the reports of that slice, as (path, body) pairs in sending order.
+pub fn bodies(tr: &Trace, slice_s: f64) -> Vec<(String, Value)> {
+    let t0 =
+        tr.rssi.iter().map(|r| r.t).fold(f64::MAX, f64::min).min(tr.imu.iter().map(|r| r.t).fold(f64::MAX, f64::min));
+    let slice = |t: f64| ((t - t0) / slice_s).floor() as i64;
+    let last = tr
+        .rssi
+        .iter()
+        .map(|r| r.t)
+        .chain(tr.imu.iter().map(|r| r.t))
+        .chain(tr.node_track.iter().map(|r| r.t))
+        .map(slice)
+        .max()
+        .unwrap_or(0);
+    let mut out = Vec::new();
+    for k in 0..=last {
+        let mut by_node: std::collections::BTreeMap<u32, Vec<Value>> = Default::default();
+        for p in tr.node_track.iter().filter(|p| slice(p.t) == k || (k == 0 && slice(p.t) < 0)) {
+            by_node.entry(p.id).or_default().push(json!({"t": p.t, "x": p.pos[0], "y": p.pos[1], "z": p.pos[2]}));
+        }
+        for (node, positions) in by_node {
+            let name = &tr.nodes[node as usize].node;
+            out.push((format!("/api/v1/nodes/{name}/positions"), json!({"positions": positions})));
+        }
+        let imu: Vec<Value> = tr
+            .imu
+            .iter()
+            .filter(|s| slice(s.t) == k)
+            .map(|s| json!({"t": s.t, "uav": tr.uavs[s.uav as usize], "vx": s.vel[0], "vy": s.vel[1], "vz": s.vel[2], "alt": s.alt}))
+            .collect();
+        if !imu.is_empty() {
+            out.push(("/api/v1/imu".into(), json!({"imu": imu})));
+        }
+        let reports: Vec<Value> = tr
+            .rssi
+            .iter()
+            .filter(|r| slice(r.t) == k)
+            .map(|r| json!({"t": r.t, "uav": tr.uavs[r.uav as usize], "node": tr.nodes[r.node as usize].node, "rssi_dbm": r.rssi_dbm}))
+            .collect();
+        if !reports.is_empty() {
+            out.push(("/api/v1/reports".into(), json!({"reports": reports})));
+        }
+    }
+    out
+}
