@@ -1,0 +1,113 @@
+//! The live WebSocket under pressure, the `uav` filter, WGS84 output, retention, shutdown.
+
+mod server_support;
+
+use std::time::Duration;
+
+use futures_util::StreamExt;
+use serde_json::{Value, json};
+use server_support::*;
+use swarmloc::model::Origin;
+use tokio_tungstenite::tungstenite::Message;
+use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
+
+async fn next_json(
+    ws: &mut tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>,
+) -> Value {
+    loop {
+        let m = tokio::time::timeout(Duration::from_secs(60), ws.next()).await.expect("a live frame").unwrap().unwrap();
+        if let Message::Text(t) = m {
+            return serde_json::from_str(&t).unwrap();
+        }
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lagging_client_is_told_and_resynced_and_never_stalls_the_others() {
+    // A broadcast buffer of 1: every burst of fixes makes a client lag.
+    let origin = Origin { lat: 52.2297, lon: 21.0122, alt: 100.0 };
+    let s = TestServer::start(|c| {
+        c.reorder_window_s = 2.0;
+        c.live_buffer = 1;
+        c.origin = Some(origin);
+    })
+    .await;
+    let tr = flight(2, 20.0, 9);
+    declare_nodes(&s, &tr).await;
+    let (mut reader, _) = tokio_tungstenite::connect_async(s.ws_url("/api/v1/live")).await.unwrap();
+    // This one never reads.
+    let (_stalled, _) = tokio_tungstenite::connect_async(s.ws_url("/api/v1/live")).await.unwrap();
+    let only = tr.uavs[1].clone();
+    let (mut filtered, _) =
+        tokio_tungstenite::connect_async(s.ws_url(&format!("/api/v1/live?uav={only}"))).await.unwrap();
+    for (path, body) in bodies(&tr, 0.5) {
+        let (st, b) = s.post(&path, &body).await;
+        assert_eq!(st, 200, "{b}");
+    }
+    let t_end = tr.rssi.iter().map(|r| r.t).fold(f64::MIN, f64::max);
+    let mut frames: Vec<Value> = Vec::new();
+    let mut last_t = 0.0f64;
+    while last_t < t_end - 1.5 {
+        let v = next_json(&mut reader).await;
+        match v["type"].as_str() {
+            Some("lagged") => assert!(v["missed"].as_u64().unwrap() > 0, "{v}"),
+            Some("fix") => {
+                assert!(v["lat"].as_f64().is_some_and(|l| (l - origin.lat).abs() < 0.01), "WGS84 with an origin: {v}");
+                assert!(v["lon"].as_f64().is_some() && v["alt"].as_f64().is_some());
+                last_t = last_t.max(v["t"].as_f64().unwrap());
+            }
+            _ => panic!("unexpected frame {v}"),
+        }
+        frames.push(v);
+    }
+    let lags: Vec<usize> = (0..frames.len()).filter(|&i| frames[i]["type"] == "lagged").collect();
+    assert!(!lags.is_empty(), "with a buffer of 1 the reader must have lagged");
+    // Each notice is followed by the resync: the latest fix of every UAV known, one per UAV.
+    let full_resync = lags.iter().any(|&i| {
+        frames.len() > i + 2
+            && frames[i + 1]["type"] == "fix"
+            && frames[i + 2]["type"] == "fix"
+            && frames[i + 1]["uav"] != frames[i + 2]["uav"]
+    });
+    assert!(full_resync, "a lagged notice followed by the latest fix of both UAVs");
+    // The filtered client only ever sees its UAV.
+    for _ in 0..5 {
+        let v = next_json(&mut filtered).await;
+        if v["type"] == "fix" {
+            assert_eq!(v["uav"], only.as_str());
+        }
+    }
+    // Shutdown closes live sockets with 1001 (going away).
+    s.stop().await;
+    let close = loop {
+        match reader.next().await {
+            Some(Ok(Message::Close(c))) => break c,
+            Some(Ok(_)) => continue,
+            other => panic!("expected a close frame, got {other:?}"),
+        }
+    };
+    assert_eq!(close.map(|c| c.code), Some(CloseCode::Away));
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn retention_deletes_old_raw_rows_and_keeps_fixes() {
+    let s = TestServer::start(|c| c.retention_s = 2.0).await;
+    let (st, _) = s.put_node("gs-a", &json!({"x": 0, "y": 0, "z": 1})).await;
+    assert_eq!(st, 200);
+    let t = now() - 1.0;
+    let reports: Vec<Value> =
+        (0..50).map(|i| json!({"t": t + i as f64 * 1e-3, "uav": "u", "node": "gs-a", "rssi_dbm": -60})).collect();
+    let (st, b) = s.post("/api/v1/reports", &json!({"reports": reports})).await;
+    assert_eq!(st, 200, "{b}");
+    let imu = json!({"imu": [{"t": t, "uav": "u", "vx": 0, "vy": 0, "vz": 0, "alt": null}]});
+    assert_eq!(s.post("/api/v1/imu", &imu).await.0, 200);
+    assert!(s.db_scalar("SELECT COUNT(*) FROM rssi").await > 0);
+    let s2 = &s;
+    wait_for("retention to delete reports older than 2 s", Duration::from_secs(20), || async {
+        (s2.db_scalar("SELECT COUNT(*) FROM rssi").await == 0 && s2.db_scalar("SELECT COUNT(*) FROM imu").await == 0)
+            .then_some(())
+    })
+    .await;
+    assert_eq!(s.db_scalar("SELECT COUNT(*) FROM nodes").await, 1, "nodes are kept");
+    s.stop().await;
+}
