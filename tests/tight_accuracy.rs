@@ -3,4 +3,3 @@
 mod tight_support;
 
 use tight_support::*;
-
