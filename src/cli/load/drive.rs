@@ -1,0 +1,282 @@
+//! Open-loop driving of a server: a dispatcher releases each batch of the [`Swarm`] at its due
+//! time into a bounded queue served by `concurrency` workers (HTTP requests on a shared
+//! keep-alive pool, or one ingest WebSocket each). When every worker is busy and the queue is
+//! full the dispatcher waits — and counts that batch late — rather than silently slowing the
+//! offered rate: the report then says the generator did not keep up.
+
+use std::collections::BTreeMap;
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use futures_util::{SinkExt, StreamExt};
+use tokio::sync::mpsc;
+use tokio_tungstenite::tungstenite::Message;
+
+use super::live::Departures;
+use super::report::Samples;
+use super::swarm::{Batch, Kind, Swarm, unix_now};
+
+/// How batches travel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Transport {
+    /// One POST per batch (`/api/v1/reports`, `/api/v1/imu`, `/api/v1/nodes/{node}/positions`).
+    Http,
+    /// Frames on `/api/v1/ingest`, one socket per worker, one frame in flight per socket.
+    Ws,
+}
+
+/// Where and how to drive.
+#[derive(Debug, Clone)]
+pub struct Target {
+    /// `http://host:port` (no trailing slash).
+    pub base: String,
+    pub token: Option<String>,
+    pub transport: Transport,
+    pub concurrency: usize,
+}
+
+impl Target {
+    pub fn ws_url(&self, path: &str) -> String {
+        let base = self.base.replacen("https://", "wss://", 1).replacen("http://", "ws://", 1);
+        match &self.token {
+            Some(t) => format!("{base}{path}?token={t}"),
+            None => format!("{base}{path}"),
+        }
+    }
+
+    fn http_url(&self, kind: &Kind) -> String {
+        match kind {
+            Kind::Reports => format!("{}/api/v1/reports", self.base),
+            Kind::Imu => format!("{}/api/v1/imu", self.base),
+            Kind::Positions { node } => format!("{}/api/v1/nodes/{node}/positions", self.base),
+        }
+    }
+}
+
+/// Counters the workers fill in.
+#[derive(Debug, Default)]
+pub struct SendStats {
+    pub reports_sent: u64,
+    pub reports_accepted: u64,
+    pub side_sent: u64,
+    pub ack: Samples,
+    pub lag: Samples,
+    pub late: u64,
+    pub batches: u64,
+    pub errors: BTreeMap<String, u64>,
+    pub first_due: Option<Instant>,
+    pub last_done: Option<Instant>,
+}
+
+impl SendStats {
+    fn error(&mut self, kind: &Kind, what: String) {
+        *self.errors.entry(format!("{} {what}", kind.key())).or_default() += 1;
+    }
+}
+
+struct Job {
+    batch: Batch,
+    due: Instant,
+}
+
+/// Shared between the dispatcher, the workers and the caller.
+#[derive(Clone)]
+pub struct Shared {
+    pub stats: Arc<Mutex<SendStats>>,
+    pub departures: Arc<Mutex<Departures>>,
+}
+
+/// Drive `target` with `swarm` until the next batch would be due after `until` (or forever when
+/// `None`) or `stop` turns true. `progress` is called after each report batch is released with
+/// the time elapsed since the start.
+pub async fn drive(
+    mut swarm: Swarm,
+    target: &Target,
+    shared: &Shared,
+    until: Option<Instant>,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+    progress: &(dyn Fn(Duration) + Sync),
+) -> anyhow::Result<()> {
+    let workers = target.concurrency.max(1);
+    let (tx, rx) = mpsc::channel::<Job>(workers);
+    let rx = Arc::new(tokio::sync::Mutex::new(rx));
+    let client = reqwest::Client::builder()
+        .pool_max_idle_per_host(workers)
+        .tcp_nodelay(true)
+        .timeout(Duration::from_secs(30))
+        .build()?;
+    let mut handles = Vec::new();
+    for _ in 0..workers {
+        let rx = rx.clone();
+        let shared = shared.clone();
+        let target = target.clone();
+        let client = client.clone();
+        handles.push(tokio::spawn(async move {
+            match target.transport {
+                Transport::Http => http_worker(rx, &client, &target, &shared).await,
+                Transport::Ws => ws_worker(rx, &target, &shared).await,
+            }
+        }));
+    }
+    // Unix time ↔ monotonic clock, fixed once.
+    let (start, start_unix) = (Instant::now(), unix_now());
+    let at = |due_unix: f64| start + Duration::from_secs_f64((due_unix - start_unix).max(0.0));
+    let mut side = Vec::new();
+    'run: loop {
+        let batch = swarm.next(&mut side);
+        let due = at(batch.due_unix);
+        if until.is_some_and(|u| due > u) {
+            break;
+        }
+        tokio::select! {
+            _ = tokio::time::sleep_until(due.into()) => {}
+            _ = stop.changed() => break 'run,
+        }
+        for b in side.drain(..).chain(std::iter::once(batch)) {
+            let job = Job { due: at(b.due_unix), batch: b };
+            match tx.try_send(job) {
+                Ok(()) => {}
+                Err(mpsc::error::TrySendError::Full(job)) => {
+                    // Every worker busy: the offered rate is not being held. Wait; the lag of
+                    // this batch (due → sent) is booked by the worker that takes it.
+                    if tx.send(job).await.is_err() {
+                        break 'run;
+                    }
+                }
+                Err(mpsc::error::TrySendError::Closed(_)) => break 'run,
+            }
+        }
+        if let Ok(mut s) = shared.stats.lock() {
+            s.first_due.get_or_insert(due);
+        }
+        progress(start.elapsed());
+    }
+    drop(tx);
+    for h in handles {
+        let _ = h.await;
+    }
+    Ok(())
+}
+
+async fn next_job(rx: &tokio::sync::Mutex<mpsc::Receiver<Job>>) -> Option<Job> {
+    rx.lock().await.recv().await
+}
+
+/// Book the departure of a job; returns the send instant.
+fn depart(shared: &Shared, job: &Job) -> Instant {
+    let sent = Instant::now();
+    if job.batch.kind == Kind::Reports {
+        if let Ok(mut d) = shared.departures.lock() {
+            d.record(&job.batch.uav_first_t, sent);
+        }
+        if let Ok(mut s) = shared.stats.lock() {
+            s.batches += 1;
+            s.reports_sent += job.batch.n as u64;
+            let lag_ms = sent.saturating_duration_since(job.due).as_secs_f64() * 1e3;
+            s.lag.push(lag_ms);
+            s.late += u64::from(lag_ms > 10.0);
+        }
+    } else if let Ok(mut s) = shared.stats.lock() {
+        s.side_sent += job.batch.n as u64;
+    }
+    sent
+}
+
+/// Book the answer of a job: `Ok(accepted)` or `Err(status or failure)`.
+fn answer(shared: &Shared, job: &Job, sent: Instant, result: Result<u64, String>) {
+    let done = Instant::now();
+    let Ok(mut s) = shared.stats.lock() else { return };
+    s.last_done = Some(done);
+    match result {
+        Ok(n) if job.batch.kind == Kind::Reports => {
+            s.reports_accepted += n;
+            s.ack.push(done.duration_since(sent).as_secs_f64() * 1e3);
+        }
+        Ok(_) => {}
+        Err(what) => s.error(&job.batch.kind, what),
+    }
+}
+
+fn accepted_of(body: &[u8]) -> Result<u64, String> {
+    let v: serde_json::Value = serde_json::from_slice(body).map_err(|_| "200 without JSON".to_string())?;
+    v.get("accepted").and_then(|a| a.as_u64()).ok_or_else(|| "200 without accepted".to_string())
+}
+
+async fn http_worker(
+    rx: Arc<tokio::sync::Mutex<mpsc::Receiver<Job>>>,
+    client: &reqwest::Client,
+    target: &Target,
+    shared: &Shared,
+) {
+    while let Some(job) = next_job(&rx).await {
+        let body = job.batch.http_body();
+        let mut req = client.post(target.http_url(&job.batch.kind)).header("content-type", "application/json");
+        if let Some(t) = &target.token {
+            req = req.bearer_auth(t);
+        }
+        let sent = depart(shared, &job);
+        let result = match req.body(body).send().await {
+            Ok(res) if res.status().is_success() => match res.bytes().await {
+                Ok(b) => accepted_of(&b),
+                Err(_) => Err("body read failed".into()),
+            },
+            Ok(res) => Err(res.status().as_u16().to_string()),
+            Err(e) if e.is_timeout() => Err("timeout".into()),
+            Err(e) if e.is_connect() => Err("connect failed".into()),
+            Err(_) => Err("request failed".into()),
+        };
+        answer(shared, &job, sent, result);
+    }
+}
+
+type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+async fn ws_worker(rx: Arc<tokio::sync::Mutex<mpsc::Receiver<Job>>>, target: &Target, shared: &Shared) {
+    let url = target.ws_url("/api/v1/ingest");
+    let mut socket: Option<Ws> = None;
+    let mut seq: u64 = 0;
+    while let Some(job) = next_job(&rx).await {
+        if socket.is_none() {
+            socket = tokio_tungstenite::connect_async(url.as_str()).await.ok().map(|(s, _)| s);
+        }
+        let Some(ws) = socket.as_mut() else {
+            let sent = depart(shared, &job);
+            answer(shared, &job, sent, Err("ws connect failed".into()));
+            continue;
+        };
+        seq += 1;
+        let frame = job.batch.ws_frame(seq);
+        let sent = depart(shared, &job);
+        let result = ws_round_trip(ws, frame, seq).await;
+        if result.as_ref().is_err_and(|e| e.starts_with("ws closed")) {
+            socket = None;
+        }
+        answer(shared, &job, sent, result);
+    }
+    if let Some(mut ws) = socket {
+        let _ = ws.close(None).await;
+    }
+}
+
+async fn ws_round_trip(ws: &mut Ws, frame: String, seq: u64) -> Result<u64, String> {
+    ws.send(Message::Text(frame.into())).await.map_err(|_| "ws closed on send".to_string())?;
+    loop {
+        let msg = match ws.next().await {
+            Some(Ok(m)) => m,
+            _ => return Err("ws closed before ack".into()),
+        };
+        let Message::Text(text) = msg else { continue };
+        let Ok(v) = serde_json::from_str::<serde_json::Value>(text.as_str()) else {
+            return Err("ws non-JSON answer".into());
+        };
+        if v.get("ack").and_then(|a| a.as_u64()) != Some(seq) {
+            continue; // an answer to something else (e.g. a server notice)
+        }
+        if let Some(e) = v.get("error") {
+            let code = e.get("status").or_else(|| e.get("code")).map(|c| c.to_string()).unwrap_or_default();
+            return Err(format!("ws error {code}").trim_end().to_string());
+        }
+        return v.get("accepted").and_then(|a| a.as_u64()).ok_or_else(|| "ws ack without accepted".into());
+    }
+}

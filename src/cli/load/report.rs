@@ -1,0 +1,198 @@
+//! The numbers of one load run and how they are printed: latency samples and their
+//! percentiles, error counts by status, the report as a table or JSON, and the side-by-side
+//! comparison with the bare-axum ceiling.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+
+use serde::Serialize;
+
+/// Latency samples in milliseconds.
+#[derive(Debug, Default, Clone)]
+pub struct Samples(Vec<f64>);
+
+impl Samples {
+    pub fn push(&mut self, ms: f64) {
+        if ms.is_finite() {
+            self.0.push(ms);
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.0.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.0.is_empty()
+    }
+
+    /// p50, p99 and max (nearest-rank), or `None` without samples.
+    pub fn summary(&self) -> Option<Latency> {
+        if self.0.is_empty() {
+            return None;
+        }
+        let mut v = self.0.clone();
+        v.sort_by(f64::total_cmp);
+        let rank = |q: f64| v[((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1];
+        Some(Latency { count: v.len(), p50_ms: rank(0.50), p99_ms: rank(0.99), max_ms: v[v.len() - 1] })
+    }
+}
+
+/// Percentiles of one latency.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Latency {
+    pub count: usize,
+    pub p50_ms: f64,
+    pub p99_ms: f64,
+    pub max_ms: f64,
+}
+
+/// Where the resident memory figure comes from.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Memory {
+    /// Resident set size at the end of the run (bytes).
+    pub rss_bytes: u64,
+    /// Largest RSS seen while the run lasted (bytes; sampled, or the kernel's VmHWM).
+    pub peak_rss_bytes: u64,
+    /// `metrics` (`process_resident_memory_bytes`), `proc` (/proc/PID/status) or `self`.
+    pub source: String,
+}
+
+/// The report of one run against one target.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub target: String,
+    pub transport: String,
+    pub uavs: usize,
+    pub nodes: usize,
+    pub rate_hz: f64,
+    pub batch: usize,
+    pub concurrency: usize,
+    /// Wall-clock seconds from the first due batch to the last answer.
+    pub elapsed_s: f64,
+    /// Reports per second the simulated swarm schedules (UAVs × nodes × rate, less dropouts).
+    pub scheduled_reports_per_s: f64,
+    /// Reports per second actually sent.
+    pub offered_reports_per_s: f64,
+    /// Reports per second the target acknowledged (`accepted` summed over 200 answers / acks).
+    pub accepted_reports_per_s: f64,
+    pub reports_sent: u64,
+    pub reports_accepted: u64,
+    /// IMU samples and node positions sent beside the reports (not counted above).
+    pub side_items_sent: u64,
+    /// From sending a report batch to its answer.
+    pub ack: Option<Latency>,
+    /// From sending the newest report of a UAV before a live fix to receiving that fix.
+    pub report_to_fix: Option<Latency>,
+    pub fixes_received: u64,
+    /// How late batches left compared with their due time (the generator's own lag).
+    pub send_lag: Option<Latency>,
+    /// Batches sent more than 10 ms after their due time.
+    pub batches_late: u64,
+    /// True when the offered rate was not held (late batches above 1 %, or offered < 95 % of scheduled).
+    pub generator_behind: bool,
+    /// Failed requests by HTTP status (`"422"`), ack error (`"ws-error"`) or transport failure.
+    pub errors: BTreeMap<String, u64>,
+    pub memory: Option<Memory>,
+}
+
+/// Both runs of `--bare` and their ratio.
+#[derive(Debug, Clone, Serialize)]
+pub struct Comparison {
+    pub server: Report,
+    pub bare: Report,
+    /// accepted reports/s of the server ÷ that of the bare handler.
+    pub accepted_ratio: f64,
+}
+
+fn lat(l: &Option<Latency>) -> String {
+    match l {
+        Some(l) => format!("{:.1} / {:.1} / {:.1} ms (n={})", l.p50_ms, l.p99_ms, l.max_ms, l.count),
+        None => "—".into(),
+    }
+}
+
+fn mib(b: u64) -> String {
+    format!("{:.1} MiB", b as f64 / (1024.0 * 1024.0))
+}
+
+/// Rows (label, value) of one report.
+fn rows(r: &Report) -> Vec<(&'static str, String)> {
+    let mut v = vec![
+        ("target", r.target.clone()),
+        ("transport / batch / concurrency", format!("{} / {} / {}", r.transport, r.batch, r.concurrency)),
+        ("swarm", format!("{} UAVs × {} nodes at {} Hz", r.uavs, r.nodes, r.rate_hz)),
+        ("elapsed", format!("{:.1} s", r.elapsed_s)),
+        ("scheduled reports/s", format!("{:.0}", r.scheduled_reports_per_s)),
+        ("offered reports/s", format!("{:.0}", r.offered_reports_per_s)),
+        ("accepted reports/s", format!("{:.0}", r.accepted_reports_per_s)),
+        ("reports sent / accepted", format!("{} / {}", r.reports_sent, r.reports_accepted)),
+        ("ack latency p50/p99/max", lat(&r.ack)),
+        ("report→fix p50/p99/max", lat(&r.report_to_fix)),
+        ("live fixes received", r.fixes_received.to_string()),
+        ("send lag p50/p99/max", lat(&r.send_lag)),
+        ("batches >10 ms late", r.batches_late.to_string()),
+    ];
+    let errors = if r.errors.is_empty() {
+        "none".to_string()
+    } else {
+        r.errors.iter().map(|(k, n)| format!("{k}: {n}")).collect::<Vec<_>>().join(", ")
+    };
+    v.push(("errors", errors));
+    v.push((
+        "server resident memory",
+        match &r.memory {
+            Some(m) => format!("{} (peak {}, from {})", mib(m.rss_bytes), mib(m.peak_rss_bytes), m.source),
+            None => "unknown (no process_resident_memory_bytes in /metrics; pass --server-pid)".into(),
+        },
+    ));
+    v
+}
+
+/// The human-readable table of one report.
+pub fn table(r: &Report) -> String {
+    let mut s = String::new();
+    for (k, v) in rows(r) {
+        let _ = writeln!(s, "{k:<32} {v}");
+    }
+    if r.generator_behind {
+        let _ = writeln!(s, "WARNING: the generator did not hold the offered rate (late batches or offered < scheduled);");
+        let _ = writeln!(s, "         the figures above are for the rate actually offered.");
+    }
+    s
+}
+
+/// Side-by-side table of the server and the bare handler.
+pub fn comparison_table(c: &Comparison) -> String {
+    let a = rows(&c.server);
+    let b = rows(&c.bare);
+    let mut s = String::new();
+    let _ = writeln!(s, "{:<32} {:<44} {}", "", "server", "bare axum (parse + answer only)");
+    for ((k, va), (_, vb)) in a.iter().zip(b.iter()) {
+        let _ = writeln!(s, "{k:<32} {va:<44} {vb}");
+    }
+    let _ = writeln!(s, "{:<32} {:.3}", "accepted ratio server/bare", c.accepted_ratio);
+    for (name, r) in [("server", &c.server), ("bare", &c.bare)] {
+        if r.generator_behind {
+            let _ = writeln!(s, "WARNING: during the {name} run the generator did not hold the offered rate.");
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn percentiles_are_nearest_rank() {
+        let mut s = Samples::default();
+        for i in 1..=100 {
+            s.push(i as f64);
+        }
+        s.push(f64::NAN);
+        let l = s.summary().unwrap();
+        assert_eq!((l.count, l.p50_ms, l.p99_ms, l.max_ms), (100, 50.0, 99.0, 100.0));
+        assert!(Samples::default().summary().is_none());
+    }
+}

@@ -1,0 +1,347 @@
+//! A simulated swarm as a stream of API request bodies in real time: the rows of a [`Trace`]
+//! (RSSI reports, IMU samples, moving-node positions) rebased to the wall clock, looped so the
+//! stream never ends, and cut into batches (at most `batch` reports, none waiting longer than
+//! `max_wait_s`). Used by `swarmloc load` and `swarmloc demo`; JSON field names are API.md's.
+
+use std::time::{SystemTime, UNIX_EPOCH};
+
+use serde::Serialize;
+
+use crate::trace::Trace;
+
+/// What a batch carries, hence where it is posted.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Kind {
+    /// `POST /api/v1/reports` (`"reports"` on the ingest socket).
+    Reports,
+    /// `POST /api/v1/imu` (`"imu"`).
+    Imu,
+    /// `POST /api/v1/nodes/{node}/positions` (`"node"` + `"positions"`).
+    Positions { node: String },
+}
+
+impl Kind {
+    /// The JSON key of the batch's array.
+    pub fn key(&self) -> &'static str {
+        match self {
+            Kind::Reports => "reports",
+            Kind::Imu => "imu",
+            Kind::Positions { .. } => "positions",
+        }
+    }
+}
+
+/// One request's worth of data.
+#[derive(Debug, Clone)]
+pub struct Batch {
+    pub kind: Kind,
+    /// Unix time (s) at which the newest item of the batch is due: send it then, not before.
+    pub due_unix: f64,
+    /// Number of items in `items_json`.
+    pub n: usize,
+    /// The JSON array of the items, e.g. `[{"t":..,"uav":..,"node":..,"rssi_dbm":..}]`.
+    pub items_json: String,
+    /// For report batches: each UAV in the batch with the time of its oldest report in it.
+    pub uav_first_t: Vec<(u32, f64)>,
+}
+
+impl Batch {
+    /// The HTTP body: `{"<key>": [...]}`.
+    pub fn http_body(&self) -> String {
+        format!("{{\"{}\":{}}}", self.kind.key(), self.items_json)
+    }
+
+    /// The ingest WebSocket frame with sequence number `seq`.
+    pub fn ws_frame(&self, seq: u64) -> String {
+        match &self.kind {
+            Kind::Positions { node } => {
+                let node = serde_json::to_string(node).unwrap_or_else(|_| "\"\"".into());
+                format!("{{\"seq\":{seq},\"node\":{node},\"positions\":{}}}", self.items_json)
+            }
+            k => format!("{{\"seq\":{seq},\"{}\":{}}}", k.key(), self.items_json),
+        }
+    }
+}
+
+#[derive(Serialize)]
+struct WireReport<'a> {
+    t: f64,
+    uav: &'a str,
+    node: &'a str,
+    rssi_dbm: f64,
+}
+
+#[derive(Serialize)]
+struct WireImu<'a> {
+    t: f64,
+    uav: &'a str,
+    vx: f64,
+    vy: f64,
+    vz: f64,
+    alt: Option<f64>,
+}
+
+#[derive(Serialize)]
+struct WirePos {
+    t: f64,
+    x: f64,
+    y: f64,
+    z: f64,
+}
+
+/// The current Unix time in seconds.
+pub fn unix_now() -> f64 {
+    SystemTime::now().duration_since(UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
+}
+
+/// A looping, rebased view of a trace.
+#[derive(Debug)]
+pub struct Swarm {
+    trace: Trace,
+    /// unix time = trace time + `offset` + `lap` × `period`.
+    offset: f64,
+    period: f64,
+    lap: u64,
+    rssi_i: usize,
+    imu_i: usize,
+    pos_i: usize,
+    batch: usize,
+    max_wait_s: f64,
+}
+
+impl Swarm {
+    /// Rebase `trace` so that its first row is due at `start_unix`. `batch` ≥ 1 reports per
+    /// batch, `max_wait_s` the longest a report waits for its batch to fill.
+    pub fn new(mut trace: Trace, start_unix: f64, batch: usize, max_wait_s: f64) -> anyhow::Result<Self> {
+        if trace.rssi.is_empty() {
+            anyhow::bail!("the simulated trace has no RSSI reports");
+        }
+        trace.rssi.sort_by(|a, b| a.t.total_cmp(&b.t));
+        trace.imu.sort_by(|a, b| a.t.total_cmp(&b.t));
+        trace.node_track.sort_by(|a, b| a.t.total_cmp(&b.t));
+        let times = trace.rssi.iter().map(|r| r.t).chain(trace.imu.iter().map(|r| r.t));
+        let times = times.chain(trace.node_track.iter().map(|r| r.t));
+        let (t0, t1) = times.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), t| (a.min(t), b.max(t)));
+        if !(t0.is_finite() && t1.is_finite()) {
+            anyhow::bail!("the simulated trace has non-finite times");
+        }
+        let n_uav = trace.uavs.len();
+        let n_node = trace.nodes.len();
+        if let Some(r) = trace.rssi.iter().find(|r| r.uav as usize >= n_uav || r.node as usize >= n_node) {
+            anyhow::bail!("the simulated trace has a report of unknown UAV {} or node {}", r.uav, r.node);
+        }
+        // One mean report interval between the last row of a lap and the first of the next.
+        let gap = ((t1 - t0) / trace.rssi.len() as f64).clamp(1e-3, 1.0);
+        Ok(Self {
+            trace,
+            offset: start_unix - t0,
+            period: (t1 - t0) + gap,
+            lap: 0,
+            rssi_i: 0,
+            imu_i: 0,
+            pos_i: 0,
+            batch: batch.max(1),
+            max_wait_s: max_wait_s.max(0.0),
+        })
+    }
+
+    pub fn trace(&self) -> &Trace {
+        &self.trace
+    }
+
+    /// Reports per second the trace carries (its offered rate in real time).
+    pub fn report_rate(&self) -> f64 {
+        self.trace.rssi.len() as f64 / self.period
+    }
+
+    fn unix(&self, t: f64) -> f64 {
+        t + self.offset + self.lap as f64 * self.period
+    }
+
+    /// The next report batch (looping at the end of the trace), with the IMU samples and node
+    /// positions due up to its time appended to `side` (one batch per kind / node).
+    pub fn next(&mut self, side: &mut Vec<Batch>) -> Batch {
+        if self.rssi_i >= self.trace.rssi.len() {
+            // Flush the rest of this lap's IMU and positions, then start the next lap.
+            self.side_until(f64::INFINITY, side);
+            self.lap += 1;
+            self.rssi_i = 0;
+            self.imu_i = 0;
+            self.pos_i = 0;
+        }
+        let rows = &self.trace.rssi;
+        let i0 = self.rssi_i;
+        let t_limit = rows[i0].t + self.max_wait_s;
+        let mut i1 = i0;
+        while i1 < rows.len() && i1 - i0 < self.batch && rows[i1].t <= t_limit {
+            i1 += 1;
+        }
+        let mut uav_first_t: Vec<(u32, f64)> = Vec::new();
+        let mut wire = Vec::with_capacity(i1 - i0);
+        for r in &rows[i0..i1] {
+            let t = self.unix(r.t);
+            if !uav_first_t.iter().any(|(u, _)| *u == r.uav) {
+                uav_first_t.push((r.uav, t));
+            }
+            wire.push(WireReport {
+                t,
+                uav: &self.trace.uavs[r.uav as usize],
+                node: &self.trace.nodes[r.node as usize].node,
+                rssi_dbm: r.rssi_dbm,
+            });
+        }
+        let items_json = serde_json::to_string(&wire).unwrap_or_default();
+        let due_unix = self.unix(rows[i1 - 1].t);
+        self.rssi_i = i1;
+        self.side_until(rows[i1 - 1].t, side);
+        Batch { kind: Kind::Reports, due_unix, n: i1 - i0, items_json, uav_first_t }
+    }
+
+    /// IMU and node-position rows with trace time ≤ `t_end`, as batches.
+    fn side_until(&mut self, t_end: f64, side: &mut Vec<Batch>) {
+        let imu = &self.trace.imu;
+        let i0 = self.imu_i;
+        let mut i1 = i0;
+        while i1 < imu.len() && imu[i1].t <= t_end {
+            i1 += 1;
+        }
+        if i1 > i0 {
+            let wire: Vec<WireImu> = imu[i0..i1]
+                .iter()
+                .filter_map(|r| {
+                    let uav = self.trace.uavs.get(r.uav as usize)?;
+                    Some(WireImu { t: self.unix(r.t), uav, vx: r.vel[0], vy: r.vel[1], vz: r.vel[2], alt: r.alt })
+                })
+                .collect();
+            side.push(Batch {
+                kind: Kind::Imu,
+                due_unix: self.unix(imu[i1 - 1].t),
+                n: wire.len(),
+                items_json: serde_json::to_string(&wire).unwrap_or_default(),
+                uav_first_t: Vec::new(),
+            });
+            self.imu_i = i1;
+        }
+        let track = &self.trace.node_track;
+        let p0 = self.pos_i;
+        let mut p1 = p0;
+        while p1 < track.len() && track[p1].t <= t_end {
+            p1 += 1;
+        }
+        for (ix, spec) in self.trace.nodes.iter().enumerate() {
+            let wire: Vec<WirePos> = track[p0..p1]
+                .iter()
+                .filter(|r| r.id as usize == ix)
+                .map(|r| WirePos { t: self.unix(r.t), x: r.pos[0], y: r.pos[1], z: r.pos[2] })
+                .collect();
+            if let Some(last) = wire.last() {
+                side.push(Batch {
+                    kind: Kind::Positions { node: spec.node.clone() },
+                    due_unix: last.t,
+                    n: wire.len(),
+                    items_json: serde_json::to_string(&wire).unwrap_or_default(),
+                    uav_first_t: Vec::new(),
+                });
+            }
+        }
+        self.pos_i = p1;
+    }
+}
+
+/// The `PUT /api/v1/nodes/{node}` body of every node of the trace: fixed nodes with their
+/// position, moving nodes (those with a track) with `x, y, z: null`.
+pub fn node_bodies(trace: &Trace) -> Vec<(String, serde_json::Value)> {
+    trace
+        .nodes
+        .iter()
+        .map(|n| {
+            let (x, y, z) = match n.pos {
+                Some([x, y, z]) => (Some(x), Some(y), Some(z)),
+                None => (None, None, None),
+            };
+            let body = serde_json::json!({"x": x, "y": y, "z": z, "p0_dbm": n.p0_dbm, "gamma": n.gamma});
+            (n.node.clone(), body)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+    use crate::model::NodeSpec;
+    use crate::trace::{ImuRow, PosRow, RssiRow};
+
+    /// A small hand-made trace: `uavs` UAVs heard by 3 nodes (node 2 moving) at 10 Hz for `secs`.
+    pub(crate) fn tiny_trace(uavs: u32, secs: u32) -> Trace {
+        let mut t = Trace {
+            nodes: vec![
+                NodeSpec { node: "a".into(), pos: Some([0.0, 0.0, 0.0]), p0_dbm: Some(-40.0), gamma: Some(2.0) },
+                NodeSpec { node: "b".into(), pos: Some([50.0, 0.0, 0.0]), p0_dbm: None, gamma: None },
+                NodeSpec { node: "m".into(), pos: None, p0_dbm: None, gamma: None },
+            ],
+            uavs: (0..uavs).map(|k| format!("uav-{}", k + 1)).collect(),
+            ..Trace::default()
+        };
+        for step in 0..secs * 10 {
+            let time = 100.0 + step as f64 / 10.0;
+            for u in 0..uavs {
+                for n in 0..3 {
+                    t.rssi.push(RssiRow { t: time + 0.001 * n as f64, uav: u, node: n, rssi_dbm: -60.0 });
+                }
+                t.imu.push(ImuRow { t: time, uav: u, vel: [1.0, 0.0, 0.0], alt: Some(10.0) });
+            }
+            t.node_track.push(PosRow { t: time, id: 2, pos: [0.0, time, 0.0] });
+        }
+        t
+    }
+
+    #[test]
+    fn batches_cover_every_report_in_order_and_loop() {
+        let trace = tiny_trace(2, 3); // 30 steps × 2 UAVs × 3 nodes = 180 reports
+        let mut s = Swarm::new(trace, 1000.0, 50, 10.0).unwrap();
+        let mut side = Vec::new();
+        let mut n = 0;
+        let mut last_due = f64::NEG_INFINITY;
+        while n < 180 {
+            let b = s.next(&mut side);
+            assert!(b.n <= 50 && b.n > 0);
+            assert!(b.due_unix >= last_due);
+            last_due = b.due_unix;
+            let v: serde_json::Value = serde_json::from_str(&b.http_body()).unwrap();
+            assert_eq!(v["reports"].as_array().unwrap().len(), b.n);
+            assert_eq!(v["reports"][0]["uav"].as_str().unwrap().len(), 5);
+            n += b.n;
+        }
+        assert_eq!(n, 180);
+        assert!((1000.0..1003.1).contains(&last_due), "rebased to start at 1000: {last_due}");
+        let imu: usize = side.iter().filter(|b| b.kind == Kind::Imu).map(|b| b.n).sum();
+        assert_eq!(imu, 60, "every IMU row of the lap is sent");
+        let pos: usize = side.iter().filter(|b| matches!(b.kind, Kind::Positions { .. })).map(|b| b.n).sum();
+        assert_eq!(pos, 30, "every node position of the lap is sent");
+        // The next lap continues after the first, later in time.
+        let b = s.next(&mut side);
+        assert!(b.due_unix > last_due, "lap 2 {} after lap 1 {}", b.due_unix, last_due);
+        assert!(b.due_unix < last_due + 0.2);
+    }
+
+    #[test]
+    fn max_wait_cuts_batches_at_low_rates() {
+        let trace = tiny_trace(1, 2);
+        let mut s = Swarm::new(trace, 0.0, 500, 0.1).unwrap();
+        let b = s.next(&mut Vec::new());
+        // Reports at 0.0, 0.001, 0.002 then 0.1, .. : 0.1 is within the 0.1 s wait of the first.
+        assert_eq!(b.n, 6);
+        let frame: serde_json::Value = serde_json::from_str(&b.ws_frame(7)).unwrap();
+        assert_eq!(frame["seq"], 7);
+        assert_eq!(frame["reports"].as_array().unwrap().len(), 6);
+        assert_eq!(b.uav_first_t, vec![(0, 0.0)]);
+    }
+
+    #[test]
+    fn nodes_register_with_null_position_when_moving() {
+        let bodies = node_bodies(&tiny_trace(1, 1));
+        assert_eq!(bodies[0].1["x"], 0.0);
+        assert_eq!(bodies[0].1["gamma"], 2.0);
+        assert!(bodies[2].1["x"].is_null() && bodies[2].1["z"].is_null());
+    }
+}
