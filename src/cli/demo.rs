@@ -1,11 +1,187 @@
-//! `swarmloc demo`. (Skeleton: to be written.)
+//! `swarmloc demo`: the server in-process on a bound listener (SQLite in a temporary file unless
+//! `--db`), its nodes registered and a simulated swarm — several UAVs, a moving reference node
+//! with its positions posted, IMU — driven over real HTTP in real time until Ctrl-C, with the
+//! trace looped and its times rebased to now. Prints the URL of the live map on stdout.
 
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::Context;
 use clap::Args;
 
-/// Options of `swarmloc demo`.
-#[derive(Debug, Args)]
-pub struct DemoArgs {}
+use super::load::drive::{self, SendStats, Shared, Target, Transport};
+use super::load::live::Departures;
+use super::load::sim::{self, SwarmSpec};
+use super::load::swarm::{Swarm, unix_now};
 
-pub fn run(_args: DemoArgs) -> anyhow::Result<()> {
-    anyhow::bail!("`swarmloc demo` is not yet available")
+/// Options of `swarmloc demo`.
+#[derive(Debug, Clone, Args)]
+pub struct DemoArgs {
+    /// Address to serve on (the printed URL uses 127.0.0.1 for an unspecified address).
+    #[arg(long, env = "SWARMLOC_BIND", default_value = "127.0.0.1:8080")]
+    pub bind: String,
+    /// SQLite database file; a temporary file (deleted on exit) when not given.
+    #[arg(long, env = "SWARMLOC_DB")]
+    pub db: Option<PathBuf>,
+    /// Number of simulated UAVs.
+    #[arg(long, env = "SWARMLOC_UAVS", default_value_t = 4)]
+    pub uavs: usize,
+    /// Number of reference nodes (one of them moves).
+    #[arg(long, env = "SWARMLOC_NODES", default_value_t = 6)]
+    pub nodes: usize,
+    /// Reports per second of each UAV–node link.
+    #[arg(long, env = "SWARMLOC_RATE", default_value_t = 10.0)]
+    pub rate: f64,
+    /// Seed of the simulated swarm.
+    #[arg(long, env = "SWARMLOC_SEED", default_value_t = 1)]
+    pub seed: u64,
+    /// Seconds of flight to simulate; the demo loops over it.
+    #[arg(long, env = "SWARMLOC_SIM_SECONDS", default_value_t = 120.0)]
+    pub sim_seconds: f64,
+}
+
+/// A database file that is removed (with its WAL and shared-memory files) when dropped.
+struct TempDb(PathBuf);
+
+impl TempDb {
+    fn new() -> Self {
+        let name = format!("swarmloc-demo-{}-{}.sqlite", std::process::id(), unix_now() as u64);
+        Self(std::env::temp_dir().join(name))
+    }
+}
+
+impl Drop for TempDb {
+    fn drop(&mut self) {
+        for suffix in ["", "-wal", "-shm", "-journal"] {
+            let mut p = self.0.clone().into_os_string();
+            p.push(suffix);
+            let _ = std::fs::remove_file(PathBuf::from(p));
+        }
+    }
+}
+
+pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+    let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
+    rt.block_on(run_async(args))
+}
+
+/// The URL a browser on this machine opens for a server bound at `addr`.
+pub fn page_url(addr: SocketAddr) -> String {
+    let host = if addr.ip().is_unspecified() { "127.0.0.1".to_string() } else { addr.ip().to_string() };
+    let host = if host.contains(':') { format!("[{host}]") } else { host };
+    format!("http://{host}:{}/", addr.port())
+}
+
+async fn run_async(args: DemoArgs) -> anyhow::Result<()> {
+    let spec = SwarmSpec {
+        uavs: args.uavs,
+        nodes: args.nodes,
+        rate_hz: args.rate,
+        duration_s: args.sim_seconds,
+        seed: args.seed,
+    };
+    let trace = tokio::task::spawn_blocking(move || sim::simulated_trace(&spec)).await??;
+    let listener = tokio::net::TcpListener::bind(&args.bind)
+        .await
+        .with_context(|| format!("binding --bind {}", args.bind))?;
+    let addr = listener.local_addr()?;
+    let temp = args.db.is_none().then(TempDb::new);
+    let db = args.db.clone().or_else(|| temp.as_ref().map(|t| t.0.clone())).context("no database path")?;
+    let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
+    let server = tokio::spawn(start_server(addr, db.clone(), listener, async move {
+        let _ = server_stopped.await;
+    }));
+    let base = format!("http://127.0.0.1:{}", addr.port());
+    let base = if addr.ip().is_loopback() || addr.ip().is_unspecified() { base } else { format!("http://{addr}") };
+    let client = reqwest::Client::new();
+    wait_healthy(&client, &base, &server).await?;
+    super::load::register_nodes(&client, &base, None, &trace).await?;
+    println!("swarmloc demo: {} UAVs, {} nodes at {} Hz; database {}", args.uavs, args.nodes, args.rate, db.display());
+    println!("open {}", page_url(addr));
+
+    let target = Target { base, token: None, transport: Transport::Http, concurrency: 2 };
+    let shared = Shared {
+        stats: Arc::new(Mutex::new(SendStats::default())),
+        departures: Arc::new(Mutex::new(Departures::new(trace.uavs.len()))),
+    };
+    let (stop_tx, stop_rx) = tokio::sync::watch::channel(false);
+    let swarm = Swarm::new(trace, unix_now(), 500, 0.1)?;
+    let driver = {
+        let shared = shared.clone();
+        tokio::spawn(async move { drive::drive(swarm, &target, &shared, None, stop_rx, &|_| {}).await })
+    };
+    let errors = tokio::spawn(report_errors(shared.clone()));
+    tokio::select! {
+        r = tokio::signal::ctrl_c() => r.context("waiting for Ctrl-C")?,
+        r = sigterm() => r?,
+    }
+    eprintln!("stopping: draining the swarm, then the server");
+    let _ = stop_tx.send(true);
+    errors.abort();
+    driver.await.context("the swarm driver panicked")??;
+    let _ = stop_server.send(());
+    server.await.context("the server task panicked")??;
+    drop(temp);
+    Ok(())
+}
+
+async fn sigterm() -> anyhow::Result<()> {
+    #[cfg(unix)]
+    {
+        let mut s = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())?;
+        s.recv().await;
+        Ok(())
+    }
+    #[cfg(not(unix))]
+    std::future::pending().await
+}
+
+/// Start the server of `crate::server` on `listener` with the database at `db`.
+async fn start_server(
+    _addr: SocketAddr,
+    _db: PathBuf,
+    _listener: tokio::net::TcpListener,
+    _shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    anyhow::bail!("the server (`crate::server::run`) has not landed yet")
+}
+
+/// Wait until `GET /healthz` answers 200 (at most 30 s), or the server task ends with an error.
+async fn wait_healthy(
+    client: &reqwest::Client,
+    base: &str,
+    server: &tokio::task::JoinHandle<anyhow::Result<()>>,
+) -> anyhow::Result<()> {
+    let url = format!("{base}/healthz");
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
+    loop {
+        if server.is_finished() {
+            anyhow::bail!("the server stopped before it became healthy");
+        }
+        if let Ok(r) = client.get(&url).send().await
+            && r.status().is_success()
+        {
+            return Ok(());
+        }
+        if tokio::time::Instant::now() > deadline {
+            anyhow::bail!("{url} did not answer 200 within 30 s");
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
+/// Every 5 s, log the requests that failed since the last time (a demo should show none).
+async fn report_errors(shared: Shared) {
+    let mut seen = 0u64;
+    loop {
+        tokio::time::sleep(Duration::from_secs(5)).await;
+        let Ok(s) = shared.stats.lock() else { return };
+        let total: u64 = s.errors.values().sum();
+        if total > seen {
+            tracing::warn!(errors = ?s.errors, "some demo requests failed");
+            seen = total;
+        }
+    }
 }

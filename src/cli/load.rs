@@ -99,14 +99,14 @@ async fn run_async(args: LoadArgs) -> anyhow::Result<()> {
     };
     let trace = tokio::task::spawn_blocking(move || sim::simulated_trace(&spec)).await??;
     let server = match &args.url {
-        Some(url) => Some(run_one(url.trim_end_matches('/'), trace.clone(), &args, args.server_pid).await?),
+        Some(url) => Some(measure(url.trim_end_matches('/'), trace.clone(), &args, args.server_pid).await?),
         None => None,
     };
     let bare = if args.bare {
         let b = bare::BareServer::start(2)?;
         let mut plain = args.clone();
         plain.token = None;
-        let mut r = run_one(&b.url(), trace, &plain, Some(std::process::id())).await?;
+        let mut r = measure(&b.url(), trace, &plain, Some(std::process::id())).await?;
         drop(b);
         r.target = format!("bare axum at {}", r.target);
         if let Some(m) = &mut r.memory {
@@ -162,8 +162,9 @@ pub async fn register_nodes(
     Ok(())
 }
 
-/// One run of the generator against `base`.
-async fn run_one(
+/// One run of the generator against `base` (the server must be up): register the nodes,
+/// subscribe to the live stream, drive for `--duration`, and collect the report.
+pub async fn measure(
     base: &str,
     trace: crate::trace::Trace,
     args: &LoadArgs,

@@ -1,0 +1,126 @@
+// Headless-Chromium test of the live map: `node map.test.mjs URL SCREENSHOT.png` against a
+// running `swarmloc demo`. Checks that node and UAV markers appear, that UAVs move (their DOM
+// mirror changes between two reads), that picking a UAV on the map loads its stored track and
+// altitude plot, and that the page logs no console error. Prints "N passed, N failed".
+
+import fs from 'node:fs';
+import os from 'node:os';
+import path from 'node:path';
+import { chromium } from 'playwright-core';
+
+const [url, shot] = process.argv.slice(2);
+if (!url || !shot) {
+  console.error('usage: node map.test.mjs URL SCREENSHOT.png');
+  process.exit(2);
+}
+
+const results = [];
+async function check(name, fn) {
+  try {
+    await fn();
+    results.push([name, true]);
+    console.log(`ok   ${name}`);
+  } catch (e) {
+    results.push([name, false]);
+    console.log(`FAIL ${name}: ${e.message || e}`);
+  }
+}
+
+const profile = fs.mkdtempSync(path.join(os.tmpdir(), 'swarmloc-chromium-'));
+const context = await chromium.launchPersistentContext(profile, {
+  executablePath: process.env.CHROMIUM || '/usr/bin/chromium',
+  headless: true,
+  viewport: { width: 1400, height: 860 },
+  args: ['--headless', '--no-sandbox', '--disable-gpu', '--disable-quic', '--no-first-run',
+    '--disable-background-networking', '--disable-component-update', '--disable-sync'],
+});
+const consoleErrors = [];
+const page = context.pages()[0] || await context.newPage();
+page.on('console', (m) => { if (m.type() === 'error') consoleErrors.push(m.text()); });
+page.on('pageerror', (e) => consoleErrors.push(`uncaught: ${e.message}`));
+
+const T = 30000;
+try {
+  await page.goto(url, { waitUntil: 'load' });
+
+  await check('node markers appear (GET /api/v1/nodes)', async () => {
+    await page.waitForFunction(() => document.querySelectorAll('#node-list tr[data-node]').length >= 3, null, { timeout: T });
+  });
+
+  await check('the live stream connects', async () => {
+    await page.waitForSelector('#conn[data-state="open"]', { timeout: T });
+  });
+
+  let first = {};
+  await check('UAV markers appear with finite positions', async () => {
+    await page.waitForFunction(() => document.querySelectorAll('#uav-list tr[data-uav]').length >= 2, null, { timeout: T });
+    first = await page.$$eval('#uav-list tr[data-uav]', (rows) => Object.fromEntries(
+      rows.map((r) => [r.dataset.uav, [Number(r.dataset.x), Number(r.dataset.y), Number(r.dataset.t)]])));
+    for (const [uav, [x, y, t]] of Object.entries(first)) {
+      if (![x, y, t].every(Number.isFinite)) throw new Error(`${uav} has position ${x}, ${y} at ${t}`);
+    }
+  });
+
+  await check('UAVs move: a later DOM read has newer fixes at other positions', async () => {
+    await page.waitForFunction((before) => {
+      const rows = [...document.querySelectorAll('#uav-list tr[data-uav]')];
+      const moved = rows.filter((r) => {
+        const b = before[r.dataset.uav];
+        return b && Number(r.dataset.t) >= b[2] + 2
+          && Math.hypot(Number(r.dataset.x) - b[0], Number(r.dataset.y) - b[1]) > 0.5;
+      });
+      return moved.length >= Math.min(2, Object.keys(before).length);
+    }, first, { timeout: T, polling: 500 });
+  });
+
+  let picked = null;
+  await check('clicking a UAV marker on the map selects it', async () => {
+    const box = await page.locator('#map').boundingBox();
+    // The marker of the first UAV whose mirrored screen position is inside the map.
+    const rows = await page.$$eval('#uav-list tr[data-uav]', (rs) => rs.map((r) => ({
+      uav: r.dataset.uav, sx: Number(r.dataset.sx), sy: Number(r.dataset.sy),
+    })));
+    const target = rows.find((r) => r.sx > 20 && r.sy > 20 && r.sx < box.width - 20 && r.sy < box.height - 20);
+    if (!target) throw new Error(`no UAV marker inside the map: ${JSON.stringify(rows)}`);
+    // Read the position and click in one go, before the UAV moves on.
+    const pos = await page.$eval(`#uav-list tr[data-uav="${target.uav}"]`, (r) => [Number(r.dataset.sx), Number(r.dataset.sy)]);
+    await page.mouse.click(box.x + pos[0], box.y + pos[1]);
+    await page.waitForFunction((u) => document.querySelector('#selected').dataset.uav === u, target.uav, { timeout: 5000 });
+    picked = target.uav;
+  });
+
+  await check('the selected UAV shows its stored track and altitude plot', async () => {
+    if (!picked) {
+      // Fall back to the list, so that the track is still checked.
+      picked = await page.$eval('#uav-list tr[data-uav]', (r) => r.dataset.uav);
+      await page.click(`#uav-list tr[data-uav="${picked}"]`);
+    }
+    await page.waitForFunction(() => {
+      const info = document.querySelector('#track-info');
+      return info.dataset.loaded === 'true' && Number(info.dataset.points) >= 5
+        && Number(document.querySelector('#alt-plot').dataset.points) >= 5;
+    }, null, { timeout: T });
+    const visible = await page.isVisible('#alt-plot');
+    if (!visible) throw new Error('the altitude plot is hidden');
+  });
+
+  await check('node status shows report rates', async () => {
+    await page.waitForFunction(() => [...document.querySelectorAll('#node-list tr[data-node]')]
+      .some((r) => r.children[2].textContent !== 'never'), null, { timeout: T });
+  });
+
+  fs.mkdirSync(path.dirname(shot), { recursive: true });
+  await page.screenshot({ path: shot });
+  console.log(`screenshot: ${shot}`);
+
+  await check('no console errors', async () => {
+    if (consoleErrors.length) throw new Error(consoleErrors.join(' | '));
+  });
+} finally {
+  await context.close();
+  fs.rmSync(profile, { recursive: true, force: true });
+}
+
+const failed = results.filter(([, ok]) => !ok).length;
+console.log(`${results.length - failed} passed, ${failed} failed`);
+process.exit(failed ? 1 : 0);
