@@ -83,9 +83,8 @@ async fn run_async(args: DemoArgs) -> anyhow::Result<()> {
         seed: args.seed,
     };
     let trace = tokio::task::spawn_blocking(move || sim::simulated_trace(&spec)).await??;
-    let listener = tokio::net::TcpListener::bind(&args.bind)
-        .await
-        .with_context(|| format!("binding --bind {}", args.bind))?;
+    let listener =
+        tokio::net::TcpListener::bind(&args.bind).await.with_context(|| format!("binding --bind {}", args.bind))?;
     let addr = listener.local_addr()?;
     let temp = args.db.is_none().then(TempDb::new);
     let db = args.db.clone().or_else(|| temp.as_ref().map(|t| t.0.clone())).context("no database path")?;

@@ -264,6 +264,7 @@ pub async fn measure(
         accepted_reports_per_s: s.reports_accepted as f64 / elapsed,
         reports_sent: s.reports_sent,
         reports_accepted: s.reports_accepted,
+        batches_sent: s.batches,
         side_items_sent: s.side_sent,
         ack: s.ack.summary(),
         report_to_fix: l.latency.summary(),

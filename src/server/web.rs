@@ -65,10 +65,7 @@ async fn static_file(Path(name): Path<String>) -> Response {
 
 /// `GET /` and the page's assets under `/static/`.
 pub fn router() -> Router {
-    Router::new()
-        .route("/", get(index))
-        .route("/index.html", get(index))
-        .route("/static/{name}", get(static_file))
+    Router::new().route("/", get(index)).route("/index.html", get(index)).route("/static/{name}", get(static_file))
 }
 
 #[cfg(test)]

@@ -72,9 +72,8 @@ pub async fn subscribe(
     stats: Arc<Mutex<LiveStats>>,
     mut stop: tokio::sync::watch::Receiver<bool>,
 ) -> anyhow::Result<tokio::task::JoinHandle<()>> {
-    let (ws, _) = tokio_tungstenite::connect_async(ws_url)
-        .await
-        .map_err(|e| anyhow::anyhow!("subscribing to {ws_url}: {e}"))?;
+    let (ws, _) =
+        tokio_tungstenite::connect_async(ws_url).await.map_err(|e| anyhow::anyhow!("subscribing to {ws_url}: {e}"))?;
     let (_sink, mut stream) = ws.split();
     Ok(tokio::spawn(async move {
         loop {

@@ -78,6 +78,8 @@ pub struct Report {
     pub accepted_reports_per_s: f64,
     pub reports_sent: u64,
     pub reports_accepted: u64,
+    /// Report batches (requests or frames) sent.
+    pub batches_sent: u64,
     /// IMU samples and node positions sent beside the reports (not counted above).
     pub side_items_sent: u64,
     /// From sending a report batch to its answer.
@@ -127,6 +129,7 @@ fn rows(r: &Report) -> Vec<(&'static str, String)> {
         ("offered reports/s", format!("{:.0}", r.offered_reports_per_s)),
         ("accepted reports/s", format!("{:.0}", r.accepted_reports_per_s)),
         ("reports sent / accepted", format!("{} / {}", r.reports_sent, r.reports_accepted)),
+        ("report batches sent", r.batches_sent.to_string()),
         ("ack latency p50/p99/max", lat(&r.ack)),
         ("report→fix p50/p99/max", lat(&r.report_to_fix)),
         ("live fixes received", r.fixes_received.to_string()),
@@ -156,7 +159,8 @@ pub fn table(r: &Report) -> String {
         let _ = writeln!(s, "{k:<32} {v}");
     }
     if r.generator_behind {
-        let _ = writeln!(s, "WARNING: the generator did not hold the offered rate (late batches or offered < scheduled);");
+        let _ =
+            writeln!(s, "WARNING: the generator did not hold the offered rate (late batches or offered < scheduled);");
         let _ = writeln!(s, "         the figures above are for the rate actually offered.");
     }
     s
@@ -167,7 +171,7 @@ pub fn comparison_table(c: &Comparison) -> String {
     let a = rows(&c.server);
     let b = rows(&c.bare);
     let mut s = String::new();
-    let _ = writeln!(s, "{:<32} {:<44} {}", "", "server", "bare axum (parse + answer only)");
+    let _ = writeln!(s, "{:<32} {:<44} bare axum (parse + answer only)", "", "server");
     for ((k, va), (_, vb)) in a.iter().zip(b.iter()) {
         let _ = writeln!(s, "{k:<32} {va:<44} {vb}");
     }

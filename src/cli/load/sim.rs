@@ -29,7 +29,11 @@ pub fn simulated_trace(spec: &SwarmSpec) -> anyhow::Result<Trace> {
         anyhow::bail!("a swarm needs at least 1 UAV and 3 nodes (got {} UAVs, {} nodes)", spec.uavs, spec.nodes);
     }
     if !(spec.rate_hz.is_finite() && spec.rate_hz > 0.0 && spec.duration_s.is_finite() && spec.duration_s > 0.0) {
-        anyhow::bail!("--rate and the simulated duration must be positive (got {} Hz, {} s)", spec.rate_hz, spec.duration_s);
+        anyhow::bail!(
+            "--rate and the simulated duration must be positive (got {} Hz, {} s)",
+            spec.rate_hz,
+            spec.duration_s
+        );
     }
     let mut rng = ChaCha8Rng::seed_from_u64(spec.seed);
     let noise = Normal::new(0.0, 2.0)?;
@@ -54,8 +58,14 @@ pub fn simulated_trace(spec: &SwarmSpec) -> anyhow::Result<Trace> {
             let r = rng.random_range(0.2..0.7) * ring;
             let speed = rng.random_range(3.0..8.0); // m/s
             let dir = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-            [rng.random_range(-0.2..0.2) * ring, rng.random_range(-0.2..0.2) * ring, r, dir * speed / r,
-                rng.random_range(0.0..std::f64::consts::TAU), rng.random_range(10.0..40.0)]
+            [
+                rng.random_range(-0.2..0.2) * ring,
+                rng.random_range(-0.2..0.2) * ring,
+                r,
+                dir * speed / r,
+                rng.random_range(0.0..std::f64::consts::TAU),
+                rng.random_range(10.0..40.0),
+            ]
         })
         .collect();
     let pos_of = |f: &[f64; 6], t: f64| {
@@ -70,7 +80,8 @@ pub fn simulated_trace(spec: &SwarmSpec) -> anyhow::Result<Trace> {
     };
     let steps = (spec.duration_s * spec.rate_hz).round().max(1.0) as usize;
     let dt = 1.0 / spec.rate_hz;
-    let mut trace = Trace { nodes: nodes.clone(), uavs: (1..=spec.uavs).map(|k| format!("uav-{k}")).collect(), ..Trace::default() };
+    let mut trace =
+        Trace { nodes: nodes.clone(), uavs: (1..=spec.uavs).map(|k| format!("uav-{k}")).collect(), ..Trace::default() };
     trace.rssi.reserve(steps * spec.uavs * spec.nodes);
     for s in 0..steps {
         let t = s as f64 * dt;
@@ -86,8 +97,11 @@ pub fn simulated_trace(spec: &SwarmSpec) -> anyhow::Result<Trace> {
                 trace.rssi.push(RssiRow { t: tj, uav: k as u32, node: j as u32, rssi_dbm: rssi.clamp(-129.0, 19.0) });
             }
             let v = f[2] * f[3];
-            let vel = [-v * a.sin() + vel_noise.sample(&mut rng), v * a.cos() + vel_noise.sample(&mut rng),
-                0.6 * (0.2 * t + f[4]).cos() + vel_noise.sample(&mut rng)];
+            let vel = [
+                -v * a.sin() + vel_noise.sample(&mut rng),
+                v * a.cos() + vel_noise.sample(&mut rng),
+                0.6 * (0.2 * t + f[4]).cos() + vel_noise.sample(&mut rng),
+            ];
             trace.imu.push(ImuRow { t, uav: k as u32, vel, alt: Some(p[2] + alt_noise.sample(&mut rng)) });
             trace.truth.push(PosRow { t, id: k as u32, pos: p });
         }

@@ -320,8 +320,8 @@ pub(crate) mod tests {
         assert_eq!(pos, 30, "every node position of the lap is sent");
         // The next lap continues after the first, later in time.
         let b = s.next(&mut side);
-        assert!(b.due_unix > last_due, "lap 2 {} after lap 1 {}", b.due_unix, last_due);
-        assert!(b.due_unix < last_due + 0.2);
+        let first = b.uav_first_t.iter().map(|(_, t)| *t).fold(f64::INFINITY, f64::min);
+        assert!(first > last_due && first < last_due + 0.1, "lap 2 starts {first} just after lap 1 ends {last_due}");
     }
 
     #[test]
@@ -329,11 +329,12 @@ pub(crate) mod tests {
         let trace = tiny_trace(1, 2);
         let mut s = Swarm::new(trace, 0.0, 500, 0.1).unwrap();
         let b = s.next(&mut Vec::new());
-        // Reports at 0.0, 0.001, 0.002 then 0.1, .. : 0.1 is within the 0.1 s wait of the first.
-        assert_eq!(b.n, 6);
+        // Reports at 100.0, 100.001, 100.002, then 100.1 (within the 0.1 s wait of the first),
+        // 100.101 (beyond it): 4 reports, not the 500 the batch size would allow.
+        assert_eq!(b.n, 4);
         let frame: serde_json::Value = serde_json::from_str(&b.ws_frame(7)).unwrap();
         assert_eq!(frame["seq"], 7);
-        assert_eq!(frame["reports"].as_array().unwrap().len(), 6);
+        assert_eq!(frame["reports"].as_array().unwrap().len(), 4);
         assert_eq!(b.uav_first_t, vec![(0, 0.0)]);
     }
 
