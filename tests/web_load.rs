@@ -84,5 +84,5 @@ async fn node_registration_failure_names_the_request() {
     tokio::spawn(async move { axum::serve(listener, app).await.unwrap() });
     let a = args(&[]);
     let e = load::measure(&format!("http://{addr}"), trace(&a), &a, None).await.unwrap_err().to_string();
-    assert!(e.contains("PUT") && e.contains("/api/v1/nodes/gs-1") && e.contains("403"), "{e}");
+    assert!(e.contains("PUT") && e.contains("/api/v1/nodes/gnd-01") && e.contains("403"), "{e}");
 }
