@@ -4,6 +4,9 @@
 //! Ids are interned while reading: `nodes[i]` is node `i` in every row, and the engine built from
 //! `nodes` in this order gives node `i` the same `NodeIx`. `uavs[k]` is UAV `k` (order of first
 //! appearance in `rssi.csv`).
+//!
+//! Rows keep their file order: `load` checks time order within each link (rssi), UAV (imu,
+//! truth) and node (node_track) only. `simulate` emits every table in global time order.
 
 mod csv;
 mod flight;
