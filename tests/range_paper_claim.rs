@@ -54,13 +54,14 @@ fn p80(mut e: Vec<f64>) -> f64 {
     e[(0.8 * (e.len() - 1) as f64).round() as usize]
 }
 
-/// p80 of |d̂ − d| for ls, ekf-white, ekf-colored, ekf-colored-imu (after a 10 s warm-up).
-fn run(noise: &NoiseParams, data: &[Sample]) -> [f64; 4] {
+/// p80 of |d̂ − d| for ls, ekf-white, ekf-colored, ekf-colored-imu and the extra log-range
+/// coloured EKF (after a 10 s warm-up).
+fn run(noise: &NoiseParams, data: &[Sample]) -> [f64; 5] {
     run_q(noise, data, noise.q_d.min(IMU_Q_D))
 }
 
 /// As [`run`], with `q_imu` the q_d of `ekf-colored-imu`.
-fn run_q(noise: &NoiseParams, data: &[Sample], q_imu: f64) -> [f64; 4] {
+fn run_q(noise: &NoiseParams, data: &[Sample], q_imu: f64) -> [f64; 5] {
     let ch = Channel::new(-40.0, 2.0);
     let gate = Some(FadeGate::default());
     let mut ls = LsRanging::new(1.0);
@@ -68,7 +69,8 @@ fn run_q(noise: &NoiseParams, data: &[Sample], q_imu: f64) -> [f64; 4] {
     let mut col = RangeEkfColored::new(noise, RangeParam::Distance);
     let imu_noise = NoiseParams { q_d: q_imu, ..*noise };
     let mut imu = RangeEkfColored::new(&imu_noise, RangeParam::Distance);
-    let mut errs: [Vec<f64>; 4] = Default::default();
+    let mut logr = RangeEkfColored::new(noise, RangeParam::LogDistance);
+    let mut errs: [Vec<f64>; 5] = Default::default();
     for (k, s) in data.iter().enumerate() {
         let psi = if k == 0 { 0.0 } else { data[k - 1].rate_imu * (s.t - data[k - 1].t) };
         ls.push(s.t, s.y).unwrap();
@@ -76,8 +78,9 @@ fn run_q(noise: &NoiseParams, data: &[Sample], q_imu: f64) -> [f64; 4] {
         white.step(s.t, s.y, &ch, 0.0, gate).unwrap();
         col.step(s.t, s.y, &ch, 0.0, gate).unwrap();
         imu.step(s.t, s.y, &ch, psi, gate).unwrap();
+        logr.step(s.t, s.y, &ch, 0.0, gate).unwrap();
         if s.t >= 10.0 {
-            for (e, d) in errs.iter_mut().zip([d_ls, white.range().0, col.range().0, imu.range().0]) {
+            for (e, d) in errs.iter_mut().zip([d_ls, white.range().0, col.range().0, imu.range().0, logr.range().0]) {
                 e.push((d - s.d).abs());
             }
         }
@@ -86,13 +89,13 @@ fn run_q(noise: &NoiseParams, data: &[Sample], q_imu: f64) -> [f64; 4] {
 }
 
 /// Mean p80 over 5 seeds.
-fn measure(sigma_v: f64, sigma_phi: f64, tau: f64) -> [f64; 4] {
+fn measure(sigma_v: f64, sigma_phi: f64, tau: f64) -> [f64; 5] {
     let q_d = std::env::var("RANGE_QD").ok().and_then(|v| v.parse().ok()).unwrap_or(NoiseParams::default().q_d);
     let noise = NoiseParams { sigma_v_db: sigma_v, sigma_phi_db: sigma_phi, tau_s: tau, q_d };
-    let mut acc = [0.0; 4];
+    let mut acc = [0.0; 5];
     for seed in 1..=5 {
         let r = run(&noise, &series(sigma_v, sigma_phi, tau, seed));
-        for i in 0..4 {
+        for i in 0..5 {
             acc[i] += r[i] / 5.0;
         }
     }
@@ -109,13 +112,16 @@ fn paper_claim_single_link() {
         r[0], r[1], r[2], r[3]
     );
     println!("ratios to ls: white {:.2} colored {:.2} colored-imu {:.2}", r[1] / r[0], r[2] / r[0], r[3] / r[0]);
+    println!("extra: log-range coloured EKF p80 {:.2} m", r[4]);
 }
 
 #[test]
 #[ignore = "measurement; run with --ignored --nocapture"]
 fn sweep_sigma_phi_and_tau() {
-    println!("| σφ dB | T s | ls p80 | white p80 | colored p80 | colored-imu p80 | colored/ls | imu/ls |");
-    println!("| --- | --- | --- | --- | --- | --- | --- | --- |");
+    println!(
+        "| σφ dB | T s | ls p80 | white p80 | colored p80 | colored-imu p80 | colored/ls | imu/ls | log-colored p80 |"
+    );
+    println!("| --- | --- | --- | --- | --- | --- | --- | --- | --- |");
     for sp in [1.0, 2.0, 4.0, 6.0] {
         for tau in [0.5, 2.0, 5.0, 20.0] {
             let r = measure(2.0, sp, tau);
@@ -135,16 +141,16 @@ fn sweep_sigma_phi_and_tau() {
 #[test]
 #[ignore = "measurement; run with --ignored --nocapture"]
 fn sweep_q_d() {
-    println!("| q_d m²/s | ls | white | colored | colored-imu (q_d as given) |");
+    println!("| q_d m²/s | ls | white | colored | colored-imu (q_d as given) | log-colored |");
     for q in [0.05, 0.25, 1.0, 4.0, 16.0, 64.0] {
         let noise = NoiseParams { sigma_v_db: 2.0, sigma_phi_db: 4.0, tau_s: 5.0, q_d: q };
-        let mut acc = [0.0; 4];
+        let mut acc = [0.0; 5];
         for seed in 11..=15 {
             let r = run_q(&noise, &series(2.0, 4.0, 5.0, seed), q);
-            for i in 0..4 {
+            for i in 0..5 {
                 acc[i] += r[i] / 5.0;
             }
         }
-        println!("| {q} | {:.2} | {:.2} | {:.2} | {:.2} |", acc[0], acc[1], acc[2], acc[3]);
+        println!("| {q} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} |", acc[0], acc[1], acc[2], acc[3], acc[4]);
     }
 }

@@ -148,7 +148,28 @@ fn lm(
     Err(NumError::NotConverged(opt.max_iter))
 }
 
-/// The unit normal and a point of the nodes' best-fit plane.
+/// Eigenvalues of a symmetric 3×3 matrix, ascending, in closed form (Smith 1961): no iteration,
+/// no allocation. Absolute accuracy ~1e-15·‖A‖, enough for the conditioning test.
+pub fn sym3_eigenvalues(a: &Matrix3<f64>) -> [f64; 3] {
+    let p1 = a[(0, 1)] * a[(0, 1)] + a[(0, 2)] * a[(0, 2)] + a[(1, 2)] * a[(1, 2)];
+    let q = a.trace() / 3.0;
+    if p1 <= f64::MIN_POSITIVE {
+        let mut e = [a[(0, 0)], a[(1, 1)], a[(2, 2)]];
+        e.sort_by(f64::total_cmp);
+        return e;
+    }
+    let p2 = (a[(0, 0)] - q).powi(2) + (a[(1, 1)] - q).powi(2) + (a[(2, 2)] - q).powi(2) + 2.0 * p1;
+    let p = (p2 / 6.0).sqrt();
+    let b = (a - Matrix3::identity() * q) / p;
+    let r = (b.determinant() / 2.0).clamp(-1.0, 1.0);
+    let phi = r.acos() / 3.0;
+    let hi = q + 2.0 * p * phi.cos();
+    let lo = q + 2.0 * p * (phi + 2.0 * std::f64::consts::FRAC_PI_3).cos();
+    [lo, 3.0 * q - hi - lo, hi]
+}
+
+/// The unit normal (pointing up) and a point of the nodes' best-fit plane; `+z` when the nodes are
+/// not close to a plane or are collinear (no unique plane).
 fn node_plane(obs: &[RangeObs]) -> (Vector3<f64>, Vector3<f64>) {
     let n = obs.len() as f64;
     let c = obs.iter().fold(Vector3::zeros(), |a, o| a + o.node) / n;
@@ -157,17 +178,22 @@ fn node_plane(obs: &[RangeObs]) -> (Vector3<f64>, Vector3<f64>) {
         let e = o.node - c;
         s += e * e.transpose();
     }
-    let eig = s.symmetric_eigen();
-    let i = eig.eigenvalues.imin();
-    let mut nrm: Vector3<f64> = eig.eigenvectors.column(i).into_owned();
-    if nrm.z < 0.0 {
-        nrm = -nrm;
+    let ev = sym3_eigenvalues(&s);
+    if ev[0] > 0.1 * ev[2] || ev[1] <= 1e-9 * ev[2] {
+        return (Vector3::z(), c);
     }
-    // Nodes not close to a plane: "above" means +z.
-    if eig.eigenvalues[i] > 0.1 * eig.eigenvalues.max() {
-        nrm = Vector3::z();
+    // Eigenvector of the smallest eigenvalue: the largest cross product of two rows of S − λI.
+    let m = s - Matrix3::identity() * ev[0];
+    let (r0, r1, r2) = (m.row(0).transpose(), m.row(1).transpose(), m.row(2).transpose());
+    let cands = [r0.cross(&r1), r0.cross(&r2), r1.cross(&r2)];
+    let best =
+        cands.iter().copied().max_by(|a, b| a.norm_squared().total_cmp(&b.norm_squared())).unwrap_or(Vector3::z());
+    let norm = best.norm();
+    if !(norm > 0.0 && norm.is_finite()) {
+        return (Vector3::z(), c);
     }
-    (nrm, c)
+    let nrm = best / norm;
+    (if nrm.z < 0.0 { -nrm } else { nrm }, c)
 }
 
 /// Solve the position from `obs` (and `alt`), starting at `guess` when given.
@@ -191,28 +217,36 @@ pub fn solve(
     {
         return Err(NumError::NonFinite("multilateration altitude"));
     }
-    let (nrm, c) = node_plane(obs);
     let mean_d = obs.iter().map(|o| o.d).sum::<f64>() / obs.len() as f64;
     let x0 = match (guess.filter(|g| g.iter().all(|v| v.is_finite())), alt) {
         (Some(g), _) => g,
-        (None, Some(a)) => Vector3::new(c.x, c.y, a.alt),
-        (None, None) => c + nrm * mean_d.max(1.0),
+        (None, Some(a)) => {
+            let c = obs.iter().fold(Vector3::zeros(), |a, o| a + o.node) / obs.len() as f64;
+            Vector3::new(c.x, c.y, a.alt)
+        }
+        (None, None) => {
+            let (nrm, c) = node_plane(obs);
+            c + nrm * mean_d.max(1.0)
+        }
     };
     let (mut x, mut iters) = lm(obs, alt, x0, opt)?;
     let dof = m - 3;
     let mut chi2 = normal(obs, alt, &x).chi2;
-    let below = (x - c).dot(&nrm) < 0.0;
     let poor = dof > 0 && chi2 / dof as f64 > opt.mirror_chi2;
-    if poor || (alt.is_none() && below) {
-        let mirror = x - nrm * (2.0 * (x - c).dot(&nrm));
-        if let Ok((xm, im)) = lm(obs, alt, mirror, opt) {
-            let chi2m = normal(obs, alt, &xm).chi2;
-            let tie = (chi2m - chi2).abs() <= 1e-9 * (1.0 + chi2);
-            if chi2m < chi2 && !tie || tie && (xm - c).dot(&nrm) > (x - c).dot(&nrm) {
-                x = xm;
-                chi2 = chi2m;
+    if poor || alt.is_none() {
+        let (nrm, c) = node_plane(obs);
+        let below = (x - c).dot(&nrm) < 0.0;
+        if poor || below {
+            let mirror = x - nrm * (2.0 * (x - c).dot(&nrm));
+            if let Ok((xm, im)) = lm(obs, alt, mirror, opt) {
+                let chi2m = normal(obs, alt, &xm).chi2;
+                let tie = (chi2m - chi2).abs() <= 1e-9 * (1.0 + chi2);
+                if chi2m < chi2 && !tie || tie && (xm - c).dot(&nrm) > (x - c).dot(&nrm) {
+                    x = xm;
+                    chi2 = chi2m;
+                }
+                iters += im;
             }
-            iters += im;
         }
     }
     // Geometry and covariance at the solution.
@@ -225,8 +259,8 @@ pub fn solve(
     if alt.is_some() {
         g[(2, 2)] += 1.0;
     }
-    let ev = g.symmetric_eigenvalues();
-    let (lmin, lmax) = (ev.min(), ev.max());
+    let ev = sym3_eigenvalues(&g);
+    let (lmin, lmax) = (ev[0], ev[2]);
     if !(lmax > 0.0 && lmin / lmax >= opt.min_conditioning) {
         return Err(NumError::Singular("multilateration geometry"));
     }

@@ -147,3 +147,24 @@ fn deterministic_and_gdop_sane() {
     assert_relative_eq!(c.cov, a.cov * 4.0, max_relative = 1e-4);
     assert_relative_eq!(c.gdop, a.gdop, max_relative = 1e-4);
 }
+
+#[test]
+fn closed_form_eigenvalues_match_nalgebra() {
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    for _ in 0..200 {
+        let mut m = Matrix3::<f64>::zeros();
+        for i in 0..3 {
+            for j in 0..3 {
+                m[(i, j)] = StandardNormal.sample(&mut rng);
+            }
+        }
+        let a = m * m.transpose();
+        let mut want: Vec<f64> = a.symmetric_eigenvalues().iter().copied().collect();
+        want.sort_by(f64::total_cmp);
+        let got = sym3_eigenvalues(&a);
+        for k in 0..3 {
+            assert!((got[k] - want[k]).abs() < 1e-9 * (1.0 + want[2]), "{got:?} vs {want:?}");
+        }
+    }
+    assert_eq!(sym3_eigenvalues(&Matrix3::from_diagonal(&Vector3::new(3.0, 1.0, 2.0))), [1.0, 2.0, 3.0]);
+}

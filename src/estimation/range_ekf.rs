@@ -72,6 +72,9 @@ pub enum StepOutcome {
     Gated(Innovation),
 }
 
+/// Internal marker of a gated update (never returned to callers).
+const GATED: &str = "gated";
+
 fn check_finite(v: f64, what: &'static str) -> Result<f64, NumError> {
     if v.is_finite() { Ok(v) } else { Err(NumError::NonFinite(what)) }
 }
@@ -166,13 +169,25 @@ impl RangeEkfWhite {
     }
 
     /// Measurement update with `y` (Joseph form).
-    #[allow(non_snake_case)]
     pub fn update(&mut self, y: f64, ch: &Channel) -> Result<Innovation, NumError> {
-        let inn = self.innovation(y, ch);
+        self.update_gated(y, ch, None)
+    }
+
+    /// The update unless `gate` rejects it (`Err(Singular(GATED))`); `h`, `H` evaluated once.
+    #[allow(non_snake_case)]
+    fn update_gated(&mut self, y: f64, ch: &Channel, gate: Option<FadeGate>) -> Result<Innovation, NumError> {
+        let H = ch.d_rssi_d_distance(self.d);
+        let inn = Innovation { nu: y - ch.rssi(self.d), s: H * H * self.p + self.r };
         if !(inn.s.is_finite() && inn.s > 0.0) {
             return Err(NumError::NotPositiveDefinite("range EKF innovation variance"));
         }
-        let H = ch.d_rssi_d_distance(self.d);
+        if let Some(g) = gate {
+            if inn.nu < -g.k_sigma * inn.s.sqrt() && self.rejected < g.max_consecutive {
+                self.rejected += 1;
+                return Err(NumError::Singular(GATED));
+            }
+            self.rejected = 0;
+        }
         let K = self.p * H / inn.s;
         let ikh = 1.0 - K * H;
         let p = ikh * ikh * self.p + K * K * self.r;
@@ -200,16 +215,11 @@ impl RangeEkfWhite {
         let dt = (t - self.t_last).max(0.0);
         self.predict(dt, psi);
         self.t_last = self.t_last.max(t);
-        let inn = self.innovation(y, ch);
-        if let Some(g) = gate
-            && inn.nu < -g.k_sigma * inn.s.sqrt()
-            && self.rejected < g.max_consecutive
-        {
-            self.rejected += 1;
-            return Ok(StepOutcome::Gated(inn));
+        match self.update_gated(y, ch, gate) {
+            Ok(inn) => Ok(StepOutcome::Updated(inn)),
+            Err(NumError::Singular(GATED)) => Ok(StepOutcome::Gated(self.innovation(y, ch))),
+            Err(e) => Err(e),
         }
-        self.rejected = 0;
-        self.update(y, ch).map(StepOutcome::Updated)
     }
 
     /// Replace the range by a trusted one (GPS): a linear update `z = d`, variance `var`.
@@ -255,6 +265,8 @@ pub struct RangeEkfColored {
     x: Vector2<f64>,
     p_: Matrix2<f64>,
     noise: NoiseParams,
+    /// Cached `(Δ, a, σφ²(1−a²))`: the exponential is recomputed only when Δ changes.
+    gm: (f64, f64, f64),
     param: RangeParam,
     t_last: f64,
     initialised: bool,
@@ -267,6 +279,7 @@ impl RangeEkfColored {
             x: Vector2::zeros(),
             p_: Matrix2::zeros(),
             noise: *noise,
+            gm: (0.0, 1.0, 0.0),
             param,
             t_last: 0.0,
             initialised: false,
@@ -328,7 +341,11 @@ impl RangeEkfColored {
     #[allow(non_snake_case)]
     pub fn predict(&mut self, dt: f64, psi: f64) {
         let dt = dt.max(0.0);
-        let (a, q_phi) = self.noise.gauss_markov_step(dt);
+        if (dt - self.gm.0).abs() > 1e-9 * dt {
+            let (a, q) = self.noise.gauss_markov_step(dt);
+            self.gm = (dt, a, q);
+        }
+        let (_, a, q_phi) = self.gm;
         let q_r = match self.param {
             RangeParam::Distance => {
                 self.x[0] = (self.x[0] + psi).max(MIN_DISTANCE_M);
@@ -356,11 +373,26 @@ impl RangeEkfColored {
     }
 
     /// Measurement update with `y` (Joseph form); the range stays ≥ `MIN_DISTANCE_M`.
-    #[allow(non_snake_case)]
     pub fn update(&mut self, y: f64, ch: &Channel) -> Result<Innovation, NumError> {
+        self.update_gated(y, ch, None)
+    }
+
+    /// The update, unless `gate` rejects the innovation as a deep fade (then `Ok(Err(innovation))`
+    /// with the state untouched). `h` and `H` are evaluated once.
+    #[allow(non_snake_case)]
+    fn update_gated(&mut self, y: f64, ch: &Channel, gate: Option<FadeGate>) -> Result<Innovation, NumError> {
         let (h, H) = self.measurement(&self.x, ch);
         let r = self.noise.sigma_v_db * self.noise.sigma_v_db;
-        let inn = joseph_update2(&mut self.x, &mut self.p_, y - h, H, r)?;
+        let nu = y - h;
+        if let Some(g) = gate {
+            let s = (H * self.p_ * H.transpose())[0] + r;
+            if nu < -g.k_sigma * s.sqrt() && self.rejected < g.max_consecutive {
+                self.rejected += 1;
+                return Err(NumError::Singular(GATED));
+            }
+            self.rejected = 0;
+        }
+        let inn = joseph_update2(&mut self.x, &mut self.p_, nu, H, r)?;
         self.x[0] = self.x[0].max(self.min_state());
         Ok(inn)
     }
@@ -383,16 +415,11 @@ impl RangeEkfColored {
         let dt = (t - self.t_last).max(0.0);
         self.predict(dt, psi);
         self.t_last = self.t_last.max(t);
-        let inn = self.innovation(y, ch);
-        if let Some(g) = gate
-            && inn.nu < -g.k_sigma * inn.s.sqrt()
-            && self.rejected < g.max_consecutive
-        {
-            self.rejected += 1;
-            return Ok(StepOutcome::Gated(inn));
+        match self.update_gated(y, ch, gate) {
+            Ok(inn) => Ok(StepOutcome::Updated(inn)),
+            Err(NumError::Singular(GATED)) => Ok(StepOutcome::Gated(self.innovation(y, ch))),
+            Err(e) => Err(e),
         }
-        self.rejected = 0;
-        self.update(y, ch).map(StepOutcome::Updated)
     }
 
     /// A trusted range (GPS): linear update `z = d` (or `ln d`) with variance `var` (m²). The
