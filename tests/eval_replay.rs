@@ -24,6 +24,9 @@ fn every_method_is_causal() {
                 (rec, s.t_end)
             };
             let (a, _) = run(&full);
+            // Not vacuous: the method does produce fixes and ranges on this trace.
+            assert!(a.fixes.iter().any(|f| f.2.is_ok()), "{method}: no fix at all");
+            assert!(!a.ranges.is_empty() || method == MethodKind::Tight, "{method}: no range estimate");
             let (b, t_end_part) = run(&part);
             let before = |t: f64| t <= t_end_part;
             let ra: Vec<_> = a.ranges.iter().filter(|r| before(r.t)).collect();

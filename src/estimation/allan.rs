@@ -184,7 +184,7 @@ pub fn loglog_slope(points: &[AllanPoint]) -> Result<(f64, f64), NumError> {
         sxx += w * dx * dx;
         sxy += w * dx * (p.avar.ln() - my);
     }
-    if !(sxx > 0.0) {
+    if sxx.is_nan() || sxx <= 0.0 {
         return Err(NumError::Singular("all τ equal"));
     }
     let slope = sxy / sxx;

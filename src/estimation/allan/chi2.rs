@@ -90,7 +90,7 @@ pub fn normal_quantile(p: f64) -> f64 {
         -3.969683028665376e1,
         2.209460984245205e2,
         -2.759285104469687e2,
-        1.383577518672690e2,
+        1.383_577_518_672_69e2,
         -3.066479806614716e1,
         2.506628277459239,
     ];
@@ -136,7 +136,9 @@ pub fn chi2_quantile_wh(p: f64, dof: f64) -> f64 {
 
 /// The quantile `χ²_p(F)`: the x with `P(χ²_F ≤ x) = p`, for 0 < p < 1 and F > 0.
 pub fn chi2_quantile(p: f64, dof: f64) -> Result<f64, NumError> {
-    if !(p > 0.0 && p < 1.0) || !(dof > 0.0) || !dof.is_finite() {
+    let p_ok = p > 0.0 && p < 1.0;
+    let dof_ok = dof > 0.0 && dof.is_finite();
+    if !(p_ok && dof_ok) {
         return Err(NumError::NonFinite("χ² quantile arguments (need 0 < p < 1, F > 0)"));
     }
     let wh = chi2_quantile_wh(p, dof);
@@ -169,7 +171,8 @@ pub fn chi2_quantile(p: f64, dof: f64) -> Result<f64, NumError> {
         let ln_pdf = (a - 1.0) * x.ln() - x / 2.0 - a * 2f64.ln() - ln_gamma(a);
         let step = f / ln_pdf.exp();
         let mut next = x - step;
-        if !(next > lo && next < hi) || !next.is_finite() {
+        let inside = next > lo && next < hi && next.is_finite();
+        if !inside {
             next = 0.5 * (lo + hi);
         }
         if (next - x).abs() <= 1e-15 * x.max(1e-300) || hi - lo <= 1e-15 * hi {
