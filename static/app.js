@@ -80,7 +80,7 @@ async function refreshNodes() {
       if (!n || typeof n.node !== 'string') continue;
       seen.add(n.node);
       if (!state.nodes.has(n.node)) added = true;
-      state.nodes.set(n.node, { ...n, moving: n.moving === true || n.x === null || n.x === undefined || n.moving_track === true });
+      state.nodes.set(n.node, { ...n, moving: n.moving === true || !Number.isFinite(n.x) });
       if (!state.origin) {
         const o = originFromFix(n);
         if (o) setOrigin(o);
@@ -131,8 +131,8 @@ function renderNodes() {
       td.textContent = c;
       tr.appendChild(td);
     }
-    if (!Number.isFinite(age) || age > 10) tr.children[2].className = 'dead';
-    else if (age > 2) tr.children[2].className = 'stale';
+    if (!Number.isFinite(age) || age > 30) tr.children[2].className = 'dead';
+    else if (age > 5) tr.children[2].className = 'stale';
     rows.push(tr);
   }
   body.replaceChildren(...rows);
