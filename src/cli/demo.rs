@@ -15,6 +15,7 @@ use super::load::drive::{self, SendStats, Shared, Target, Transport};
 use super::load::live::Departures;
 use super::load::sim::{self, SwarmSpec};
 use super::load::swarm::{Swarm, unix_now};
+use crate::server::{self, ServerConfig};
 
 /// Options of `swarmloc demo`.
 #[derive(Debug, Clone, Args)]
@@ -137,14 +138,16 @@ async fn sigterm() -> anyhow::Result<()> {
     std::future::pending().await
 }
 
-/// Start the server of `crate::server` on `listener` with the database at `db`.
+/// Start the server of `crate::server` on `listener` with the database at `db` (every other
+/// setting at its default: loopback without tokens, durable commits, the default engine).
 async fn start_server(
-    _addr: SocketAddr,
-    _db: PathBuf,
-    _listener: tokio::net::TcpListener,
-    _shutdown: impl std::future::Future<Output = ()> + Send + 'static,
+    addr: SocketAddr,
+    db: PathBuf,
+    listener: tokio::net::TcpListener,
+    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
-    anyhow::bail!("the server (`crate::server::run`) has not landed yet")
+    let config = ServerConfig { bind: addr, db, ..ServerConfig::default() };
+    server::run(config, listener, shutdown).await
 }
 
 /// Wait until `GET /healthz` answers 200 (at most 30 s), or the server task ends with an error.
