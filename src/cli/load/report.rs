@@ -176,6 +176,10 @@ pub fn comparison_table(c: &Comparison) -> String {
         let _ = writeln!(s, "{k:<32} {va:<44} {vb}");
     }
     let _ = writeln!(s, "{:<32} {:.3}", "accepted ratio server/bare", c.accepted_ratio);
+    if c.bare.accepted_reports_per_s >= 0.95 * c.bare.scheduled_reports_per_s {
+        let _ = writeln!(s, "NOTE: the bare handler accepted the whole offered rate, so its ceiling is higher and the");
+        let _ = writeln!(s, "      ratio to it lower than shown: raise --uavs/--rate until the bare run falls behind.");
+    }
     for (name, r) in [("server", &c.server), ("bare", &c.bare)] {
         if r.generator_behind {
             let _ = writeln!(s, "WARNING: during the {name} run the generator did not hold the offered rate.");
