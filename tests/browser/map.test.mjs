@@ -1,11 +1,13 @@
 // Headless-Chromium test of the live map: `node map.test.mjs URL SCREENSHOT.png` against a
 // running `swarmloc demo`. Checks that node and UAV markers appear, that UAVs move (their DOM
 // mirror changes between two reads), that picking a UAV on the map loads its stored track and
-// altitude plot, and that the page logs no console error. Prints "N passed, N failed".
+// altitude plot, that the page logs no console error, and (when run.sh passes DEMO_PID and
+// DEMO_RESTART) that it reconnects by itself after the server restarts. Prints "N passed, N failed".
 
 import fs from 'node:fs';
 import os from 'node:os';
 import path from 'node:path';
+import { spawn } from 'node:child_process';
 import { chromium } from 'playwright-core';
 
 const [url, shot] = process.argv.slice(2);
@@ -40,6 +42,7 @@ page.on('console', (m) => { if (m.type() === 'error') consoleErrors.push(m.text(
 page.on('pageerror', (e) => consoleErrors.push(`uncaught: ${e.message}`));
 
 const T = 30000;
+let restarted = null;
 try {
   await page.goto(url, { waitUntil: 'load' });
 
@@ -116,7 +119,36 @@ try {
   await check('no console errors', async () => {
     if (consoleErrors.length) throw new Error(consoleErrors.join(' | '));
   });
+
+  // Restart the server under the page (DEMO_PID and DEMO_RESTART given by run.sh): the page
+  // shows the outage, reconnects by itself and shows fresh fixes again.
+  if (process.env.DEMO_PID && process.env.DEMO_RESTART) {
+    await check('the page reconnects by itself after a server restart', async () => {
+      const before = consoleErrors.length;
+      process.kill(Number(process.env.DEMO_PID), 'SIGINT');
+      await page.waitForSelector('#conn[data-state="closed"]', { timeout: T });
+      const [cmd, ...args] = JSON.parse(process.env.DEMO_RESTART);
+      // The old demo may still hold the port for a moment: start again until one stays up.
+      let tries = 0;
+      const start = () => {
+        restarted = spawn(cmd, args, { stdio: 'ignore' });
+        if (process.env.DEMO_PID_FILE) fs.writeFileSync(process.env.DEMO_PID_FILE, String(restarted.pid));
+        restarted.on('exit', (code) => {
+          if (code !== 0 && code !== null && tries++ < 50) setTimeout(start, 200);
+        });
+      };
+      start();
+      const t0 = await page.$eval('#uav-list tr[data-uav]', (r) => Number(r.dataset.t));
+      await page.waitForSelector('#conn[data-state="open"]', { timeout: 60000 });
+      await page.waitForFunction((t) => Number(document.querySelector('#uav-list tr[data-uav]').dataset.t) > t + 1,
+        t0, { timeout: T });
+      // While the server was down the browser logs refused connections; nothing else.
+      const other = consoleErrors.slice(before).filter((e) => !/ERR_CONNECTION_REFUSED|WebSocket connection to/.test(e));
+      if (other.length) throw new Error(other.join(' | '));
+    });
+  }
 } finally {
+  if (restarted) restarted.kill('SIGINT');
   await context.close();
   fs.rmSync(profile, { recursive: true, force: true });
 }

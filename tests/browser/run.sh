@@ -30,6 +30,12 @@ cleanup() {
     for _ in $(seq 50); do kill -0 "$demo_pid" 2>/dev/null || break; sleep 0.1; done
     kill -KILL "$demo_pid" 2>/dev/null || true
   fi
+  if [ -f "$work/restarted.pid" ]; then
+    pid2="$(cat "$work/restarted.pid")"
+    kill -INT "$pid2" 2>/dev/null || true
+    for _ in $(seq 50); do kill -0 "$pid2" 2>/dev/null || break; sleep 0.1; done
+    kill -KILL "$pid2" 2>/dev/null || true
+  fi
   rm -rf "$work"
 }
 trap cleanup EXIT
@@ -56,6 +62,9 @@ echo "demo at $url"
 
 mkdir -p "$root/target/browser"
 status=0
+port="${url#http://127.0.0.1:}"; port="${port%/}"
+export DEMO_PID="$demo_pid" DEMO_PID_FILE="$work/restarted.pid"
+export DEMO_RESTART="[\"$bin\", \"demo\", \"--bind\", \"127.0.0.1:$port\", \"--db\", \"$work/demo.sqlite\"]"
 node "$here/map.test.mjs" "$url" "$root/target/browser/map.png" || status=$?
 if [ "$status" -ne 0 ]; then
   echo "--- demo stderr (last 40 lines)"; tail -n 40 "$work/demo.err"
