@@ -9,14 +9,18 @@ ARG RUNTIME_IMAGE=debian:bookworm-slim
 
 FROM ${RUST_IMAGE} AS build
 WORKDIR /src
-# Dependencies first, so that a source change does not rebuild them.
+# Dependencies first, in a layer of their own, so that a source change does not rebuild them:
+# the manifest with stub sources builds every dependency. The manifest's targets must resolve
+# (`default-run`, the `[[bench]]` entries), hence the benches; a failure here fails the build.
 COPY Cargo.toml Cargo.lock ./
 COPY benches benches
-RUN mkdir src && echo 'fn main() {}' > src/main.rs && echo '' > src/lib.rs \
-    && cargo build --release --locked --bin swarmloc || true
+RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
+    && cargo build --release --locked --bin swarmloc
 COPY src src
 COPY migrations migrations
 COPY static static
+# The copied sources may carry older times than the stub build's outputs: touch the crate roots
+# so that cargo rebuilds the swarmloc crate (and only it).
 RUN touch src/main.rs src/lib.rs && cargo build --release --locked --bin swarmloc \
     && strip target/release/swarmloc
 

@@ -1,6 +1,11 @@
 # docker compose -f docker/compose.yaml up --build
 # Put one `role:token` per line in docker/tokens.txt first (roles: read, ingest, admin; tokens of
-# at least 16 characters), e.g.:  printf 'admin:%s\n' "$(openssl rand -hex 24)" > docker/tokens.txt
+# at least 16 characters). The file is bind-mounted as it is, and the server runs as uid 10001,
+# so make it readable by that uid only, e.g.:
+#   printf 'admin:%s\n' "$(openssl rand -hex 24)" > docker/tokens.txt
+#   sudo chown 10001 docker/tokens.txt && sudo chmod 600 docker/tokens.txt
+# The database lives on the named volume `swarmloc-data` (mounted at /data); it survives
+# `docker compose down` (not `down -v`) and image rebuilds.
 name: swarmloc
 services:
   swarmloc:
