@@ -2,17 +2,30 @@
 //!
 //! Its keys are the long flag names (`bind`, `db`, `sigma-v-db`, ...): top-level keys apply to
 //! every subcommand, a table named after a subcommand (`[serve]`) to that one only. Values are
-//! handed to clap as the environment variables each option already reads (`SWARMLOC_BIND`, ...),
-//! but only where that variable is not set: so a flag beats the environment, which beats the file.
+//! handed to clap as the environment variables each option already reads, but only where that
+//! variable is not set: so a flag beats the environment, which beats the file.
+//!
+//! Environment names: the server's options (and the global ones) read `SWARMLOC_<FLAG>`
+//! (`SWARMLOC_BIND`, `SWARMLOC_DB`, ...), the deployment-facing names; every other subcommand's
+//! options read `SWARMLOC_<SUBCOMMAND>_<FLAG>` (`SWARMLOC_SIMULATE_SIGMA_V_DB`,
+//! `SWARMLOC_EVALUATE_SIGMA_V_DB`), so that a variable meant for one command never changes another
+//! (the simulator's true σv and the filter's assumed σv are different things).
 
 use std::ffi::OsString;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 
-/// The environment variable an option named `flag` reads.
-pub fn env_name(flag: &str) -> String {
-    format!("SWARMLOC_{}", flag.replace('-', "_").to_ascii_uppercase())
+/// Options of every subcommand (declared `global` in `cli::Cli`).
+const GLOBAL_FLAGS: &[&str] = &["log-format"];
+
+/// The environment variable the option `flag` of `subcommand` reads (see the module doc).
+pub fn env_name(subcommand: Option<&str>, flag: &str) -> String {
+    let flag = flag.replace('-', "_").to_ascii_uppercase();
+    match subcommand {
+        None | Some("serve") => format!("SWARMLOC_{flag}"),
+        Some(sub) => format!("SWARMLOC_{}_{flag}", sub.to_ascii_uppercase()),
+    }
 }
 
 /// Find `--config FILE` (or `SWARMLOC_CONFIG`) in `argv`; load it and export its values.
@@ -27,7 +40,7 @@ pub fn apply_config_file(argv: &[OsString]) -> anyhow::Result<()> {
         )
     });
     for (k, v) in read_config(&path, subcommand)? {
-        let name = env_name(&k);
+        let name = if GLOBAL_FLAGS.contains(&k.as_str()) { env_name(None, &k) } else { env_name(subcommand, &k) };
         if std::env::var_os(&name).is_none() {
             // SAFETY: called first thing in `main`, before any other thread exists.
             unsafe { std::env::set_var(&name, v) };
@@ -96,7 +109,9 @@ mod tests {
         let mut kv = read_config(&p, Some("serve")).unwrap();
         kv.sort();
         assert_eq!(kv, vec![("bind".into(), "0.0.0.0:1".into()), ("db".into(), "x.db".into())]);
-        assert_eq!(env_name("sigma-v-db"), "SWARMLOC_SIGMA_V_DB");
+        assert_eq!(env_name(Some("serve"), "max-body-bytes"), "SWARMLOC_MAX_BODY_BYTES");
+        assert_eq!(env_name(Some("evaluate"), "sigma-v-db"), "SWARMLOC_EVALUATE_SIGMA_V_DB");
+        assert_eq!(env_name(None, "log-format"), "SWARMLOC_LOG_FORMAT");
     }
 
     #[test]

@@ -21,25 +21,25 @@ use crate::server::{self, ServerConfig};
 #[derive(Debug, Clone, Args)]
 pub struct DemoArgs {
     /// Address to serve on (the printed URL uses 127.0.0.1 for an unspecified address).
-    #[arg(long, env = "SWARMLOC_BIND", default_value = "127.0.0.1:8080")]
+    #[arg(long, env = "SWARMLOC_DEMO_BIND", default_value = "127.0.0.1:8080")]
     pub bind: String,
     /// SQLite database file; a temporary file (deleted on exit) when not given.
-    #[arg(long, env = "SWARMLOC_DB")]
+    #[arg(long, env = "SWARMLOC_DEMO_DB")]
     pub db: Option<PathBuf>,
     /// Number of simulated UAVs.
-    #[arg(long, env = "SWARMLOC_UAVS", default_value_t = 4)]
+    #[arg(long, env = "SWARMLOC_DEMO_UAVS", default_value_t = 4)]
     pub uavs: usize,
     /// Number of reference nodes (one of them moves).
-    #[arg(long, env = "SWARMLOC_NODES", default_value_t = 6)]
+    #[arg(long, env = "SWARMLOC_DEMO_NODES", default_value_t = 6)]
     pub nodes: usize,
     /// Reports per second of each UAV–node link.
-    #[arg(long, env = "SWARMLOC_RATE", default_value_t = 10.0)]
+    #[arg(long, env = "SWARMLOC_DEMO_RATE", default_value_t = 10.0)]
     pub rate: f64,
     /// Seed of the simulated swarm.
-    #[arg(long, env = "SWARMLOC_SEED", default_value_t = 1)]
+    #[arg(long, env = "SWARMLOC_DEMO_SEED", default_value_t = 1)]
     pub seed: u64,
     /// Seconds of flight to simulate; the demo loops over it.
-    #[arg(long, env = "SWARMLOC_SIM_SECONDS", default_value_t = 120.0)]
+    #[arg(long, env = "SWARMLOC_DEMO_SIM_SECONDS", default_value_t = 120.0)]
     pub sim_seconds: f64,
 }
 

@@ -28,53 +28,53 @@ use swarm::{Swarm, unix_now};
 #[derive(Debug, Clone, Args)]
 pub struct LoadArgs {
     /// Base URL of the server to drive, e.g. `http://127.0.0.1:8080`. May be left out with `--bare`.
-    #[arg(long, env = "SWARMLOC_URL")]
+    #[arg(long, env = "SWARMLOC_LOAD_URL")]
     pub url: Option<String>,
     /// Number of simulated UAVs.
-    #[arg(long, env = "SWARMLOC_UAVS", default_value_t = 100)]
+    #[arg(long, env = "SWARMLOC_LOAD_UAVS", default_value_t = 100)]
     pub uavs: usize,
     /// Number of reference nodes (one of them moves).
-    #[arg(long, env = "SWARMLOC_NODES", default_value_t = 8)]
+    #[arg(long, env = "SWARMLOC_LOAD_NODES", default_value_t = 8)]
     pub nodes: usize,
     /// Reports per second of each UAV–node link: offered rate = uavs × nodes × rate.
-    #[arg(long, env = "SWARMLOC_RATE", default_value_t = 10.0)]
+    #[arg(long, env = "SWARMLOC_LOAD_RATE", default_value_t = 10.0)]
     pub rate: f64,
     /// Seconds to drive the server.
-    #[arg(long, env = "SWARMLOC_DURATION", default_value_t = 30.0)]
+    #[arg(long, env = "SWARMLOC_LOAD_DURATION", default_value_t = 30.0)]
     pub duration: f64,
     /// Most reports per request (a batch also leaves once its oldest report waited `--max-wait-ms`).
-    #[arg(long, env = "SWARMLOC_BATCH", default_value_t = 500)]
+    #[arg(long, env = "SWARMLOC_LOAD_BATCH", default_value_t = 500)]
     pub batch: usize,
     /// Longest a report waits for its batch to fill (ms).
-    #[arg(long, env = "SWARMLOC_MAX_WAIT_MS", default_value_t = 50.0)]
+    #[arg(long, env = "SWARMLOC_LOAD_MAX_WAIT_MS", default_value_t = 50.0)]
     pub max_wait_ms: f64,
     /// How batches travel: one POST each, or frames on the ingest WebSocket.
-    #[arg(long, env = "SWARMLOC_TRANSPORT", value_enum, default_value_t = Transport::Http)]
+    #[arg(long, env = "SWARMLOC_LOAD_TRANSPORT", value_enum, default_value_t = Transport::Http)]
     pub transport: Transport,
     /// Requests in flight at most (HTTP) or ingest sockets (WS, one frame in flight each).
-    #[arg(long, env = "SWARMLOC_CONCURRENCY", default_value_t = 4)]
+    #[arg(long, env = "SWARMLOC_LOAD_CONCURRENCY", default_value_t = 4)]
     pub concurrency: usize,
     /// Bearer token (needs the ingest role); also passed as `?token=` on WebSockets.
-    #[arg(long, env = "SWARMLOC_TOKEN")]
+    #[arg(long, env = "SWARMLOC_LOAD_TOKEN")]
     pub token: Option<String>,
     /// Print the report as JSON on stdout instead of a table.
-    #[arg(long, env = "SWARMLOC_JSON")]
+    #[arg(long, env = "SWARMLOC_LOAD_JSON")]
     pub json: bool,
     /// Read the server's resident memory from /proc/PID/status (VmRSS, VmHWM) instead of /metrics.
-    #[arg(long, env = "SWARMLOC_SERVER_PID")]
+    #[arg(long, env = "SWARMLOC_LOAD_SERVER_PID")]
     pub server_pid: Option<u32>,
     /// Also drive a bare axum handler (parse + answer only) in this process with the same
     /// generator, and report the server's accepted rate as a fraction of it.
-    #[arg(long, env = "SWARMLOC_BARE")]
+    #[arg(long, env = "SWARMLOC_LOAD_BARE")]
     pub bare: bool,
     /// Seconds of swarm to simulate; the generator loops over it for longer runs.
-    #[arg(long, env = "SWARMLOC_SIM_SECONDS", default_value_t = 20.0)]
+    #[arg(long, env = "SWARMLOC_LOAD_SIM_SECONDS", default_value_t = 20.0)]
     pub sim_seconds: f64,
     /// Seed of the simulated swarm.
-    #[arg(long, env = "SWARMLOC_SEED", default_value_t = 1)]
+    #[arg(long, env = "SWARMLOC_LOAD_SEED", default_value_t = 1)]
     pub seed: u64,
     /// Do not subscribe to /api/v1/live (no report-to-fix latency).
-    #[arg(long, env = "SWARMLOC_NO_LIVE")]
+    #[arg(long, env = "SWARMLOC_LOAD_NO_LIVE")]
     pub no_live: bool,
 }
 

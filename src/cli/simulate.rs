@@ -25,7 +25,7 @@ pub struct SimulateArgs {
     pub out: PathBuf,
     /// Preset to start from (see `SimConfig::paper` / `SimConfig::default` for every value and
     /// its justification).
-    #[arg(long, env = "SWARMLOC_PRESET", value_enum, default_value_t = Preset::Swarm)]
+    #[arg(long, env = "SWARMLOC_SIMULATE_PRESET", value_enum, default_value_t = Preset::Swarm)]
     pub preset: Preset,
     /// Overrides of the preset's values (boxed: keeps the `Command` enum small).
     #[command(flatten)]
@@ -36,73 +36,73 @@ pub struct SimulateArgs {
 #[derive(Debug, Args)]
 pub struct SimOverrides {
     /// Number of UAVs.
-    #[arg(long, env = "SWARMLOC_UAVS")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_UAVS")]
     pub uavs: Option<usize>,
     /// Number of reference nodes, the moving relay included.
-    #[arg(long, env = "SWARMLOC_NODES")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_NODES")]
     pub nodes: Option<usize>,
     /// Flight length in seconds.
-    #[arg(long, env = "SWARMLOC_DURATION", value_name = "S")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_DURATION", value_name = "S")]
     pub duration: Option<f64>,
     /// Broadcast rate of each UAV in Hz (every node hears every broadcast unless it is lost).
-    #[arg(long, env = "SWARMLOC_RATE", value_name = "HZ")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_RATE", value_name = "HZ")]
     pub rate: Option<f64>,
     /// Random seed: the same seed and settings give the same trace.
-    #[arg(long, env = "SWARMLOC_SEED", value_name = "K")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_SEED", value_name = "K")]
     pub seed: Option<u64>,
     /// White RSS noise σv per report (dB). Like `--sigma-phi-db` and `--tau-s`, this is the
     /// simulated truth; `evaluate`'s options of the same name (and environment variable) are the
     /// filter's assumption — set them per subcommand (`[simulate]` table) in a config file.
-    #[arg(long, env = "SWARMLOC_SIGMA_V_DB", value_name = "X")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_SIGMA_V_DB", value_name = "X")]
     pub sigma_v_db: Option<f64>,
     /// Stationary standard deviation σφ of the Gauss–Markov shadowing per link (dB).
-    #[arg(long, env = "SWARMLOC_SIGMA_PHI_DB", value_name = "X")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_SIGMA_PHI_DB", value_name = "X")]
     pub sigma_phi_db: Option<f64>,
     /// Correlation time T of the shadowing (s).
-    #[arg(long, env = "SWARMLOC_TAU_S", value_name = "X")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_TAU_S", value_name = "X")]
     pub tau_s: Option<f64>,
     /// Mean path-loss exponent γ of the nodes (not `--gamma`: that is evaluate's
     /// `fixed|adaptive` choice, and both would read `SWARMLOC_GAMMA`).
-    #[arg(long, env = "SWARMLOC_PATH_LOSS_EXPONENT", value_name = "X")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_PATH_LOSS_EXPONENT", value_name = "X")]
     pub path_loss_exponent: Option<f64>,
     /// Stationary standard deviation of the slow drift of γ on each link (0 = none).
-    #[arg(long, env = "SWARMLOC_GAMMA_DRIFT", value_name = "X")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_GAMMA_DRIFT", value_name = "X")]
     pub gamma_drift: Option<f64>,
     /// Mean RSS at 1 m of the nodes (dBm).
-    #[arg(long, env = "SWARMLOC_P0_DBM", value_name = "X", allow_negative_numbers = true)]
+    #[arg(long, env = "SWARMLOC_SIMULATE_P0_DBM", value_name = "X", allow_negative_numbers = true)]
     pub p0_dbm: Option<f64>,
     /// Side of the square flight area (m).
-    #[arg(long, env = "SWARMLOC_AREA", value_name = "M")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_AREA", value_name = "M")]
     pub area: Option<f64>,
     /// Probability that a report is in a deep (one-sided) fade.
-    #[arg(long, env = "SWARMLOC_FADE_PROB", value_name = "P")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_FADE_PROB", value_name = "P")]
     pub fade_prob: Option<f64>,
     /// Probability that a report is lost.
-    #[arg(long, env = "SWARMLOC_LOSS_PROB", value_name = "P")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_LOSS_PROB", value_name = "P")]
     pub loss_prob: Option<f64>,
     /// IMU rate (Hz).
-    #[arg(long, env = "SWARMLOC_IMU_RATE", value_name = "HZ")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_IMU_RATE", value_name = "HZ")]
     pub imu_rate: Option<f64>,
     /// Rate of the truth rows (Hz).
-    #[arg(long, env = "SWARMLOC_TRUTH_RATE", value_name = "HZ")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_TRUTH_RATE", value_name = "HZ")]
     pub truth_rate: Option<f64>,
     /// Make the last node a relay UAV that knows its position (writes node_track.csv).
-    #[arg(long, env = "SWARMLOC_MOVING_NODE", conflicts_with = "no_moving_node")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_MOVING_NODE", conflicts_with = "no_moving_node")]
     pub moving_node: bool,
     /// No moving node: every node stands on the ground.
-    #[arg(long, env = "SWARMLOC_NO_MOVING_NODE")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_NO_MOVING_NODE")]
     pub no_moving_node: bool,
     /// Leave the barometric altitude (`alt` of imu.csv) empty.
-    #[arg(long, env = "SWARMLOC_NO_BARO")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_NO_BARO")]
     pub no_baro: bool,
     /// Write no imu.csv at all (no velocity, no altitude).
-    #[arg(long, env = "SWARMLOC_NO_IMU")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_NO_IMU")]
     pub no_imu: bool,
     /// Leave p0_dbm and gamma empty in nodes.csv (an uncalibrated deployment).
-    #[arg(long, env = "SWARMLOC_UNCALIBRATED")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_UNCALIBRATED")]
     pub uncalibrated: bool,
     /// Report RSS as floats instead of whole dBm.
-    #[arg(long, env = "SWARMLOC_NO_QUANTIZE")]
+    #[arg(long, env = "SWARMLOC_SIMULATE_NO_QUANTIZE")]
     pub no_quantize: bool,
 }
 
