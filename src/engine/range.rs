@@ -53,7 +53,8 @@ pub const NAV_MAX_AGE_S: f64 = 2.0;
 pub const NAV_REFRESH_S: f64 = 0.1;
 /// Range random-walk intensity (m²/s) left when ψ predicts the motion (IMU velocity error only).
 /// Tuned on the single-link series of `tests/range_paper_claim.rs` with seeds 11–15 (q_d sweep
-/// 0.05…64: best 1.0), which are not the seeds the claim is measured on (1–5).
+/// 0.05…64: best 1.0) and confirmed on `simulate --preset paper` seeds 6–8 (0.25, 1, 4, 16: mean
+/// range p80 8.7, 6.1, 7.0, 10.5 m), neither of them the seeds the claim is reported on (1–5).
 pub const IMU_Q_D: f64 = 1.0;
 
 #[derive(Debug, Clone, Copy)]
@@ -79,6 +80,8 @@ struct Link {
 struct Nav {
     t: f64,
     pos: Vector3<f64>,
+    /// √trace of the fix covariance (m).
+    sigma: f64,
 }
 
 /// The per-UAV filter of every range method.
@@ -155,17 +158,17 @@ impl RangeUav {
         &mut self.links[i]
     }
 
-    /// The UAV position used for the line of sight / reference distances at `t`.
-    fn position_at(&self, t: f64) -> Option<Vector3<f64>> {
+    /// The UAV position used for the line of sight at `t`, with its σ (m).
+    fn position_at(&self, t: f64) -> Option<(Vector3<f64>, f64)> {
         if let Some((tg, p)) = self.gps
             && (t - tg).abs() <= GPS_MAX_AGE_S
         {
-            return Some(p);
+            return Some((p, GPS_SIGMA_M));
         }
         let nav = self.nav.filter(|n| (t - n.t).abs() <= NAV_MAX_AGE_S)?;
         match self.vel.filter(|(tv, _)| (t - tv).abs() <= IMU_MAX_AGE_S) {
-            Some((_, v)) => Some(nav.pos + v * (t - nav.t)),
-            None => Some(nav.pos),
+            Some((_, v)) => Some((nav.pos + v * (t - nav.t), nav.sigma)),
+            None => Some((nav.pos, nav.sigma)),
         }
     }
 
@@ -174,7 +177,7 @@ impl RangeUav {
             return;
         }
         if let Ok((fix, _)) = self.solve(nodes, t) {
-            self.nav = Some(Nav { t, pos: fix.pos });
+            self.nav = Some(Nav { t, pos: fix.pos, sigma: fix.cov.trace().max(0.0).sqrt() });
             self.last_pos = Some(fix.pos);
         }
     }
@@ -196,13 +199,13 @@ impl RangeUav {
                 continue;
             }
             let Some(node) = nodes.position_at(i as NodeIx, l.t_last) else { continue };
-            let sigma = match &l.filter {
-                LinkFilter::White(f) => f.variance_at(t).sqrt(),
-                LinkFilter::Colored(f) => f.variance_at(t).sqrt(),
-                _ => l.est.1,
+            let (d, sigma) = match &l.filter {
+                LinkFilter::White(f) => (l.est.0, f.variance_at(t).sqrt()),
+                LinkFilter::Colored(f) => (l.est.0, f.variance_at(t).sqrt()),
+                _ => l.est,
             };
             fresh += 1;
-            let o = RangeObs { node, d: l.est.0, sigma };
+            let o = RangeObs { node, d, sigma };
             if n < MAX_LINKS {
                 obs[n] = o;
                 n += 1;
@@ -236,19 +239,25 @@ impl RangeUav {
         Ok((fix, n + usize::from(alt.is_some())))
     }
 
-    /// ψ of `ekf-colored-imu` for a link to `node_pos` over `dt` (0 without velocity or position).
-    fn control_input(&self, node_pos: Option<Vector3<f64>>, t: f64, dt: f64) -> f64 {
+    /// ψ of `ekf-colored-imu` for a link to `node_pos` over `dt`, and its variance from the
+    /// line-of-sight uncertainty: `(|v⊥|·σ_pos/|los|·Δ)²`, σ_pos the fix's √trace(cov) (capped at
+    /// the range: an angle error of at most a radian). `(0, 0)` without velocity or position.
+    fn control_input(&self, node_pos: Option<Vector3<f64>>, t: f64, dt: f64) -> (f64, f64) {
         if self.method != MethodKind::EkfColoredImu {
-            return 0.0;
+            return (0.0, 0.0);
         }
-        let Some((_, v)) = self.vel.filter(|(tv, _)| (t - tv).abs() <= IMU_MAX_AGE_S) else { return 0.0 };
-        let (Some(p), Some(r)) = (self.position_at(t), node_pos) else { return 0.0 };
+        let Some((_, v)) = self.vel.filter(|(tv, _)| (t - tv).abs() <= IMU_MAX_AGE_S) else { return (0.0, 0.0) };
+        let (Some((p, sigma_pos)), Some(r)) = (self.position_at(t), node_pos) else { return (0.0, 0.0) };
         let los = p - r;
         let norm = los.norm();
         if norm < 1e-6 {
-            return 0.0;
+            return (0.0, 0.0);
         }
-        v.dot(&(los / norm)) * dt
+        let u = los / norm;
+        let radial = v.dot(&u);
+        let v_perp = (v - u * radial).norm();
+        let angle = (sigma_pos / norm).min(1.0);
+        (radial * dt, (v_perp * angle * dt).powi(2))
     }
 
     fn adapt_gamma(&mut self, node: NodeIx, ch: &Channel, node_pos: Option<Vector3<f64>>, t: f64, y: f64) {
@@ -282,14 +291,14 @@ impl UavFilter for RangeUav {
             ch.gamma = g;
         }
         let dt = if l.heard { (t - l.t_last).max(0.0) } else { 0.0 };
-        let psi = self.control_input(node_pos, t, dt);
+        let (psi, psi_var) = self.control_input(node_pos, t, dt);
         let (noise, gate) = (self.noise, self.gate);
         let l = self.link_mut(node);
         let result = match &mut l.filter {
             LinkFilter::Baseline(f) => f.push(t, rssi_dbm, &ch).and_then(|_| f.estimate(&ch, &noise)),
             LinkFilter::Ls(f) => f.push(t, rssi_dbm).and_then(|_| f.estimate(&ch, &noise)),
             LinkFilter::White(f) => f.step(t, rssi_dbm, &ch, psi, Some(gate)).map(|_| f.range()),
-            LinkFilter::Colored(f) => f.step(t, rssi_dbm, &ch, psi, Some(gate)).map(|_| f.range()),
+            LinkFilter::Colored(f) => f.step_aided(t, rssi_dbm, &ch, psi, psi_var, Some(gate)).map(|_| f.range()),
         };
         let (d, sigma) = match result {
             Ok(e) => e,
@@ -330,7 +339,7 @@ impl UavFilter for RangeUav {
             return;
         }
         self.gps = Some((t, pos));
-        self.nav = Some(Nav { t, pos });
+        self.nav = Some(Nav { t, pos, sigma: GPS_SIGMA_M });
         self.last_pos = Some(pos);
         let var = GPS_SIGMA_M * GPS_SIGMA_M;
         for (i, l) in self.links.iter_mut().enumerate() {

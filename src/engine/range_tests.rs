@@ -145,13 +145,16 @@ fn imu_control_input_follows_the_line_of_sight() {
     let nodes = table(&c, 2.0);
     let mut f = RangeUav::new(&c, 0, MethodKind::EkfColoredImu);
     // No velocity, no position: ψ = 0.
-    assert_eq!(f.control_input(Some(Vector3::zeros()), 0.0, 0.1), 0.0);
+    assert_eq!(f.control_input(Some(Vector3::zeros()), 0.0, 0.1), (0.0, 0.0));
     let pos = Vector3::new(30.0, 0.0, 0.0);
     f.on_gps(&nodes, 0.0, pos);
     f.on_imu(&nodes, 0.0, Vector3::new(2.0, 1.0, 0.0), None);
     // Node 0 at the origin: line of sight +x, so ψ = 2 m/s × 0.5 s.
-    assert!((f.control_input(Some(Vector3::zeros()), 0.0, 0.5) - 1.0).abs() < 1e-12);
+    // Variance from the GPS σ (1 m) over 30 m: (|v⊥| = 1 m/s · 1/30 · 0.5 s)².
+    let (psi, var) = f.control_input(Some(Vector3::zeros()), 0.0, 0.5);
+    assert!((psi - 1.0).abs() < 1e-12);
+    assert!((var - (0.5f64 / 30.0).powi(2)).abs() < 1e-15, "{var}");
     // Other methods never use ψ.
     let g = RangeUav::new(&config(MethodKind::EkfColored), 0, MethodKind::EkfColored);
-    assert_eq!(g.control_input(Some(Vector3::zeros()), 0.0, 0.5), 0.0);
+    assert_eq!(g.control_input(Some(Vector3::zeros()), 0.0, 0.5), (0.0, 0.0));
 }

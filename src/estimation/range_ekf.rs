@@ -406,14 +406,34 @@ impl RangeEkfColored {
         psi: f64,
         gate: Option<FadeGate>,
     ) -> Result<StepOutcome, NumError> {
+        self.step_aided(t, y, ch, psi, 0.0, gate)
+    }
+
+    /// [`Self::step`] with the variance `psi_var` (m²) of the control input added to the range's
+    /// process noise (an uncertain line of sight makes ψ uncertain).
+    pub fn step_aided(
+        &mut self,
+        t: f64,
+        y: f64,
+        ch: &Channel,
+        psi: f64,
+        psi_var: f64,
+        gate: Option<FadeGate>,
+    ) -> Result<StepOutcome, NumError> {
         check_finite(y, "RSS sample")?;
         check_finite(psi, "control input ψ")?;
+        check_finite(psi_var, "control input variance")?;
         if !self.initialised {
             self.init(t, y, ch);
             return Ok(StepOutcome::Initialised);
         }
         let dt = (t - self.t_last).max(0.0);
         self.predict(dt, psi);
+        let extra = match self.param {
+            RangeParam::Distance => psi_var.max(0.0),
+            RangeParam::LogDistance => psi_var.max(0.0) / self.x[0].exp().powi(2),
+        };
+        self.p_[(0, 0)] += extra;
         self.t_last = self.t_last.max(t);
         match self.update_gated(y, ch, gate) {
             Ok(inn) => Ok(StepOutcome::Updated(inn)),
