@@ -12,7 +12,9 @@
 //!   being the GPS position while fresh, else the last internal fix extrapolated with the IMU
 //!   velocity. Without a position or an IMU sample no older than [`IMU_MAX_AGE_S`], ψ = 0, and the
 //!   filter then runs on the configured `q_d`; with ψ it runs on `min(q_d, IMU_Q_D)`, because the
-//!   motion is predicted and only the IMU's velocity error is left to the random walk.
+//!   motion is predicted and only the IMU's velocity error is left to the random walk; the
+//!   line-of-sight uncertainty (the fix's σ over the range, times the velocity across it) adds
+//!   its variance to that step's process noise.
 //! * The internal fix (for ψ's line of sight) is refreshed at most every [`NAV_REFRESH_S`] inside
 //!   `on_rssi`, so results do not depend on how often a caller asks `fix`.
 //! * `GammaMode::Adaptive`: per link, a window of `(y, d_ref)` over `window_s`, `d_ref` the true
