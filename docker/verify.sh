@@ -30,6 +30,8 @@ IMAGE=localhost/swarmloc:ci
 RUN_OPTS=(--runtime runc --ulimit nofile=1024:1024 --ulimit nproc=1024:1024)
 START=$(date +%s)
 
+# podman, without its complaint that no systemd runs here to time health checks.
+podman() { command podman "$@" 2> >(grep -v 'unable to get systemd connection' >&2); }
 say() { printf '[verify %3ds] %s\n' "$(($(date +%s) - START))" "$*"; }
 fail() {
   printf '[verify] FAIL: %s\n' "$*" >&2
@@ -123,7 +125,7 @@ say "cargo fetch --locked (the build runs offline from this crate cache)"
 cargo fetch --locked --quiet
 BUILD_LOG=$CACHE/build.log
 say "podman build (log: $BUILD_LOG)"
-build_opts=("${RUN_OPTS[@]}" --format docker --network none --layers
+build_opts=("${RUN_OPTS[@]}" --format docker --network none --layers --force-rm
   --build-arg "RUST_IMAGE=$BUILD_BASE" --build-arg "RUNTIME_IMAGE=$RUNTIME_BASE"
   --volume "$SYSROOT:/usr/local/rust:ro" --volume "$REGISTRY:/usr/local/cargo/registry:ro")
 [ -n "${SWARMLOC_CI_CPUSET:-}" ] && build_opts+=(--cpuset-cpus "$SWARMLOC_CI_CPUSET")
@@ -144,13 +146,15 @@ else
 fi
 
 # --- image metadata ----------------------------------------------------------------------------
-meta() { podman image inspect --format "$1" "$IMAGE"; }
-[ "$(meta '{{.Config.User}}')" = swarmloc ] || fail "image user is '$(meta '{{.Config.User}}')'"
-meta '{{json .Config.ExposedPorts}}' | grep -q '"8080/tcp"' || fail "8080/tcp not exposed"
-meta '{{json .Config.Volumes}}' | grep -q '"/data"' || fail "/data is not a volume"
-hc=$(podman image inspect --format '{{json .Healthcheck}}' "$IMAGE")
-echo "$hc" | grep -q healthcheck || fail "no HEALTHCHECK in the image: $hc"
-say "image $(meta '{{.Id}}' | cut -c1-12): $(meta '{{.Size}}' | awk '{printf "%.1f MB", $1/1e6}'), user swarmloc, EXPOSE 8080, VOLUME /data, HEALTHCHECK $hc"
+podman image inspect "$IMAGE" | jq '.[0]' >"$CACHE/image.json"
+meta() { jq -c "$1" "$CACHE/image.json"; }
+[ "$(meta .Config.User)" = '"swarmloc"' ] || fail "image user is $(meta .Config.User), not swarmloc"
+meta '.Config.ExposedPorts | has("8080/tcp")' | grep -qx true || fail "8080/tcp is not exposed"
+meta '.Config.Volumes | has("/data")' | grep -qx true || fail "/data is not a volume"
+hc=$(meta .Healthcheck.Test)
+[ "$hc" = '["CMD","swarmloc","healthcheck","--url","http://127.0.0.1:8080/healthz"]' ] ||
+  fail "unexpected HEALTHCHECK: $hc"
+say "image $(meta .Id | cut -c2-13): $(meta .Size | awk '{printf "%.1f MB", $1/1e6}'), user swarmloc, EXPOSE 8080, VOLUME /data, HEALTHCHECK $hc"
 podman run --rm "${RUN_OPTS[@]}" "$IMAGE" --help | grep -q '^ *serve' || fail "'swarmloc --help' lists no serve"
 
 # --- run ---------------------------------------------------------------------------------------
@@ -176,10 +180,10 @@ BASE=http://127.0.0.1:$PORT
 podman volume create "$VOLUME" >/dev/null
 
 # start NAME: a detached server container on the named volume, the port published on loopback.
-# No systemd runs here to schedule podman's health checks, so the interval timer is off and the
-# image's HEALTHCHECK command is run with `podman healthcheck run` below.
+# No systemd runs here to schedule podman's health checks (podman logs that it cannot add the
+# timer); the image's own HEALTHCHECK command is run with `podman healthcheck run` below.
 start() {
-  podman run -d --name "$1" "${RUN_OPTS[@]}" --health-interval disable \
+  podman run -d --name "$1" "${RUN_OPTS[@]}" \
     -p "127.0.0.1:$PORT:8080" -v "$VOLUME:/data" \
     -v "$WORK/tokens.txt:/run/secrets/swarmloc_tokens:ro" \
     -e SWARMLOC_TOKENS_FILE=/run/secrets/swarmloc_tokens "$IMAGE" >/dev/null
