@@ -251,10 +251,10 @@ say "stopped $TAG-1 (SIGTERM, exit 0) and removed it"
 say "start $TAG-2 on the same volume"
 start "$TAG-2"
 wait_healthy "$TAG-2"
-http 200 GET /api/v1/nodes "$READ" |
-  jq -e '[.[] | select(.node == "gs-ci" and .x == 12.5 and .y == -3.0 and .z == 1.5 and .gamma == 2.1)] | length == 1' \
-    >/dev/null || fail "GET /api/v1/nodes after restart lacks gs-ci: $(cat "$WORK/body")"
-say "GET /api/v1/nodes after restart: gs-ci at (12.5, -3.0, 1.5), gamma 2.1"
+http 200 GET /api/v1/nodes "$READ" | jq -e --argjson t "$T" '[.[] | select(.node == "gs-ci" and .x == 12.5
+    and .y == -3.0 and .z == 1.5 and .gamma == 2.1 and .last_heard_t == $t)] | length == 1' >/dev/null ||
+  fail "GET /api/v1/nodes after restart lacks gs-ci as stored, last heard at $T: $(cat "$WORK/body")"
+say "GET /api/v1/nodes after restart: gs-ci at (12.5, -3.0, 1.5), gamma 2.1, last_heard_t $T"
 podman exec "$TAG-2" swarmloc export --db /data/swarmloc.db /tmp/export >/dev/null 2>&1 ||
   fail "swarmloc export in $TAG-2 failed"
 rows=$(podman exec "$TAG-2" cat /tmp/export/rssi.csv)
