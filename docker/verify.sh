@@ -175,8 +175,6 @@ printf 'admin:%s\ningest:%s\nread:%s\n' "$ADMIN" "$INGEST" "$READ" >"$WORK/token
 # Readable by the image's user (uid 10001) only, as a deployment's secret file would be.
 chown 10001 "$WORK/tokens.txt"
 chmod 0400 "$WORK/tokens.txt"
-PORT=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-BASE=http://127.0.0.1:$PORT
 podman volume create "$VOLUME" >/dev/null
 
 # start NAME: a detached server container on the named volume, the port published on loopback.
@@ -184,9 +182,10 @@ podman volume create "$VOLUME" >/dev/null
 # timer); the image's own HEALTHCHECK command is run with `podman healthcheck run` below.
 start() {
   podman run -d --name "$1" "${RUN_OPTS[@]}" \
-    -p "127.0.0.1:$PORT:8080" -v "$VOLUME:/data" \
+    -p 127.0.0.1::8080 -v "$VOLUME:/data" \
     -v "$WORK/tokens.txt:/run/secrets/swarmloc_tokens:ro" \
     -e SWARMLOC_TOKENS_FILE=/run/secrets/swarmloc_tokens "$IMAGE" >/dev/null
+  BASE=http://$(podman port "$1" 8080/tcp)
 }
 # wait_healthy NAME: run the image's HEALTHCHECK until it passes (60 s at most).
 wait_healthy() {
@@ -216,8 +215,8 @@ http() {
   cat "$WORK/body"
 }
 
-say "start $TAG-1 (volume $VOLUME, port $PORT)"
 start "$TAG-1"
+say "started $TAG-1 (volume $VOLUME, port 8080 published at $BASE)"
 wait_healthy "$TAG-1"
 say "HEALTHCHECK passed: $(podman inspect --format '{{.State.Health.Status}}' "$TAG-1")"
 http 200 GET /healthz "" >/dev/null
@@ -248,8 +247,8 @@ code=$(podman inspect --format '{{.State.ExitCode}}' "$TAG-1")
 podman rm "$TAG-1" >/dev/null
 say "stopped $TAG-1 (SIGTERM, exit 0) and removed it"
 
-say "start $TAG-2 on the same volume"
 start "$TAG-2"
+say "started $TAG-2 on the same volume, at $BASE"
 wait_healthy "$TAG-2"
 http 200 GET /api/v1/nodes "$READ" | jq -e --argjson t "$T" '[.[] | select(.node == "gs-ci" and .x == 12.5
     and .y == -3.0 and .z == 1.5 and .gamma == 2.1 and .last_heard_t == $t)] | length == 1' >/dev/null ||
