@@ -14,7 +14,9 @@ services:
       dockerfile: docker/Dockerfile
     image: swarmloc:latest
     ports:
-      - "8080:8080"
+      # SWARMLOC_PUBLISH: where the host publishes port 8080, a port or address:port
+      # (e.g. 127.0.0.1:8080 to reach it from this host only); default 8080 on every interface.
+      - "${SWARMLOC_PUBLISH:-8080}:8080"
     environment:
       SWARMLOC_TOKENS_FILE: /run/secrets/swarmloc_tokens
       RUST_LOG: info

@@ -14,7 +14,9 @@
 # volume and a HEALTHCHECK; a container with a tokens file becomes healthy through that
 # HEALTHCHECK, answers /healthz on the published port, refuses a request without a token (401)
 # and a read token that writes (403), stores a node and a report; after a graceful stop (exit 0)
-# a new container on the same named volume still serves the node and holds the report.
+# a new container on the same named volume still serves the node and holds the report;
+# docker/compose.yaml, run by podman-compose on that image, gives a healthy server with its named
+# volume at /data and the tokens secret.
 #
 # Environment: SWARMLOC_CI_CACHE (default /var/tmp/swarmloc-ci) keeps the base-image tarballs, so
 # a second run skips debootstrap; SWARMLOC_CI_DEBIAN_MIRROR overrides the archive read from the
@@ -261,4 +263,48 @@ echo "$rows" | awk -F, -v t="$T" 'NR > 1 && $1 + 0 == t + 0 && $4 + 0 == -71 { f
   fail "the stored report is not in the export after restart: $rows"
 say "swarmloc export after restart holds the report: $(echo "$rows" | tail -n +2 | tr '\n' ' ')"
 podman stop -t 30 "$TAG-2" >/dev/null
+podman rm "$TAG-2" >/dev/null
 say "container check passed"
+
+# --- compose -----------------------------------------------------------------------------------
+# docker/compose.yaml under podman-compose (Debian's 1.0.3), on the image just built: a copy of the
+# file whose only change is `image:` naming that image (so `up` does not build, and no user's
+# swarmloc:latest is replaced); its tokens.txt beside it; published on a free loopback port.
+command -v podman-compose >/dev/null || {
+  say "installing podman-compose"
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman-compose >/dev/null
+}
+mkdir "$WORK/compose"
+sed "s|^    image: swarmloc:latest$|    image: $IMAGE|" docker/compose.yaml >"$WORK/compose/compose.yaml"
+grep -q "image: $IMAGE" "$WORK/compose/compose.yaml" || fail "compose.yaml names no image: swarmloc:latest"
+cp -p "$WORK/tokens.txt" "$WORK/compose/tokens.txt"
+port=$(ss -Htln | awk '{ n = split($4, a, ":"); print a[n] }' | sort -u >"$WORK/ports"
+  for p in $(seq 20000 20999 | shuf); do grep -qx "$p" "$WORK/ports" || { echo "$p"; break; }; done)
+PROJECT=$TAG-compose
+compose() {
+  (cd "$WORK/compose" && SWARMLOC_PUBLISH=127.0.0.1:$port podman-compose -p "$PROJECT" \
+    --podman-args "--runtime runc" --podman-run-args "--ulimit nofile=1024:1024 --ulimit nproc=1024:1024" \
+    -f compose.yaml "$@") >>"$CACHE/compose.log" 2>&1
+}
+cleanup_compose() {
+  compose down || true
+  podman volume rm -f "${PROJECT}_swarmloc-data" >/dev/null 2>&1 || true
+  podman network rm -f "${PROJECT}_default" >/dev/null 2>&1 || true
+  cleanup
+}
+trap cleanup_compose EXIT
+: >"$CACHE/compose.log"
+compose up -d || fail "podman-compose up failed (log: $CACHE/compose.log)"
+CTR=${PROJECT}_swarmloc_1
+wait_healthy "$CTR"
+BASE=http://127.0.0.1:$port
+http 200 GET /healthz "" >/dev/null
+http 401 GET /api/v1/nodes "" >/dev/null
+http 200 GET /api/v1/nodes "$READ" >/dev/null
+mounts=$(podman inspect "$CTR" | jq -c '[.[0].Mounts[] | {Name, Destination}]')
+echo "$mounts" | jq -e --arg v "${PROJECT}_swarmloc-data" 'any(.[]; .Name == $v and .Destination == "/data")' \
+  >/dev/null || fail "compose did not mount the named volume at /data: $mounts"
+podman exec "$CTR" test -r /run/secrets/swarmloc_tokens || fail "compose secret not readable in $CTR"
+say "compose: $CTR healthy, /healthz 200 at $BASE, no token 401, read token 200; volume ${PROJECT}_swarmloc-data at /data; secret at /run/secrets/swarmloc_tokens"
+compose down || fail "podman-compose down failed (log: $CACHE/compose.log)"
+say "compose check passed"
