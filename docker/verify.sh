@@ -136,6 +136,7 @@ podman build "${build_opts[@]}" -f docker/Dockerfile -t "$IMAGE" . >"$BUILD_LOG"
     tail -40 "$BUILD_LOG" >&2
     fail "podman build failed"
   }
+grep -h ' Finished .release. profile' "$BUILD_LOG" | while read -r line; do say "cargo in the build stage: $line"; done
 # The step after `COPY src src` compiles the real sources: when it ran (not cached), it must have
 # compiled the swarmloc crate and nothing else — the dependencies come from the stub layer.
 compiled=$(awk '/STEP [0-9]+\/[0-9]+: COPY src src/ { real = 1 } real && /^ *Compiling / { print $2 }' \
