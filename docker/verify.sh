@@ -31,6 +31,8 @@ BUILD_BASE=localhost/swarmloc-ci-build-base:bookworm-$RECIPE
 IMAGE=localhost/swarmloc:ci
 RUN_OPTS=(--runtime runc --ulimit nofile=1024:1024 --ulimit nproc=1024:1024)
 START=$(date +%s)
+# Any command that fails without a `fail` message still says where.
+trap 'printf "[verify] FAIL at line %s: %s\n" "$LINENO" "$BASH_COMMAND" >&2' ERR
 
 # podman, without its complaint that no systemd runs here to time health checks.
 podman() { command podman "$@" 2> >(grep -v 'unable to get systemd connection' >&2); }
@@ -136,7 +138,7 @@ podman build "${build_opts[@]}" -f docker/Dockerfile -t "$IMAGE" . >"$BUILD_LOG"
     tail -40 "$BUILD_LOG" >&2
     fail "podman build failed"
   }
-grep -h ' Finished .release. profile' "$BUILD_LOG" | while read -r line; do say "cargo in the build stage: $line"; done
+{ grep -h ' Finished .release. profile' "$BUILD_LOG" || true; } | while read -r line; do say "cargo in the build stage: $line"; done
 # The step after `COPY src src` compiles the real sources: when it ran (not cached), it must have
 # compiled the swarmloc crate and nothing else — the dependencies come from the stub layer.
 compiled=$(awk '/STEP [0-9]+\/[0-9]+: COPY src src/ { real = 1 } real && /^ *Compiling / { print $2 }' \
