@@ -21,7 +21,7 @@
 # Environment: SWARMLOC_CI_CACHE (default /var/tmp/swarmloc-ci) keeps the base-image tarballs, so
 # a second run skips debootstrap; SWARMLOC_CI_DEBIAN_MIRROR overrides the archive read from the
 # machine's apt sources; SWARMLOC_CI_CPUSET (e.g. "0") pins the image build to some CPUs.
-set -euo pipefail
+set -Eeuo pipefail
 cd "$(dirname "$0")/.."
 
 CACHE=${SWARMLOC_CI_CACHE:-/var/tmp/swarmloc-ci}
