@@ -35,7 +35,7 @@ START=$(date +%s)
 trap 'printf "[verify] FAIL at line %s: %s\n" "$LINENO" "$BASH_COMMAND" >&2' ERR
 
 # podman, without its complaint that no systemd runs here to time health checks.
-podman() { command podman "$@" 2> >(grep -v 'unable to get systemd connection' >&2); }
+podman() { command podman "$@" 2> >(grep -v 'unable to get systemd connection' >&2 || true); }
 say() { printf '[verify %3ds] %s\n' "$(($(date +%s) - START))" "$*"; }
 fail() {
   printf '[verify] FAIL: %s\n' "$*" >&2
