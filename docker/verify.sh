@@ -11,9 +11,11 @@
 #
 # Checks: the dependency layer builds (no `|| true`), and after a source change only the
 # swarmloc crate is compiled; the image runs as a non-root user, exposes 8080, declares /data as a
-# volume and a HEALTHCHECK; a container with a tokens file becomes healthy through that
-# HEALTHCHECK, answers /healthz on the published port, refuses a request without a token (401)
-# and a read token that writes (403), stores a node and a report; after a graceful stop (exit 0)
+# volume and a HEALTHCHECK (whose command fails when no server answers); a container with a
+# tokens file becomes healthy through that HEALTHCHECK, answers /healthz on the published port,
+# runs the server as uid 10001, refuses a request without a token (401) and a read token that
+# writes (403), stores a node and a report in a database file on the named volume; after a
+# graceful stop (exit 0)
 # a new container on the same named volume still serves the node and holds the report;
 # docker/compose.yaml, run by podman-compose on that image, gives a healthy server with its named
 # volume at /data and the tokens secret.
@@ -161,6 +163,11 @@ hc=$(meta .Healthcheck.Test)
   fail "unexpected HEALTHCHECK: $hc"
 say "image $(meta .Id | cut -c2-13): $(meta .Size | awk '{printf "%.1f MB", $1/1e6}'), user swarmloc, EXPOSE 8080, VOLUME /data, HEALTHCHECK $hc"
 podman run --rm "${RUN_OPTS[@]}" "$IMAGE" --help | grep -q '^ *serve' || fail "'swarmloc --help' lists no serve"
+# The HEALTHCHECK command can fail: with no server in the container it must exit non-zero.
+if podman run --rm "${RUN_OPTS[@]}" "$IMAGE" healthcheck --url http://127.0.0.1:8080/healthz >/dev/null 2>&1; then
+  fail "'swarmloc healthcheck' passed with no server running"
+fi
+say "'swarmloc --help' lists serve; 'swarmloc healthcheck' with no server exits non-zero"
 
 # --- run ---------------------------------------------------------------------------------------
 TAG=swarmloc-ci-$$
@@ -245,6 +252,10 @@ http 200 PUT /api/v1/nodes/gs-ci "$ADMIN" "$NODE" | jq -e '.node == "gs-ci" and 
 http 200 POST /api/v1/reports "$INGEST" "$REPORT" | jq -e '.accepted == 1' >/dev/null ||
   fail "POST /api/v1/reports: unexpected body $(cat "$WORK/body")"
 say "PUT node gs-ci (admin token): 200; POST report t=$T (ingest token): accepted 1"
+
+db=$(podman volume inspect --format '{{.Mountpoint}}' "$VOLUME")/swarmloc.db
+[ "$(stat -c %u "$db")" = 10001 ] || fail "$db is missing or not owned by uid 10001"
+say "the database is on the named volume: $db ($(stat -c '%s bytes, uid %u' "$db"))"
 
 podman stop -t 30 "$TAG-1" >/dev/null
 code=$(podman inspect --format '{{.State.ExitCode}}' "$TAG-1")
