@@ -15,10 +15,9 @@
 # tokens file becomes healthy through that HEALTHCHECK, answers /healthz on the published port,
 # runs the server as uid 10001, refuses a request without a token (401) and a read token that
 # writes (403), stores a node and a report in a database file on the named volume; after a
-# graceful stop (exit 0)
-# a new container on the same named volume still serves the node and holds the report;
-# docker/compose.yaml, run by podman-compose on that image, gives a healthy server with its named
-# volume at /data and the tokens secret.
+# graceful stop (exit 0) a new container on the same named volume still serves the node and
+# holds the report; docker/compose.yaml, run by podman-compose on that image, gives a healthy
+# server with its named volume at /data and the tokens secret.
 #
 # Environment: SWARMLOC_CI_CACHE (default /var/tmp/swarmloc-ci) keeps the base-image tarballs, so
 # a second run skips debootstrap; SWARMLOC_CI_DEBIAN_MIRROR overrides the archive read from the
