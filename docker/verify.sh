@@ -11,15 +11,18 @@
 #
 # Checks: the dependency layer builds (no `|| true`), and after a source change only the
 # swarmloc crate is compiled; the image runs as a non-root user, exposes 8080, declares /data as a
-# volume and a HEALTHCHECK; a container with a tokens file becomes healthy through that
-# HEALTHCHECK, answers /healthz on the published port, refuses a request without a token (401)
-# and a read token that writes (403), stores a node and a report; after a graceful stop (exit 0)
-# a new container on the same named volume still serves the node and holds the report.
+# volume and a HEALTHCHECK (whose command fails when no server answers); a container with a
+# tokens file becomes healthy through that HEALTHCHECK, answers /healthz on the published port,
+# runs the server as uid 10001, refuses a request without a token (401) and a read token that
+# writes (403), stores a node and a report in a database file on the named volume; after a
+# graceful stop (exit 0) a new container on the same named volume still serves the node and
+# holds the report; docker/compose.yaml, run by podman-compose on that image, gives a healthy
+# server with its named volume at /data and the tokens secret.
 #
 # Environment: SWARMLOC_CI_CACHE (default /var/tmp/swarmloc-ci) keeps the base-image tarballs, so
 # a second run skips debootstrap; SWARMLOC_CI_DEBIAN_MIRROR overrides the archive read from the
 # machine's apt sources; SWARMLOC_CI_CPUSET (e.g. "0") pins the image build to some CPUs.
-set -euo pipefail
+set -Eeuo pipefail
 cd "$(dirname "$0")/.."
 
 CACHE=${SWARMLOC_CI_CACHE:-/var/tmp/swarmloc-ci}
@@ -29,7 +32,11 @@ BUILD_BASE=localhost/swarmloc-ci-build-base:bookworm-$RECIPE
 IMAGE=localhost/swarmloc:ci
 RUN_OPTS=(--runtime runc --ulimit nofile=1024:1024 --ulimit nproc=1024:1024)
 START=$(date +%s)
+# Any command that fails without a `fail` message still says where.
+trap 'printf "[verify] FAIL at line %s: %s\n" "$LINENO" "$BASH_COMMAND" >&2' ERR
 
+# podman, without its complaint that no systemd runs here to time health checks.
+podman() { command podman "$@" 2> >(grep -v 'unable to get systemd connection' >&2 || true); }
 say() { printf '[verify %3ds] %s\n' "$(($(date +%s) - START))" "$*"; }
 fail() {
   printf '[verify] FAIL: %s\n' "$*" >&2
@@ -123,7 +130,7 @@ say "cargo fetch --locked (the build runs offline from this crate cache)"
 cargo fetch --locked --quiet
 BUILD_LOG=$CACHE/build.log
 say "podman build (log: $BUILD_LOG)"
-build_opts=("${RUN_OPTS[@]}" --format docker --network none --layers
+build_opts=("${RUN_OPTS[@]}" --format docker --network none --layers --force-rm
   --build-arg "RUST_IMAGE=$BUILD_BASE" --build-arg "RUNTIME_IMAGE=$RUNTIME_BASE"
   --volume "$SYSROOT:/usr/local/rust:ro" --volume "$REGISTRY:/usr/local/cargo/registry:ro")
 [ -n "${SWARMLOC_CI_CPUSET:-}" ] && build_opts+=(--cpuset-cpus "$SWARMLOC_CI_CPUSET")
@@ -132,6 +139,7 @@ podman build "${build_opts[@]}" -f docker/Dockerfile -t "$IMAGE" . >"$BUILD_LOG"
     tail -40 "$BUILD_LOG" >&2
     fail "podman build failed"
   }
+{ grep -h ' Finished .release. profile' "$BUILD_LOG" || true; } | while read -r line; do say "cargo in the build stage: $line"; done
 # The step after `COPY src src` compiles the real sources: when it ran (not cached), it must have
 # compiled the swarmloc crate and nothing else — the dependencies come from the stub layer.
 compiled=$(awk '/STEP [0-9]+\/[0-9]+: COPY src src/ { real = 1 } real && /^ *Compiling / { print $2 }' \
@@ -144,14 +152,21 @@ else
 fi
 
 # --- image metadata ----------------------------------------------------------------------------
-meta() { podman image inspect --format "$1" "$IMAGE"; }
-[ "$(meta '{{.Config.User}}')" = swarmloc ] || fail "image user is '$(meta '{{.Config.User}}')'"
-meta '{{json .Config.ExposedPorts}}' | grep -q '"8080/tcp"' || fail "8080/tcp not exposed"
-meta '{{json .Config.Volumes}}' | grep -q '"/data"' || fail "/data is not a volume"
-hc=$(podman image inspect --format '{{json .Healthcheck}}' "$IMAGE")
-echo "$hc" | grep -q healthcheck || fail "no HEALTHCHECK in the image: $hc"
-say "image $(meta '{{.Id}}' | cut -c1-12): $(meta '{{.Size}}' | awk '{printf "%.1f MB", $1/1e6}'), user swarmloc, EXPOSE 8080, VOLUME /data, HEALTHCHECK $hc"
+podman image inspect "$IMAGE" | jq '.[0]' >"$CACHE/image.json"
+meta() { jq -c "$1" "$CACHE/image.json"; }
+[ "$(meta .Config.User)" = '"swarmloc"' ] || fail "image user is $(meta .Config.User), not swarmloc"
+meta '.Config.ExposedPorts | has("8080/tcp")' | grep -qx true || fail "8080/tcp is not exposed"
+meta '.Config.Volumes | has("/data")' | grep -qx true || fail "/data is not a volume"
+hc=$(meta .Healthcheck.Test)
+[ "$hc" = '["CMD","swarmloc","healthcheck","--url","http://127.0.0.1:8080/healthz"]' ] ||
+  fail "unexpected HEALTHCHECK: $hc"
+say "image $(meta .Id | cut -c2-13): $(meta .Size | awk '{printf "%.1f MB", $1/1e6}'), user swarmloc, EXPOSE 8080, VOLUME /data, HEALTHCHECK $hc"
 podman run --rm "${RUN_OPTS[@]}" "$IMAGE" --help | grep -q '^ *serve' || fail "'swarmloc --help' lists no serve"
+# The HEALTHCHECK command can fail: with no server in the container it must exit non-zero.
+if podman run --rm "${RUN_OPTS[@]}" "$IMAGE" healthcheck --url http://127.0.0.1:8080/healthz >/dev/null 2>&1; then
+  fail "'swarmloc healthcheck' passed with no server running"
+fi
+say "'swarmloc --help' lists serve; 'swarmloc healthcheck' with no server exits non-zero"
 
 # --- run ---------------------------------------------------------------------------------------
 TAG=swarmloc-ci-$$
@@ -171,18 +186,17 @@ printf 'admin:%s\ningest:%s\nread:%s\n' "$ADMIN" "$INGEST" "$READ" >"$WORK/token
 # Readable by the image's user (uid 10001) only, as a deployment's secret file would be.
 chown 10001 "$WORK/tokens.txt"
 chmod 0400 "$WORK/tokens.txt"
-PORT=$(python3 -c 'import socket; s = socket.socket(); s.bind(("127.0.0.1", 0)); print(s.getsockname()[1])')
-BASE=http://127.0.0.1:$PORT
 podman volume create "$VOLUME" >/dev/null
 
 # start NAME: a detached server container on the named volume, the port published on loopback.
-# No systemd runs here to schedule podman's health checks, so the interval timer is off and the
-# image's HEALTHCHECK command is run with `podman healthcheck run` below.
+# No systemd runs here to schedule podman's health checks (podman logs that it cannot add the
+# timer); the image's own HEALTHCHECK command is run with `podman healthcheck run` below.
 start() {
-  podman run -d --name "$1" "${RUN_OPTS[@]}" --health-interval disable \
-    -p "127.0.0.1:$PORT:8080" -v "$VOLUME:/data" \
+  podman run -d --name "$1" "${RUN_OPTS[@]}" \
+    -p 127.0.0.1::8080 -v "$VOLUME:/data" \
     -v "$WORK/tokens.txt:/run/secrets/swarmloc_tokens:ro" \
     -e SWARMLOC_TOKENS_FILE=/run/secrets/swarmloc_tokens "$IMAGE" >/dev/null
+  BASE=http://$(podman port "$1" 8080/tcp)
 }
 # wait_healthy NAME: run the image's HEALTHCHECK until it passes (60 s at most).
 wait_healthy() {
@@ -212,8 +226,8 @@ http() {
   cat "$WORK/body"
 }
 
-say "start $TAG-1 (volume $VOLUME, port $PORT)"
 start "$TAG-1"
+say "started $TAG-1 (volume $VOLUME, port 8080 published at $BASE)"
 wait_healthy "$TAG-1"
 say "HEALTHCHECK passed: $(podman inspect --format '{{.State.Health.Status}}' "$TAG-1")"
 http 200 GET /healthz "" >/dev/null
@@ -238,19 +252,23 @@ http 200 POST /api/v1/reports "$INGEST" "$REPORT" | jq -e '.accepted == 1' >/dev
   fail "POST /api/v1/reports: unexpected body $(cat "$WORK/body")"
 say "PUT node gs-ci (admin token): 200; POST report t=$T (ingest token): accepted 1"
 
+db=$(podman volume inspect --format '{{.Mountpoint}}' "$VOLUME")/swarmloc.db
+[ "$(stat -c %u "$db")" = 10001 ] || fail "$db is missing or not owned by uid 10001"
+say "the database is on the named volume: $db ($(stat -c '%s bytes, uid %u' "$db"))"
+
 podman stop -t 30 "$TAG-1" >/dev/null
 code=$(podman inspect --format '{{.State.ExitCode}}' "$TAG-1")
 [ "$code" = 0 ] || fail "$TAG-1 exited with $code after SIGTERM"
 podman rm "$TAG-1" >/dev/null
 say "stopped $TAG-1 (SIGTERM, exit 0) and removed it"
 
-say "start $TAG-2 on the same volume"
 start "$TAG-2"
+say "started $TAG-2 on the same volume, at $BASE"
 wait_healthy "$TAG-2"
-http 200 GET /api/v1/nodes "$READ" |
-  jq -e '[.[] | select(.node == "gs-ci" and .x == 12.5 and .y == -3.0 and .z == 1.5 and .gamma == 2.1)] | length == 1' \
-    >/dev/null || fail "GET /api/v1/nodes after restart lacks gs-ci: $(cat "$WORK/body")"
-say "GET /api/v1/nodes after restart: gs-ci at (12.5, -3.0, 1.5), gamma 2.1"
+http 200 GET /api/v1/nodes "$READ" | jq -e --argjson t "$T" '[.[] | select(.node == "gs-ci" and .x == 12.5
+    and .y == -3.0 and .z == 1.5 and .gamma == 2.1 and .last_heard_t == $t)] | length == 1' >/dev/null ||
+  fail "GET /api/v1/nodes after restart lacks gs-ci as stored, last heard at $T: $(cat "$WORK/body")"
+say "GET /api/v1/nodes after restart: gs-ci at (12.5, -3.0, 1.5), gamma 2.1, last_heard_t $T"
 podman exec "$TAG-2" swarmloc export --db /data/swarmloc.db /tmp/export >/dev/null 2>&1 ||
   fail "swarmloc export in $TAG-2 failed"
 rows=$(podman exec "$TAG-2" cat /tmp/export/rssi.csv)
@@ -258,4 +276,48 @@ echo "$rows" | awk -F, -v t="$T" 'NR > 1 && $1 + 0 == t + 0 && $4 + 0 == -71 { f
   fail "the stored report is not in the export after restart: $rows"
 say "swarmloc export after restart holds the report: $(echo "$rows" | tail -n +2 | tr '\n' ' ')"
 podman stop -t 30 "$TAG-2" >/dev/null
+podman rm "$TAG-2" >/dev/null
 say "container check passed"
+
+# --- compose -----------------------------------------------------------------------------------
+# docker/compose.yaml under podman-compose (Debian's 1.0.3), on the image just built: a copy of the
+# file whose only change is `image:` naming that image (so `up` does not build, and no user's
+# swarmloc:latest is replaced); its tokens.txt beside it; published on a free loopback port.
+command -v podman-compose >/dev/null || {
+  say "installing podman-compose"
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq podman-compose >/dev/null
+}
+mkdir "$WORK/compose"
+sed "s|^    image: swarmloc:latest$|    image: $IMAGE|" docker/compose.yaml >"$WORK/compose/compose.yaml"
+grep -q "image: $IMAGE" "$WORK/compose/compose.yaml" || fail "compose.yaml names no image: swarmloc:latest"
+cp -p "$WORK/tokens.txt" "$WORK/compose/tokens.txt"
+port=$(ss -Htln | awk '{ n = split($4, a, ":"); print a[n] }' | sort -u >"$WORK/ports"
+  for p in $(seq 20000 20999 | shuf); do grep -qx "$p" "$WORK/ports" || { echo "$p"; break; }; done)
+PROJECT=$TAG-compose
+compose() {
+  (cd "$WORK/compose" && SWARMLOC_PUBLISH=127.0.0.1:$port podman-compose -p "$PROJECT" \
+    --podman-args "--runtime runc" --podman-run-args "--ulimit nofile=1024:1024 --ulimit nproc=1024:1024" \
+    -f compose.yaml "$@") >>"$CACHE/compose.log" 2>&1
+}
+cleanup_compose() {
+  compose down || true
+  podman volume rm -f "${PROJECT}_swarmloc-data" >/dev/null 2>&1 || true
+  podman network rm -f "${PROJECT}_default" >/dev/null 2>&1 || true
+  cleanup
+}
+trap cleanup_compose EXIT
+: >"$CACHE/compose.log"
+compose up -d || fail "podman-compose up failed (log: $CACHE/compose.log)"
+CTR=${PROJECT}_swarmloc_1
+wait_healthy "$CTR"
+BASE=http://127.0.0.1:$port
+http 200 GET /healthz "" >/dev/null
+http 401 GET /api/v1/nodes "" >/dev/null
+http 200 GET /api/v1/nodes "$READ" >/dev/null
+mounts=$(podman inspect "$CTR" | jq -c '[.[0].Mounts[] | {Name, Destination}]')
+echo "$mounts" | jq -e --arg v "${PROJECT}_swarmloc-data" 'any(.[]; .Name == $v and .Destination == "/data")' \
+  >/dev/null || fail "compose did not mount the named volume at /data: $mounts"
+podman exec "$CTR" test -r /run/secrets/swarmloc_tokens || fail "compose secret not readable in $CTR"
+say "compose: $CTR healthy, /healthz 200 at $BASE, no token 401, read token 200; volume ${PROJECT}_swarmloc-data at /data; secret at /run/secrets/swarmloc_tokens"
+compose down || fail "podman-compose down failed (log: $CACHE/compose.log)"
+say "compose check passed"
