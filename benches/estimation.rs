@@ -1,7 +1,7 @@
 //! Criterion benchmarks (issue 3): ns per report of every method through `Engine::push` on a
 //! pre-generated stream (8 nodes, IMU included), the cost of a fix (multilateration) through
 //! `Engine::fix`, and `evaluate` throughput in reports/s on a large simulated trace written to a
-//! temporary folder and loaded (parsing included), on one core.
+//! temporary folder and loaded (parsing included), on one core; and the replay alone per method.
 //!
 //! Run: `cargo bench --bench estimation` (about 2–3 minutes). Set `SWARMLOC_BENCH_SECONDS` to
 //! shorten the large trace (default 600 s: 50 UAVs × 8 nodes × 10 Hz × 600 s = 2.4 M reports).
@@ -88,9 +88,14 @@ fn evaluate_throughput(c: &mut Criterion) {
             black_box(eval::evaluate(&tr, &o, &|_| {}).unwrap())
         })
     });
-    // Replay + scoring only (stream prepared), per method, one core.
-    let tr = swarmloc::trace::load(dir.path()).unwrap();
+    g.finish();
+    // Replay + scoring only (stream prepared), per method, one core, on the first 120 s (50 UAVs ×
+    // 8 nodes × 10 Hz × 120 s = 480 k reports) to keep the whole run near 2–3 minutes.
+    let tr = common::truncate(&swarmloc::trace::load(dir.path()).unwrap(), 120.0);
     let stream = eval::input_stream(&tr, 0.0).unwrap();
+    let mut g = c.benchmark_group("evaluate");
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
+    g.throughput(Throughput::Elements(stream.reports as u64));
     for m in MethodKind::ALL {
         g.bench_function(BenchmarkId::new("replay", m.name()), |b| {
             b.iter(|| {
