@@ -94,3 +94,25 @@ fn table_output_lists_every_method() {
         assert!(s.lines().any(|l| l.starts_with(m.name())), "{m} missing from:\n{s}");
     }
 }
+
+#[test]
+fn options_come_from_the_config_file_and_the_environment() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("c.toml");
+    std::fs::write(&cfg, "[evaluate]\nmethods = [\"ls\", \"tight\"]\nfix-rate-hz = 5\n").unwrap();
+    let track = common::data("danis-straight-01");
+    let out = swarmloc(&[os("--config"), os(&cfg), os("evaluate"), os(&track), os("--json")]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    common::assert_shape(&v, &[MethodKind::Ls, MethodKind::Tight]);
+    assert_eq!(v["fix_rate_hz"], 5.0);
+    // The environment beats the file; the flag beats the environment.
+    let out = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+        .env("SWARMLOC_EVALUATE_METHODS", "ekf-white")
+        .args([os("--config"), os(&cfg), os("evaluate"), os(&track), os("--json"), os("--fix-rate-hz"), os("2")])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    common::assert_shape(&v, &[MethodKind::EkfWhite]);
+    assert_eq!(v["fix_rate_hz"], 2.0);
+}

@@ -18,19 +18,19 @@ pub struct AllanArgs {
 
     /// A nodes.csv with p0_dbm and gamma (from `swarmloc calibrate`). Without it the trace's
     /// nodes.csv is used, and nodes it leaves uncalibrated are fitted on this same trace.
-    #[arg(long, env = "SWARMLOC_NODES", value_name = "FILE")]
+    #[arg(long, env = "SWARMLOC_ALLAN_NODES", value_name = "FILE")]
     pub nodes: Option<PathBuf>,
 
     /// Write allan.csv and allan.svg into this folder.
-    #[arg(long, env = "SWARMLOC_OUT", value_name = "DIR")]
+    #[arg(long, env = "SWARMLOC_ALLAN_OUT", value_name = "DIR")]
     pub out: Option<PathBuf>,
 
     /// Confidence level of the χ² intervals.
-    #[arg(long, env = "SWARMLOC_CONFIDENCE", default_value_t = 0.95, value_name = "P")]
+    #[arg(long, env = "SWARMLOC_ALLAN_CONFIDENCE", default_value_t = 0.95, value_name = "P")]
     pub confidence: f64,
 
     /// Print the analysis as JSON instead of a table.
-    #[arg(long, env = "SWARMLOC_JSON")]
+    #[arg(long, env = "SWARMLOC_ALLAN_JSON")]
     pub json: bool,
 }
 

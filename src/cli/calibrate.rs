@@ -15,11 +15,11 @@ pub struct CalibrateArgs {
     pub trace: PathBuf,
 
     /// Write the nodes with the fitted p0_dbm and gamma to this nodes.csv (for `evaluate --nodes`).
-    #[arg(long, env = "SWARMLOC_OUT", value_name = "NODES_CSV")]
+    #[arg(long, env = "SWARMLOC_CALIBRATE_OUT", value_name = "NODES_CSV")]
     pub out: Option<PathBuf>,
 
     /// Print the fits as JSON instead of a table.
-    #[arg(long, env = "SWARMLOC_JSON")]
+    #[arg(long, env = "SWARMLOC_CALIBRATE_JSON")]
     pub json: bool,
 }
 

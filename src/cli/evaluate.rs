@@ -21,54 +21,54 @@ pub struct EvaluateArgs {
 
     /// Methods to run, comma-separated (default: all): baseline, ls, ekf-white, ekf-colored,
     /// ekf-colored-imu, tight.
-    #[arg(long, env = "SWARMLOC_METHODS", value_delimiter = ',', value_name = "A,B,..")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_METHODS", value_delimiter = ',', value_name = "A,B,..")]
     pub methods: Vec<MethodKind>,
 
     /// A nodes.csv (e.g. from `swarmloc calibrate`) whose p0_dbm and gamma replace the trace's.
-    #[arg(long, env = "SWARMLOC_NODES", value_name = "FILE")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_NODES", value_name = "FILE")]
     pub nodes: Option<PathBuf>,
 
     /// Path-loss exponent: `fixed` (from nodes.csv) or `adaptive` (damped Gauss–Newton, NOTES.md
     /// eq. 24–29).
-    #[arg(long, env = "SWARMLOC_GAMMA", default_value = "fixed", value_name = "fixed|adaptive")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_GAMMA", default_value = "fixed", value_name = "fixed|adaptive")]
     pub gamma: GammaMode,
 
     /// Truth is given to the methods as GPS for the first N seconds (GPS worked, then failed);
     /// scoring starts after them.
-    #[arg(long, env = "SWARMLOC_CALIBRATE_SECONDS", default_value_t = 0.0, value_name = "N")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_CALIBRATE_SECONDS", default_value_t = 0.0, value_name = "N")]
     pub calibrate_seconds: f64,
 
     /// Rate of the fix grid (Hz): every UAV's fix is requested at t = k/R as soon as the stream
     /// passes t.
-    #[arg(long, env = "SWARMLOC_FIX_RATE_HZ", default_value_t = 10.0, value_name = "R")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_FIX_RATE_HZ", default_value_t = 10.0, value_name = "R")]
     pub fix_rate_hz: f64,
 
     /// Print the result as JSON on stdout (no table, no progress bar).
-    #[arg(long, env = "SWARMLOC_JSON")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_JSON")]
     pub json: bool,
 
     /// Write ranges.csv, positions.csv, cdf.svg and tracks.svg into this folder.
-    #[arg(long, env = "SWARMLOC_OUT", value_name = "DIR")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_OUT", value_name = "DIR")]
     pub out: Option<PathBuf>,
 
     /// White RSS noise σv (dB) [default: the engine's, see README "Noise parameters"].
-    #[arg(long, env = "SWARMLOC_SIGMA_V_DB", value_name = "DB")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_SIGMA_V_DB", value_name = "DB")]
     pub sigma_v_db: Option<f64>,
 
     /// Stationary σφ (dB) of the Gauss–Markov shadowing.
-    #[arg(long, env = "SWARMLOC_SIGMA_PHI_DB", value_name = "DB")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_SIGMA_PHI_DB", value_name = "DB")]
     pub sigma_phi_db: Option<f64>,
 
     /// Correlation time T (s) of the shadowing.
-    #[arg(long, env = "SWARMLOC_TAU_S", value_name = "S")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_TAU_S", value_name = "S")]
     pub tau_s: Option<f64>,
 
     /// Range random-walk intensity q_d (m²/s).
-    #[arg(long, env = "SWARMLOC_Q_D", value_name = "M2_PER_S")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_Q_D", value_name = "M2_PER_S")]
     pub q_d: Option<f64>,
 
     /// Worker threads (default: the available cores, at most one per method).
-    #[arg(long, env = "SWARMLOC_THREADS", value_name = "N")]
+    #[arg(long, env = "SWARMLOC_EVALUATE_THREADS", value_name = "N")]
     pub threads: Option<usize>,
 }
 
