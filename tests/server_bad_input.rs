@@ -79,7 +79,7 @@ async fn every_rule_has_its_status_and_body_and_stores_nothing() {
         good(t)
     );
     rejected(&s, 422, s.post_raw(path, body).await, Some(2), Some("rssi_dbm")).await;
-    let body = format!(r#"{{"reports": [{{"t": 1e999, "uav": "u1", "node": "gs-a", "rssi_dbm": -60}}]}}"#);
+    let body = r#"{"reports": [{"t": 1e999, "uav": "u1", "node": "gs-a", "rssi_dbm": -60}]}"#;
     rejected(&s, 422, s.post_raw(path, body).await, Some(0), Some("t")).await;
     for bad in [-131.0, 20.5, -1000.0] {
         let body = json!({"reports": [good(t), {"t": t, "uav": "u1", "node": "gs-a", "rssi_dbm": bad}]});
@@ -166,12 +166,9 @@ async fn websocket_bad_frames_get_error_acks_and_oversized_frames_close_1009() {
     // A frame over the 64 KiB limit closes the connection with 1009 (message too big).
     let many: Vec<Value> = (0..2000).map(|_| good(now())).collect();
     ws.send(Message::Text(json!({"seq": 4, "reports": many}).to_string().into())).await.unwrap();
-    let close = loop {
-        match ws.next().await {
-            Some(Ok(Message::Close(c))) => break c,
-            Some(Ok(m)) => panic!("unexpected {m:?}"),
-            other => panic!("expected a close frame, got {other:?}"),
-        }
+    let close = match ws.next().await {
+        Some(Ok(Message::Close(c))) => c,
+        other => panic!("expected a close frame, got {other:?}"),
     };
     assert_eq!(close.map(|c| c.code), Some(CloseCode::Size));
     assert_eq!(s.db_scalar("SELECT COUNT(*) FROM rssi").await, 0);

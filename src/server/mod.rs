@@ -380,7 +380,7 @@ async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, registr
             metrics.node_heard_n(node, *n, *t);
         }
         registry.heard(&per_node);
-        metrics.engine_queue_depth(pipeline.queue_depth() as i64);
+        metrics.engine_queue_depth(pipeline.queue_depth());
     }
     pipeline.finish().await;
 }

@@ -15,7 +15,7 @@
 
 use std::hash::{Hash, Hasher};
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tokio::sync::mpsc;
@@ -52,6 +52,8 @@ pub struct PipelineConfig {
 /// Counters shared by the shards (read by `/healthz`).
 #[derive(Debug, Default)]
 pub struct PipelineStats {
+    /// Inputs handed to the shards and not yet processed.
+    pub queued: AtomicI64,
     pub late: AtomicU64,
     pub refused: AtomicU64,
     pub fixes: AtomicU64,
@@ -149,6 +151,7 @@ impl Pipeline {
         }
         for (tx, v) in self.txs.iter().zip(per) {
             if !v.is_empty() {
+                self.stats.queued.fetch_add(v.len() as i64, Ordering::Relaxed);
                 let _ = tx.send(ShardMsg::Items(v)).await;
             }
         }
@@ -161,9 +164,9 @@ impl Pipeline {
         }
     }
 
-    /// Messages waiting in the shards' queues.
-    pub fn queue_depth(&self) -> usize {
-        self.txs.iter().map(|t| t.max_capacity() - t.capacity()).sum()
+    /// Inputs waiting in the shards' queues.
+    pub fn queue_depth(&self) -> i64 {
+        self.stats.queued.load(Ordering::Relaxed)
     }
 
     /// Apply everything buffered, emit the last fixes, and stop the shards.
@@ -207,6 +210,7 @@ impl Shard {
                     }
                 }
                 ShardMsg::Items(items) => {
+                    self.stats.queued.fetch_sub(items.len() as i64, Ordering::Relaxed);
                     for it in items {
                         self.sched.offer(it);
                     }

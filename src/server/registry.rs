@@ -56,11 +56,16 @@ impl Registry {
         self.nodes.read().unwrap_or_else(PoisonError::into_inner).get(node).map(|n| n.record.moving)
     }
 
-    /// Whether every name in `names` is known, answered under one lock.
+    /// A membership test for the registered nodes among `names`, built under one lock (one
+    /// allocation per distinct known name, not per report).
     pub fn known_all<'a>(&self, names: impl Iterator<Item = &'a str>) -> impl Fn(&str) -> bool {
         let guard = self.nodes.read().unwrap_or_else(PoisonError::into_inner);
-        let known: std::collections::HashSet<String> =
-            names.filter(|n| guard.contains_key(*n)).map(str::to_owned).collect();
+        let mut known: std::collections::HashSet<String> = std::collections::HashSet::new();
+        for n in names {
+            if !known.contains(n) && guard.contains_key(n) {
+                known.insert(n.to_owned());
+            }
+        }
         move |n: &str| known.contains(n)
     }
 
