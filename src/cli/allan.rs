@@ -87,6 +87,27 @@ fn csv(a: &noise::NoiseAnalysis) -> String {
     s
 }
 
+/// The pooled fit as a config file (`crate::config`) for `evaluate --config` and `serve --config`.
+fn noise_toml(trace: &std::path::Path, f: &crate::estimation::allan::fit::NoiseFit) -> String {
+    let mut s = format!(
+        "# Noise parameters fitted by `swarmloc allan {}` (pooled over every link).\n\
+         # Use: swarmloc evaluate TRACE --config noise.toml (or serve --config noise.toml).\n",
+        trace.display()
+    );
+    if f.t_at_bound {
+        s.push_str("# T hit the edge of its search range: it is not identified by these data.\n");
+    }
+    for table in ["evaluate", "serve"] {
+        writeln!(
+            s,
+            "\n[{table}]\nsigma-v-db = {:.3}\nsigma-phi-db = {:.3}\ntau-s = {:.3}",
+            f.sigma_v, f.sigma_phi, f.tau_s
+        )
+        .ok();
+    }
+    s
+}
+
 pub fn run(args: AllanArgs) -> anyhow::Result<()> {
     let mut trace = crate::trace::load(&args.trace)?;
     if let Some(path) = &args.nodes {
@@ -129,6 +150,13 @@ pub fn run(args: AllanArgs) -> anyhow::Result<()> {
         std::fs::write(&s, figures::allan_svg(&analysis)).map_err(|e| anyhow::anyhow!("{}: {e}", s.display()))?;
         if !args.json {
             println!("wrote {} and {}", c.display(), s.display());
+        }
+        if let Ok(fit) = &analysis.pooled.fit {
+            let n = dir.join("noise.toml");
+            std::fs::write(&n, noise_toml(&args.trace, fit)).map_err(|e| anyhow::anyhow!("{}: {e}", n.display()))?;
+            if !args.json {
+                println!("wrote {} (use it with --config for evaluate and serve)", n.display());
+            }
         }
     }
     Ok(())
