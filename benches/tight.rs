@@ -36,7 +36,13 @@ fn bench(c: &mut Criterion) {
         })
         .collect();
     c.bench_function("tight filter: predict + RSS update, 8 nodes", |b| {
-        let mut f = TightFilter::new(0.0, truth(0.0), Matrix3::identity() * 4.0, TightParams::default(), NoiseParams::default());
+        let mut f = TightFilter::new(
+            0.0,
+            truth(0.0),
+            Matrix3::identity() * 4.0,
+            TightParams::default(),
+            NoiseParams::default(),
+        );
         let mut k = 0usize;
         let mut t0 = 0.0;
         b.iter(|| {
@@ -52,7 +58,12 @@ fn bench(c: &mut Criterion) {
     let specs: Vec<NodeSpec> = nodes
         .iter()
         .enumerate()
-        .map(|(j, p)| NodeSpec { node: format!("n{j}"), pos: Some([p.x, p.y, p.z]), p0_dbm: Some(-40.0), gamma: Some(2.0) })
+        .map(|(j, p)| NodeSpec {
+            node: format!("n{j}"),
+            pos: Some([p.x, p.y, p.z]),
+            p0_dbm: Some(-40.0),
+            gamma: Some(2.0),
+        })
         .collect();
     c.bench_function("tight engine: push one RSSI report, 8 nodes", |b| {
         let mut e = Engine::new(EngineConfig::default(), &specs).unwrap();

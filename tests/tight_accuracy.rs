@@ -70,7 +70,9 @@ fn deep_fades_do_not_drag_the_estimate() {
         let mut ungated = config(&faded.cfg);
         ungated.tight.fade_gate_sigma = 1e9;
         let (p_ungated, _, _) = score(&run(&faded, ungated, &faded.inputs), 10.0);
-        println!("seed {seed}: p80 clean {p_clean:.2}, 8 % fades {p_faded:.2} (NEES {nees:.2}), without the gate {p_ungated:.2}");
+        println!(
+            "seed {seed}: p80 clean {p_clean:.2}, 8 % fades {p_faded:.2} (NEES {nees:.2}), without the gate {p_ungated:.2}"
+        );
         assert!(p_faded < 1.3 * p_clean + 0.5, "fades drag: {p_faded} vs {p_clean}");
         assert!(p_faded < p_ungated, "the one-sided gate should help: {p_faded} vs {p_ungated}");
     }

@@ -25,7 +25,13 @@ fn all_fixes(sim: &Sim, inputs: &[Input]) -> Vec<(f64, Option<(Vector3<f64>, [f6
 
 #[test]
 fn deterministic() {
-    let sim = simulate(SimCfg { duration_s: 40.0, fade_prob: 0.02, imu_hz: 10.0, baro_offset: Some(0.5), ..SimCfg::default() });
+    let sim = simulate(SimCfg {
+        duration_s: 40.0,
+        fade_prob: 0.02,
+        imu_hz: 10.0,
+        baro_offset: Some(0.5),
+        ..SimCfg::default()
+    });
     let a = all_fixes(&sim, &sim.inputs);
     let b = all_fixes(&sim, &sim.inputs);
     assert!(a.iter().filter(|(_, f)| f.is_some()).count() > 300);
@@ -124,15 +130,19 @@ fn node(name: &str, pos: [f64; 3]) -> NodeSpec {
 #[test]
 fn degenerate_input_never_gives_nan() {
     let collinear: Vec<NodeSpec> = (0..5).map(|j| node(&format!("c{j}"), [10.0 * j as f64, 0.0, 0.0])).collect();
-    let rep: Vec<(f64, u32, f64)> = (0..400).map(|k| (k as f64 * 0.02, (k % 5) as u32, -60.0 - (k % 3) as f64)).collect();
+    let rep: Vec<(f64, u32, f64)> =
+        (0..400).map(|k| (k as f64 * 0.02, (k % 5) as u32, -60.0 - (k % 3) as f64)).collect();
     assert!(no_nan(&collinear, &rep) > 0, "collinear nodes still give a (poor) fix");
 
     let one = vec![node("only", [0.0, 0.0, 1.0])];
     let rep: Vec<(f64, u32, f64)> = (0..200).map(|k| (k as f64 * 0.1, 0, -55.0)).collect();
     assert_eq!(no_nan(&one, &rep), 0, "one node never gives a fix with min_links = 3");
 
-    let four: Vec<NodeSpec> =
-        [[0.0, 0.0, 0.0], [30.0, 0.0, 1.0], [0.0, 30.0, 2.0], [30.0, 30.0, 0.5]].iter().enumerate().map(|(j, p)| node(&format!("n{j}"), *p)).collect();
+    let four: Vec<NodeSpec> = [[0.0, 0.0, 0.0], [30.0, 0.0, 1.0], [0.0, 30.0, 2.0], [30.0, 30.0, 0.5]]
+        .iter()
+        .enumerate()
+        .map(|(j, p)| node(&format!("n{j}"), *p))
+        .collect();
     // Huge jumps: −200 dBm, +50 dBm, alternating, and coincident timestamps.
     let rep: Vec<(f64, u32, f64)> = (0..800)
         .map(|k| {
@@ -148,6 +158,7 @@ fn degenerate_input_never_gives_nan() {
     no_nan(&four, &rep);
 
     // A UAV sitting exactly on a node.
-    let rep: Vec<(f64, u32, f64)> = (0..400).map(|k| (k as f64 * 0.05, (k % 4) as u32, if k % 4 == 0 { -40.0 } else { -69.5 })).collect();
+    let rep: Vec<(f64, u32, f64)> =
+        (0..400).map(|k| (k as f64 * 0.05, (k % 4) as u32, if k % 4 == 0 { -40.0 } else { -69.5 })).collect();
     assert!(no_nan(&four, &rep) > 0);
 }

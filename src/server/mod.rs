@@ -23,10 +23,10 @@ pub mod pipeline;
 pub mod read;
 pub mod registry;
 pub mod schedule;
+mod tasks;
 pub mod validate;
 pub mod web;
 
-use std::collections::HashMap;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -48,11 +48,10 @@ use self::live::LiveHub;
 use self::metrics::Metrics;
 use self::pipeline::{Pipeline, PipelineConfig, PipelineStats};
 use self::registry::Registry;
-use self::schedule::Item;
 use crate::engine::EngineConfig;
 use crate::model::{NodeSpec, Origin};
-use crate::storage::writer::{Committed, RETAIN_STEP_ROWS, Writer};
-use crate::storage::{Batch, NodeRecord, Store, SyncMode, WriterHandle};
+use crate::storage::writer::Writer;
+use crate::storage::{NodeRecord, Store, SyncMode, WriterHandle};
 
 /// Everything the server is configured with (from `swarmloc serve`'s options).
 #[derive(Debug, Clone)]
@@ -237,12 +236,12 @@ pub async fn run(
     let pipeline =
         Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
     let engine_stats = pipeline.stats.clone();
-    resume(&store, &config, &registry, &pipeline).await?;
+    tasks::resume(&store, &config, &registry, &pipeline).await?;
 
     let cancel = CancellationToken::new();
     let tracker = TaskTracker::new();
-    let dispatcher = tokio::spawn(dispatch(committed_rx, pipeline, registry.clone(), metrics.clone()));
-    let maint = tokio::spawn(maintenance(
+    let dispatcher = tokio::spawn(tasks::dispatch(committed_rx, pipeline, registry.clone(), metrics.clone()));
+    let maint = tokio::spawn(tasks::maintenance(
         writer_handle.clone(),
         store.clone(),
         metrics.clone(),
@@ -313,107 +312,4 @@ async fn shutdown_signal() {
         _ = term => {}
     }
     tracing::info!("shutdown requested");
-}
-
-/// Replay the last `resume_s` seconds of stored inputs into the fresh engine.
-async fn resume(store: &Store, config: &ServerConfig, registry: &Registry, pipeline: &Pipeline) -> anyhow::Result<()> {
-    let Some(tmax) = store.latest_report_t().await? else { return Ok(()) };
-    let from = tmax - config.resume_s;
-    for (node, t) in store.last_heard_since(from).await? {
-        registry.set_last_heard(&node, t);
-    }
-    if config.resume_s <= 0.0 {
-        return Ok(());
-    }
-    let raw = store.raw_rows(from, f64::INFINITY).await?;
-    let mut items: Vec<Item> = Vec::with_capacity(raw.rssi.len() + raw.imu.len() + raw.node_positions.len());
-    items.extend(raw.node_positions.into_iter().map(Item::NodePos));
-    items.extend(raw.imu.into_iter().map(Item::Imu));
-    items.extend(raw.rssi.into_iter().map(Item::Rssi));
-    items.sort_by(|a, b| a.t().total_cmp(&b.t()));
-    tracing::info!(inputs = items.len(), from, "resuming the engine from stored inputs");
-    for chunk in items.chunks(10_000) {
-        pipeline.items(chunk.to_vec()).await;
-    }
-    Ok(())
-}
-
-/// Forward committed batches to the engine in commit order; tick the shards; flush at the end.
-async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, registry: Registry, metrics: Metrics) {
-    let mut tick = tokio::time::interval(Duration::from_millis(250));
-    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    loop {
-        let c = tokio::select! {
-            c = rx.recv() => match c { Some(c) => c, None => break },
-            _ = tick.tick() => { pipeline.tick(); continue; }
-        };
-        metrics.batch_committed(c.rows, c.seconds);
-        let mut items = Vec::new();
-        let mut heard: HashMap<String, (u64, f64)> = HashMap::new();
-        for b in c.batches {
-            match b {
-                Batch::Node(spec) => {
-                    pipeline.items(std::mem::take(&mut items)).await;
-                    pipeline.node(&spec).await;
-                }
-                Batch::Reports(v) => {
-                    for r in &v {
-                        match heard.get_mut(r.node.as_str()) {
-                            Some(e) => {
-                                e.0 += 1;
-                                e.1 = e.1.max(r.t);
-                            }
-                            None => {
-                                heard.insert(r.node.clone(), (1, r.t));
-                            }
-                        }
-                    }
-                    items.extend(v.into_iter().map(Item::Rssi));
-                }
-                Batch::Imu(v) => items.extend(v.into_iter().map(Item::Imu)),
-                Batch::NodePositions(v) => items.extend(v.into_iter().map(Item::NodePos)),
-            }
-        }
-        pipeline.items(items).await;
-        let per_node: Vec<(String, u64, f64)> = heard.into_iter().map(|(k, (n, t))| (k, n, t)).collect();
-        for (node, n, t) in &per_node {
-            metrics.node_heard_n(node, *n, *t);
-        }
-        registry.heard(&per_node);
-        metrics.engine_queue_depth(pipeline.queue_depth());
-    }
-    pipeline.finish().await;
-}
-
-/// Retention of raw rows and the database-size gauge.
-async fn maintenance(
-    writer: WriterHandle,
-    store: Store,
-    metrics: Metrics,
-    retention_s: f64,
-    cancel: CancellationToken,
-) {
-    let period = if retention_s > 0.0 { (retention_s / 4.0).clamp(0.2, 10.0) } else { 10.0 };
-    let mut iv = tokio::time::interval(Duration::from_secs_f64(period));
-    loop {
-        tokio::select! {
-            _ = cancel.cancelled() => break,
-            _ = iv.tick() => {}
-        }
-        metrics.database_bytes(store.disk_bytes());
-        if retention_s <= 0.0 {
-            continue;
-        }
-        let cutoff = ingest::now() - retention_s;
-        loop {
-            match writer.retain(cutoff).await {
-                Ok(n) if n >= RETAIN_STEP_ROWS as u64 => continue,
-                Ok(_) => break,
-                Err(e) => {
-                    tracing::warn!(error = %e, "retention step failed");
-                    break;
-                }
-            }
-        }
-    }
 }

@@ -13,6 +13,7 @@
 //! amortises that fsync over every batch waiting, so the cost in throughput is small.
 //! `--sync normal` trades the power-cut guarantee for latency.
 
+mod insert;
 pub mod queries;
 pub mod writer;
 

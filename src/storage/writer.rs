@@ -14,11 +14,12 @@
 use std::collections::HashMap;
 use std::time::Instant;
 
-use sqlx::sqlite::{SqliteArguments, SqliteConnection};
-use sqlx::{Connection, Sqlite};
+use sqlx::Connection;
+use sqlx::sqlite::SqliteConnection;
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
+use super::insert::{insert_chunked, sql};
 use super::{FixRecord, NodeRecord, StorageError, Store};
 use crate::model::{ImuSample, NodePosition, NodeSpec, RssiReport};
 
@@ -374,53 +375,4 @@ async fn uav_id(
 
 fn node_id(known: &HashMap<String, i64>, new: &HashMap<String, i64>, name: &str) -> Result<i64, StorageError> {
     known.get(name).or_else(|| new.get(name)).copied().ok_or_else(|| StorageError::UnknownNode(name.to_owned()))
-}
-
-type Q = sqlx::query::Query<'static, Sqlite, SqliteArguments>;
-
-/// Insert `rows` with multi-row `INSERT`s of the fixed sizes of `stmts` (largest first), so at
-/// most a handful of distinct statements exist per table and all stay in the statement cache.
-async fn insert_chunked<R>(
-    conn: &mut SqliteConnection,
-    stmts: &'static sql::Chunks,
-    rows: &[R],
-    bind: impl Fn(Q, &R) -> Q,
-) -> Result<(), StorageError> {
-    let mut rest = rows;
-    for (n, text) in stmts.iter() {
-        while rest.len() >= *n {
-            let (chunk, tail) = rest.split_at(*n);
-            let mut q: Q = sqlx::query(text.as_str());
-            for r in chunk {
-                q = bind(q, r);
-            }
-            q.execute(&mut *conn).await?;
-            rest = tail;
-        }
-    }
-    Ok(())
-}
-
-/// The multi-row INSERT statements.
-mod sql {
-    use std::sync::LazyLock;
-
-    /// (rows per statement, statement text), largest first, ending with 1.
-    pub type Chunks = LazyLock<Vec<(usize, String)>>;
-
-    fn build(head: &str, cols: usize) -> Vec<(usize, String)> {
-        let one = format!("({})", vec!["?"; cols].join(","));
-        // SQLite allows 32766 parameters per statement.
-        [256usize, 64, 16, 4, 1]
-            .into_iter()
-            .map(|n| (n, format!("{head} VALUES {}", vec![one.as_str(); n].join(","))))
-            .collect()
-    }
-
-    pub static RSSI: Chunks = LazyLock::new(|| build("INSERT INTO rssi (t, uav_id, node_id, rssi_dbm)", 4));
-    pub static IMU: Chunks = LazyLock::new(|| build("INSERT INTO imu (t, uav_id, vx, vy, vz, alt)", 6));
-    pub static NODE_POS: Chunks = LazyLock::new(|| build("INSERT INTO node_positions (t, node_id, x, y, z)", 5));
-    pub static FIX: Chunks = LazyLock::new(|| {
-        build("INSERT OR IGNORE INTO fixes (uav_id, t, x, y, z, sxx, syy, szz, sxy, sxz, syz, method, links, gdop)", 14)
-    });
 }

@@ -1,0 +1,126 @@
+//! The background tasks of a running server: engine resume at start-up, the dispatcher that
+//! forwards committed batches to the engine in commit order, and maintenance (retention of raw
+//! rows, the database-size gauge).
+
+use std::collections::HashMap;
+use std::time::Duration;
+
+use tokio::sync::mpsc;
+use tokio_util::sync::CancellationToken;
+
+use super::ServerConfig;
+use super::ingest;
+use super::metrics::Metrics;
+use super::pipeline::Pipeline;
+use super::registry::Registry;
+use super::schedule::Item;
+use crate::storage::writer::{Committed, RETAIN_STEP_ROWS};
+use crate::storage::{Batch, Store, WriterHandle};
+
+/// Replay the last `resume_s` seconds of stored inputs into the fresh engine.
+pub async fn resume(
+    store: &Store,
+    config: &ServerConfig,
+    registry: &Registry,
+    pipeline: &Pipeline,
+) -> anyhow::Result<()> {
+    let Some(tmax) = store.latest_report_t().await? else { return Ok(()) };
+    let from = tmax - config.resume_s;
+    for (node, t) in store.last_heard_since(from).await? {
+        registry.set_last_heard(&node, t);
+    }
+    if config.resume_s <= 0.0 {
+        return Ok(());
+    }
+    let raw = store.raw_rows(from, f64::INFINITY).await?;
+    let mut items: Vec<Item> = Vec::with_capacity(raw.rssi.len() + raw.imu.len() + raw.node_positions.len());
+    items.extend(raw.node_positions.into_iter().map(Item::NodePos));
+    items.extend(raw.imu.into_iter().map(Item::Imu));
+    items.extend(raw.rssi.into_iter().map(Item::Rssi));
+    items.sort_by(|a, b| a.t().total_cmp(&b.t()));
+    tracing::info!(inputs = items.len(), from, "resuming the engine from stored inputs");
+    for chunk in items.chunks(10_000) {
+        pipeline.items(chunk.to_vec()).await;
+    }
+    Ok(())
+}
+
+/// Forward committed batches to the engine in commit order; tick the shards; flush at the end.
+pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, registry: Registry, metrics: Metrics) {
+    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        let c = tokio::select! {
+            c = rx.recv() => match c { Some(c) => c, None => break },
+            _ = tick.tick() => { pipeline.tick(); continue; }
+        };
+        metrics.batch_committed(c.rows, c.seconds);
+        let mut items = Vec::new();
+        let mut heard: HashMap<String, (u64, f64)> = HashMap::new();
+        for b in c.batches {
+            match b {
+                Batch::Node(spec) => {
+                    pipeline.items(std::mem::take(&mut items)).await;
+                    pipeline.node(&spec).await;
+                }
+                Batch::Reports(v) => {
+                    for r in &v {
+                        match heard.get_mut(r.node.as_str()) {
+                            Some(e) => {
+                                e.0 += 1;
+                                e.1 = e.1.max(r.t);
+                            }
+                            None => {
+                                heard.insert(r.node.clone(), (1, r.t));
+                            }
+                        }
+                    }
+                    items.extend(v.into_iter().map(Item::Rssi));
+                }
+                Batch::Imu(v) => items.extend(v.into_iter().map(Item::Imu)),
+                Batch::NodePositions(v) => items.extend(v.into_iter().map(Item::NodePos)),
+            }
+        }
+        pipeline.items(items).await;
+        let per_node: Vec<(String, u64, f64)> = heard.into_iter().map(|(k, (n, t))| (k, n, t)).collect();
+        for (node, n, t) in &per_node {
+            metrics.node_heard_n(node, *n, *t);
+        }
+        registry.heard(&per_node);
+        metrics.engine_queue_depth(pipeline.queue_depth());
+    }
+    pipeline.finish().await;
+}
+
+/// Retention of raw rows and the database-size gauge.
+pub async fn maintenance(
+    writer: WriterHandle,
+    store: Store,
+    metrics: Metrics,
+    retention_s: f64,
+    cancel: CancellationToken,
+) {
+    let period = if retention_s > 0.0 { (retention_s / 4.0).clamp(0.2, 10.0) } else { 10.0 };
+    let mut iv = tokio::time::interval(Duration::from_secs_f64(period));
+    loop {
+        tokio::select! {
+            _ = cancel.cancelled() => break,
+            _ = iv.tick() => {}
+        }
+        metrics.database_bytes(store.disk_bytes());
+        if retention_s <= 0.0 {
+            continue;
+        }
+        let cutoff = ingest::now() - retention_s;
+        loop {
+            match writer.retain(cutoff).await {
+                Ok(n) if n >= RETAIN_STEP_ROWS as u64 => continue,
+                Ok(_) => break,
+                Err(e) => {
+                    tracing::warn!(error = %e, "retention step failed");
+                    break;
+                }
+            }
+        }
+    }
+}
