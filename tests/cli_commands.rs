@@ -54,7 +54,16 @@ fn calibrate_then_evaluate_then_allan() {
 
     // --out writes the CSVs and the figures.
     let dir = tmp.path().join("out");
-    swarmloc(&[os("evaluate"), os(&track), os("--nodes"), os(&nodes), os("--methods"), os("ls,tight"), os("--out"), os(&dir)]);
+    swarmloc(&[
+        os("evaluate"),
+        os(&track),
+        os("--nodes"),
+        os(&nodes),
+        os("--methods"),
+        os("ls,tight"),
+        os("--out"),
+        os(&dir),
+    ]);
     let ranges = std::fs::read_to_string(dir.join("ranges.csv")).unwrap();
     assert!(ranges.starts_with("t,uav,node,method,d_m,sigma_m\n"));
     let positions = std::fs::read_to_string(dir.join("positions.csv")).unwrap();
@@ -66,7 +75,8 @@ fn calibrate_then_evaluate_then_allan() {
 
     // allan on the static subset with the calibration.
     let adir = tmp.path().join("allan");
-    let out = swarmloc(&[os("allan"), os(&static_trace), os("--nodes"), os(&nodes), os("--out"), os(&adir), os("--json")]);
+    let out =
+        swarmloc(&[os("allan"), os(&static_trace), os("--nodes"), os(&nodes), os("--out"), os(&adir), os("--json")]);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     assert!(v["pooled"]["points"].as_array().is_some_and(|p| p.len() >= 4), "{}", v["pooled"]);
     assert!(v["pooled"]["fit"]["sigma_v"].is_number(), "{}", v["pooled"]["fit"]);
@@ -83,4 +93,26 @@ fn table_output_lists_every_method() {
     for m in MethodKind::ALL {
         assert!(s.lines().any(|l| l.starts_with(m.name())), "{m} missing from:\n{s}");
     }
+}
+
+#[test]
+fn options_come_from_the_config_file_and_the_environment() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("c.toml");
+    std::fs::write(&cfg, "[evaluate]\nmethods = [\"ls\", \"tight\"]\nfix-rate-hz = 5\n").unwrap();
+    let track = common::data("danis-straight-01");
+    let out = swarmloc(&[os("--config"), os(&cfg), os("evaluate"), os(&track), os("--json")]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    common::assert_shape(&v, &[MethodKind::Ls, MethodKind::Tight]);
+    assert_eq!(v["fix_rate_hz"], 5.0);
+    // The environment beats the file; the flag beats the environment.
+    let out = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+        .env("SWARMLOC_EVALUATE_METHODS", "ekf-white")
+        .args([os("--config"), os(&cfg), os("evaluate"), os(&track), os("--json"), os("--fix-rate-hz"), os("2")])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    common::assert_shape(&v, &[MethodKind::EkfWhite]);
+    assert_eq!(v["fix_rate_hz"], 2.0);
 }

@@ -24,6 +24,9 @@ fn every_method_is_causal() {
                 (rec, s.t_end)
             };
             let (a, _) = run(&full);
+            // Not vacuous: the method does produce fixes and ranges on this trace.
+            assert!(a.fixes.iter().any(|f| f.2.is_ok()), "{method}: no fix at all");
+            assert!(!a.ranges.is_empty() || method == MethodKind::Tight, "{method}: no range estimate");
             let (b, t_end_part) = run(&part);
             let before = |t: f64| t <= t_end_part;
             let ra: Vec<_> = a.ranges.iter().filter(|r| before(r.t)).collect();
@@ -82,7 +85,8 @@ fn scoring_of_a_perfect_range_sink_is_zero() {
     while k as f64 / 10.0 <= 9.8 {
         let t = k as f64 / 10.0;
         let pos = truth.uav_at(0, t).unwrap();
-        let fix = Fix { t, uav: 0, pos, cov: nalgebra::Matrix3::identity(), links: 3, gdop: 1.0, method: MethodKind::Ls };
+        let fix =
+            Fix { t, uav: 0, pos, cov: nalgebra::Matrix3::identity(), links: 3, gdop: 1.0, method: MethodKind::Ls };
         sc.fix(t, 0, &Ok(fix));
         k += 1;
     }

@@ -18,19 +18,19 @@ pub struct AllanArgs {
 
     /// A nodes.csv with p0_dbm and gamma (from `swarmloc calibrate`). Without it the trace's
     /// nodes.csv is used, and nodes it leaves uncalibrated are fitted on this same trace.
-    #[arg(long, env = "SWARMLOC_NODES", value_name = "FILE")]
+    #[arg(long, env = "SWARMLOC_ALLAN_NODES", value_name = "FILE")]
     pub nodes: Option<PathBuf>,
 
     /// Write allan.csv and allan.svg into this folder.
-    #[arg(long, env = "SWARMLOC_OUT", value_name = "DIR")]
+    #[arg(long, env = "SWARMLOC_ALLAN_OUT", value_name = "DIR")]
     pub out: Option<PathBuf>,
 
     /// Confidence level of the χ² intervals.
-    #[arg(long, env = "SWARMLOC_CONFIDENCE", default_value_t = 0.95, value_name = "P")]
+    #[arg(long, env = "SWARMLOC_ALLAN_CONFIDENCE", default_value_t = 0.95, value_name = "P")]
     pub confidence: f64,
 
     /// Print the analysis as JSON instead of a table.
-    #[arg(long, env = "SWARMLOC_JSON")]
+    #[arg(long, env = "SWARMLOC_ALLAN_JSON")]
     pub json: bool,
 }
 
@@ -57,13 +57,53 @@ fn csv(a: &noise::NoiseAnalysis) -> String {
     for l in std::iter::once(&a.pooled).chain(&a.links) {
         for p in &l.points {
             let fit = match &l.fit {
-                Ok(f) => crate::estimation::allan::fit::model_avar(p.tau_s, l.dt_s, f.sigma_v.powi(2), f.sigma_phi.powi(2), f.tau_s)
-                    .sqrt()
-                    .to_string(),
+                Ok(f) => crate::estimation::allan::fit::model_avar(
+                    p.tau_s,
+                    l.dt_s,
+                    f.sigma_v.powi(2),
+                    f.sigma_phi.powi(2),
+                    f.tau_s,
+                )
+                .sqrt()
+                .to_string(),
                 Err(_) => String::new(),
             };
-            writeln!(s, "{},{},{},{},{},{},{},{},{}", l.uav, l.node, p.m, p.tau_s, p.adev(), p.lo.sqrt(), p.hi.sqrt(), p.dof, fit).ok();
+            writeln!(
+                s,
+                "{},{},{},{},{},{},{},{},{}",
+                l.uav,
+                l.node,
+                p.m,
+                p.tau_s,
+                p.adev(),
+                p.lo.sqrt(),
+                p.hi.sqrt(),
+                p.dof,
+                fit
+            )
+            .ok();
         }
+    }
+    s
+}
+
+/// The pooled fit as a config file (`crate::config`) for `evaluate --config` and `serve --config`.
+fn noise_toml(trace: &std::path::Path, f: &crate::estimation::allan::fit::NoiseFit) -> String {
+    let mut s = format!(
+        "# Noise parameters fitted by `swarmloc allan {}` (pooled over every link).\n\
+         # Use: swarmloc evaluate TRACE --config noise.toml (or serve --config noise.toml).\n",
+        trace.display()
+    );
+    if f.t_at_bound {
+        s.push_str("# T hit the edge of its search range: it is not identified by these data.\n");
+    }
+    for table in ["evaluate", "serve"] {
+        writeln!(
+            s,
+            "\n[{table}]\nsigma-v-db = {:.3}\nsigma-phi-db = {:.3}\ntau-s = {:.3}",
+            f.sigma_v, f.sigma_phi, f.tau_s
+        )
+        .ok();
     }
     s
 }
@@ -82,14 +122,22 @@ pub fn run(args: AllanArgs) -> anyhow::Result<()> {
         }
         let cal = calibration::calibrate_trace(&trace)?;
         let fitted = calibration::calibrated_nodes(&trace, &cal);
-        trace.nodes.iter().zip(fitted).map(|(n, f)| if n.p0_dbm.is_some() && n.gamma.is_some() { n.clone() } else { f }).collect()
+        trace
+            .nodes
+            .iter()
+            .zip(fitted)
+            .map(|(n, f)| if n.p0_dbm.is_some() && n.gamma.is_some() { n.clone() } else { f })
+            .collect()
     };
     let residuals = calibration::link_residuals(&trace, &nodes)?;
     let analysis = noise::analyse(&trace, &residuals, args.confidence)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&analysis)?);
     } else {
-        println!("{:<34} {:>8} {:>8} {:>7} {:>7} {:>7} {:>9}", "link (uav/node)", "n", "Δ (s)", "sd dB", "σv dB", "σφ dB", "T (s)");
+        println!(
+            "{:<34} {:>8} {:>8} {:>7} {:>7} {:>7} {:>9}",
+            "link (uav/node)", "n", "Δ (s)", "sd dB", "σv dB", "σφ dB", "T (s)"
+        );
         for l in &analysis.links {
             println!("{}", row(l));
         }
@@ -102,6 +150,13 @@ pub fn run(args: AllanArgs) -> anyhow::Result<()> {
         std::fs::write(&s, figures::allan_svg(&analysis)).map_err(|e| anyhow::anyhow!("{}: {e}", s.display()))?;
         if !args.json {
             println!("wrote {} and {}", c.display(), s.display());
+        }
+        if let Ok(fit) = &analysis.pooled.fit {
+            let n = dir.join("noise.toml");
+            std::fs::write(&n, noise_toml(&args.trace, fit)).map_err(|e| anyhow::anyhow!("{}: {e}", n.display()))?;
+            if !args.json {
+                println!("wrote {} (use it with --config for evaluate and serve)", n.display());
+            }
         }
     }
     Ok(())

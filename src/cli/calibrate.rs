@@ -15,11 +15,11 @@ pub struct CalibrateArgs {
     pub trace: PathBuf,
 
     /// Write the nodes with the fitted p0_dbm and gamma to this nodes.csv (for `evaluate --nodes`).
-    #[arg(long, env = "SWARMLOC_OUT", value_name = "NODES_CSV")]
+    #[arg(long, env = "SWARMLOC_CALIBRATE_OUT", value_name = "NODES_CSV")]
     pub out: Option<PathBuf>,
 
     /// Print the fits as JSON instead of a table.
-    #[arg(long, env = "SWARMLOC_JSON")]
+    #[arg(long, env = "SWARMLOC_CALIBRATE_JSON")]
     pub json: bool,
 }
 
@@ -37,7 +37,10 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
             .collect();
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "trace": args.trace, "nodes": nodes }))?);
     } else {
-        println!("{:<14} {:>8} {:>13} {:>18} {:>14} {:>8}", "node", "n", "d range (m)", "P0 ± se (dBm)", "γ ± se", "σ (dB)");
+        println!(
+            "{:<14} {:>8} {:>13} {:>18} {:>14} {:>8}",
+            "node", "n", "d range (m)", "P0 ± se (dBm)", "γ ± se", "σ (dB)"
+        );
         for c in &cal {
             match &c.fit {
                 Ok(f) => println!(

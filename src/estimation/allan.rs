@@ -117,7 +117,14 @@ impl AllanAccumulator {
             let q_hi = chi2::chi2_quantile(1.0 - alpha / 2.0, f)?;
             let q_lo = chi2::chi2_quantile(alpha / 2.0, f)?;
             let m = 1usize << i;
-            out.push(AllanPoint { m, tau_s: m as f64 * dt_s, avar, dof: count, lo: f * avar / q_hi, hi: f * avar / q_lo });
+            out.push(AllanPoint {
+                m,
+                tau_s: m as f64 * dt_s,
+                avar,
+                dof: count,
+                lo: f * avar / q_hi,
+                hi: f * avar / q_lo,
+            });
         }
         Ok(out)
     }
@@ -177,7 +184,7 @@ pub fn loglog_slope(points: &[AllanPoint]) -> Result<(f64, f64), NumError> {
         sxx += w * dx * dx;
         sxy += w * dx * (p.avar.ln() - my);
     }
-    if !(sxx > 0.0) {
+    if sxx.is_nan() || sxx <= 0.0 {
         return Err(NumError::Singular("all τ equal"));
     }
     let slope = sxy / sxx;

@@ -86,14 +86,30 @@ pub fn gamma_p(a: f64, x: f64) -> f64 {
 
 /// Standard normal quantile (Acklam's rational approximation, refined by one Halley step).
 pub fn normal_quantile(p: f64) -> f64 {
-    const A: [f64; 6] = [-3.969683028665376e1, 2.209460984245205e2, -2.759285104469687e2, 1.383577518672690e2, -3.066479806614716e1, 2.506628277459239];
-    const B: [f64; 5] = [-5.447609879822406e1, 1.615858368580409e2, -1.556989798598866e2, 6.680131188771972e1, -1.328068155288572e1];
-    const C: [f64; 6] = [-7.784894002430293e-3, -3.223964580411365e-1, -2.400758277161838, -2.549732539343734, 4.374664141464968, 2.938163982698783];
+    const A: [f64; 6] = [
+        -3.969683028665376e1,
+        2.209460984245205e2,
+        -2.759285104469687e2,
+        1.383_577_518_672_69e2,
+        -3.066479806614716e1,
+        2.506628277459239,
+    ];
+    const B: [f64; 5] =
+        [-5.447609879822406e1, 1.615858368580409e2, -1.556989798598866e2, 6.680131188771972e1, -1.328068155288572e1];
+    const C: [f64; 6] = [
+        -7.784894002430293e-3,
+        -3.223964580411365e-1,
+        -2.400758277161838,
+        -2.549732539343734,
+        4.374664141464968,
+        2.938163982698783,
+    ];
     const D: [f64; 4] = [7.784695709041462e-3, 3.224671290700398e-1, 2.445134137142996, 3.754408661907416];
     let pl = 0.02425;
     let x = if p < pl {
         let q = (-2.0 * p.ln()).sqrt();
-        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5]) / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+        (((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
     } else if p <= 1.0 - pl {
         let q = p - 0.5;
         let r = q * q;
@@ -101,7 +117,8 @@ pub fn normal_quantile(p: f64) -> f64 {
             / (((((B[0] * r + B[1]) * r + B[2]) * r + B[3]) * r + B[4]) * r + 1.0)
     } else {
         let q = (-2.0 * (1.0 - p).ln()).sqrt();
-        -(((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5]) / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
+        -(((((C[0] * q + C[1]) * q + C[2]) * q + C[3]) * q + C[4]) * q + C[5])
+            / ((((D[0] * q + D[1]) * q + D[2]) * q + D[3]) * q + 1.0)
     };
     // One Halley step against Φ computed from the incomplete gamma: Φ(x) = (1 ± P(1/2, x²/2))/2.
     let phi = if x >= 0.0 { 0.5 * (1.0 + gamma_p(0.5, x * x / 2.0)) } else { 0.5 * (1.0 - gamma_p(0.5, x * x / 2.0)) };
@@ -119,7 +136,9 @@ pub fn chi2_quantile_wh(p: f64, dof: f64) -> f64 {
 
 /// The quantile `χ²_p(F)`: the x with `P(χ²_F ≤ x) = p`, for 0 < p < 1 and F > 0.
 pub fn chi2_quantile(p: f64, dof: f64) -> Result<f64, NumError> {
-    if !(p > 0.0 && p < 1.0) || !(dof > 0.0) || !dof.is_finite() {
+    let p_ok = p > 0.0 && p < 1.0;
+    let dof_ok = dof > 0.0 && dof.is_finite();
+    if !(p_ok && dof_ok) {
         return Err(NumError::NonFinite("χ² quantile arguments (need 0 < p < 1, F > 0)"));
     }
     let wh = chi2_quantile_wh(p, dof);
@@ -152,7 +171,8 @@ pub fn chi2_quantile(p: f64, dof: f64) -> Result<f64, NumError> {
         let ln_pdf = (a - 1.0) * x.ln() - x / 2.0 - a * 2f64.ln() - ln_gamma(a);
         let step = f / ln_pdf.exp();
         let mut next = x - step;
-        if !(next > lo && next < hi) || !next.is_finite() {
+        let inside = next > lo && next < hi && next.is_finite();
+        if !inside {
             next = 0.5 * (lo + hi);
         }
         if (next - x).abs() <= 1e-15 * x.max(1e-300) || hi - lo <= 1e-15 * hi {
