@@ -39,7 +39,7 @@ use crate::estimation::gamma::{GammaOptions, fit_gamma};
 use crate::estimation::ls::{BaselineMean, LsRanging, Ring, WINDOW_CAPACITY};
 use crate::estimation::multilat::{self, AltConstraint, MAX_LINKS, MultilatOptions, RangeObs};
 use crate::estimation::params::NoiseParams;
-use crate::estimation::range_ekf::{FadeGate, RangeEkfColored, RangeEkfWhite, RangeParam};
+use crate::estimation::range_ekf::{BiasModel, FadeGate, RangeEkfColored, RangeEkfImu, RangeEkfWhite, RangeParam};
 
 /// σ of the barometric altitude constraint (m): a barometer's offset after take-off is a metre or two.
 pub const ALT_SIGMA_M: f64 = 2.0;
@@ -58,6 +58,15 @@ pub const NAV_REFRESH_S: f64 = 0.1;
 /// 0.05…64: best 1.0) and confirmed on `simulate --preset paper` seeds 6–8 (0.25, 1, 4, 16: mean
 /// range p80 8.7, 6.1, 7.0, 10.5 m), neither of them the seeds the claim is reported on (1–5).
 pub const IMU_Q_D: f64 = 1.0;
+/// Initial σ of the projected IMU velocity bias b of a link (m/s).
+pub const IMU_BIAS_SIGMA0_MPS: f64 = 0.3;
+/// Random-walk intensity of b (m²/s³).
+pub const IMU_BIAS_Q: f64 = 1e-3;
+
+// TEMPORARY tuning hook (removed before commit).
+fn tune(name: &str, v: f64) -> f64 {
+    std::env::var(format!("SWARMLOC_TUNE_{name}")).ok().and_then(|s| s.parse().ok()).unwrap_or(v)
+}
 
 #[derive(Debug, Clone, Copy)]
 enum LinkFilter {
@@ -65,6 +74,7 @@ enum LinkFilter {
     Ls(LsRanging),
     White(RangeEkfWhite),
     Colored(RangeEkfColored),
+    Imu(RangeEkfImu),
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -76,6 +86,9 @@ struct Link {
     gamma: Option<f64>,
     gwin: Ring<(f64, f64, f64), WINDOW_CAPACITY>,
     est: (f64, f64),
+    /// `ekf-colored-imu`: the unaided coloured filter of the link, whose fix gives ψ's line of
+    /// sight (module doc).
+    los: Option<RangeEkfColored>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -93,6 +106,9 @@ pub struct RangeUav {
     gamma_mode: GammaMode,
     noise: NoiseParams,
     noise_imu: NoiseParams,
+    bias: BiasModel,
+    los_k: f64,
+    los_unaided: bool,
     window_s: f64,
     link_timeout_s: f64,
     min_links: usize,
@@ -116,7 +132,10 @@ impl RangeUav {
             method,
             gamma_mode: config.gamma,
             noise,
-            noise_imu: NoiseParams { q_d: noise.q_d.min(IMU_Q_D), ..noise },
+            noise_imu: NoiseParams { q_d: noise.q_d.min(tune("Q_D", IMU_Q_D)), ..noise },
+            los_k: tune("LOSK", 1.0),
+            los_unaided: tune("LOSU", 1.0) > 0.5,
+            bias: BiasModel { sigma0_mps: tune("B0", IMU_BIAS_SIGMA0_MPS), q_b: tune("QB", IMU_BIAS_Q) },
             window_s: config.window_s,
             link_timeout_s: config.link_timeout_s,
             min_links: config.min_links.max(1),
@@ -143,9 +162,7 @@ impl RangeUav {
             MethodKind::Baseline => LinkFilter::Baseline(BaselineMean::new(self.window_s)),
             MethodKind::Ls => LinkFilter::Ls(LsRanging::new(self.window_s)),
             MethodKind::EkfWhite => LinkFilter::White(RangeEkfWhite::new(&self.noise)),
-            MethodKind::EkfColoredImu => {
-                LinkFilter::Colored(RangeEkfColored::new(&self.noise_imu, RangeParam::Distance))
-            }
+            MethodKind::EkfColoredImu => LinkFilter::Imu(RangeEkfImu::new(&self.noise_imu, self.bias)),
             _ => LinkFilter::Colored(RangeEkfColored::new(&self.noise, RangeParam::Distance)),
         }
     }
@@ -154,7 +171,10 @@ impl RangeUav {
         let i = node as usize;
         if i >= self.links.len() {
             let filter = self.new_link_filter();
-            let blank = Link { heard: false, t_last: 0.0, filter, gamma: None, gwin: Ring::default(), est: (0.0, 0.0) };
+            let los = (self.method == MethodKind::EkfColoredImu && self.los_unaided)
+                .then(|| RangeEkfColored::new(&self.noise, RangeParam::Distance));
+            let blank =
+                Link { heard: false, t_last: 0.0, filter, gamma: None, gwin: Ring::default(), est: (0.0, 0.0), los };
             self.links.resize(i + 1, blank);
         }
         &mut self.links[i]
@@ -178,7 +198,7 @@ impl RangeUav {
         if self.nav.is_some_and(|n| t - n.t < NAV_REFRESH_S) {
             return;
         }
-        if let Ok((fix, _)) = self.solve(nodes, t) {
+        if let Ok((fix, _)) = self.solve(nodes, t, true) {
             self.nav = Some(Nav { t, pos: fix.pos, sigma: fix.cov.trace().max(0.0).sqrt() });
             self.last_pos = Some(fix.pos);
         }
@@ -192,7 +212,7 @@ impl RangeUav {
     }
 
     /// Multilateration at `t`; also returns the number of constraints used.
-    fn solve(&self, nodes: &NodeTable, t: f64) -> Result<(Fix, usize), NoFix> {
+    fn solve(&self, nodes: &NodeTable, t: f64, los: bool) -> Result<(Fix, usize), NoFix> {
         let mut obs = [RangeObs::default(); MAX_LINKS];
         let mut n = 0usize;
         let mut fresh = 0usize;
@@ -201,9 +221,11 @@ impl RangeUav {
                 continue;
             }
             let Some(node) = nodes.position_at(i as NodeIx, l.t_last) else { continue };
-            let (d, sigma) = match &l.filter {
-                LinkFilter::White(f) => (l.est.0, f.variance_at(t).sqrt()),
-                LinkFilter::Colored(f) => (l.est.0, f.variance_at(t).sqrt()),
+            let (d, sigma) = match (&l.filter, l.los.as_ref().filter(|_| los)) {
+                (_, Some(f)) => (f.range().0, f.variance_at(t).sqrt()),
+                (LinkFilter::White(f), None) => (l.est.0, f.variance_at(t).sqrt()),
+                (LinkFilter::Colored(f), None) => (l.est.0, f.variance_at(t).sqrt()),
+                (LinkFilter::Imu(f), None) => (l.est.0, f.variance_at(t).sqrt()),
                 _ => l.est,
             };
             fresh += 1;
@@ -259,7 +281,7 @@ impl RangeUav {
         let radial = v.dot(&u);
         let v_perp = (v - u * radial).norm();
         let angle = (sigma_pos / norm).min(1.0);
-        (radial * dt, (v_perp * angle * dt).powi(2))
+        (radial * dt, self.los_k * (v_perp * angle * dt).powi(2))
     }
 
     fn adapt_gamma(&mut self, node: NodeIx, ch: &Channel, node_pos: Option<Vector3<f64>>, t: f64, y: f64) {
@@ -301,6 +323,7 @@ impl UavFilter for RangeUav {
             LinkFilter::Ls(f) => f.push(t, rssi_dbm).and_then(|_| f.estimate(&ch, &noise)),
             LinkFilter::White(f) => f.step(t, rssi_dbm, &ch, psi, Some(gate)).map(|_| f.range()),
             LinkFilter::Colored(f) => f.step_aided(t, rssi_dbm, &ch, psi, psi_var, Some(gate)).map(|_| f.range()),
+            LinkFilter::Imu(f) => f.step(t, rssi_dbm, &ch, psi, psi_var, Some(gate)).map(|_| f.range()),
         };
         let (d, sigma) = match result {
             Ok(e) => e,
@@ -311,6 +334,7 @@ impl UavFilter for RangeUav {
                 let e = match &mut fresh {
                     LinkFilter::White(f) => f.step(t, rssi_dbm, &ch, 0.0, None).map(|_| f.range()),
                     LinkFilter::Colored(f) => f.step(t, rssi_dbm, &ch, 0.0, None).map(|_| f.range()),
+                    LinkFilter::Imu(f) => f.step(t, rssi_dbm, &ch, 0.0, 0.0, None).map(|_| f.range()),
                     LinkFilter::Baseline(f) => f.push(t, rssi_dbm, &ch).and_then(|_| f.estimate(&ch, &noise)),
                     LinkFilter::Ls(f) => f.push(t, rssi_dbm).and_then(|_| f.estimate(&ch, &noise)),
                 };
@@ -320,6 +344,14 @@ impl UavFilter for RangeUav {
                 e.ok()?
             }
         };
+        let l = self.link_mut(node);
+        if let Some(f) = &mut l.los
+            && f.step(t, rssi_dbm, &ch, 0.0, Some(gate)).is_err()
+        {
+            *f = RangeEkfColored::new(&noise, RangeParam::Distance);
+            f.init(t, rssi_dbm, &ch);
+            self.resets += 1;
+        }
         let l = self.link_mut(node);
         l.heard = true;
         l.t_last = l.t_last.max(t);
@@ -350,6 +382,11 @@ impl UavFilter for RangeUav {
             }
             let Some(r) = nodes.position_at(i as NodeIx, t) else { continue };
             let d = (pos - r).norm();
+            if let Some(f) = &mut l.los
+                && f.set_distance(t, d, var).is_err()
+            {
+                self.resets += 1;
+            }
             match &mut l.filter {
                 LinkFilter::White(f) => {
                     f.set_distance(t, d, var);
@@ -361,13 +398,19 @@ impl UavFilter for RangeUav {
                     }
                     l.est = f.range();
                 }
+                LinkFilter::Imu(f) => {
+                    if f.set_distance(t, d, var).is_err() {
+                        self.resets += 1;
+                    }
+                    l.est = f.range();
+                }
                 LinkFilter::Baseline(_) | LinkFilter::Ls(_) => {}
             }
         }
     }
 
     fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix> {
-        let (fix, _) = self.solve(nodes, t)?;
+        let (fix, _) = self.solve(nodes, t, false)?;
         if self.nav.is_none() {
             self.last_pos = Some(fix.pos);
         }

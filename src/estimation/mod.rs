@@ -10,6 +10,9 @@ pub mod ls;
 pub mod multilat;
 pub mod params;
 pub mod range_ekf;
+pub mod range_ekf_colored;
+pub mod range_ekf_imu;
+pub mod range_ekf_white;
 pub mod tight;
 
 use thiserror::Error;

@@ -1,6 +1,8 @@
 //! Tests of `range_ekf.rs`: equality with hand-written Kalman filters, gating, consistency.
 
 use super::*;
+use crate::estimation::channel::{Channel, LN10};
+use crate::estimation::params::NoiseParams;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
@@ -199,4 +201,96 @@ fn deterministic() {
         f.state()
     };
     assert_eq!(run(), run());
+}
+
+/// `(t, d, y, true range rate)` of a UAV at `d = 32.5 + 27.5·sin(2πt/60)`, 10 Hz, with
+/// white + Gauss–Markov noise of `nz`.
+fn swing(n: usize, seed: u64, ch: &Channel, nz: &NoiseParams) -> Vec<(f64, f64, f64, f64)> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let v = Normal::new(0.0, nz.sigma_v_db).unwrap();
+    let (a, q) = nz.gauss_markov_step(0.1);
+    let wn = Normal::new(0.0, q.sqrt()).unwrap();
+    let mut phi = Normal::new(0.0, nz.sigma_phi_db).unwrap().sample(&mut rng);
+    let w = 2.0 * std::f64::consts::PI / 60.0;
+    (0..n)
+        .map(|k| {
+            let t = k as f64 * 0.1;
+            let d = 32.5 + 27.5 * (w * t).sin();
+            phi = a * phi + wn.sample(&mut rng);
+            (t, d, ch.rssi(d) + phi + v.sample(&mut rng), 27.5 * w * (w * t).cos())
+        })
+        .collect()
+}
+
+#[test]
+fn imu_filter_learns_a_constant_velocity_bias_and_does_not_walk_away() {
+    // ψ = (true rate + 0.3 m/s)·Δ for 600 s: a constant IMU bias projected on the line of sight.
+    // References on the same data: the coloured filter (q_d = 1) fed the biased ψ integrates it;
+    // the bias-state filter fed the *unbiased* ψ is what it could reach if it knew b.
+    let ch = Channel::new(-40.0, 2.0);
+    let nz = NoiseParams { sigma_v_db: 2.0, sigma_phi_db: 2.0, tau_s: 5.0, q_d: 1.0 };
+    let bias = BiasModel { sigma0_mps: 0.3, q_b: 1e-3 };
+    let b_true = 0.3;
+    let p80 = |mut e: Vec<f64>| {
+        e.sort_by(f64::total_cmp);
+        e[(0.8 * (e.len() - 1) as f64) as usize]
+    };
+    let (mut worst, mut worst_col, mut worst_ref, mut b_err, mut n_b) = (0.0f64, 0.0f64, 0.0f64, 0.0, 0usize);
+    for seed in 0..5 {
+        let data = swing(6000, 300 + seed, &ch, &nz);
+        let gate = Some(FadeGate::default());
+        let (mut imu, mut known) = (RangeEkfImu::new(&nz, bias), RangeEkfImu::new(&nz, bias));
+        let mut col = RangeEkfColored::new(&nz, RangeParam::Distance);
+        let (mut e, mut e_col, mut e_ref) = (Vec::new(), Vec::new(), Vec::new());
+        for (k, &(t, d, y, _)) in data.iter().enumerate() {
+            let rate = if k == 0 { 0.0 } else { data[k - 1].3 };
+            let dt = if k == 0 { 0.0 } else { t - data[k - 1].0 };
+            let psi = (rate + b_true) * dt;
+            imu.step(t, y, &ch, psi, 0.0, gate).unwrap();
+            col.step(t, y, &ch, psi, gate).unwrap();
+            known.step(t, y, &ch, rate * dt, 0.0, gate).unwrap();
+            if t >= 60.0 {
+                e.push((imu.range().0 - d).abs());
+                e_col.push((col.range().0 - d).abs());
+                e_ref.push((known.range().0 - d).abs());
+            }
+            if t >= 300.0 {
+                b_err += (imu.bias().0 - b_true).abs();
+                n_b += 1;
+            }
+        }
+        worst = worst.max(p80(e));
+        worst_col = worst_col.max(p80(e_col));
+        worst_ref = worst_ref.max(p80(e_ref));
+    }
+    let b_err = b_err / n_b as f64;
+    println!(
+        "range p80 worst seed: biased ψ {worst:.2} m, coloured {worst_col:.2} m, unbiased ψ {worst_ref:.2} m; \
+         mean |b̂ − b| {b_err:.3} m/s"
+    );
+    assert!(b_err < 0.1, "bias not learned: mean |b̂ − b| = {b_err} m/s");
+    assert!(worst < 0.7 * worst_col, "bias state {worst} m vs coloured {worst_col} m");
+    assert!(worst < 1.3 * worst_ref, "biased ψ {worst} m vs unbiased ψ {worst_ref} m");
+}
+
+#[test]
+fn imu_filter_with_a_certain_zero_bias_is_the_coloured_filter() {
+    // σ_b0 = 0 and q_b = 0: b stays exactly 0 and the filter must equal the coloured one.
+    let ch = Channel::new(-45.0, 2.0);
+    let nz = noise();
+    let data = series(300, 7, &ch, &nz);
+    let mut imu = RangeEkfImu::new(&nz, BiasModel { sigma0_mps: 0.0, q_b: 0.0 });
+    let mut col = RangeEkfColored::new(&nz, RangeParam::Distance);
+    for &(t, _, y) in &data {
+        let a = imu.step(t, y, &ch, 0.2, 0.01, Some(FadeGate::default())).unwrap();
+        let b = col.step_aided(t, y, &ch, 0.2, 0.01, Some(FadeGate::default())).unwrap();
+        assert_eq!(std::mem::discriminant(&a), std::mem::discriminant(&b));
+        let (x, p) = imu.state();
+        let (xc, pc) = col.state();
+        assert!((x[0] - xc[0]).abs() < 1e-9 && (x[1] - xc[1]).abs() < 1e-9 && x[2] == 0.0);
+        assert!((p[(0, 0)] - pc[(0, 0)]).abs() < 1e-9 && (p[(0, 1)] - pc[(0, 1)]).abs() < 1e-9);
+    }
+    imu.set_distance(31.0, 30.0, 1.0).unwrap();
+    col.set_distance(31.0, 30.0, 1.0).unwrap();
+    assert!((imu.range().0 - col.range().0).abs() < 1e-9);
 }
