@@ -8,16 +8,17 @@
 //! P0 = −40 dBm, γ = 2 (open field); white σv = 2 dB; Gauss–Markov shadowing σφ, T; RSS rounded to
 //! integer dBm; IMU range rate = truth + Gauss–Markov bias (0.2 m/s, 30 s) + white 0.1 m/s, projected
 //! on the true line of sight (the engine uses its fix's). Filters are given the true σv, σφ, T (as
-//! from `allan`); q_d is the engine's default 4 m²/s without IMU, `IMU_Q_D` with it; fade gate on.
+//! from `allan`); q_d is the engine's default without IMU; `ekf-colored-imu` is the engine's
+//! [`RangeEkfImu`] (state `[d, φ, b]`) with `IMU_Q_D` and the engine's bias prior; fade gate on.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
-use swarmloc::engine::range::IMU_Q_D;
+use swarmloc::engine::range::{IMU_BIAS_Q, IMU_BIAS_SIGMA0_MPS, IMU_Q_D};
 use swarmloc::estimation::channel::Channel;
 use swarmloc::estimation::ls::LsRanging;
 use swarmloc::estimation::params::NoiseParams;
-use swarmloc::estimation::range_ekf::{FadeGate, RangeEkfColored, RangeEkfWhite, RangeParam};
+use swarmloc::estimation::range_ekf::{BiasModel, FadeGate, RangeEkfColored, RangeEkfImu, RangeEkfWhite, RangeParam};
 
 struct Sample {
     t: f64,
@@ -68,7 +69,8 @@ fn run_q(noise: &NoiseParams, data: &[Sample], q_imu: f64) -> [f64; 5] {
     let mut white = RangeEkfWhite::new(noise);
     let mut col = RangeEkfColored::new(noise, RangeParam::Distance);
     let imu_noise = NoiseParams { q_d: q_imu, ..*noise };
-    let mut imu = RangeEkfColored::new(&imu_noise, RangeParam::Distance);
+    let bias = BiasModel { sigma0_mps: IMU_BIAS_SIGMA0_MPS, q_b: IMU_BIAS_Q };
+    let mut imu = RangeEkfImu::new(&imu_noise, bias);
     let mut logr = RangeEkfColored::new(noise, RangeParam::LogDistance);
     let mut errs: [Vec<f64>; 5] = Default::default();
     for (k, s) in data.iter().enumerate() {
@@ -77,7 +79,7 @@ fn run_q(noise: &NoiseParams, data: &[Sample], q_imu: f64) -> [f64; 5] {
         let d_ls = ls.estimate(&ch, noise).unwrap().0;
         white.step(s.t, s.y, &ch, 0.0, gate).unwrap();
         col.step(s.t, s.y, &ch, 0.0, gate).unwrap();
-        imu.step(s.t, s.y, &ch, psi, gate).unwrap();
+        imu.step(s.t, s.y, &ch, psi, 0.0, gate).unwrap();
         logr.step(s.t, s.y, &ch, 0.0, gate).unwrap();
         if s.t >= 10.0 {
             for (e, d) in errs.iter_mut().zip([d_ls, white.range().0, col.range().0, imu.range().0, logr.range().0]) {

@@ -8,15 +8,22 @@
 //!   `multilat::MAX_LINKS` of them (smallest σ first), weights 1/σ², and the barometric altitude
 //!   (last IMU `alt` no older than `link_timeout_s`, σ = [`ALT_SIGMA_M`]) for every method.
 //!   `baseline` solves *unweighted* (every link the RMS σ): the plain yardstick.
-//! * `ekf-colored-imu`: ψ = (IMU velocity · unit line of sight node → UAV) × Δ, the UAV's position
-//!   being the GPS position while fresh, else the last internal fix extrapolated with the IMU
-//!   velocity. Without a position or an IMU sample no older than [`IMU_MAX_AGE_S`], ψ = 0, and the
-//!   filter then runs on the configured `q_d`; with ψ it runs on `min(q_d, IMU_Q_D)`, because the
-//!   motion is predicted and only the IMU's velocity error is left to the random walk; the
-//!   line-of-sight uncertainty (the fix's σ over the range, times the velocity across it) adds
-//!   its variance to that step's process noise.
+//! * `ekf-colored-imu`: per link a [`RangeEkfImu`] (state `[d, φ, b]`, b the IMU velocity bias
+//!   projected on the line of sight, learned instead of integrated) with ψ = (IMU velocity · unit
+//!   line of sight node → UAV) × Δ, the UAV's position being the GPS position while fresh, else the
+//!   last internal fix extrapolated with the IMU velocity. Without a position or an IMU sample no
+//!   older than [`IMU_MAX_AGE_S`], ψ = 0. The filter runs on `min(q_d, IMU_Q_D)`; the
+//!   line-of-sight uncertainty (the fix's σ ×[`LOS_SIGMA_SCALE`] over the range, times the velocity
+//!   across it) adds its variance to that step's process noise.
+//! * **The line of sight does not come from the aided ranges.** Each link of `ekf-colored-imu` also
+//!   runs the paper's unaided coloured filter (`ekf-colored`, configured `q_d`), and the internal
+//!   fix for the line of sight is the multilateration of *those* ranges. Using the aided fix closed
+//!   a loop — IMU bias → range walks → fix → line of sight → ψ — that made the method drift on
+//!   some flights (before this change: range p80 13.6–17.6 m on paper seeds 2, 3, 5, worse than
+//!   `ls`). The reported fix (`fix()`) uses the aided ranges.
 //! * The internal fix (for ψ's line of sight) is refreshed at most every [`NAV_REFRESH_S`] inside
-//!   `on_rssi`, so results do not depend on how often a caller asks `fix`.
+//!   `on_rssi`, so results do not depend on how often a caller asks `fix`; `fix()` changes no state
+//!   that later reports see (except the first position guess before any internal fix).
 //! * `GammaMode::Adaptive`: per link, a window of `(y, d_ref)` over `window_s`, `d_ref` the true
 //!   distance from the GPS position while it is fresh (≤ [`GPS_MAX_AGE_S`]); γ refitted by
 //!   `estimation::gamma::fit_gamma` on each report, the previous γ kept when the window is not
@@ -53,20 +60,23 @@ pub const GPS_MAX_AGE_S: f64 = 0.5;
 pub const NAV_MAX_AGE_S: f64 = 2.0;
 /// Refresh period of the internal fix (s).
 pub const NAV_REFRESH_S: f64 = 0.1;
-/// Range random-walk intensity (m²/s) left when ψ predicts the motion (IMU velocity error only).
-/// Tuned on the single-link series of `tests/range_paper_claim.rs` with seeds 11–15 (q_d sweep
-/// 0.05…64: best 1.0) and confirmed on `simulate --preset paper` seeds 6–8 (0.25, 1, 4, 16: mean
-/// range p80 8.7, 6.1, 7.0, 10.5 m), neither of them the seeds the claim is reported on (1–5).
-pub const IMU_Q_D: f64 = 1.0;
+/// Range random-walk intensity (m²/s) left when ψ predicts the motion and the bias state b takes
+/// the IMU's slow velocity error (white IMU noise and what b does not follow are left).
+pub const IMU_Q_D: f64 = 0.3;
 /// Initial σ of the projected IMU velocity bias b of a link (m/s).
-pub const IMU_BIAS_SIGMA0_MPS: f64 = 0.3;
+pub const IMU_BIAS_SIGMA0_MPS: f64 = 0.05;
 /// Random-walk intensity of b (m²/s³).
-pub const IMU_BIAS_Q: f64 = 1e-3;
-
-// TEMPORARY tuning hook (removed before commit).
-fn tune(name: &str, v: f64) -> f64 {
-    std::env::var(format!("SWARMLOC_TUNE_{name}")).ok().and_then(|s| s.parse().ok()).unwrap_or(v)
-}
+pub const IMU_BIAS_Q: f64 = 1e-5;
+/// The line-of-sight fix's σ is taken this many times its √trace(cov) for ψ's variance.
+pub const LOS_SIGMA_SCALE: f64 = 4.0;
+// Tuning of the four constants above (and of the line-of-sight source) on `simulate --preset
+// paper` seeds 6–8 only, `evaluate --sigma-v-db 3.49 --sigma-phi-db 2.25 --tau-s 20.11`, mean
+// (range p80, position p80) of ekf-colored-imu: previous design (no b, line of sight from the
+// aided fix, q_d 1) 6.12 / 9.40 m; unaided line of sight, no b, σ×2, q_d 1: 6.29 / 8.15 m; σ×4:
+// 5.89 / 7.83 m; σ×8: 6.83 / 9.47 m; with b (σ_b0, q_b) = (0.05, 1e-5), σ×4: q_d 0.3 5.67 / 7.86 m,
+// q_d 1 5.86 / 8.11 m; (0.1, 1e-4): 5.98 / 8.70 m; (0.1, 4e-4): 6.65 / 9.53 m. Larger b priors
+// lose on these seeds: the per-link projected bias turns with the line of sight, and a loose b
+// soaks up range error that φ and the RSS cannot tell apart from it. Seeds 1–5 are held out.
 
 #[derive(Debug, Clone, Copy)]
 enum LinkFilter {
@@ -107,8 +117,6 @@ pub struct RangeUav {
     noise: NoiseParams,
     noise_imu: NoiseParams,
     bias: BiasModel,
-    los_k: f64,
-    los_unaided: bool,
     window_s: f64,
     link_timeout_s: f64,
     min_links: usize,
@@ -132,10 +140,8 @@ impl RangeUav {
             method,
             gamma_mode: config.gamma,
             noise,
-            noise_imu: NoiseParams { q_d: noise.q_d.min(tune("Q_D", IMU_Q_D)), ..noise },
-            los_k: tune("LOSK", 1.0),
-            los_unaided: tune("LOSU", 1.0) > 0.5,
-            bias: BiasModel { sigma0_mps: tune("B0", IMU_BIAS_SIGMA0_MPS), q_b: tune("QB", IMU_BIAS_Q) },
+            noise_imu: NoiseParams { q_d: noise.q_d.min(IMU_Q_D), ..noise },
+            bias: BiasModel { sigma0_mps: IMU_BIAS_SIGMA0_MPS, q_b: IMU_BIAS_Q },
             window_s: config.window_s,
             link_timeout_s: config.link_timeout_s,
             min_links: config.min_links.max(1),
@@ -171,7 +177,7 @@ impl RangeUav {
         let i = node as usize;
         if i >= self.links.len() {
             let filter = self.new_link_filter();
-            let los = (self.method == MethodKind::EkfColoredImu && self.los_unaided)
+            let los = (self.method == MethodKind::EkfColoredImu)
                 .then(|| RangeEkfColored::new(&self.noise, RangeParam::Distance));
             let blank =
                 Link { heard: false, t_last: 0.0, filter, gamma: None, gwin: Ring::default(), est: (0.0, 0.0), los };
@@ -280,8 +286,8 @@ impl RangeUav {
         let u = los / norm;
         let radial = v.dot(&u);
         let v_perp = (v - u * radial).norm();
-        let angle = (sigma_pos / norm).min(1.0);
-        (radial * dt, self.los_k * (v_perp * angle * dt).powi(2))
+        let angle = (LOS_SIGMA_SCALE * sigma_pos / norm).min(1.0);
+        (radial * dt, (v_perp * angle * dt).powi(2))
     }
 
     fn adapt_gamma(&mut self, node: NodeIx, ch: &Channel, node_pos: Option<Vector3<f64>>, t: f64, y: f64) {
@@ -411,7 +417,8 @@ impl UavFilter for RangeUav {
 
     fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix> {
         let (fix, _) = self.solve(nodes, t, false)?;
-        if self.nav.is_none() {
+        // The IMU method's internal fix must not depend on when callers ask: leave its guess alone.
+        if self.nav.is_none() && self.method != MethodKind::EkfColoredImu {
             self.last_pos = Some(fix.pos);
         }
         Ok(fix)

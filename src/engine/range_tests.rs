@@ -150,11 +150,64 @@ fn imu_control_input_follows_the_line_of_sight() {
     f.on_gps(&nodes, 0.0, pos);
     f.on_imu(&nodes, 0.0, Vector3::new(2.0, 1.0, 0.0), None);
     // Node 0 at the origin: line of sight +x, so ψ = 2 m/s × 0.5 s.
-    // Variance from the GPS σ (1 m) over 30 m: (|v⊥| = 1 m/s · 1/30 · 0.5 s)².
+    // Variance from the GPS σ (1 m, taken ×LOS_SIGMA_SCALE) over 30 m: (|v⊥| = 1 m/s · k/30 · 0.5 s)².
     let (psi, var) = f.control_input(Some(Vector3::zeros()), 0.0, 0.5);
     assert!((psi - 1.0).abs() < 1e-12);
-    assert!((var - (0.5f64 / 30.0).powi(2)).abs() < 1e-15, "{var}");
+    assert!((var - (LOS_SIGMA_SCALE * 0.5 / 30.0).powi(2)).abs() < 1e-15, "{var}");
     // Other methods never use ψ.
     let g = RangeUav::new(&config(MethodKind::EkfColored), 0, MethodKind::EkfColored);
     assert_eq!(g.control_input(Some(Vector3::zeros()), 0.0, 0.5), (0.0, 0.0));
+}
+
+/// Circle flight as [`fly_at`] (w = 0.3 rad/s, 3 m/s) with RSS noise `sv` and the IMU velocity
+/// carrying the constant bias `bias`; GPS for the first `gps_until` s. Fix errors after 30 s.
+fn fly_biased(f: &mut RangeUav, nodes: &NodeTable, sv: f64, secs: f64, gps_until: f64, bias: Vector3<f64>) -> Vec<f64> {
+    let ch = Channel::new(-40.0, 2.0);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let nz = Normal::new(0.0, sv).unwrap();
+    let w = 0.3;
+    let mut errs = Vec::new();
+    for k in 0..(secs * 10.0) as usize {
+        let t = k as f64 * 0.1;
+        let pos = Vector3::new(20.0 + 10.0 * (w * t).cos(), 20.0 + 10.0 * (w * t).sin(), 15.0);
+        let vel = Vector3::new(-w * 10.0 * (w * t).sin(), w * 10.0 * (w * t).cos(), 0.0);
+        f.on_imu(nodes, t, vel + bias, Some(15.0));
+        if t < gps_until {
+            f.on_gps(nodes, t, pos);
+        }
+        for (j, r) in NODES.iter().enumerate() {
+            let d = (pos - Vector3::from(*r)).norm();
+            f.on_rssi(nodes, t + 0.01 * j as f64, j as NodeIx, ch.rssi(d) + nz.sample(&mut rng)).unwrap();
+        }
+        if t >= 30.0 {
+            errs.push(f.fix(nodes, t + 0.04).map_or(f64::INFINITY, |fix| (fix.pos - pos).norm()));
+        }
+    }
+    errs
+}
+
+#[test]
+fn imu_method_does_not_walk_away_with_a_biased_imu() {
+    // 0.5 m/s of IMU velocity bias along x for 180 s without GPS (after 10 s with it): the
+    // IMU-aided method must stay at least as good as the unaided coloured filter, and its error
+    // must not grow over the flight (last minute vs the first minute after 30 s).
+    let bias = Vector3::new(0.5, 0.0, 0.0);
+    let run = |m: MethodKind| {
+        let c = config(m);
+        let nodes = table(&c, 2.0);
+        let mut f = RangeUav::new(&c, 0, m);
+        fly_biased(&mut f, &nodes, 2.0, 180.0, 10.0, bias)
+    };
+    let median = |v: &[f64]| {
+        let mut w = v.to_vec();
+        w.sort_by(f64::total_cmp);
+        w[w.len() / 2]
+    };
+    let imu = run(MethodKind::EkfColoredImu);
+    let col = run(MethodKind::EkfColored);
+    let (first, last) = (median(&imu[..600]), median(&imu[imu.len() - 600..]));
+    let (mi, mc) = (median(&imu), median(&col));
+    println!("median error: imu {mi:.2} m (first minute {first:.2}, last {last:.2}), coloured {mc:.2} m");
+    assert!(mi <= mc, "imu {mi} m vs coloured {mc} m");
+    assert!(last < 2.0 * first.max(0.5), "imu error grows: {first} → {last} m");
 }

@@ -131,11 +131,8 @@ impl RangeEkfImu {
         self.x[0] = (self.x[0] + psi - self.x[2] * dt).max(MIN_DISTANCE_M);
         self.x[1] *= a;
         let F = Matrix3::new(1.0, 0.0, -dt, 0.0, a, 0.0, 0.0, 0.0, 1.0);
-        let Q = Matrix3::from_diagonal(&Vector3::new(
-            self.noise.q_d * dt + psi_var.max(0.0),
-            q_phi,
-            self.bias.q_b * dt,
-        ));
+        let Q =
+            Matrix3::from_diagonal(&Vector3::new(self.noise.q_d * dt + psi_var.max(0.0), q_phi, self.bias.q_b * dt));
         self.p_ = F * self.p_ * F.transpose() + Q;
     }
 
