@@ -8,15 +8,22 @@
 //!   `multilat::MAX_LINKS` of them (smallest σ first), weights 1/σ², and the barometric altitude
 //!   (last IMU `alt` no older than `link_timeout_s`, σ = [`ALT_SIGMA_M`]) for every method.
 //!   `baseline` solves *unweighted* (every link the RMS σ): the plain yardstick.
-//! * `ekf-colored-imu`: ψ = (IMU velocity · unit line of sight node → UAV) × Δ, the UAV's position
-//!   being the GPS position while fresh, else the last internal fix extrapolated with the IMU
-//!   velocity. Without a position or an IMU sample no older than [`IMU_MAX_AGE_S`], ψ = 0, and the
-//!   filter then runs on the configured `q_d`; with ψ it runs on `min(q_d, IMU_Q_D)`, because the
-//!   motion is predicted and only the IMU's velocity error is left to the random walk; the
-//!   line-of-sight uncertainty (the fix's σ over the range, times the velocity across it) adds
-//!   its variance to that step's process noise.
+//! * `ekf-colored-imu`: per link a [`RangeEkfImu`] (state `[d, φ, b]`, b the IMU velocity bias
+//!   projected on the line of sight, learned instead of integrated) with ψ = (IMU velocity · unit
+//!   line of sight node → UAV) × Δ, the UAV's position being the GPS position while fresh, else the
+//!   last internal fix extrapolated with the IMU velocity. Without a position or an IMU sample no
+//!   older than [`IMU_MAX_AGE_S`], ψ = 0. The filter runs on `min(q_d, IMU_Q_D)`; the
+//!   line-of-sight uncertainty (the fix's σ ×[`LOS_SIGMA_SCALE`] over the range, times the velocity
+//!   across it) adds its variance to that step's process noise.
+//! * **The line of sight does not come from the aided ranges.** Each link of `ekf-colored-imu` also
+//!   runs the paper's unaided coloured filter (`ekf-colored`, configured `q_d`), and the internal
+//!   fix for the line of sight is the multilateration of *those* ranges. Using the aided fix closed
+//!   a loop — IMU bias → range walks → fix → line of sight → ψ — that made the method drift on
+//!   some flights (before this change: range p80 13.6–17.6 m on paper seeds 2, 3, 5, worse than
+//!   `ls`). The reported fix (`fix()`) uses the aided ranges.
 //! * The internal fix (for ψ's line of sight) is refreshed at most every [`NAV_REFRESH_S`] inside
-//!   `on_rssi`, so results do not depend on how often a caller asks `fix`.
+//!   `on_rssi`, so results do not depend on how often a caller asks `fix`; `fix()` changes no state
+//!   that later reports see (except the first position guess before any internal fix).
 //! * `GammaMode::Adaptive`: per link, a window of `(y, d_ref)` over `window_s`, `d_ref` the true
 //!   distance from the GPS position while it is fresh (≤ [`GPS_MAX_AGE_S`]); γ refitted by
 //!   `estimation::gamma::fit_gamma` on each report, the previous γ kept when the window is not
@@ -39,7 +46,7 @@ use crate::estimation::gamma::{GammaOptions, fit_gamma};
 use crate::estimation::ls::{BaselineMean, LsRanging, Ring, WINDOW_CAPACITY};
 use crate::estimation::multilat::{self, AltConstraint, MAX_LINKS, MultilatOptions, RangeObs};
 use crate::estimation::params::NoiseParams;
-use crate::estimation::range_ekf::{FadeGate, RangeEkfColored, RangeEkfWhite, RangeParam};
+use crate::estimation::range_ekf::{BiasModel, FadeGate, RangeEkfColored, RangeEkfImu, RangeEkfWhite, RangeParam};
 
 /// σ of the barometric altitude constraint (m): a barometer's offset after take-off is a metre or two.
 pub const ALT_SIGMA_M: f64 = 2.0;
@@ -53,11 +60,23 @@ pub const GPS_MAX_AGE_S: f64 = 0.5;
 pub const NAV_MAX_AGE_S: f64 = 2.0;
 /// Refresh period of the internal fix (s).
 pub const NAV_REFRESH_S: f64 = 0.1;
-/// Range random-walk intensity (m²/s) left when ψ predicts the motion (IMU velocity error only).
-/// Tuned on the single-link series of `tests/range_paper_claim.rs` with seeds 11–15 (q_d sweep
-/// 0.05…64: best 1.0) and confirmed on `simulate --preset paper` seeds 6–8 (0.25, 1, 4, 16: mean
-/// range p80 8.7, 6.1, 7.0, 10.5 m), neither of them the seeds the claim is reported on (1–5).
-pub const IMU_Q_D: f64 = 1.0;
+/// Range random-walk intensity (m²/s) left when ψ predicts the motion and the bias state b takes
+/// the IMU's slow velocity error (white IMU noise and what b does not follow are left).
+pub const IMU_Q_D: f64 = 0.3;
+/// Initial σ of the projected IMU velocity bias b of a link (m/s).
+pub const IMU_BIAS_SIGMA0_MPS: f64 = 0.05;
+/// Random-walk intensity of b (m²/s³).
+pub const IMU_BIAS_Q: f64 = 1e-5;
+/// The line-of-sight fix's σ is taken this many times its √trace(cov) for ψ's variance.
+pub const LOS_SIGMA_SCALE: f64 = 4.0;
+// Tuning of the four constants above (and of the line-of-sight source) on `simulate --preset
+// paper` seeds 6–8 only, `evaluate --sigma-v-db 3.49 --sigma-phi-db 2.25 --tau-s 20.11`, mean
+// (range p80, position p80) of ekf-colored-imu: previous design (no b, line of sight from the
+// aided fix, q_d 1) 6.12 / 9.40 m; unaided line of sight, no b, σ×2, q_d 1: 6.29 / 8.15 m; σ×4:
+// 5.89 / 7.83 m; σ×8: 6.83 / 9.47 m; with b (σ_b0, q_b) = (0.05, 1e-5), σ×4: q_d 0.3 5.67 / 7.86 m,
+// q_d 1 5.86 / 8.11 m; (0.1, 1e-4): 5.98 / 8.70 m; (0.1, 4e-4): 6.65 / 9.53 m. Larger b priors
+// lose on these seeds: the per-link projected bias turns with the line of sight, and a loose b
+// soaks up range error that φ and the RSS cannot tell apart from it. Seeds 1–5 are held out.
 
 #[derive(Debug, Clone, Copy)]
 enum LinkFilter {
@@ -65,6 +84,7 @@ enum LinkFilter {
     Ls(LsRanging),
     White(RangeEkfWhite),
     Colored(RangeEkfColored),
+    Imu(RangeEkfImu),
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -76,6 +96,9 @@ struct Link {
     gamma: Option<f64>,
     gwin: Ring<(f64, f64, f64), WINDOW_CAPACITY>,
     est: (f64, f64),
+    /// `ekf-colored-imu`: the unaided coloured filter of the link, whose fix gives ψ's line of
+    /// sight (module doc).
+    los: Option<RangeEkfColored>,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -93,6 +116,7 @@ pub struct RangeUav {
     gamma_mode: GammaMode,
     noise: NoiseParams,
     noise_imu: NoiseParams,
+    bias: BiasModel,
     window_s: f64,
     link_timeout_s: f64,
     min_links: usize,
@@ -117,6 +141,7 @@ impl RangeUav {
             gamma_mode: config.gamma,
             noise,
             noise_imu: NoiseParams { q_d: noise.q_d.min(IMU_Q_D), ..noise },
+            bias: BiasModel { sigma0_mps: IMU_BIAS_SIGMA0_MPS, q_b: IMU_BIAS_Q },
             window_s: config.window_s,
             link_timeout_s: config.link_timeout_s,
             min_links: config.min_links.max(1),
@@ -143,9 +168,7 @@ impl RangeUav {
             MethodKind::Baseline => LinkFilter::Baseline(BaselineMean::new(self.window_s)),
             MethodKind::Ls => LinkFilter::Ls(LsRanging::new(self.window_s)),
             MethodKind::EkfWhite => LinkFilter::White(RangeEkfWhite::new(&self.noise)),
-            MethodKind::EkfColoredImu => {
-                LinkFilter::Colored(RangeEkfColored::new(&self.noise_imu, RangeParam::Distance))
-            }
+            MethodKind::EkfColoredImu => LinkFilter::Imu(RangeEkfImu::new(&self.noise_imu, self.bias)),
             _ => LinkFilter::Colored(RangeEkfColored::new(&self.noise, RangeParam::Distance)),
         }
     }
@@ -154,7 +177,10 @@ impl RangeUav {
         let i = node as usize;
         if i >= self.links.len() {
             let filter = self.new_link_filter();
-            let blank = Link { heard: false, t_last: 0.0, filter, gamma: None, gwin: Ring::default(), est: (0.0, 0.0) };
+            let los = (self.method == MethodKind::EkfColoredImu)
+                .then(|| RangeEkfColored::new(&self.noise, RangeParam::Distance));
+            let blank =
+                Link { heard: false, t_last: 0.0, filter, gamma: None, gwin: Ring::default(), est: (0.0, 0.0), los };
             self.links.resize(i + 1, blank);
         }
         &mut self.links[i]
@@ -178,7 +204,7 @@ impl RangeUav {
         if self.nav.is_some_and(|n| t - n.t < NAV_REFRESH_S) {
             return;
         }
-        if let Ok((fix, _)) = self.solve(nodes, t) {
+        if let Ok((fix, _)) = self.solve(nodes, t, true) {
             self.nav = Some(Nav { t, pos: fix.pos, sigma: fix.cov.trace().max(0.0).sqrt() });
             self.last_pos = Some(fix.pos);
         }
@@ -192,7 +218,7 @@ impl RangeUav {
     }
 
     /// Multilateration at `t`; also returns the number of constraints used.
-    fn solve(&self, nodes: &NodeTable, t: f64) -> Result<(Fix, usize), NoFix> {
+    fn solve(&self, nodes: &NodeTable, t: f64, los: bool) -> Result<(Fix, usize), NoFix> {
         let mut obs = [RangeObs::default(); MAX_LINKS];
         let mut n = 0usize;
         let mut fresh = 0usize;
@@ -201,9 +227,11 @@ impl RangeUav {
                 continue;
             }
             let Some(node) = nodes.position_at(i as NodeIx, l.t_last) else { continue };
-            let (d, sigma) = match &l.filter {
-                LinkFilter::White(f) => (l.est.0, f.variance_at(t).sqrt()),
-                LinkFilter::Colored(f) => (l.est.0, f.variance_at(t).sqrt()),
+            let (d, sigma) = match (&l.filter, l.los.as_ref().filter(|_| los)) {
+                (_, Some(f)) => (f.range().0, f.variance_at(t).sqrt()),
+                (LinkFilter::White(f), None) => (l.est.0, f.variance_at(t).sqrt()),
+                (LinkFilter::Colored(f), None) => (l.est.0, f.variance_at(t).sqrt()),
+                (LinkFilter::Imu(f), None) => (l.est.0, f.variance_at(t).sqrt()),
                 _ => l.est,
             };
             fresh += 1;
@@ -258,7 +286,7 @@ impl RangeUav {
         let u = los / norm;
         let radial = v.dot(&u);
         let v_perp = (v - u * radial).norm();
-        let angle = (sigma_pos / norm).min(1.0);
+        let angle = (LOS_SIGMA_SCALE * sigma_pos / norm).min(1.0);
         (radial * dt, (v_perp * angle * dt).powi(2))
     }
 
@@ -301,6 +329,7 @@ impl UavFilter for RangeUav {
             LinkFilter::Ls(f) => f.push(t, rssi_dbm).and_then(|_| f.estimate(&ch, &noise)),
             LinkFilter::White(f) => f.step(t, rssi_dbm, &ch, psi, Some(gate)).map(|_| f.range()),
             LinkFilter::Colored(f) => f.step_aided(t, rssi_dbm, &ch, psi, psi_var, Some(gate)).map(|_| f.range()),
+            LinkFilter::Imu(f) => f.step(t, rssi_dbm, &ch, psi, psi_var, Some(gate)).map(|_| f.range()),
         };
         let (d, sigma) = match result {
             Ok(e) => e,
@@ -311,6 +340,7 @@ impl UavFilter for RangeUav {
                 let e = match &mut fresh {
                     LinkFilter::White(f) => f.step(t, rssi_dbm, &ch, 0.0, None).map(|_| f.range()),
                     LinkFilter::Colored(f) => f.step(t, rssi_dbm, &ch, 0.0, None).map(|_| f.range()),
+                    LinkFilter::Imu(f) => f.step(t, rssi_dbm, &ch, 0.0, 0.0, None).map(|_| f.range()),
                     LinkFilter::Baseline(f) => f.push(t, rssi_dbm, &ch).and_then(|_| f.estimate(&ch, &noise)),
                     LinkFilter::Ls(f) => f.push(t, rssi_dbm).and_then(|_| f.estimate(&ch, &noise)),
                 };
@@ -320,6 +350,14 @@ impl UavFilter for RangeUav {
                 e.ok()?
             }
         };
+        let l = self.link_mut(node);
+        if let Some(f) = &mut l.los
+            && f.step(t, rssi_dbm, &ch, 0.0, Some(gate)).is_err()
+        {
+            *f = RangeEkfColored::new(&noise, RangeParam::Distance);
+            f.init(t, rssi_dbm, &ch);
+            self.resets += 1;
+        }
         let l = self.link_mut(node);
         l.heard = true;
         l.t_last = l.t_last.max(t);
@@ -350,6 +388,11 @@ impl UavFilter for RangeUav {
             }
             let Some(r) = nodes.position_at(i as NodeIx, t) else { continue };
             let d = (pos - r).norm();
+            if let Some(f) = &mut l.los
+                && f.set_distance(t, d, var).is_err()
+            {
+                self.resets += 1;
+            }
             match &mut l.filter {
                 LinkFilter::White(f) => {
                     f.set_distance(t, d, var);
@@ -361,14 +404,21 @@ impl UavFilter for RangeUav {
                     }
                     l.est = f.range();
                 }
+                LinkFilter::Imu(f) => {
+                    if f.set_distance(t, d, var).is_err() {
+                        self.resets += 1;
+                    }
+                    l.est = f.range();
+                }
                 LinkFilter::Baseline(_) | LinkFilter::Ls(_) => {}
             }
         }
     }
 
     fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix> {
-        let (fix, _) = self.solve(nodes, t)?;
-        if self.nav.is_none() {
+        let (fix, _) = self.solve(nodes, t, false)?;
+        // The IMU method's internal fix must not depend on when callers ask: leave its guess alone.
+        if self.nav.is_none() && self.method != MethodKind::EkfColoredImu {
             self.last_pos = Some(fix.pos);
         }
         Ok(fix)
