@@ -170,3 +170,54 @@ async fn websocket_ingestion_acks_every_frame_in_order() {
     ws.close(None).await.unwrap();
     s.stop().await;
 }
+
+/// `GET /api/v1/nodes` shows a moving node at its latest committed position (largest `t`, not
+/// the last posted), with `moving: true`, and again after a restart (restored from the database).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn nodes_show_a_moving_nodes_latest_position() {
+    let s = TestServer::start(|_| {}).await;
+    let (st, _) = s.put_node("fixed", &json!({"x": 1.0, "y": 2.0, "z": 3.0})).await;
+    assert_eq!(st, 200);
+    let (st, _) = s.put_node("rover", &json!({"x": null, "y": null, "z": null})).await;
+    assert_eq!(st, 200);
+    let node =
+        |nodes: &Value, name: &str| nodes.as_array().unwrap().iter().find(|n| n["node"] == name).unwrap().clone();
+    let nodes = s.get("/api/v1/nodes").await;
+    let rover = node(&nodes, "rover");
+    assert!(rover["x"].is_null() && rover["moving"] == true, "no position yet: {rover}");
+    assert!(rover.get("position_t").is_none(), "{rover}");
+
+    let t = now();
+    let body = json!({"positions": [
+        {"t": t - 2.0, "x": 10.0, "y": 20.0, "z": 5.0},
+        {"t": t - 1.0, "x": 11.0, "y": 21.0, "z": 6.0},
+        {"t": t - 1.5, "x": 99.0, "y": 99.0, "z": 99.0},
+    ]});
+    let (st, b) = s.post("/api/v1/nodes/rover/positions", &body).await;
+    assert_eq!((st, b["accepted"].as_u64()), (200, Some(3)), "{b}");
+    // An older position posted later does not move it back.
+    let (st, _) = s
+        .post("/api/v1/nodes/rover/positions", &json!({"positions": [{"t": t - 3.0, "x": 0.0, "y": 0.0, "z": 0.0}]}))
+        .await;
+    assert_eq!(st, 200);
+    let check = |nodes: &Value| {
+        let rover = node(nodes, "rover");
+        assert_eq!(rover["moving"], true, "{rover}");
+        assert_eq!(
+            (rover["x"].as_f64(), rover["y"].as_f64(), rover["z"].as_f64()),
+            (Some(11.0), Some(21.0), Some(6.0)),
+            "{rover}"
+        );
+        assert!((rover["position_t"].as_f64().unwrap() - (t - 1.0)).abs() < 1e-6, "{rover}");
+        let fixed = node(nodes, "fixed");
+        assert_eq!((fixed["x"].as_f64(), fixed["moving"].as_bool()), (Some(1.0), Some(false)), "{fixed}");
+        assert!(fixed.get("position_t").is_none(), "{fixed}");
+    };
+    check(&s.get("/api/v1/nodes").await);
+
+    let db = s.db.clone();
+    let dir = s.stop().await;
+    let s = TestServer::start_in(dir, db, |_| {}).await;
+    check(&s.get("/api/v1/nodes").await);
+    s.stop().await;
+}

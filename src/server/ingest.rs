@@ -9,7 +9,7 @@ use serde::{Deserialize, Serialize};
 
 use super::AppState;
 use super::error::{ApiError, AppJson};
-use super::registry::NodeOut;
+use super::registry::{NodeOut, newest_position};
 use super::validate::{self, TimeRule};
 use crate::model::{ImuSample, NodePosition, NodeSpec, RssiReport};
 use crate::storage::{Batch, NodeRecord};
@@ -98,7 +98,13 @@ pub async fn positions(state: &AppState, node: String, items: Vec<PositionIn>) -
         items.into_iter().map(|p| NodePosition { t: p.t, node: node.clone(), x: p.x, y: p.y, z: p.z }).collect();
     let known = state.registry.lookup(&node);
     rejected(state, items.len(), validate::positions(&items, &rule(state), known))?;
-    commit(state, Batch::NodePositions(items)).await
+    let newest = newest_position(items.iter().map(|p| (p.t, [p.x, p.y, p.z])));
+    let n = commit(state, Batch::NodePositions(items)).await?;
+    // Committed: `GET /api/v1/nodes` shows it from now on (read-your-writes for the poster).
+    if let Some((t, pos)) = newest {
+        state.registry.moved(&node, t, pos);
+    }
+    Ok(n)
 }
 
 pub async fn post_reports(

@@ -222,6 +222,9 @@ pub async fn run(
     let records = store.nodes().await?;
     let specs: Vec<NodeSpec> = records.iter().map(NodeRecord::spec).collect();
     let registry = Registry::new(records);
+    for (node, t, pos) in store.latest_node_positions().await? {
+        registry.moved(&node, t, pos);
+    }
     let live = LiveHub::new(config.live_buffer, config.origin);
     for f in store.latest_fixes().await? {
         live.publish(&f);

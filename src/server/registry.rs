@@ -1,6 +1,8 @@
 //! The in-memory node registry: declared nodes (mirror of the `nodes` table, used to validate
 //! reports without a database round trip) and per-node reception statistics for
-//! `GET /api/v1/nodes` (`last_heard_t`, `reports_per_s` over the last [`RATE_WINDOW_S`] seconds).
+//! `GET /api/v1/nodes` (`last_heard_t`, `reports_per_s` over the last [`RATE_WINDOW_S`] seconds),
+//! and, for a moving node, its latest known position (the committed position with the largest
+//! `t`, restored from the database at start-up): `x, y, z` and `position_t` with `moving: true`.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, PoisonError, RwLock};
@@ -19,6 +21,14 @@ struct NodeState {
     last_heard_t: Option<f64>,
     /// (whole second since the registry started, reports committed in it)
     bins: VecDeque<(u64, u64)>,
+    /// Latest known position of a moving node: (t, [x, y, z]).
+    latest_pos: Option<(f64, [f64; 3])>,
+}
+
+impl NodeState {
+    fn new(record: NodeRecord) -> Self {
+        Self { record, last_heard_t: None, bins: VecDeque::new(), latest_pos: None }
+    }
 }
 
 /// A node as `GET /api/v1/nodes` shows it.
@@ -31,8 +41,21 @@ pub struct NodeOut {
     pub p0_dbm: Option<f64>,
     pub gamma: Option<f64>,
     pub moving: bool,
+    /// Time of the position in `x, y, z` of a moving node (absent for fixed nodes and for a
+    /// moving node that has not sent a position yet).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub position_t: Option<f64>,
     pub last_heard_t: Option<f64>,
     pub reports_per_s: f64,
+}
+
+/// The item with the largest `t` of `positions` (the last of equal ones, as the database's
+/// newest rowid), if any.
+pub fn newest_position(positions: impl Iterator<Item = (f64, [f64; 3])>) -> Option<(f64, [f64; 3])> {
+    positions.fold(None, |best, p| match best {
+        Some(b) if b.0 > p.0 => Some(b),
+        _ => Some(p),
+    })
 }
 
 /// The registry (cheap to clone).
@@ -44,10 +67,7 @@ pub struct Registry {
 
 impl Registry {
     pub fn new(records: Vec<NodeRecord>) -> Self {
-        let nodes = records
-            .into_iter()
-            .map(|r| (r.node.clone(), NodeState { record: r, last_heard_t: None, bins: VecDeque::new() }))
-            .collect();
+        let nodes = records.into_iter().map(|r| (r.node.clone(), NodeState::new(r))).collect();
         Self { nodes: Arc::new(RwLock::new(nodes)), start: Instant::now() }
     }
 
@@ -74,7 +94,7 @@ impl Registry {
         match g.get_mut(&record.node) {
             Some(s) => s.record = record,
             None => {
-                g.insert(record.node.clone(), NodeState { record, last_heard_t: None, bins: VecDeque::new() });
+                g.insert(record.node.clone(), NodeState::new(record));
             }
         }
     }
@@ -97,6 +117,16 @@ impl Registry {
         }
     }
 
+    /// Record a committed position of moving `node` at time `t`: it becomes the node's latest
+    /// known position unless one with a larger `t` is already known.
+    pub fn moved(&self, node: &str, t: f64, pos: [f64; 3]) {
+        if let Some(s) = self.nodes.write().unwrap_or_else(PoisonError::into_inner).get_mut(node)
+            && s.latest_pos.is_none_or(|l| l.0 <= t)
+        {
+            s.latest_pos = Some((t, pos));
+        }
+    }
+
     /// Set `last_heard_t` from the database at start-up.
     pub fn set_last_heard(&self, node: &str, t: f64) {
         if let Some(s) = self.nodes.write().unwrap_or_else(PoisonError::into_inner).get_mut(node) {
@@ -114,14 +144,19 @@ impl Registry {
             .map(|s| {
                 let n: u64 = s.bins.iter().filter(|(b, _)| *b + RATE_WINDOW_S > sec).map(|(_, c)| c).sum();
                 let r = &s.record;
+                let (pos, position_t) = match (r.moving, s.latest_pos) {
+                    (true, Some((t, p))) => ([Some(p[0]), Some(p[1]), Some(p[2])], Some(t)),
+                    _ => ([r.x, r.y, r.z], None),
+                };
                 NodeOut {
                     node: r.node.clone(),
-                    x: r.x,
-                    y: r.y,
-                    z: r.z,
+                    x: pos[0],
+                    y: pos[1],
+                    z: pos[2],
                     p0_dbm: r.p0_dbm,
                     gamma: r.gamma,
                     moving: r.moving,
+                    position_t,
                     last_heard_t: s.last_heard_t,
                     reports_per_s: n as f64 / span,
                 }

@@ -156,4 +156,24 @@ impl Store {
         .fetch_all(self.pool())
         .await?)
     }
+
+    /// Per moving node: its stored position with the largest `t` (`GET /api/v1/nodes` after a
+    /// restart). One query per moving node, walking the `t` index from the newest row down.
+    pub async fn latest_node_positions(&self) -> Result<Vec<(String, f64, [f64; 3])>, StorageError> {
+        let moving: Vec<(i64, String)> =
+            sqlx::query_as("SELECT id, name FROM nodes WHERE moving = 1").fetch_all(self.pool()).await?;
+        let mut out = Vec::with_capacity(moving.len());
+        for (id, name) in moving {
+            let row: Option<(f64, f64, f64, f64)> = sqlx::query_as(
+                "SELECT t, x, y, z FROM node_positions WHERE node_id = ? ORDER BY t DESC, rowid DESC LIMIT 1",
+            )
+            .bind(id)
+            .fetch_optional(self.pool())
+            .await?;
+            if let Some((t, x, y, z)) = row {
+                out.push((name, t, [x, y, z]));
+            }
+        }
+        Ok(out)
+    }
 }
