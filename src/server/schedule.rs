@@ -18,7 +18,7 @@
 //! UAV costs nothing; a replay keeps asking, which only matters after such a gap).
 
 use std::cmp::{Ordering, Reverse};
-use std::collections::BinaryHeap;
+use std::collections::{BinaryHeap, VecDeque};
 
 use nalgebra::Vector3;
 
@@ -46,12 +46,16 @@ impl Item {
 /// A UAV without input for this long (s) is no longer asked for fixes.
 pub const MAX_SILENCE_S: f64 = 60.0;
 
+/// A heap key: 16 bytes (time, then rank and arrival packed as `rank << 56 | seq`); the input
+/// itself waits in [`Scheduler::slots`]. Keeping the heap's elements small makes its sift-downs
+/// cheap (with the ~100-byte inputs inside, `BinaryHeap::pop` was a tenth of the server's CPU).
+#[derive(Clone, Copy)]
 struct Pending {
     t: f64,
-    rank: u8,
-    seq: u64,
-    item: Item,
+    key: u64,
 }
+
+const SEQ_BITS: u32 = 56;
 
 /// Tie order at equal times, as in `eval::replay`: node positions, IMU, RSSI.
 fn rank(item: &Item) -> u8 {
@@ -75,7 +79,7 @@ impl PartialOrd for Pending {
 }
 impl Ord for Pending {
     fn cmp(&self, o: &Self) -> Ordering {
-        self.t.total_cmp(&o.t).then(self.rank.cmp(&o.rank)).then(self.seq.cmp(&o.seq))
+        self.t.total_cmp(&o.t).then(self.key.cmp(&o.key))
     }
 }
 
@@ -94,6 +98,9 @@ pub struct ScheduleStats {
 pub struct Scheduler {
     engine: Engine,
     heap: BinaryHeap<Reverse<Pending>>,
+    /// Buffered inputs by arrival: `slots[i]` holds input number `base + i` until applied.
+    slots: VecDeque<Option<Item>>,
+    base: u64,
     seq: u64,
     newest: f64,
     watermark: f64,
@@ -113,6 +120,8 @@ impl Scheduler {
         Self {
             engine,
             heap: BinaryHeap::new(),
+            slots: VecDeque::new(),
+            base: 0,
             seq: 0,
             newest: f64::NEG_INFINITY,
             watermark: f64::NEG_INFINITY,
@@ -146,8 +155,10 @@ impl Scheduler {
             return false;
         }
         self.newest = self.newest.max(t);
+        let seq = self.seq;
         self.seq += 1;
-        self.heap.push(Reverse(Pending { t, rank: rank(&item), seq: self.seq, item }));
+        self.heap.push(Reverse(Pending { t, key: (u64::from(rank(&item)) << SEQ_BITS) | seq }));
+        self.slots.push_back(Some(item));
         true
     }
 
@@ -170,6 +181,7 @@ impl Scheduler {
                 break;
             }
             let Some(Reverse(p)) = self.heap.pop() else { break };
+            let Some(item) = self.take(p.key & ((1 << SEQ_BITS) - 1)) else { continue };
             if self.next_k.is_none() {
                 let mut k = (p.t * self.rate_hz).ceil() as i64;
                 while (k as f64) / self.rate_hz < p.t {
@@ -178,11 +190,21 @@ impl Scheduler {
                 self.next_k = Some(k);
             }
             self.emit(p.t, false, out);
-            self.apply(p.item);
+            self.apply(item);
         }
         self.watermark = upto;
         self.inclusive = inclusive;
         self.emit(upto, inclusive, out);
+    }
+
+    /// Take input number `seq` out of its slot and drop the applied slots at the front.
+    fn take(&mut self, seq: u64) -> Option<Item> {
+        let item = self.slots.get_mut(usize::try_from(seq.checked_sub(self.base)?).ok()?)?.take();
+        while self.slots.front().is_some_and(Option::is_none) {
+            self.slots.pop_front();
+            self.base += 1;
+        }
+        item
     }
 
     fn apply(&mut self, item: Item) {

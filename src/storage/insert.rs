@@ -1,4 +1,4 @@
-//! Multi-row `INSERT`s for the writer: rows go in chunks of fixed sizes (256, 64, 16, 4, 1),
+//! Multi-row `INSERT`s for the writer: rows go in chunks of fixed sizes (1024, 256, 64, 16, 4, 1),
 //! so each table has only a handful of distinct statements, all kept prepared in sqlx's
 //! statement cache.
 
@@ -42,7 +42,8 @@ pub(super) mod sql {
     fn build(head: &str, cols: usize) -> Vec<(usize, String)> {
         let one = format!("({})", vec!["?"; cols].join(","));
         // SQLite allows 32766 parameters per statement.
-        [256usize, 64, 16, 4, 1]
+        // 1024 rows × 14 columns (fixes, the widest) = 14 336 parameters.
+        [1024usize, 256, 64, 16, 4, 1]
             .into_iter()
             .map(|n| (n, format!("{head} VALUES {}", vec![one.as_str(); n].join(","))))
             .collect()

@@ -241,6 +241,12 @@ impl Writer {
         let mut tx = self.conn.begin().await?;
         let mut new_uavs: HashMap<String, i64> = HashMap::new();
         let mut new_nodes: HashMap<String, i64> = HashMap::new();
+        // The rows of every batch of the group, per table, in batch order: each table then takes
+        // a few large multi-row INSERTs for the whole group instead of a tail of small ones per
+        // batch (a 500-report batch alone needed 1 × 256 + 3 × 64 + 3 × 16 + 1 × 4 statements).
+        let mut rssi = Vec::new();
+        let mut imu = Vec::new();
+        let mut pos = Vec::new();
         for b in batches {
             match b {
                 Batch::Node(spec) => {
@@ -265,38 +271,32 @@ impl Writer {
                     new_nodes.insert(r.node, id);
                 }
                 Batch::Reports(v) => {
-                    let mut rows = Vec::with_capacity(v.len());
+                    rssi.reserve(v.len());
                     for r in v {
                         let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, &r.uav).await?;
                         let n = node_id(&self.node_ids, &new_nodes, &r.node)?;
-                        rows.push((r.t, u, n, r.rssi_dbm));
+                        rssi.push((r.t, u, n, r.rssi_dbm));
                     }
-                    insert_chunked(&mut tx, &sql::RSSI, &rows, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3))
-                        .await?;
                 }
                 Batch::Imu(v) => {
-                    let mut rows = Vec::with_capacity(v.len());
+                    imu.reserve(v.len());
                     for s in v {
                         let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, &s.uav).await?;
-                        rows.push((s.t, u, s.vx, s.vy, s.vz, s.alt));
+                        imu.push((s.t, u, s.vx, s.vy, s.vz, s.alt));
                     }
-                    insert_chunked(&mut tx, &sql::IMU, &rows, |q, r| {
-                        q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4).bind(r.5)
-                    })
-                    .await?;
                 }
                 Batch::NodePositions(v) => {
-                    let mut rows = Vec::with_capacity(v.len());
                     for p in v {
-                        rows.push((p.t, node_id(&self.node_ids, &new_nodes, &p.node)?, p.x, p.y, p.z));
+                        pos.push((p.t, node_id(&self.node_ids, &new_nodes, &p.node)?, p.x, p.y, p.z));
                     }
-                    insert_chunked(&mut tx, &sql::NODE_POS, &rows, |q, r| {
-                        q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4)
-                    })
-                    .await?;
                 }
             }
         }
+        insert_chunked(&mut tx, &sql::RSSI, &rssi, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3)).await?;
+        insert_chunked(&mut tx, &sql::IMU, &imu, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4).bind(r.5))
+            .await?;
+        insert_chunked(&mut tx, &sql::NODE_POS, &pos, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4))
+            .await?;
         tx.commit().await?;
         self.uav_ids.extend(new_uavs);
         self.node_ids.extend(new_nodes);
