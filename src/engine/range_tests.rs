@@ -23,8 +23,11 @@ fn table(config: &EngineConfig, gamma_declared: f64) -> NodeTable {
     NodeTable::new(&specs, config).unwrap()
 }
 
+/// The noise assumptions these tests were written against (σv 2, σφ 4 dB, T 5 s, q_d 16), pinned
+/// so that the tests do not move with the product defaults of `NoiseParams`.
 fn config(method: MethodKind) -> EngineConfig {
-    EngineConfig { method, ..EngineConfig::default() }
+    let noise = crate::estimation::params::NoiseParams { sigma_v_db: 2.0, sigma_phi_db: 4.0, tau_s: 5.0, q_d: 16.0 };
+    EngineConfig { method, noise, ..EngineConfig::default() }
 }
 
 /// Fly a circle at 15 m height, 10 Hz per link; RSS with true γ `gamma` plus white noise `sv`.

@@ -23,9 +23,14 @@ pub struct NoiseParams {
 }
 
 impl Default for NoiseParams {
-    /// Defaults: see the README section "Noise parameters" for where each value comes from.
+    /// Defaults for the paper's set-up (open field, 2.4 GHz, 10 Hz; README "Noise parameters"):
+    /// σφ = 2 dB and T = 20 s as read off the paper's Allan figure (the curve leaves slope −1 and
+    /// turns positive near lg τ = 1; the derivation is in `trace::sim_config`), and σv = 3.5 dB, what
+    /// `swarmloc allan` fits on simulated paper flights (3 dB white noise plus integer-dBm
+    /// quantisation and deep fades; 3.49 and 3.50 dB on seeds 1 and 100). For other radios and
+    /// sites, fit them with `swarmloc allan` on a calibration trace (`--out` writes a config file).
     fn default() -> Self {
-        Self { sigma_v_db: 2.0, sigma_phi_db: 4.0, tau_s: 5.0, q_d: 16.0 }
+        Self { sigma_v_db: 3.5, sigma_phi_db: 2.0, tau_s: 20.0, q_d: 16.0 }
     }
 }
 
