@@ -45,11 +45,8 @@ fn nees_is_sane_on_noisy_flights() {
             sum += nees;
         }
         let mean = sum / 3.0;
-        // 3 = consistent. With IMU and baro the filter is within a factor 2; without them the
-        // height above a ground ring is weakly observable and the EKF's linearisation makes it
-        // overconfident by about 2 (measured 4–10 per seed): the band says so rather than hide it.
-        let band = if imu { 1.0..=6.0 } else { 1.0..=10.0 };
-        assert!(band.contains(&mean), "imu {imu}: mean position NEES {mean} (3 = consistent)");
+        // 3 = consistent; within a factor 2 either way for both cases.
+        assert!((1.0..=6.0).contains(&mean), "imu {imu}: mean position NEES {mean} (3 = consistent)");
     }
 }
 
@@ -66,6 +63,24 @@ fn beats_the_plain_baseline() {
 
 #[test]
 fn deep_fades_do_not_drag_the_estimate() {
+    for seed in 1..=2 {
+        let clean = simulate(SimCfg { fade_prob: 0.0, ..paper_like(seed, 6, true) });
+        let faded = simulate(SimCfg { fade_prob: 0.08, fade_extra_db: 20.0, ..paper_like(seed, 6, true) });
+        let (p_clean, _, _) = score(&run(&clean, config(&clean.cfg), &clean.inputs), 10.0);
+        let (p_faded, nees, _) = score(&run(&faded, config(&faded.cfg), &faded.inputs), 10.0);
+        let mut ungated = config(&faded.cfg);
+        ungated.tight.fade_gate_sigma = 1e9;
+        let (p_ungated, _, _) = score(&run(&faded, ungated, &faded.inputs), 10.0);
+        println!(
+            "seed {seed}: p80 clean {p_clean:.2}, 8 % fades {p_faded:.2} (NEES {nees:.2}), without the gate {p_ungated:.2}"
+        );
+        assert!(p_faded < 1.3 * p_clean + 0.5, "fades drag: {p_faded} vs {p_clean}");
+        assert!(p_faded < p_ungated, "the one-sided gate should help: {p_faded} vs {p_ungated}");
+    }
+}
+
+#[test]
+fn deep_fades_compared_with_the_same_reports_lost() {
     for seed in 1..=3 {
         // 5 % of the reports in deep fades of 15–30 dB; the same reports removed instead (the
         // best a fade detector can do is to lose them); and no fades at all.

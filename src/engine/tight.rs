@@ -17,6 +17,12 @@ use crate::estimation::tight::{Gate, InitLink, MAX_LINKS, TightFilter, TightPara
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
 pub const GDOP_CAP: f64 = 1e6;
 
+/// The height anchor (`TightParams::height_anchor_sigma_m`) is applied only while the mean
+/// squared vertical line-of-sight component is below this (elevation angles under ~13°): the target
+/// is in the nodes' layer and the reports say almost nothing about its height. A UAV above the
+/// nodes sees them at larger elevations and keeps its height from the reports alone.
+pub const VERTICAL_SHARE_WEAK: f64 = 0.05;
+
 #[derive(Debug, Clone, Copy)]
 struct Slot {
     node: Option<NodeIx>,
@@ -50,6 +56,9 @@ pub struct TightUav {
     /// Time of the last consistency check, and how many of them widened the covariance.
     last_check_t: f64,
     inflations: u64,
+    /// Height of the last initialisation and time of the last height anchor.
+    anchor_z: Option<f64>,
+    last_anchor_t: f64,
 }
 
 impl TightUav {
@@ -68,6 +77,8 @@ impl TightUav {
             failure: None,
             last_check_t: f64::NEG_INFINITY,
             inflations: 0,
+            anchor_z: None,
+            last_anchor_t: f64::NEG_INFINITY,
         }
     }
 
@@ -205,9 +216,36 @@ impl TightUav {
                 self.failure = None;
                 self.clear_window();
                 self.last_check_t = t;
+                self.anchor_z = Some(sol.pos.z);
+                self.last_anchor_t = t;
             }
             Err(e) => self.drop_filter(Some(format!("initialisation: {e}"))),
         }
+    }
+
+    /// Mean squared vertical component of the unit lines of sight of the fresh links (1 when
+    /// every node is straight below or above, 0 when all are in the target's horizontal plane):
+    /// how much the RSS reports say about the height, to first order.
+    fn vertical_share(&self, nodes: &NodeTable, t: f64) -> f64 {
+        let pos = match self.filter.as_ref() {
+            Some(f) => f.position(),
+            None => return 1.0,
+        };
+        let (mut sum, mut n) = (0.0, 0u32);
+        for s in &self.slots {
+            let Some(node) = s.node else { continue };
+            if !(t - s.last_t <= self.link_timeout_s && s.last_t <= t) {
+                continue;
+            }
+            let Some(r) = nodes.position_at(node, t) else { continue };
+            let d = pos - r;
+            let len = d.norm();
+            if len > 1e-9 {
+                sum += (d.z / len).powi(2);
+                n += 1;
+            }
+        }
+        if n == 0 { 1.0 } else { sum / f64::from(n) }
     }
 
     fn fresh_links(&self, t: f64) -> usize {
@@ -278,6 +316,18 @@ impl UavFilter for TightUav {
             }
             Ok(_) => {}
             Err(e) => {
+                self.drop_filter(Some(e.to_string()));
+                return None;
+            }
+        }
+        let every = if self.params.consistency_check_s > 0.0 { self.params.consistency_check_s } else { 1.0 };
+        if let (Some(sig), Some(z), None) = (self.params.height_anchor_sigma_m, self.anchor_z, self.baro)
+            && t - self.last_anchor_t >= every
+            && self.vertical_share(nodes, t) < VERTICAL_SHARE_WEAK
+        {
+            self.last_anchor_t = t;
+            let f = self.filter.as_mut()?;
+            if let Err(e) = f.update_height_anchor(z, sig) {
                 self.drop_filter(Some(e.to_string()));
                 return None;
             }

@@ -308,6 +308,16 @@ impl TightFilter {
         self.update_sparse([IP + 2, IZ], [1.0, 1.0], nu, self.params.baro_sigma_m.powi(2))
     }
 
+    /// Apply a height pseudo-measurement `z = z_ref + n`, n ~ N(0, σ²) (see
+    /// `TightParams::height_anchor_sigma_m`).
+    pub fn update_height_anchor(&mut self, z_ref: f64, sigma_m: f64) -> Result<(), NumError> {
+        if !(z_ref.is_finite() && sigma_m.is_finite() && sigma_m > 0.0) {
+            return Err(NumError::NonFinite("height anchor"));
+        }
+        let nu = z_ref - self.x[IP + 2];
+        self.update_sparse([IP + 2], [1.0], nu, sigma_m * sigma_m)
+    }
+
     /// Apply a trusted position (GPS) with σ `gps_sigma_m` per axis.
     pub fn update_position(&mut self, pos: &Vector3<f64>) -> Result<(), NumError> {
         if !pos.iter().all(|v| v.is_finite()) {

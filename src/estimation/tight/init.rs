@@ -35,7 +35,9 @@ const MAX_ITER: usize = 60;
 /// height `prior_z`, the node mean unless an altitude is given). `min_d`: distance floor.
 ///
 /// Without an altitude, the descent starts from the node plane and from above and below it; the
-/// lowest cost wins, and when two solutions fit equally well (within 2 %) the highest one.
+/// lowest cost wins. (An earlier rule took the highest of two solutions within 2 % of each other;
+/// with nodes and target near one plane that biased the height upward by metres, and the ground
+/// floor already removes the mirror below nodes on the ground.)
 /// Solutions below `floor` (the ground) are discarded; if every one is below, the best is lifted
 /// to the floor.
 pub fn multilaterate(
@@ -76,8 +78,11 @@ pub fn multilaterate(
         best = Some(match best {
             None => sol,
             Some(b) => {
-                let tie = (sol.cost - b.cost).abs() <= 0.02 * b.cost.max(sol.cost) + 1e-9;
-                if (tie && sol.pos.z > b.pos.z) || (!tie && sol.cost < b.cost) { sol } else { b }
+                if sol.cost < b.cost {
+                    sol
+                } else {
+                    b
+                }
             }
         });
     }

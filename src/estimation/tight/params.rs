@@ -91,6 +91,14 @@ pub struct TightParams {
     /// kolakowski-robot-calibration); capped, p80 4.70 m there and 6.87 m on danis-static
     /// (off: 4.76 / 6.97).
     pub second_order: bool,
+    /// Without a barometer, the height is the weakly observed axis (nodes and target near one
+    /// plane, or a ground ring): a pseudo-measurement `z = z_init + n`, n ~ N(0, σ²), pulls the
+    /// height toward the initialised one once per `consistency_check_s` (every 1 s when that is
+    /// 0) so it cannot drift with the vertical process noise. `None` = off. Never applied once a
+    /// barometric altitude has been seen, and only while the target is in the nodes' layer
+    /// (`engine::tight::VERTICAL_SHARE_WEAK`): a UAV above the nodes is not pulled down. Default `Some(3.0)` m: a weak pull against metres of
+    /// vertical drift.
+    pub height_anchor_sigma_m: Option<f64>,
 }
 
 impl Default for TightParams {
@@ -115,6 +123,7 @@ impl Default for TightParams {
             silence_s: 3.0,
             min_distance_m: 0.5,
             second_order: true,
+            height_anchor_sigma_m: Some(3.0),
             ground_z_m: Some(0.0),
             adaptive_r: true,
             adaptive_r_reports: 200.0,
