@@ -38,8 +38,9 @@ pub struct ServeArgs {
     pub shards: usize,
 
     /// Reorder window (s): reports are applied in time order once the newest report is this much
-    /// newer; reports later than that are stored and counted, not applied.
-    #[arg(long, env = "SWARMLOC_REORDER_WINDOW_S", default_value_t = 0.5)]
+    /// newer; reports later than that are stored and counted, not applied. Most of the
+    /// report-to-fix latency: lower it only if every gateway batches for much less than it.
+    #[arg(long, env = "SWARMLOC_REORDER_WINDOW_S", default_value_t = crate::server::DEFAULT_REORDER_WINDOW_S)]
     pub reorder_window_s: f64,
 
     /// Fixes per second per UAV, on the clock-aligned grid t = k / rate.

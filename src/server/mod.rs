@@ -53,6 +53,15 @@ use crate::model::{NodeSpec, Origin};
 use crate::storage::writer::Writer;
 use crate::storage::{NodeRecord, Store, SyncMode, WriterHandle};
 
+/// Default reorder window (s): twice what an input of one shard may trail the shard's newest
+/// one in a healthy deployment — a gateway's batching wait (`swarmloc load`'s default
+/// `--max-wait-ms` is 50) plus tens of ms of network jitter and out-of-order group commits. It
+/// is most of the report-to-fix latency (measured with `swarmloc load` at 20 000 reports/s:
+/// p50 56 / 158 / 256 / 554 ms with windows 0 / 0.1 / 0.2 / 0.5 s); with 0 s a quarter of the
+/// reports were late (batches of one 25 ms span committed out of order), with 0.1–0.5 s none
+/// but the generator's lap seam. Raise it for gateways that batch longer or links with more jitter.
+pub const DEFAULT_REORDER_WINDOW_S: f64 = 0.2;
+
 /// Everything the server is configured with (from `swarmloc serve`'s options).
 #[derive(Debug, Clone)]
 pub struct ServerConfig {
@@ -69,7 +78,7 @@ pub struct ServerConfig {
     pub sync: SyncMode,
     /// Engine worker threads (UAVs are sharded over them).
     pub shards: usize,
-    /// Reorder window (s) in front of the engine.
+    /// Reorder window (s) in front of the engine. Default [`DEFAULT_REORDER_WINDOW_S`].
     pub reorder_window_s: f64,
     /// Fixes per second per UAV, on the grid k / fix_rate_hz.
     pub fix_rate_hz: f64,
@@ -99,7 +108,7 @@ impl Default for ServerConfig {
             origin: None,
             sync: SyncMode::Full,
             shards: std::thread::available_parallelism().map_or(2, |n| n.get()),
-            reorder_window_s: 0.5,
+            reorder_window_s: DEFAULT_REORDER_WINDOW_S,
             fix_rate_hz: 10.0,
             retention_s: 7.0 * 86_400.0,
             resume_s: 30.0,
