@@ -87,8 +87,11 @@ pub(super) fn schemas() -> Value {
             "type": "object", "required": ["node", "x", "y", "z", "p0_dbm", "gamma"],
             "properties": {
                 "node": id("Node id."),
-                "x": nullable_num("East, m (null for a moving node)."), "y": nullable_num("North, m."), "z": nullable_num("Up, m."),
+                "x": nullable_num("East, m; for a moving node its latest known position (null until it sent one)."),
+                "y": nullable_num("North, m."), "z": nullable_num("Up, m."),
                 "p0_dbm": nullable_num("RSS at 1 m, dBm."), "gamma": nullable_num("Path-loss exponent."),
+                "moving": { "type": "boolean", "description": "Declared with x, y, z null: positions come from POST /api/v1/nodes/{node}/positions." },
+                "position_t": num("Moving nodes only (absent otherwise): time of the position in x, y, z."),
                 "last_heard_t": nullable_num("Time of the last report heard from this node; null if never."),
                 "reports_per_s": nullable_num("Reports per second over the last 10 s."),
             },
