@@ -74,15 +74,19 @@ pub struct Solution {
     pub iterations: usize,
 }
 
+#[derive(Clone, Copy)]
 struct Normal {
     jtwj: Matrix3<f64>,
     jtwr: Vector3<f64>,
     chi2: f64,
 }
 
+/// `JᵀWJ`, `JᵀWr` and χ² at `x`. Only the upper triangle of `JᵀWJ` is accumulated (each term
+/// `(u_i·u_j)·w` is the same number for `(i, j)` and `(j, i)`) and then mirrored: bit for bit the
+/// matrix of `Σ u·uᵀ·w`, for 6 products per link instead of 9.
 fn normal(obs: &[RangeObs], alt: Option<AltConstraint>, x: &Vector3<f64>) -> Normal {
-    let mut jtwj = Matrix3::zeros();
-    let mut jtwr = Vector3::zeros();
+    let [mut a00, mut a01, mut a02, mut a11, mut a12, mut a22] = [0.0f64; 6];
+    let [mut b0, mut b1, mut b2] = [0.0f64; 3];
     let mut chi2 = 0.0;
     for o in obs {
         let diff = x - o.node;
@@ -90,18 +94,27 @@ fn normal(obs: &[RangeObs], alt: Option<AltConstraint>, x: &Vector3<f64>) -> Nor
         let u = diff / r;
         let w = 1.0 / (o.sigma * o.sigma);
         let res = o.d - r;
-        jtwj += u * u.transpose() * w;
-        jtwr += u * (w * res);
-        chi2 += w * res * res;
+        a00 += u.x * u.x * w;
+        a01 += u.x * u.y * w;
+        a02 += u.x * u.z * w;
+        a11 += u.y * u.y * w;
+        a12 += u.y * u.z * w;
+        a22 += u.z * u.z * w;
+        let wr = w * res;
+        b0 += u.x * wr;
+        b1 += u.y * wr;
+        b2 += u.z * wr;
+        chi2 += wr * res;
     }
     if let Some(a) = alt {
         let w = 1.0 / (a.sigma * a.sigma);
         let res = a.alt - x.z;
-        jtwj[(2, 2)] += w;
-        jtwr.z += w * res;
+        a22 += w;
+        b2 += w * res;
         chi2 += w * res * res;
     }
-    Normal { jtwj, jtwr, chi2 }
+    let jtwj = Matrix3::new(a00, a01, a02, a01, a11, a12, a02, a12, a22);
+    Normal { jtwj, jtwr: Vector3::new(b0, b1, b2), chi2 }
 }
 
 fn lm(
@@ -109,7 +122,8 @@ fn lm(
     alt: Option<AltConstraint>,
     x0: Vector3<f64>,
     opt: &MultilatOptions,
-) -> Result<(Vector3<f64>, usize), NumError> {
+) -> Result<(Vector3<f64>, Normal, usize), NumError> {
+    // `ne` is always `normal(obs, alt, &x)`: it is returned with `x` so callers need not recompute it.
     let mut x = x0;
     let mut ne = normal(obs, alt, &x);
     let mut lambda = 1e-3;
@@ -136,11 +150,11 @@ fn lm(
             ne = nn;
             lambda = (lambda / 3.0).max(1e-9);
             if small {
-                return Ok((x, it));
+                return Ok((x, ne, it));
             }
         } else if small || lambda > 1e12 {
             // No descent even by a step below the tolerance: x is the minimum to that precision.
-            return Ok((x, it));
+            return Ok((x, ne, it));
         } else {
             lambda *= 4.0;
         }
@@ -229,20 +243,21 @@ pub fn solve(
             c + nrm * mean_d.max(1.0)
         }
     };
-    let (mut x, mut iters) = lm(obs, alt, x0, opt)?;
+    let (mut x, mut ne, mut iters) = lm(obs, alt, x0, opt)?;
     let dof = m - 3;
-    let mut chi2 = normal(obs, alt, &x).chi2;
+    let mut chi2 = ne.chi2;
     let poor = dof > 0 && chi2 / dof as f64 > opt.mirror_chi2;
     if poor || alt.is_none() {
         let (nrm, c) = node_plane(obs);
         let below = (x - c).dot(&nrm) < 0.0;
         if poor || below {
             let mirror = x - nrm * (2.0 * (x - c).dot(&nrm));
-            if let Ok((xm, im)) = lm(obs, alt, mirror, opt) {
-                let chi2m = normal(obs, alt, &xm).chi2;
+            if let Ok((xm, nem, im)) = lm(obs, alt, mirror, opt) {
+                let chi2m = nem.chi2;
                 let tie = (chi2m - chi2).abs() <= 1e-9 * (1.0 + chi2);
                 if chi2m < chi2 && !tie || tie && (xm - c).dot(&nrm) > (x - c).dot(&nrm) {
                     x = xm;
+                    ne = nem;
                     chi2 = chi2m;
                 }
                 iters += im;
@@ -265,7 +280,6 @@ pub fn solve(
         return Err(NumError::Singular("multilateration geometry"));
     }
     let gdop = g.cholesky().ok_or(NumError::Singular("multilateration geometry"))?.inverse().trace().sqrt();
-    let ne = normal(obs, alt, &x);
     let cov = ne.jtwj.cholesky().ok_or(NumError::NotPositiveDefinite("multilateration covariance"))?.inverse();
     if !(x.iter().all(|v| v.is_finite()) && cov.iter().all(|v| v.is_finite()) && gdop.is_finite() && chi2.is_finite()) {
         return Err(NumError::NonFinite("multilateration solution"));
@@ -276,3 +290,66 @@ pub fn solve(
 #[cfg(test)]
 #[path = "multilat_tests.rs"]
 mod tests;
+
+#[cfg(test)]
+mod normal_tests {
+    use super::*;
+
+    /// The textbook accumulation `Σ u·uᵀ·w` that [`normal`] must reproduce bit for bit.
+    fn reference(obs: &[RangeObs], alt: Option<AltConstraint>, x: &Vector3<f64>) -> Normal {
+        let mut jtwj = Matrix3::zeros();
+        let mut jtwr = Vector3::zeros();
+        let mut chi2 = 0.0;
+        for o in obs {
+            let diff = x - o.node;
+            let r = diff.norm().max(1e-9);
+            let u = diff / r;
+            let w = 1.0 / (o.sigma * o.sigma);
+            let res = o.d - r;
+            jtwj += u * u.transpose() * w;
+            jtwr += u * (w * res);
+            chi2 += w * res * res;
+        }
+        if let Some(a) = alt {
+            let w = 1.0 / (a.sigma * a.sigma);
+            let res = a.alt - x.z;
+            jtwj[(2, 2)] += w;
+            jtwr.z += w * res;
+            chi2 += w * res * res;
+        }
+        Normal { jtwj, jtwr, chi2 }
+    }
+
+    #[test]
+    fn normal_equals_the_textbook_accumulation_bit_for_bit() {
+        let mut s = 0x2545f4914f6cdd1du64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s % 2_000_001) as f64 / 1000.0 - 1000.0
+        };
+        for case in 0..2000 {
+            let n = 1 + case % 12;
+            let obs: Vec<RangeObs> = (0..n)
+                .map(|_| RangeObs {
+                    node: Vector3::new(next(), next(), next() * 0.01),
+                    d: next().abs(),
+                    sigma: 0.1 + next().abs() * 0.01,
+                })
+                .collect();
+            let alt = (case % 3 == 0).then(|| AltConstraint { alt: next(), sigma: 2.0 });
+            // Include the node itself (r clamped) and points on the axes (zero components).
+            let x = match case % 5 {
+                0 => obs[0].node,
+                1 => Vector3::new(0.0, next(), 0.0),
+                _ => Vector3::new(next(), next(), next()),
+            };
+            let (a, b) = (normal(&obs, alt, &x), reference(&obs, alt, &x));
+            let bits = |m: &[f64]| m.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(a.jtwj.as_slice()), bits(b.jtwj.as_slice()), "case {case}");
+            assert_eq!(bits(a.jtwr.as_slice()), bits(b.jtwr.as_slice()), "case {case}");
+            assert_eq!(a.chi2.to_bits(), b.chi2.to_bits(), "case {case}");
+        }
+    }
+}

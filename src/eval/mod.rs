@@ -12,6 +12,7 @@ pub mod calibration;
 pub mod figures;
 pub mod nodes_file;
 pub mod noise;
+mod radix;
 pub mod replay;
 pub mod report;
 pub mod score;
@@ -180,6 +181,9 @@ fn run_method(
 ) -> Result<MethodResult, EvalError> {
     let config = EngineConfig { method, ..opts.engine.clone() };
     let mut scorer = Scorer::new(truth, trace.uavs.len(), stream.calibrate_until, opts.record);
+    // Upper bounds: one range per report; one fix per UAV and grid time (when the rate is sane).
+    let grid = ((stream.t_end - stream.calibrate_until).max(0.0) * opts.fix_rate_hz).min(1e8) as usize + 1;
+    scorer.reserve(stream.reports, grid.saturating_mul(trace.uavs.len()).min(stream.inputs.len()));
     let stats = replay(trace, stream, &config, opts.fix_rate_hz, &mut scorer, progress)?;
     let (scores, ranges, fixes) = scorer.finish();
     let reports_per_s = if stats.wall_s > 0.0 { stats.reports as f64 / stats.wall_s } else { 0.0 };

@@ -14,7 +14,7 @@ use nalgebra::Vector3;
 use serde::Serialize;
 
 use super::replay::ReplaySink;
-use super::truth::TruthTable;
+use super::truth::{TruthCursor, TruthTable};
 use crate::engine::{Fix, NoFix, RangeEstimate, UavIx};
 
 /// A fix counts as available at a grid point when it is at most this old (s).
@@ -42,9 +42,10 @@ pub fn quantile_sorted(sorted: &[f64], q: f64) -> Option<f64> {
 }
 
 impl ErrorStats {
-    /// Statistics of `errors` (sorted in place).
+    /// Statistics of `errors` (sorted in place, by `f64::total_cmp`; a radix sort, see
+    /// [`super::radix`]: the same order as the comparison sort, so the same RMSE sum).
     pub fn from_errors(errors: &mut [f64]) -> Self {
-        errors.sort_by(f64::total_cmp);
+        super::radix::sort_total(errors);
         let n = errors.len();
         let rmse = (n > 0).then(|| (errors.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt());
         ErrorStats {
@@ -84,6 +85,7 @@ impl NoFixCounts {
 /// A [`ReplaySink`] that scores on the fly (and optionally records what it scored).
 pub struct Scorer<'a> {
     truth: &'a TruthTable,
+    cursor: TruthCursor,
     from_t: f64,
     range_err: Vec<f64>,
     pos_err: Vec<f64>,
@@ -124,6 +126,7 @@ impl<'a> Scorer<'a> {
     pub fn new(truth: &'a TruthTable, n_uavs: usize, from_t: f64, record: bool) -> Self {
         Scorer {
             truth,
+            cursor: truth.cursor(),
             from_t,
             range_err: Vec::new(),
             pos_err: Vec::new(),
@@ -137,6 +140,14 @@ impl<'a> Scorer<'a> {
             recorded_ranges: Vec::new(),
             recorded_fixes: Vec::new(),
         }
+    }
+
+    /// Make room for `ranges` range errors and `fixes` position errors (pre-sized buffers: no
+    /// regrowth during a replay).
+    pub fn reserve(&mut self, ranges: usize, fixes: usize) {
+        self.range_err.reserve(ranges);
+        self.pos_err.reserve(fixes);
+        self.nees.reserve(fixes);
     }
 
     pub fn finish(mut self) -> (Scores, Vec<RangeEstimate>, Vec<Fix>) {
@@ -171,7 +182,7 @@ impl ReplaySink for Scorer<'_> {
         if est.t < self.from_t || !est.d_m.is_finite() {
             return;
         }
-        if let Some(d) = self.truth.distance(est.uav, est.node, est.t) {
+        if let Some(d) = self.truth.distance_cursor(est.uav, est.node, est.t, &mut self.cursor) {
             self.range_err.push((est.d_m - d).abs());
         }
     }
@@ -191,7 +202,7 @@ impl ReplaySink for Scorer<'_> {
         if t < self.from_t {
             return;
         }
-        let Some(truth) = self.truth.uav_at(uav, t) else { return };
+        let Some(truth) = self.truth.uav_at_cursor(uav, t, &mut self.cursor) else { return };
         self.avail_points += 1;
         let last = self.last_fix.get(uav as usize).copied().unwrap_or(f64::NEG_INFINITY);
         if t - last <= MAX_FIX_AGE_S + 1e-9 {

@@ -20,6 +20,9 @@ struct Track {
     t: Vec<f64>,
     pos: Vec<Vector3<f64>>,
     is_static: bool,
+    /// Every time is finite (so `t` is sorted and the search predicate monotone): a cursor may
+    /// stand in for the binary search.
+    finite: bool,
 }
 
 impl Track {
@@ -30,18 +33,49 @@ impl Track {
             t: rows.iter().map(|r| r.t).collect(),
             pos: rows.iter().map(|r| Vector3::from(r.pos)).collect(),
             is_static,
+            finite: rows.iter().all(|r| r.t.is_finite()),
         }
     }
 
+    /// `self.t.partition_point(|&ti| ti <= t)`, starting from the previous answer `hint` and
+    /// stepping a few rows when the query moved little (time-ordered queries: O(1)). The same
+    /// index as the binary search, which it falls back to.
+    #[inline]
+    fn locate(&self, t: f64, hint: &mut usize) -> usize {
+        let ts = &self.t;
+        if self.finite {
+            let mut i = (*hint).min(ts.len());
+            for _ in 0..4 {
+                let after = i == 0 || ts[i - 1] <= t;
+                let before = i == ts.len() || ts[i] > t;
+                match (after, before) {
+                    (true, true) => {
+                        *hint = i;
+                        return i;
+                    }
+                    (true, false) => i += 1,
+                    _ => break,
+                }
+            }
+        }
+        let i = ts.partition_point(|&ti| ti <= t);
+        *hint = i;
+        i
+    }
+
     fn at(&self, t: f64, max_gap: f64) -> Option<Vector3<f64>> {
+        self.at_hint(t, max_gap, &mut 0)
+    }
+
+    fn at_hint(&self, t: f64, max_gap: f64, hint: &mut usize) -> Option<Vector3<f64>> {
         let (first, last) = (*self.t.first()?, *self.t.last()?);
         if self.is_static {
             return (t >= first - max_gap && t <= last + max_gap).then_some(self.pos[0]);
         }
-        if t < first || t > last {
+        if !(t >= first && t <= last) {
             return None;
         }
-        let i = self.t.partition_point(|&ti| ti <= t);
+        let i = self.locate(t, hint);
         // t ≥ first, so i ≥ 1; t[i−1] ≤ t.
         let (t0, p0) = (self.t[i - 1], self.pos[i - 1]);
         if t == t0 {
@@ -57,6 +91,14 @@ impl Track {
     fn span(&self) -> Option<(f64, f64)> {
         Some((*self.t.first()?, *self.t.last()?))
     }
+}
+
+/// Per-UAV and per-node positions in the truth tracks of one [`TruthTable`], for queries in time
+/// order (a scorer's); any order gives the same answers, only slower.
+#[derive(Debug, Clone, Default)]
+pub struct TruthCursor {
+    uavs: Vec<usize>,
+    nodes: Vec<usize>,
 }
 
 /// Truth of every UAV and positions of every node of one trace.
@@ -104,6 +146,30 @@ impl TruthTable {
     /// True position of UAV `uav` at `t`, where truth covers `t`.
     pub fn uav_at(&self, uav: u32, t: f64) -> Option<Vector3<f64>> {
         self.uavs.get(uav as usize)?.at(t, self.max_gap_s)
+    }
+
+    /// A cursor for [`Self::uav_at_cursor`] and [`Self::distance_cursor`].
+    pub fn cursor(&self) -> TruthCursor {
+        TruthCursor { uavs: vec![0; self.uavs.len()], nodes: vec![0; self.nodes.len()] }
+    }
+
+    /// [`Self::uav_at`], searching from `cursor` (the same result).
+    pub fn uav_at_cursor(&self, uav: u32, t: f64, cursor: &mut TruthCursor) -> Option<Vector3<f64>> {
+        let hint = cursor.uavs.get_mut(uav as usize)?;
+        self.uavs.get(uav as usize)?.at_hint(t, self.max_gap_s, hint)
+    }
+
+    /// [`Self::distance`], searching from `cursor` (the same result).
+    pub fn distance_cursor(&self, uav: u32, node: u32, t: f64, cursor: &mut TruthCursor) -> Option<f64> {
+        let u = self.uav_at_cursor(uav, t, cursor)?;
+        let n = match self.nodes.get(node as usize)? {
+            NodeTrack::Fixed(p) => *p,
+            NodeTrack::Moving(tr) => {
+                let (first, last) = tr.span()?;
+                tr.at_hint(t.clamp(first, last), f64::INFINITY, cursor.nodes.get_mut(node as usize)?)?
+            }
+        };
+        Some((u - n).norm())
     }
 
     /// Time span of UAV `uav`'s truth rows.

@@ -111,20 +111,23 @@ impl<'a> Table<'a> {
         let mut rows = 0usize;
         let mut i = 0;
         // One pass over the bytes: `,` ends a value, `\n` a line (both ASCII, so every slice
-        // below falls on a character boundary).
+        // below falls on a character boundary), found 8 bytes at a time.
         while i < bytes.len() {
             fields.clear();
             let mut start = i;
-            while i < bytes.len() && bytes[i] != b'\n' {
-                if bytes[i] == b',' {
-                    fields.push(&body[start..i]);
-                    start = i + 1;
+            loop {
+                let j = next_delimiter(bytes, i);
+                if j < bytes.len() && bytes[j] == b',' {
+                    fields.push(&body[start..j]);
+                    i = j + 1;
+                    start = i;
+                    continue;
                 }
-                i += 1;
+                let last = &body[start..j];
+                fields.push(last.strip_suffix('\r').unwrap_or(last));
+                i = j + 1;
+                break;
             }
-            let last = &body[start..i];
-            fields.push(last.strip_suffix('\r').unwrap_or(last));
-            i += 1;
             if fields.len() == 1 && fields[0].trim_ascii().is_empty() {
                 line += 1;
                 continue;
@@ -185,6 +188,15 @@ impl<'a> Row<'_, 'a> {
     /// A required finite number.
     #[inline]
     pub fn num(&self, col: usize) -> Result<f64, TraceError> {
+        if let Some(x) = parse_plain_decimal(self.raw(col).as_bytes()) {
+            return Ok(x);
+        }
+        self.num_general(col)
+    }
+
+    /// [`Self::num`] for values off the fast path (and the errors).
+    #[cold]
+    fn num_general(&self, col: usize) -> Result<f64, TraceError> {
         match self.opt_num(col)? {
             Some(v) => Ok(v),
             None => Err(self.err(col, "empty value: a number is required")),
@@ -229,31 +241,65 @@ fn parse_plain_decimal(b: &[u8]) -> Option<f64> {
         b'-' => (true, &b[1..]),
         _ => (false, b),
     };
-    let (mut m, mut n_digits, mut frac, mut seen_dot) = (0u64, 0usize, 0usize, false);
-    for &c in digits {
-        match c {
-            b'0'..=b'9' => {
-                if n_digits == 15 {
-                    return None;
-                }
-                m = m * 10 + u64::from(c - b'0');
-                n_digits += 1;
-                frac += usize::from(seen_dot);
-            }
-            b'.' if !seen_dot => seen_dot = true,
-            _ => return None,
+    // 15 digits and a dot at most: anything longer has a 16th digit or a second non-digit.
+    if digits.len() > 16 {
+        return None;
+    }
+    let (mut m, mut dot) = (0u64, usize::MAX);
+    for (k, &c) in digits.iter().enumerate() {
+        let d = c.wrapping_sub(b'0');
+        if d < 10 {
+            m = m * 10 + u64::from(d);
+        } else if c == b'.' && dot == usize::MAX {
+            dot = k;
+        } else {
+            return None;
         }
     }
-    if n_digits == 0 {
+    let (n_digits, frac) = if dot == usize::MAX { (digits.len(), 0) } else { (digits.len() - 1, digits.len() - 1 - dot) };
+    if n_digits == 0 || n_digits > 15 {
         return None;
     }
     let x = m as f64 / POW10[frac];
     Some(if neg { -x } else { x })
 }
 
+/// Index of the first `,` or `\n` in `bytes[i..]` (or `bytes.len()`), 8 bytes per step: a byte
+/// equal to the target is a zero byte of `word ^ target×0x01…01`, and the lowest flag of the
+/// classic zero-byte test `(v − 0x01…01) & !v & 0x80…80` is exact (false flags only appear
+/// above a true zero byte).
+#[inline]
+fn next_delimiter(bytes: &[u8], mut i: usize) -> usize {
+    const LO: u64 = 0x0101_0101_0101_0101;
+    const HI: u64 = 0x8080_8080_8080_8080;
+    while let Some(chunk) = bytes.get(i..i + 8) {
+        let Ok(arr) = <[u8; 8]>::try_from(chunk) else { break };
+        let w = u64::from_le_bytes(arr);
+        let (c, n) = (w ^ (LO * u64::from(b',')), w ^ (LO * u64::from(b'\n')));
+        let flags = ((c.wrapping_sub(LO) & !c) | (n.wrapping_sub(LO) & !n)) & HI;
+        if flags != 0 {
+            return i + (flags.trailing_zeros() / 8) as usize;
+        }
+        i += 8;
+    }
+    while i < bytes.len() && bytes[i] != b',' && bytes[i] != b'\n' {
+        i += 1;
+    }
+    i
+}
+
 #[cfg(test)]
 mod tests {
-    use super::parse_plain_decimal;
+    use super::{next_delimiter, parse_plain_decimal};
+
+    #[test]
+    fn next_delimiter_equals_the_byte_scan() {
+        let text = b"0.002789,uav-01,gnd-01,-72\r\n,,\n\nabcdefghijklmnopq,r\n\xc3\xa9t\xc3\xa9,\x80\x81\x82\x83\x84\x85\x86\x87\x88,1";
+        for i in 0..=text.len() {
+            let want = (i..text.len()).find(|&k| text[k] == b',' || text[k] == b'\n').unwrap_or(text.len());
+            assert_eq!(next_delimiter(text, i), want, "from {i}");
+        }
+    }
 
     #[test]
     fn fast_path_is_bit_identical_to_str_parse() {

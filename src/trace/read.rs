@@ -107,6 +107,7 @@ impl<'a> Interner<'a> {
 struct LastSeen(Vec<(f64, u64)>);
 
 impl LastSeen {
+    #[inline]
     fn check(&mut self, key: usize, t: f64, row: &Row<'_, '_>, t_col: usize, what: &str) -> Result<(), TraceError> {
         if key >= self.0.len() {
             self.0.resize(key + 1, (f64::NEG_INFINITY, 0));
