@@ -1,10 +1,13 @@
 //! Criterion benchmarks (issue 3): ns per report of every method through `Engine::push` on a
 //! pre-generated stream (8 nodes, IMU included), the cost of a fix (multilateration) through
-//! `Engine::fix`, and `evaluate` throughput in reports/s on a large simulated trace written to a
-//! temporary folder and loaded (parsing included), on one core; and the replay alone per method.
+//! `Engine::fix`, and — the issue's figure — `evaluate_one_core/<method>`: `evaluate` throughput
+//! in reports/s of one method on one core, parsing included (a simulated 50 UAV × 8 node × 10 Hz
+//! trace written to a temporary folder, then load + stream + replay + scoring per iteration);
+//! `evaluate_parts/load` and `evaluate_parts/replay/<method>` split it into parsing and replay.
 //!
-//! Run: `cargo bench --bench estimation` (about 2–3 minutes). Set `SWARMLOC_BENCH_SECONDS` to
-//! shorten the large trace (default 600 s: 50 UAVs × 8 nodes × 10 Hz × 600 s = 2.4 M reports).
+//! Run: `CARGO_INCREMENTAL=0 cargo bench --bench estimation` (about 2–3 minutes; add a filter
+//! such as `-- evaluate_one_core` for one group). The trace lasts `SWARMLOC_BENCH_SECONDS`
+//! (default 120 s = 480 k reports; 600 s = the issue's 2.4 M reports, about 4× longer to run).
 
 #[path = "../tests/common/mod.rs"]
 mod common;
@@ -12,7 +15,7 @@ mod common;
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
-use criterion::{BenchmarkId, Criterion, Throughput, criterion_group, criterion_main};
+use criterion::{BenchmarkId, Criterion, SamplingMode, Throughput, criterion_group, criterion_main};
 use swarmloc::engine::{Engine, EngineConfig, Input, MethodKind};
 use swarmloc::eval::{self, EvalOptions};
 
@@ -70,32 +73,38 @@ fn per_report(c: &mut Criterion) {
 }
 
 fn evaluate_throughput(c: &mut Criterion) {
-    let seconds: f64 = std::env::var("SWARMLOC_BENCH_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(600.0);
+    let seconds: f64 = std::env::var("SWARMLOC_BENCH_SECONDS").ok().and_then(|s| s.parse().ok()).unwrap_or(120.0);
     let tr = common::synth_trace(50, 8, 10.0, seconds, 6);
     let dir = tempfile::tempdir().unwrap();
     swarmloc::trace::write(dir.path(), &tr).unwrap();
     let reports = tr.rssi.len() as u64;
     drop(tr);
 
-    let mut g = c.benchmark_group("evaluate");
-    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
+    // The figure of issue 3: `evaluate` of one method on one core, parsing included — load the
+    // trace folder, build the stream and the truth table, replay, score. Throughput = reports/s.
+    let mut g = c.benchmark_group("evaluate_one_core");
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(4));
+    g.sampling_mode(SamplingMode::Flat);
     g.throughput(Throughput::Elements(reports));
-    // Load (parse) + evaluate one method on one core.
-    g.bench_function("load+evaluate/ekf-colored", |b| {
-        b.iter(|| {
-            let tr = swarmloc::trace::load(dir.path()).unwrap();
-            let o = EvalOptions { methods: vec![MethodKind::EkfColored], threads: Some(1), ..EvalOptions::default() };
-            black_box(eval::evaluate(&tr, &o, &|_| {}).unwrap())
-        })
-    });
+    for m in MethodKind::ALL {
+        g.bench_function(BenchmarkId::from_parameter(m.name()), |b| {
+            b.iter(|| {
+                let tr = swarmloc::trace::load(dir.path()).unwrap();
+                let o = EvalOptions { methods: vec![m], threads: Some(1), ..EvalOptions::default() };
+                black_box(eval::evaluate(&tr, &o, &|_| {}).unwrap())
+            })
+        });
+    }
     g.finish();
-    // Replay + scoring only (stream prepared), per method, one core, on the first 120 s (50 UAVs ×
-    // 8 nodes × 10 Hz × 120 s = 480 k reports) to keep the whole run near 2–3 minutes.
-    let tr = common::truncate(&swarmloc::trace::load(dir.path()).unwrap(), 120.0);
+
+    // The parts: loading (parsing) alone, and replay + scoring alone (stream prepared) per method.
+    let mut g = c.benchmark_group("evaluate_parts");
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(3));
+    g.sampling_mode(SamplingMode::Flat);
+    g.throughput(Throughput::Elements(reports));
+    g.bench_function("load", |b| b.iter(|| black_box(swarmloc::trace::load(dir.path()).unwrap())));
+    let tr = swarmloc::trace::load(dir.path()).unwrap();
     let stream = eval::input_stream(&tr, 0.0).unwrap();
-    let mut g = c.benchmark_group("evaluate");
-    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(5));
-    g.throughput(Throughput::Elements(stream.reports as u64));
     for m in MethodKind::ALL {
         g.bench_function(BenchmarkId::new("replay", m.name()), |b| {
             b.iter(|| {

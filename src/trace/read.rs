@@ -9,6 +9,7 @@
 //! has any. Unknown files and columns are ignored. `p0_dbm` and `gamma` are optional columns.
 
 use std::collections::HashMap;
+use std::hash::{BuildHasher, Hasher, RandomState};
 use std::path::Path;
 
 use thiserror::Error;
@@ -50,7 +51,7 @@ impl TraceError {
 /// `LINEAR_MAX` ids a linear scan of keys beats hashing.
 struct Interner<'a> {
     ids: Vec<(Key, &'a str)>,
-    map: HashMap<&'a str, u32>,
+    map: HashMap<&'a str, u32, IdHashBuilder>,
     last: Option<(Key, &'a str, u32)>,
 }
 
@@ -74,7 +75,7 @@ fn same(k: Key, s: &str, kid: Key, id: &str) -> bool {
 
 impl<'a> Interner<'a> {
     fn new() -> Self {
-        Self { ids: Vec::new(), map: HashMap::new(), last: None }
+        Self { ids: Vec::new(), map: HashMap::with_hasher(IdHashBuilder::new()), last: None }
     }
 
     #[inline]
@@ -100,6 +101,55 @@ impl<'a> Interner<'a> {
         self.ids.push((key(id), id));
         self.map.insert(id, ix);
         ix
+    }
+}
+
+/// Hashing of ids for [`Interner`]: 8 bytes per multiply and a final avalanche (murmur3's
+/// `fmix64`), from a per-process random seed (no fixed collision set to aim a file at). About 5×
+/// cheaper than SipHash on short ids; interning order does not depend on it.
+#[derive(Clone)]
+struct IdHashBuilder(u64);
+
+impl IdHashBuilder {
+    fn new() -> Self {
+        Self(RandomState::new().hash_one(0x5a17_10c0u64))
+    }
+}
+
+impl BuildHasher for IdHashBuilder {
+    type Hasher = IdHasher;
+    fn build_hasher(&self) -> IdHasher {
+        IdHasher(self.0)
+    }
+}
+
+struct IdHasher(u64);
+
+const HASH_K: u64 = 0x9e37_79b9_7f4a_7c15;
+
+impl Hasher for IdHasher {
+    #[inline]
+    fn write(&mut self, bytes: &[u8]) {
+        for chunk in bytes.chunks(8) {
+            let mut b = [0u8; 8];
+            b[..chunk.len()].copy_from_slice(chunk);
+            self.0 = (self.0 ^ u64::from_le_bytes(b)).wrapping_mul(HASH_K).rotate_left(31);
+        }
+    }
+
+    #[inline]
+    fn write_u8(&mut self, i: u8) {
+        self.0 = (self.0 ^ u64::from(i)).wrapping_mul(HASH_K).rotate_left(31);
+    }
+
+    #[inline]
+    fn finish(&self) -> u64 {
+        let mut h = self.0;
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xff51_afd7_ed55_8ccd);
+        h ^= h >> 33;
+        h = h.wrapping_mul(0xc4ce_b9fe_1a85_ec53);
+        h ^ (h >> 33)
     }
 }
 
