@@ -74,8 +74,6 @@ pub fn input_stream(trace: &Trace, calibrate_seconds: f64) -> Result<InputStream
         }
         inputs.push(Input::NodePos { t: r.t, node: r.id, pos: Vector3::from(r.pos) });
     }
-    let mut bounds = [0usize; 5];
-    bounds[1] = inputs.len();
     for (k, r) in trace.imu.iter().enumerate() {
         check_t("imu", k, r.t)?;
         if r.uav >= n_uavs {
@@ -83,7 +81,6 @@ pub fn input_stream(trace: &Trace, calibrate_seconds: f64) -> Result<InputStream
         }
         inputs.push(Input::Imu { t: r.t, uav: r.uav, vel: Vector3::from(r.vel), alt: r.alt });
     }
-    bounds[2] = inputs.len();
     for (k, r) in trace.truth.iter().enumerate() {
         check_t("truth", k, r.t)?;
         if r.id >= n_uavs {
@@ -93,7 +90,6 @@ pub fn input_stream(trace: &Trace, calibrate_seconds: f64) -> Result<InputStream
             inputs.push(Input::Gps { t: r.t, uav: r.id, pos: Vector3::from(r.pos) });
         }
     }
-    bounds[3] = inputs.len();
     for (k, r) in trace.rssi.iter().enumerate() {
         check_t("rssi", k, r.t)?;
         if r.uav >= n_uavs || r.node >= n_nodes {
@@ -102,48 +98,9 @@ pub fn input_stream(trace: &Trace, calibrate_seconds: f64) -> Result<InputStream
         inputs.push(Input::Rssi { t: r.t, uav: r.uav, node: r.node, rssi_dbm: r.rssi_dbm });
     }
     // Stable: equal times keep the kind order of the pushes above, then row order.
-    bounds[4] = inputs.len();
-    let inputs = merge_by_time(inputs, bounds);
+    inputs.sort_by(|a, b| a.t().total_cmp(&b.t()));
     let t_end = inputs.last().map_or(t_start, Input::t);
     Ok(InputStream { inputs, t_start, t_end, calibrate_until, reports: trace.rssi.len() })
-}
-
-/// `total_cmp`'s order as unsigned integers (see `radix.rs`).
-#[inline]
-fn time_key(t: f64) -> u64 {
-    let b = t.to_bits();
-    (b ^ ((((b as i64) >> 63) as u64) >> 1)) ^ (1 << 63)
-}
-
-/// The stable sort by time (`total_cmp`) of `v`, whose runs `bounds[k]..bounds[k + 1]` are the
-/// kinds in tie order: each run is sorted stably on its own (usually it already is: one check),
-/// then the runs are merged, a tie going to the earlier run. The same order as
-/// `v.sort_by(|a, b| a.t().total_cmp(&b.t()))`, in one linear pass for time-ordered files.
-fn merge_by_time(mut v: Vec<Input>, bounds: [usize; 5]) -> Vec<Input> {
-    const RUNS: usize = 4;
-    for k in 0..RUNS {
-        let run = &mut v[bounds[k]..bounds[k + 1]];
-        if !run.is_sorted_by(|a, b| a.t().total_cmp(&b.t()).is_le()) {
-            run.sort_by(|a, b| a.t().total_cmp(&b.t()));
-        }
-    }
-    let mut head: [usize; RUNS] = [bounds[0], bounds[1], bounds[2], bounds[3]];
-    let key = |v: &[Input], k: usize, i: usize| if i < bounds[k + 1] { time_key(v[i].t()) } else { u64::MAX };
-    let mut keys: [u64; RUNS] = std::array::from_fn(|k| key(&v, k, head[k]));
-    let mut out = Vec::with_capacity(v.len());
-    for _ in 0..v.len() {
-        // The first run with the smallest key (strict `<`: ties stay with the earlier run).
-        let mut best = 0;
-        for k in 1..RUNS {
-            if keys[k] < keys[best] {
-                best = k;
-            }
-        }
-        out.push(v[head[best]]);
-        head[best] += 1;
-        keys[best] = key(&v, best, head[best]);
-    }
-    out
 }
 
 /// The fix-time grid of the module documentation: `g_k = k / rate`, each due once the stream
@@ -323,35 +280,6 @@ mod tests {
         assert_eq!(s.t_start, 0.1);
         assert_eq!(s.calibrate_until, 1.1);
         assert_eq!(s.reports, 3);
-    }
-
-    #[test]
-    fn merge_equals_the_stable_sort() {
-        let mut x = 0x2545f4914f6cdd1du64;
-        let mut next = || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            x
-        };
-        for case in 0..50 {
-            let mut v = Vec::new();
-            let mut bounds = [0usize; 5];
-            for k in 0..4 {
-                let n = (next() % 40) as usize * usize::from(case % 5 != k);
-                let mut t = 0.0;
-                for row in 0..n {
-                    // Mostly sorted runs with ties (also across runs), some unsorted, and ±0.
-                    t += [0.0, 0.5, 1.0][(next() % 3) as usize];
-                    let t = if case % 7 == 0 { (next() % 10) as f64 } else if row == 0 { -0.0 } else { t };
-                    v.push(Input::NodePos { t, node: k as u32, pos: Vector3::new(row as f64, 0.0, 0.0) });
-                }
-                bounds[k + 1] = v.len();
-            }
-            let mut want = v.clone();
-            want.sort_by(|a, b| a.t().total_cmp(&b.t()));
-            assert_eq!(merge_by_time(v, bounds), want, "case {case}");
-        }
     }
 
     #[test]

@@ -256,7 +256,8 @@ fn parse_plain_decimal(b: &[u8]) -> Option<f64> {
             return None;
         }
     }
-    let (n_digits, frac) = if dot == usize::MAX { (digits.len(), 0) } else { (digits.len() - 1, digits.len() - 1 - dot) };
+    let (n_digits, frac) =
+        if dot == usize::MAX { (digits.len(), 0) } else { (digits.len() - 1, digits.len() - 1 - dot) };
     if n_digits == 0 || n_digits > 15 {
         return None;
     }
