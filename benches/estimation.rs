@@ -82,8 +82,9 @@ fn evaluate_throughput(c: &mut Criterion) {
 
     // The figure of issue 3: `evaluate` of one method on one core, parsing included — load the
     // trace folder, build the stream and the truth table, replay, score. Throughput = reports/s.
+    // Flat sampling with a short target: one iteration per sample (10 per method) keeps the run short.
     let mut g = c.benchmark_group("evaluate_one_core");
-    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(4));
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(2));
     g.sampling_mode(SamplingMode::Flat);
     g.throughput(Throughput::Elements(reports));
     for m in MethodKind::ALL {
@@ -99,7 +100,7 @@ fn evaluate_throughput(c: &mut Criterion) {
 
     // The parts: loading (parsing) alone, and replay + scoring alone (stream prepared) per method.
     let mut g = c.benchmark_group("evaluate_parts");
-    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(3));
+    g.sample_size(10).warm_up_time(Duration::from_millis(100)).measurement_time(Duration::from_secs(2));
     g.sampling_mode(SamplingMode::Flat);
     g.throughput(Throughput::Elements(reports));
     g.bench_function("load", |b| b.iter(|| black_box(swarmloc::trace::load(dir.path()).unwrap())));
