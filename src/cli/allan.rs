@@ -87,6 +87,9 @@ fn csv(a: &noise::NoiseAnalysis) -> String {
     s
 }
 
+/// Smallest σφ written to `noise.toml` (the filters' Gauss–Markov state needs a positive variance).
+const MIN_SIGMA_PHI_DB: f64 = 0.1;
+
 /// The pooled fit as a config file (`crate::config`) for `evaluate --config` and `serve --config`.
 fn noise_toml(trace: &std::path::Path, f: &crate::estimation::allan::fit::NoiseFit) -> String {
     let mut s = format!(
@@ -97,11 +100,21 @@ fn noise_toml(trace: &std::path::Path, f: &crate::estimation::allan::fit::NoiseF
     if f.t_at_bound {
         s.push_str("# T hit the edge of its search range: it is not identified by these data.\n");
     }
+    // The filters need a positive σφ; a fit of (almost) no coloured noise is written as the floor.
+    let sigma_phi = f.sigma_phi.max(MIN_SIGMA_PHI_DB);
+    if sigma_phi > f.sigma_phi {
+        writeln!(
+            s,
+            "# Fitted σφ = {:.3} dB: no coloured noise found; written as the floor {MIN_SIGMA_PHI_DB} dB.",
+            f.sigma_phi
+        )
+        .ok();
+    }
     for table in ["evaluate", "serve"] {
         writeln!(
             s,
             "\n[{table}]\nsigma-v-db = {:.3}\nsigma-phi-db = {:.3}\ntau-s = {:.3}",
-            f.sigma_v, f.sigma_phi, f.tau_s
+            f.sigma_v, sigma_phi, f.tau_s
         )
         .ok();
     }
