@@ -70,6 +70,37 @@ pub enum StepOutcome {
 /// Internal marker of a gated update (never returned to callers).
 pub(crate) const GATED: &str = "gated";
 
+/// The fade gate's decision on innovation `nu` (its variance `s()` is computed only with a gate):
+/// `Err(Singular(GATED))` on a rejection, counted in `rejected`; an acceptance resets the count.
+pub(crate) fn fade_gate(
+    gate: Option<FadeGate>,
+    nu: f64,
+    s: impl FnOnce() -> f64,
+    rejected: &mut u32,
+) -> Result<(), NumError> {
+    if let Some(g) = gate {
+        if nu < -g.k_sigma * s().sqrt() && *rejected < g.max_consecutive {
+            *rejected += 1;
+            return Err(NumError::Singular(GATED));
+        }
+        *rejected = 0;
+    }
+    Ok(())
+}
+
+/// A gated update's result as a [`StepOutcome`]: a gated report gives `gated()` (the innovation
+/// against the kept prediction).
+pub(crate) fn step_outcome(
+    update: Result<Innovation, NumError>,
+    gated: impl FnOnce() -> Innovation,
+) -> Result<StepOutcome, NumError> {
+    match update {
+        Ok(inn) => Ok(StepOutcome::Updated(inn)),
+        Err(NumError::Singular(GATED)) => Ok(StepOutcome::Gated(gated())),
+        Err(e) => Err(e),
+    }
+}
+
 pub(crate) fn check_finite(v: f64, what: &'static str) -> Result<f64, NumError> {
     if v.is_finite() { Ok(v) } else { Err(NumError::NonFinite(what)) }
 }

@@ -17,7 +17,9 @@ use nalgebra::{Matrix2, RowVector2, Vector2};
 use super::NumError;
 use super::channel::{Channel, LN10, MIN_DISTANCE_M};
 use super::params::NoiseParams;
-use super::range_ekf::{FadeGate, GATED, Innovation, RangeParam, StepOutcome, check_finite, joseph_update2};
+use super::range_ekf::{
+    FadeGate, Innovation, RangeParam, StepOutcome, check_finite, fade_gate, joseph_update2, step_outcome,
+};
 
 /// State `[d, φ]` (or `[ln d, φ]`), φ first-order Gauss–Markov.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -144,14 +146,7 @@ impl RangeEkfColored {
         let (h, H) = self.measurement(&self.x, ch);
         let r = self.noise.sigma_v_db * self.noise.sigma_v_db;
         let nu = y - h;
-        if let Some(g) = gate {
-            let s = (H * self.p_ * H.transpose())[0] + r;
-            if nu < -g.k_sigma * s.sqrt() && self.rejected < g.max_consecutive {
-                self.rejected += 1;
-                return Err(NumError::Singular(GATED));
-            }
-            self.rejected = 0;
-        }
+        fade_gate(gate, nu, || (H * self.p_ * H.transpose())[0] + r, &mut self.rejected)?;
         let inn = joseph_update2(&mut self.x, &mut self.p_, nu, H, r)?;
         self.x[0] = self.x[0].max(self.min_state());
         Ok(inn)
@@ -195,11 +190,8 @@ impl RangeEkfColored {
         };
         self.p_[(0, 0)] += extra;
         self.t_last = self.t_last.max(t);
-        match self.update_gated(y, ch, gate) {
-            Ok(inn) => Ok(StepOutcome::Updated(inn)),
-            Err(NumError::Singular(GATED)) => Ok(StepOutcome::Gated(self.innovation(y, ch))),
-            Err(e) => Err(e),
-        }
+        let update = self.update_gated(y, ch, gate);
+        step_outcome(update, || self.innovation(y, ch))
     }
 
     /// A trusted range (GPS): linear update `z = d` (or `ln d`) with variance `var` (m²). The

@@ -21,7 +21,7 @@ use nalgebra::{Matrix3, RowVector3, Vector3};
 use super::NumError;
 use super::channel::{Channel, MIN_DISTANCE_M};
 use super::params::NoiseParams;
-use super::range_ekf::{FadeGate, GATED, Innovation, StepOutcome, check_finite};
+use super::range_ekf::{FadeGate, Innovation, StepOutcome, check_finite, fade_gate, step_outcome};
 
 /// Prior and dynamics of the projected IMU velocity bias b (m/s).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -158,14 +158,7 @@ impl RangeEkfImu {
         let (h, H) = self.measurement(ch);
         let r = self.noise.sigma_v_db * self.noise.sigma_v_db;
         let nu = y - h;
-        if let Some(g) = gate {
-            let s = (H * self.p_ * H.transpose())[0] + r;
-            if nu < -g.k_sigma * s.sqrt() && self.rejected < g.max_consecutive {
-                self.rejected += 1;
-                return Err(NumError::Singular(GATED));
-            }
-            self.rejected = 0;
-        }
+        fade_gate(gate, nu, || (H * self.p_ * H.transpose())[0] + r, &mut self.rejected)?;
         let inn = joseph_update3(&mut self.x, &mut self.p_, nu, H, r)?;
         self.x[0] = self.x[0].max(MIN_DISTANCE_M);
         Ok(inn)
@@ -191,11 +184,8 @@ impl RangeEkfImu {
         }
         self.predict((t - self.t_last).max(0.0), psi, psi_var);
         self.t_last = self.t_last.max(t);
-        match self.update_gated(y, ch, gate) {
-            Ok(inn) => Ok(StepOutcome::Updated(inn)),
-            Err(NumError::Singular(GATED)) => Ok(StepOutcome::Gated(self.innovation(y, ch))),
-            Err(e) => Err(e),
-        }
+        let update = self.update_gated(y, ch, gate);
+        step_outcome(update, || self.innovation(y, ch))
     }
 
     /// A trusted range (GPS): linear update `z = d` with variance `var` (m²). The prediction to `t`

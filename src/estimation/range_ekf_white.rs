@@ -5,7 +5,7 @@
 use super::NumError;
 use super::channel::{Channel, MIN_DISTANCE_M};
 use super::params::NoiseParams;
-use super::range_ekf::{FadeGate, GATED, Innovation, StepOutcome, check_finite};
+use super::range_ekf::{FadeGate, Innovation, StepOutcome, check_finite, fade_gate, step_outcome};
 
 /// The paper's white-noise model: state `[d]`, `R = σv² + σφ²`.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -76,13 +76,7 @@ impl RangeEkfWhite {
         if !(inn.s.is_finite() && inn.s > 0.0) {
             return Err(NumError::NotPositiveDefinite("range EKF innovation variance"));
         }
-        if let Some(g) = gate {
-            if inn.nu < -g.k_sigma * inn.s.sqrt() && self.rejected < g.max_consecutive {
-                self.rejected += 1;
-                return Err(NumError::Singular(GATED));
-            }
-            self.rejected = 0;
-        }
+        fade_gate(gate, inn.nu, || inn.s, &mut self.rejected)?;
         let K = self.p * H / inn.s;
         let ikh = 1.0 - K * H;
         let p = ikh * ikh * self.p + K * K * self.r;
@@ -110,11 +104,8 @@ impl RangeEkfWhite {
         let dt = (t - self.t_last).max(0.0);
         self.predict(dt, psi);
         self.t_last = self.t_last.max(t);
-        match self.update_gated(y, ch, gate) {
-            Ok(inn) => Ok(StepOutcome::Updated(inn)),
-            Err(NumError::Singular(GATED)) => Ok(StepOutcome::Gated(self.innovation(y, ch))),
-            Err(e) => Err(e),
-        }
+        let update = self.update_gated(y, ch, gate);
+        step_outcome(update, || self.innovation(y, ch))
     }
 
     /// Replace the range by a trusted one (GPS): a linear update `z = d`, variance `var`.
