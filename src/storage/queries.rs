@@ -2,7 +2,7 @@
 //! resume and for `swarmloc export`. All use the indexes of `migrations/0001_initial.sql`.
 
 use sqlx::Row;
-use sqlx::sqlite::SqliteRow;
+use sqlx::sqlite::{SqlitePool, SqliteRow};
 
 use super::{FixRecord, NodeRecord, StorageError, Store};
 use crate::model::{ImuSample, NodePosition, RssiReport};
@@ -25,6 +25,17 @@ fn fix_from_row(r: &SqliteRow) -> Result<FixRecord, sqlx::Error> {
         links: r.try_get::<i64, _>(12)?.clamp(0, u32::MAX as i64) as u32,
         gdop: r.try_get(13)?,
     })
+}
+
+/// The rows of `sql` (its two `?` bound to `from` and `to`), each decoded by `decode`.
+async fn rows_between<T>(
+    pool: &SqlitePool,
+    sql: &'static str,
+    from: f64,
+    to: f64,
+    decode: impl Fn(&SqliteRow) -> Result<T, sqlx::Error>,
+) -> Result<Vec<T>, sqlx::Error> {
+    sqlx::query(sql).bind(from).bind(to).fetch_all(pool).await?.iter().map(decode).collect()
 }
 
 impl Store {
@@ -93,57 +104,51 @@ impl Store {
     /// Raw rows with `from <= t <= to`, each table ordered by (t, commit order).
     pub async fn raw_rows(&self, from: f64, to: f64) -> Result<RawRows, StorageError> {
         let pool = self.pool();
-        let rssi = sqlx::query(
+        let rssi = rows_between(
+            pool,
             "SELECT r.t, u.name, n.name, r.rssi_dbm FROM rssi r
              JOIN uavs u ON u.id = r.uav_id JOIN nodes n ON n.id = r.node_id
              WHERE r.t >= ? AND r.t <= ? ORDER BY r.t, r.rowid",
+            from,
+            to,
+            |r| Ok(RssiReport { t: r.try_get(0)?, uav: r.try_get(1)?, node: r.try_get(2)?, rssi_dbm: r.try_get(3)? }),
         )
-        .bind(from)
-        .bind(to)
-        .fetch_all(pool)
-        .await?
-        .iter()
-        .map(|r| Ok(RssiReport { t: r.try_get(0)?, uav: r.try_get(1)?, node: r.try_get(2)?, rssi_dbm: r.try_get(3)? }))
-        .collect::<Result<_, sqlx::Error>>()?;
-        let imu = sqlx::query(
+        .await?;
+        let imu = rows_between(
+            pool,
             "SELECT i.t, u.name, i.vx, i.vy, i.vz, i.alt FROM imu i JOIN uavs u ON u.id = i.uav_id
              WHERE i.t >= ? AND i.t <= ? ORDER BY i.t, i.rowid",
+            from,
+            to,
+            |r| {
+                Ok(ImuSample {
+                    t: r.try_get(0)?,
+                    uav: r.try_get(1)?,
+                    vx: r.try_get(2)?,
+                    vy: r.try_get(3)?,
+                    vz: r.try_get(4)?,
+                    alt: r.try_get(5)?,
+                })
+            },
         )
-        .bind(from)
-        .bind(to)
-        .fetch_all(pool)
-        .await?
-        .iter()
-        .map(|r| {
-            Ok(ImuSample {
-                t: r.try_get(0)?,
-                uav: r.try_get(1)?,
-                vx: r.try_get(2)?,
-                vy: r.try_get(3)?,
-                vz: r.try_get(4)?,
-                alt: r.try_get(5)?,
-            })
-        })
-        .collect::<Result<_, sqlx::Error>>()?;
-        let node_positions = sqlx::query(
+        .await?;
+        let node_positions = rows_between(
+            pool,
             "SELECT p.t, n.name, p.x, p.y, p.z FROM node_positions p JOIN nodes n ON n.id = p.node_id
              WHERE p.t >= ? AND p.t <= ? ORDER BY p.t, p.rowid",
+            from,
+            to,
+            |r| {
+                Ok(NodePosition {
+                    t: r.try_get(0)?,
+                    node: r.try_get(1)?,
+                    x: r.try_get(2)?,
+                    y: r.try_get(3)?,
+                    z: r.try_get(4)?,
+                })
+            },
         )
-        .bind(from)
-        .bind(to)
-        .fetch_all(pool)
-        .await?
-        .iter()
-        .map(|r| {
-            Ok(NodePosition {
-                t: r.try_get(0)?,
-                node: r.try_get(1)?,
-                x: r.try_get(2)?,
-                y: r.try_get(3)?,
-                z: r.try_get(4)?,
-            })
-        })
-        .collect::<Result<_, sqlx::Error>>()?;
+        .await?;
         Ok(RawRows { rssi, imu, node_positions })
     }
 
