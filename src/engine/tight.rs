@@ -232,41 +232,41 @@ impl TightUav {
             None => return 1.0,
         };
         let (mut sum, mut n) = (0.0, 0u32);
-        for s in &self.slots {
-            let Some(node) = s.node else { continue };
-            if !(t - s.last_t <= self.link_timeout_s && s.last_t <= t) {
-                continue;
-            }
-            let Some(r) = nodes.position_at(node, t) else { continue };
-            let d = pos - r;
-            let len = d.norm();
-            if len > 1e-9 {
-                sum += (d.z / len).powi(2);
-                n += 1;
-            }
+        for u in self.fresh_lines_of_sight(nodes, t, pos) {
+            sum += u.z * u.z;
+            n += 1;
         }
         if n == 0 { 1.0 } else { sum / f64::from(n) }
     }
 
+    /// Whether slot `s`'s last report is at most `link_timeout_s` old at `t` (and not after `t`).
+    fn is_fresh(&self, s: &Slot, t: f64) -> bool {
+        t - s.last_t <= self.link_timeout_s && s.last_t <= t
+    }
+
     fn fresh_links(&self, t: f64) -> usize {
-        self.slots.iter().filter(|s| s.node.is_some() && t - s.last_t <= self.link_timeout_s && s.last_t <= t).count()
+        self.slots.iter().filter(|s| s.node.is_some() && self.is_fresh(s, t)).count()
+    }
+
+    /// Unit lines of sight from each fresh link's node (at time `t`) to `pos`.
+    fn fresh_lines_of_sight<'a>(
+        &'a self,
+        nodes: &'a NodeTable,
+        t: f64,
+        pos: Vector3<f64>,
+    ) -> impl Iterator<Item = Vector3<f64>> + 'a {
+        self.slots.iter().filter(move |s| self.is_fresh(s, t)).filter_map(move |s| {
+            let d = pos - nodes.position_at(s.node?, t)?;
+            let len = d.norm();
+            (len > 1e-9).then(|| d / len)
+        })
     }
 
     /// GDOP of the fresh links' lines of sight (plus the vertical when a baro is fresh).
     fn gdop(&self, nodes: &NodeTable, t: f64, pos: &Vector3<f64>) -> f64 {
         let mut g = Matrix3::zeros();
-        for s in &self.slots {
-            let Some(node) = s.node else { continue };
-            if !(t - s.last_t <= self.link_timeout_s && s.last_t <= t) {
-                continue;
-            }
-            let Some(r) = nodes.position_at(node, t) else { continue };
-            let d = pos - r;
-            let n = d.norm();
-            if n > 1e-9 {
-                let u = d / n;
-                g += u * u.transpose();
-            }
+        for u in self.fresh_lines_of_sight(nodes, t, *pos) {
+            g += u * u.transpose();
         }
         if self.fresh_baro(t).is_some() {
             g[(2, 2)] += 1.0;
