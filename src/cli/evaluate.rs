@@ -67,6 +67,16 @@ pub struct EvaluateArgs {
     #[arg(long, env = "SWARMLOC_EVALUATE_Q_D", value_name = "M2_PER_S")]
     pub q_d: Option<f64>,
 
+    /// Tuning of the `tight` filter as a JSON object of `TightParams` fields, the others at their
+    /// defaults, e.g. `{"self_calibrate": false}`.
+    #[arg(long, env = "SWARMLOC_EVALUATE_TIGHT", value_name = "JSON")]
+    pub tight: Option<String>,
+
+    /// Priors and drift of the node channel estimates as a JSON object of `ChannelPrior`
+    /// fields, e.g. `{"unknown_p0_sigma_db": 6}`.
+    #[arg(long, env = "SWARMLOC_EVALUATE_CHANNEL_PRIOR", value_name = "JSON")]
+    pub channel_prior: Option<String>,
+
     /// Worker threads (default: the available cores, at most one per method).
     #[arg(long, env = "SWARMLOC_EVALUATE_THREADS", value_name = "N")]
     pub threads: Option<usize>,
@@ -102,9 +112,17 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         nodes_file::apply_calibration(&mut trace.nodes, &file_nodes, &path.display().to_string())?;
     }
     let methods = if args.methods.is_empty() { MethodKind::ALL.to_vec() } else { args.methods.clone() };
+    let mut engine = EngineConfig { gamma: args.gamma, noise, ..EngineConfig::default() };
+    if let Some(json) = &args.tight {
+        engine.tight = serde_json::from_str(json).with_context(|| format!("--tight {json}"))?;
+    }
+    if let Some(json) = &args.channel_prior {
+        engine.channel = serde_json::from_str(json).with_context(|| format!("--channel-prior {json}"))?;
+        engine.channel.validate().map_err(anyhow::Error::msg)?;
+    }
     let opts = EvalOptions {
         methods,
-        engine: EngineConfig { gamma: args.gamma, noise, ..EngineConfig::default() },
+        engine,
         calibrate_seconds: args.calibrate_seconds,
         fix_rate_hz: args.fix_rate_hz,
         record: args.out.is_some(),

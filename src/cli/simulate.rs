@@ -68,6 +68,18 @@ pub struct SimOverrides {
     /// Stationary standard deviation of the slow drift of γ on each link (0 = none).
     #[arg(long, env = "SWARMLOC_SIMULATE_GAMMA_DRIFT", value_name = "X")]
     pub gamma_drift: Option<f64>,
+    /// Standard deviation of a node's P0 about `--p0-dbm` (dB): unit-to-unit differences.
+    #[arg(long, env = "SWARMLOC_SIMULATE_P0_SPREAD_DB", value_name = "X")]
+    pub p0_spread_db: Option<f64>,
+    /// Standard deviation of a node's γ about `--path-loss-exponent`.
+    #[arg(long, env = "SWARMLOC_SIMULATE_GAMMA_SPREAD", value_name = "X")]
+    pub gamma_spread: Option<f64>,
+    /// Correlation time of the drift of γ (s).
+    #[arg(long, env = "SWARMLOC_SIMULATE_GAMMA_DRIFT_TAU_S", value_name = "S")]
+    pub gamma_drift_tau_s: Option<f64>,
+    /// Standard deviation of each report's timestamp error (s): node clock jitter.
+    #[arg(long, env = "SWARMLOC_SIMULATE_CLOCK_JITTER_S", value_name = "S")]
+    pub clock_jitter_s: Option<f64>,
     /// Mean RSS at 1 m of the nodes (dBm).
     #[arg(long, env = "SWARMLOC_SIMULATE_P0_DBM", value_name = "X", allow_negative_numbers = true)]
     pub p0_dbm: Option<f64>,
@@ -119,7 +131,8 @@ impl SimulateArgs {
         }
         set!(uavs => uavs, nodes => nodes, duration => duration_s, rate => rate_hz, seed => seed,
              sigma_v_db => sigma_v_db, sigma_phi_db => sigma_phi_db, tau_s => tau_s, path_loss_exponent => gamma,
-             gamma_drift => gamma_drift, p0_dbm => p0_dbm, area => area_m, fade_prob => fade_prob,
+             gamma_drift => gamma_drift, p0_dbm => p0_dbm, p0_spread_db => p0_spread_db,
+             gamma_spread => gamma_spread, gamma_drift_tau_s => gamma_drift_tau_s, clock_jitter_s => clock_jitter_s, area => area_m, fade_prob => fade_prob,
              loss_prob => loss_prob, imu_rate => imu_rate_hz, truth_rate => truth_rate_hz);
         if o.moving_node {
             c.moving_node = true;

@@ -21,6 +21,7 @@ use thiserror::Error;
 pub use method::{GammaMode, MethodKind};
 pub use nodes::{NodeIx, NodeTable};
 
+use crate::estimation::channel_est::ChannelPrior;
 use crate::estimation::params::NoiseParams;
 use crate::estimation::tight::TightParams;
 use crate::model::NodeSpec;
@@ -48,6 +49,9 @@ pub struct EngineConfig {
     /// Tuning of the `tight` filter (motion model, gates, IMU/baro models); documented defaults.
     #[serde(default)]
     pub tight: TightParams,
+    /// Priors and drift of the per-node channel estimates (`tight` self-calibration).
+    #[serde(default)]
+    pub channel: ChannelPrior,
 }
 
 impl Default for EngineConfig {
@@ -62,6 +66,7 @@ impl Default for EngineConfig {
             default_p0_dbm: -40.0,
             default_gamma: 2.0,
             tight: TightParams::default(),
+            channel: ChannelPrior::default(),
         }
     }
 }
@@ -161,6 +166,22 @@ pub trait UavFilter: Send {
     fn on_gps(&mut self, nodes: &NodeTable, t: f64, pos: Vector3<f64>);
     /// The position at time `t` from everything pushed so far (never from later data).
     fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix>;
+    /// What the last input taught about a node's channel, for the engine to apply to the shared
+    /// estimate (`NodeEntry::estimate`) of every UAV; `None` for methods that do not calibrate.
+    fn take_channel_obs(&mut self) -> Option<ChannelObs> {
+        None
+    }
+}
+
+/// One report as evidence about a node's channel: RSS `rssi_dbm` at distance `d_m` with error
+/// variance `r_db2` (white noise, correlated shadowing and the uncertainty of `d_m` together).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ChannelObs {
+    pub t: f64,
+    pub node: NodeIx,
+    pub d_m: f64,
+    pub rssi_dbm: f64,
+    pub r_db2: f64,
 }
 
 /// Owns the node table and one filter per UAV; the causal streaming API.
@@ -224,7 +245,11 @@ impl Engine {
                     return Err(EngineError::UnknownNode(node));
                 }
                 let f = self.uavs.get_mut(uav as usize).ok_or(EngineError::UnknownUav(uav))?;
-                Ok(f.on_rssi(&self.nodes, t, node, rssi_dbm))
+                let est = f.on_rssi(&self.nodes, t, node, rssi_dbm);
+                if let Some(obs) = f.take_channel_obs() {
+                    self.nodes.apply_channel_obs(&obs);
+                }
+                Ok(est)
             }
             Input::Imu { t, uav, vel, alt } => {
                 let f = self.uavs.get_mut(uav as usize).ok_or(EngineError::UnknownUav(uav))?;

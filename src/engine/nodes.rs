@@ -7,6 +7,7 @@ use nalgebra::Vector3;
 
 use super::{EngineConfig, EngineError};
 use crate::estimation::channel::Channel;
+use crate::estimation::channel_est::ChannelEstimate;
 use crate::model::NodeSpec;
 
 /// Index of a node inside one engine.
@@ -27,6 +28,9 @@ pub struct NodeEntry {
     /// Whether P0 / γ were given (calibrated) rather than defaulted.
     pub p0_known: bool,
     pub gamma_known: bool,
+    /// The online estimate of the channel (prior from the declaration or the defaults), shared by
+    /// every UAV of the engine that hears the node; see `crate::estimation::channel_est`.
+    pub estimate: ChannelEstimate,
 }
 
 impl NodeEntry {
@@ -94,14 +98,26 @@ impl NodeTable {
             ),
             p0_known: spec.p0_dbm.is_some(),
             gamma_known: spec.gamma.is_some(),
+            estimate: ChannelEstimate::from_prior(
+                spec.p0_dbm,
+                spec.gamma,
+                config.default_p0_dbm,
+                config.default_gamma,
+                &config.channel,
+            ),
         })
     }
 
-    /// Add a node or replace its declaration (its track so far is kept).
+    /// Add a node or replace its declaration (its track so far is kept, and so is its channel
+    /// estimate when the declared P0 and γ are unchanged).
     pub fn upsert(&mut self, spec: &NodeSpec, config: &EngineConfig) -> Result<NodeIx, EngineError> {
         let mut entry = Self::entry_from(spec, config)?;
         if let Some(&ix) = self.index.get(&spec.node) {
-            entry.track = std::mem::take(&mut self.entries[ix as usize].track);
+            let old = &mut self.entries[ix as usize];
+            entry.track = std::mem::take(&mut old.track);
+            if old.channel == entry.channel && (old.p0_known, old.gamma_known) == (entry.p0_known, entry.gamma_known) {
+                entry.estimate = old.estimate;
+            }
             self.entries[ix as usize] = entry;
             return Ok(ix);
         }
@@ -156,5 +172,15 @@ impl NodeTable {
     /// Channel of node `ix` (configured defaults substituted for unknowns).
     pub fn channel(&self, ix: NodeIx) -> Channel {
         self.entries[ix as usize].channel
+    }
+
+    /// Fold one report's evidence into the node's shared channel estimate (walked to its time
+    /// first). A numerically failed update leaves the estimate as it was.
+    pub fn apply_channel_obs(&mut self, obs: &super::ChannelObs) {
+        if let Some(e) = self.entries.get_mut(obs.node as usize) {
+            e.estimate.predict(obs.t);
+            // An error here means a non-finite or non-positive input: the estimate is unchanged.
+            let _ = e.estimate.update(obs.d_m, obs.rssi_dbm, obs.r_db2);
+        }
     }
 }

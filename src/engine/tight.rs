@@ -9,8 +9,9 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use super::{EngineConfig, Fix, MethodKind, NoFix, NodeIx, NodeTable, RangeEstimate, UavFilter, UavIx};
-use crate::estimation::channel::Channel;
+use super::{ChannelObs, EngineConfig, Fix, MethodKind, NoFix, NodeIx, NodeTable, RangeEstimate, UavFilter, UavIx};
+use crate::estimation::channel::{Channel, LN10};
+use crate::estimation::channel_est::correlated_variance;
 use crate::estimation::params::NoiseParams;
 use crate::estimation::tight::{Gate, InitLink, MAX_LINKS, TightFilter, TightParams, multilaterate};
 
@@ -30,12 +31,20 @@ struct Slot {
     /// Initialisation accumulator: sum of RSS and count since the window began.
     sum: f64,
     n: u32,
+    /// The node channel estimate the link's bias was last relative to (see `apply_channel`).
+    used: Option<Channel>,
+    /// Running mean of the interval between the link's reports (s); 0 before the second report.
+    interval_s: f64,
 }
 
 const BLANK_LINK: InitLink =
     InitLink { node: Vector3::new(0.0, 0.0, 0.0), channel: Channel::new(0.0, 2.0), rssi_dbm: 0.0, sigma_db: 1.0 };
 
-const EMPTY: Slot = Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0 };
+const EMPTY: Slot = Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0, used: None, interval_s: 0.0 };
+
+/// A GPS position at most this old (s) makes a report a calibration report (its distance is
+/// known to the GPS's accuracy).
+pub const GPS_CALIBRATION_AGE_S: f64 = 1.0;
 
 pub struct TightUav {
     uav: UavIx,
@@ -59,6 +68,10 @@ pub struct TightUav {
     /// Height of the last initialisation and time of the last height anchor.
     anchor_z: Option<f64>,
     last_anchor_t: f64,
+    /// Time of the last GPS position.
+    last_gps_t: f64,
+    /// Evidence about a node's channel from the last report, for the engine to apply.
+    pending: Option<ChannelObs>,
 }
 
 impl TightUav {
@@ -79,6 +92,8 @@ impl TightUav {
             inflations: 0,
             anchor_z: None,
             last_anchor_t: f64::NEG_INFINITY,
+            last_gps_t: f64::NEG_INFINITY,
+            pending: None,
         }
     }
 
@@ -93,9 +108,14 @@ impl TightUav {
         for s in &self.slots {
             let (Some(node), true) = (s.node, s.n > 0) else { continue };
             let (Some(pos), Some(entry)) = (nodes.position_at(node, t), nodes.get(node)) else { continue };
-            let sigma_db =
-                (self.noise.sigma_v_db.powi(2) / s.n as f64 + self.noise.sigma_phi_db.powi(2) + 1.0 / 12.0).sqrt();
-            buf[m] = InitLink { node: pos, channel: entry.channel, rssi_dbm: s.sum / s.n as f64, sigma_db };
+            let channel = entry.estimate.channel();
+            let rssi_dbm = s.sum / s.n as f64;
+            let sigma_db = (self.noise.sigma_v_db.powi(2) / s.n as f64
+                + self.noise.sigma_phi_db.powi(2)
+                + 1.0 / 12.0
+                + entry.estimate.rssi_variance(channel.distance(rssi_dbm)))
+            .sqrt();
+            buf[m] = InitLink { node: pos, channel, rssi_dbm, sigma_db };
             m += 1;
         }
         m
@@ -171,6 +191,7 @@ impl TightUav {
         for s in &mut self.slots {
             s.sum = 0.0;
             s.n = 0;
+            s.used = None;
         }
         if why.is_some() {
             self.failure = why;
@@ -289,6 +310,11 @@ impl UavFilter for TightUav {
             self.drop_filter(None);
         }
         let slot = self.slot_for(node);
+        let dt = t - self.slots[slot].last_t;
+        if dt.is_finite() && dt > 0.0 {
+            let iv = &mut self.slots[slot].interval_s;
+            *iv = if *iv > 0.0 { 0.9 * *iv + 0.1 * dt.min(5.0) } else { dt.min(5.0) };
+        }
         self.slots[slot].last_t = t;
         self.last_obs_t = self.last_obs_t.max(t);
         if self.filter.is_none() {
@@ -301,9 +327,49 @@ impl UavFilter for TightUav {
             return Some(RangeEstimate { t, uav: self.uav, node, d_m: d, sigma_m: sigma });
         }
         let r = self.r_db2();
+        let est = entry.estimate;
+        let ch = est.channel();
+        let track_after_gps = self.params.self_calibrate_after_gps;
+        let calibrating =
+            self.params.self_calibrate && (t - self.last_gps_t <= GPS_CALIBRATION_AGE_S || track_after_gps);
+        let (phi2, tau) = (self.noise.sigma_phi_db.powi(2), self.noise.tau_s);
+        let s = self.slots[slot];
         let f = self.filter.as_mut()?;
+        if let Err(e) = f.predict(t) {
+            self.drop_filter(Some(e.to_string()));
+            return None;
+        }
+        // The link's view of the node's channel: its bias is kept relative to the current
+        // estimate, and the estimate's uncertainty is carried as bias variance.
+        let prior_pos = f.position();
+        let diff = prior_pos - pos;
+        let d = diff.norm().max(self.params.min_distance_m);
+        let fresh_slot = s.used.is_none();
+        if let Some(old) = s.used {
+            let delta = (ch.p0_dbm - old.p0_dbm) - 10.0 * (ch.gamma - old.gamma) * d.log10();
+            f.shift_link_bias(slot, delta);
+        }
+        f.set_link_extra_variance(slot, est.rssi_variance(d), fresh_slot);
+        self.slots[slot].used = Some(ch);
+        // Evidence for the node's channel from this report at the prior position (before the
+        // report moved it): white noise, correlated shadowing and the position's uncertainty.
+        self.pending = None;
+        if calibrating {
+            let u = diff / d;
+            let var_d = (u.transpose() * f.position_cov() * u)[0].max(0.0);
+            let slope = 10.0 * ch.gamma / (LN10 * d);
+            let gps = t - self.last_gps_t <= GPS_CALIBRATION_AGE_S;
+            let deweight = if gps { 1.0 } else { self.params.self_calibrate_deweight };
+            let r_obs =
+                deweight * (f.rssi_variance(r) + correlated_variance(phi2, tau, s.interval_s) + slope * slope * var_d);
+            let (nu, s_obs) = est.innovation(d, rssi_dbm, r_obs);
+            // Deep fades (one-sided) and gross outliers teach nothing about the channel.
+            if nu > -3.0 * s_obs.sqrt() && nu < 5.0 * s_obs.sqrt() {
+                self.pending = Some(ChannelObs { t, node, d_m: d, rssi_dbm, r_db2: r_obs });
+            }
+        }
         let ground = self.params.ground_z_m;
-        let res = f.predict(t).and_then(|_| f.update_rssi(slot, &pos, &entry.channel, rssi_dbm, r)).and_then(|gate| {
+        let res = f.update_rssi(slot, &pos, &ch, rssi_dbm, r).and_then(|gate| {
             ground.map_or(Ok(()), |g| f.constrain_above(g))?;
             Ok(gate)
         });
@@ -367,6 +433,7 @@ impl UavFilter for TightUav {
             self.drop_filter(None);
         }
         self.last_obs_t = self.last_obs_t.max(t);
+        self.last_gps_t = self.last_gps_t.max(t);
         match self.filter.as_mut() {
             None => {
                 let cov = Matrix3::identity() * self.params.gps_sigma_m.powi(2);
@@ -380,6 +447,10 @@ impl UavFilter for TightUav {
                 }
             }
         }
+    }
+
+    fn take_channel_obs(&mut self) -> Option<ChannelObs> {
+        self.pending.take()
     }
 
     fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix> {

@@ -5,6 +5,7 @@
 pub mod allan;
 pub mod calibrate;
 pub mod channel;
+pub mod channel_est;
 pub mod gamma;
 pub mod ls;
 pub mod multilat;

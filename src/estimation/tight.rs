@@ -83,6 +83,10 @@ pub struct TightFilter {
     /// Adaptive white RSS variance (dB²): running mean of `ν² − H P Hᵀ` (covariance matching),
     /// `NaN` until the first report seeds it with the configured value.
     r_adapt: f64,
+    /// Per link slot, the variance (dB²) of the mean RSS that the node's channel estimate leaves
+    /// open (`ChannelEstimate::rssi_variance`): added to the link bias's stationary variance, so
+    /// an uncertain P0/γ is carried as a slowly varying bias of that size, not taken as known.
+    link_extra: [f64; MAX_LINKS],
 }
 
 #[allow(non_snake_case)]
@@ -104,7 +108,37 @@ impl TightFilter {
         for j in 0..MAX_LINKS {
             P[(IL + j, IL + j)] = noise.sigma_phi_db.powi(2);
         }
-        Self { t, x, P, params, noise, rejects: [0; MAX_LINKS], r_adapt: f64::NAN }
+        Self { t, x, P, params, noise, rejects: [0; MAX_LINKS], r_adapt: f64::NAN, link_extra: [0.0; MAX_LINKS] }
+    }
+
+    /// Set the channel-uncertainty variance of link `slot` (see `link_extra`); with `reset`, also
+    /// give its bias that stationary variance now (a fresh filter or a reassigned slot).
+    pub fn set_link_extra_variance(&mut self, slot: usize, var_db2: f64, reset: bool) {
+        if slot >= MAX_LINKS || !(var_db2.is_finite() && var_db2 >= 0.0) {
+            return;
+        }
+        self.link_extra[slot] = var_db2;
+        if reset {
+            self.P[(IL + slot, IL + slot)] = self.noise.sigma_phi_db.powi(2) + var_db2;
+        }
+    }
+
+    /// Shift the bias of link `slot` by `delta_db` (when the node's channel estimate moved the
+    /// predicted mean RSS by `delta_db`, the bias keeps only what the new estimate leaves).
+    pub fn shift_link_bias(&mut self, slot: usize, delta_db: f64) {
+        if slot < MAX_LINKS && delta_db.is_finite() {
+            self.x[IL + slot] -= delta_db;
+        }
+    }
+
+    /// The position block of the covariance.
+    pub fn position_cov(&self) -> Matrix3<f64> {
+        self.P.fixed_view::<3, 3>(IP, IP).into_owned()
+    }
+
+    /// The estimated bias of link `slot` (dB).
+    pub fn link_bias(&self, slot: usize) -> f64 {
+        if slot < MAX_LINKS { self.x[IL + slot] } else { 0.0 }
     }
 
     pub fn params(&self) -> &TightParams {
@@ -178,8 +212,9 @@ impl TightFilter {
             self.P[(IB + i, IB + i)] += q_b;
         }
         self.P[(IZ, IZ)] += q_z;
+        let decay = 1.0 - a_l * a_l;
         for j in 0..MAX_LINKS {
-            self.P[(IL + j, IL + j)] += q_l;
+            self.P[(IL + j, IL + j)] += q_l + self.link_extra[j] * decay;
         }
         self.t = t;
         self.check("predict")
@@ -371,7 +406,7 @@ impl TightFilter {
         self.x[b] = 0.0;
         self.P.row_mut(b).fill(0.0);
         self.P.column_mut(b).fill(0.0);
-        self.P[(b, b)] = self.noise.sigma_phi_db.powi(2);
+        self.P[(b, b)] = self.noise.sigma_phi_db.powi(2) + self.link_extra[slot];
         self.rejects[slot] = 0;
     }
 

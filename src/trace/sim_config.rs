@@ -74,6 +74,10 @@ pub struct SimConfig {
     pub sigma_phi_db: f64,
     /// Correlation time T of the shadowing (s).
     pub tau_s: f64,
+    /// Standard deviation of the error of each report's timestamp (s): a node's clock jitters
+    /// against the UAVs' by this much (NTP over Wi-Fi, a BLE gateway's scheduling). The report is
+    /// simulated at the true time and written with the jittered one. Default 0.
+    pub clock_jitter_s: f64,
     /// Probability that a report is in a deep fade, and the fade's depth range (dB, one-sided).
     pub fade_prob: f64,
     pub fade_min_db: f64,
@@ -197,6 +201,7 @@ impl SimConfig {
             sigma_v_db: 3.0,
             sigma_phi_db: 2.0,
             tau_s: 20.0,
+            clock_jitter_s: 0.0,
             fade_prob: 0.01,
             fade_min_db: 10.0,
             fade_max_db: 25.0,
@@ -251,6 +256,7 @@ impl SimConfig {
             ("gamma_drift", self.gamma_drift),
             ("sigma_v_db", self.sigma_v_db),
             ("sigma_phi_db", self.sigma_phi_db),
+            ("clock_jitter_s", self.clock_jitter_s),
             ("fade_min_db", self.fade_min_db),
             ("imu_noise_mps", self.imu_noise_mps),
             ("imu_bias_mps", self.imu_bias_mps),

@@ -10,7 +10,7 @@
 //! with `v ~ N(0, σv²)` white, `δγ` a slow Gauss–Markov drift of the exponent per link, one-sided
 //! deep fades, packet loss and a sensitivity floor. UAVs fly smooth random-waypoint paths
 //! (`flight.rs`); each broadcasts at `rate_hz` and every node hears every broadcast unless it is
-//! lost. The IMU reports velocity with a random-walk bias and white noise, and a barometric
+//! lost; with `clock_jitter_s` each report's timestamp carries a node clock error. The IMU reports velocity with a random-walk bias and white noise, and a barometric
 //! altitude with a constant offset and white noise. Truth is sampled on its own grid.
 //!
 //! Every random draw is made whether or not its outcome is used (a packet that is lost still
@@ -139,8 +139,12 @@ pub fn simulate(cfg: &SimConfig) -> Result<Trace, SimError> {
 
     for i in 0..n_uav {
         let base = 1 + 8 * i as u64;
-        let (mut fly_rng, mut ch_rng, mut imu_rng) =
-            (stream(cfg.seed, base), stream(cfg.seed, base + 1), stream(cfg.seed, base + 2));
+        let (mut fly_rng, mut ch_rng, mut imu_rng, mut clock_rng) = (
+            stream(cfg.seed, base),
+            stream(cfg.seed, base + 1),
+            stream(cfg.seed, base + 2),
+            stream(cfg.seed, base + 3),
+        );
         let mut flight = Flight::new(limits, &mut fly_rng);
         let uav = i as u32;
         let phase = ch_rng.random_range(0.0..1.0 / cfg.rate_hz);
@@ -195,8 +199,15 @@ pub fn simulate(cfg: &SimConfig) -> Result<Trace, SimError> {
                         y -= cfg.fade_min_db + (cfg.fade_max_db - cfg.fade_min_db) * fade_depth;
                     }
                     y = if cfg.quantize { y.round() } else { micro(y) };
+                    // Drawn only with jitter on, from its own stream: traces without jitter are
+                    // unchanged, and a jitter sweep keeps every other draw.
+                    let t_report = if cfg.clock_jitter_s > 0.0 {
+                        micro((t + cfg.clock_jitter_s * normal(&mut clock_rng)).max(0.0))
+                    } else {
+                        t
+                    };
                     if y >= cfg.sensitivity_dbm && u_loss >= cfg.loss_prob {
-                        rssi.push(RssiRow { t, uav, node: j as u32, rssi_dbm: y });
+                        rssi.push(RssiRow { t: t_report, uav, node: j as u32, rssi_dbm: y });
                     }
                 }
                 last_b = Some(t);

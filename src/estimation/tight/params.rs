@@ -99,6 +99,17 @@ pub struct TightParams {
     /// (`engine::tight::VERTICAL_SHARE_WEAK`): a UAV above the nodes is not pulled down. Default `Some(3.0)` m: a weak pull against metres of
     /// vertical drift.
     pub height_anchor_sigma_m: Option<f64>,
+    /// Self-calibration: every report while a GPS position is at most
+    /// `engine::tight::GPS_CALIBRATION_AGE_S` old updates the shared estimate of its node's P0
+    /// and γ (`crate::estimation::channel_est`), and every filter uses that estimate with its
+    /// uncertainty. Default on.
+    pub self_calibrate: bool,
+    /// Keep updating the node estimates after the GPS period, from the filter's own position
+    /// (with its covariance in the report's variance). Default on.
+    pub self_calibrate_after_gps: bool,
+    /// Factor on the variance of a report used for the channel after the GPS period (≥ 1: the
+    /// position it is measured from was itself solved with the same channel). Default 1.
+    pub self_calibrate_deweight: f64,
 }
 
 impl Default for TightParams {
@@ -129,6 +140,9 @@ impl Default for TightParams {
             adaptive_r_reports: 200.0,
             consistency_check_s: 1.0,
             consistency_chi2: 16.3,
+            self_calibrate: true,
+            self_calibrate_after_gps: true,
+            self_calibrate_deweight: 1.0,
         }
     }
 }
