@@ -1,5 +1,5 @@
-//! Plain data records shared by every layer: the fields of `TRACE_FORMAT.md`, which are also the
-//! JSON fields of the ingestion API (`API.md`). No behaviour lives here.
+//! Plain data records shared by every layer: the fields of `docs/TRACE_FORMAT.md`, which are also the
+//! JSON fields of the ingestion API (`docs/API.md`). No behaviour lives here.
 
 use serde::{Deserialize, Serialize};
 

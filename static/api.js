@@ -1,4 +1,4 @@
-// Talking to the swarmloc server (API.md): fetches with the page's token, and the live
+// Talking to the swarmloc server (docs/API.md): fetches with the page's token, and the live
 // WebSocket that reconnects by itself with exponential backoff.
 
 const params = new URLSearchParams(window.location.search);

@@ -1,4 +1,4 @@
-//! One test per validation rule of API.md: each bad batch gets the documented status and error
+//! One test per validation rule of docs/API.md: each bad batch gets the documented status and error
 //! body (`{"error": sentence, "details": [{index, field, problem}]}`), and the database holds
 //! nothing of it. Plus oversized bodies and WebSocket frames, tokens, and the bind policy.
 

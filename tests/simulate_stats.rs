@@ -1,5 +1,5 @@
 //! The simulator produces what it is configured to: determinism per seed, the configured noise
-//! statistics of NOTES.md eq. 4–11 (σv white, σφ and T of the Gauss–Markov shadowing), one-sided
+//! statistics of docs/METHOD.md eq. 4–11 (σv white, σφ and T of the Gauss–Markov shadowing), one-sided
 //! fades, losses, quantisation, IMU/barometer errors, and the paper preset's geometry.
 
 use swarmloc::trace::simulate::{SimConfig, SimError, simulate};

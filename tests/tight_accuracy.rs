@@ -125,7 +125,7 @@ fn imu_bias_does_not_make_it_walk_away() {
         let (p80, nees, _) = score(&fixes, 10.0);
         let mut late: Vec<f64> = fixes.iter().filter(|(t, _)| *t >= 120.0).map(|(_, s)| s.unwrap().err).collect();
         let late_p95 = quantile(&mut late, 0.95);
-        // The same filter told the IMU is unbiased: the pitfall of NOTES.md.
+        // The same filter told the IMU is unbiased: the pitfall of docs/METHOD.md.
         let mut naive = config(&sim.cfg);
         naive.tight.imu_bias_sigma_mps = 1e-4;
         let (p80_naive, nees_naive, _) = score(&run(&sim, naive, &sim.inputs), 10.0);

@@ -1,7 +1,7 @@
 //! Measurement helper (ignored by default): evaluates `tight` on a trace folder with tuning from
 //! environment variables, printing position p50/p80/p95 and NEES. Used to tune on the
 //! calibration traces only (never on the scored ones), e.g.
-//! `TRACE=/work/shared/data/kolakowski-robot-calibration NODES=/tmp/k.csv QH=0.5 cargo test --release --test tight_trace_probe -- --ignored --nocapture`
+//! `TRACE=data/kolakowski-robot-calibration NODES=/tmp/k.csv QH=0.5 cargo test --release --test tight_trace_probe -- --ignored --nocapture`
 
 use std::path::Path;
 

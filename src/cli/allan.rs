@@ -1,5 +1,5 @@
 //! `swarmloc allan`: Allan deviation of the channel-model residual per link and pooled, with χ²
-//! intervals (NOTES.md eq. 6–7), and the fit of σv, σφ and T (eq. 8–11); `crate::eval::noise`.
+//! intervals (docs/METHOD.md eq. 6–7), and the fit of σv, σφ and T (eq. 8–11); `crate::eval::noise`.
 
 use std::fmt::Write as _;
 use std::path::PathBuf;

@@ -1,4 +1,4 @@
-//! `swarmloc calibrate`: least-squares P0 and γ per node from RSSI and true distance (NOTES.md
+//! `swarmloc calibrate`: least-squares P0 and γ per node from RSSI and true distance (docs/METHOD.md
 //! eq. 4–5, `crate::estimation::calibrate`), with standard errors; writes a nodes.csv.
 
 use std::path::PathBuf;

@@ -1,5 +1,5 @@
 //! `swarmloc evaluate`: replay a trace causally through each method and score it against truth
-//! (`crate::eval`; TRACE_FORMAT.md "Scoring").
+//! (`crate::eval`; docs/TRACE_FORMAT.md "Scoring").
 
 use std::io::IsTerminal as _;
 use std::path::PathBuf;
@@ -15,7 +15,7 @@ use crate::eval::{self, EvalOptions, nodes_file, report};
 /// Options of `swarmloc evaluate`.
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
-    /// Trace folder (TRACE_FORMAT.md) with a truth.csv to score against.
+    /// Trace folder (docs/TRACE_FORMAT.md) with a truth.csv to score against.
     #[arg(value_name = "TRACE")]
     pub trace: PathBuf,
 
@@ -28,7 +28,7 @@ pub struct EvaluateArgs {
     #[arg(long, env = "SWARMLOC_EVALUATE_NODES", value_name = "FILE")]
     pub nodes: Option<PathBuf>,
 
-    /// Path-loss exponent: `fixed` (from nodes.csv) or `adaptive` (damped Gauss–Newton, NOTES.md
+    /// Path-loss exponent: `fixed` (from nodes.csv) or `adaptive` (damped Gauss–Newton, docs/METHOD.md
     /// eq. 24–29).
     #[arg(long, env = "SWARMLOC_EVALUATE_GAMMA", default_value = "fixed", value_name = "fixed|adaptive")]
     pub gamma: GammaMode,

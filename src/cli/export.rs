@@ -1,5 +1,5 @@
 //! `swarmloc export --db FILE OUT_DIR [--from T] [--to T]`: the raw data a server stored, written
-//! as a trace folder (`TRACE_FORMAT.md`): `nodes.csv` (with calibration), `node_track.csv`,
+//! as a trace folder (`docs/TRACE_FORMAT.md`): `nodes.csv` (with calibration), `node_track.csv`,
 //! `rssi.csv`, `imu.csv`, plus a `trace.json` naming the source. There is no `truth.csv`: the
 //! server never receives truth. Rows are written in the order the engine applied them (time,
 //! then commit order), so `evaluate` on the folder replays exactly what the live server saw.

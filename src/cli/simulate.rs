@@ -1,4 +1,4 @@
-//! `swarmloc simulate OUT`: run the flight simulator (`trace::simulate`, NOTES.md eq. 4–11) on a
+//! `swarmloc simulate OUT`: run the flight simulator (`trace::simulate`, docs/METHOD.md eq. 4–11) on a
 //! preset, with any flag overriding the preset's value, and write the trace folder.
 
 use std::path::PathBuf;

@@ -19,7 +19,7 @@ pub enum MethodKind {
     /// Range EKF, state [d], coloured noise folded into R.
     #[serde(rename = "ekf-white")]
     EkfWhite,
-    /// Range EKF, state [d, φ], φ first-order Gauss–Markov (NOTES.md eq. 12–23).
+    /// Range EKF, state [d, φ], φ first-order Gauss–Markov (docs/METHOD.md eq. 12–23).
     #[serde(rename = "ekf-colored")]
     EkfColored,
     /// The same with the IMU velocity projected on the line of sight as control input ψ.
@@ -76,7 +76,7 @@ pub enum GammaMode {
     /// γ from `nodes.csv` / the node registry (or the configured default).
     #[default]
     Fixed,
-    /// The paper's damped Gauss–Newton over the last M samples (NOTES.md eq. 24–29).
+    /// The paper's damped Gauss–Newton over the last M samples (docs/METHOD.md eq. 24–29).
     Adaptive,
 }
 

@@ -114,7 +114,7 @@ pub struct Fix {
 }
 
 impl Fix {
-    /// Covariance as API.md's `[sxx, syy, szz, sxy, sxz, syz]`.
+    /// Covariance as docs/API.md's `[sxx, syy, szz, sxy, sxz, syz]`.
     pub fn cov6(&self) -> [f64; 6] {
         let c = &self.cov;
         [c[(0, 0)], c[(1, 1)], c[(2, 2)], c[(0, 1)], c[(0, 2)], c[(1, 2)]]

@@ -1,5 +1,5 @@
 //! Range methods (`baseline`, `ls`, `ekf-white`, `ekf-colored`, `ekf-colored-imu`): one range
-//! filter per link (NOTES.md eq. 12–23, or the LS / moving-mean baselines), then multilateration
+//! filter per link (docs/METHOD.md eq. 12–23, or the LS / moving-mean baselines), then multilateration
 //! over the fresh links (`estimation::multilat`), γ fixed or adaptive (eq. 24–29).
 //!
 //! * A link is indexed by `NodeIx`; the `Vec` of links grows only when a node is first heard.

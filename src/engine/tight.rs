@@ -1,7 +1,7 @@
 //! The `tight` method's adapter: owns one [`TightFilter`] per UAV, assigns link-bias slots to
 //! nodes, initialises the filter from the first reports, applies the silence rule and answers
 //! fixes (propagated to the requested time without touching the state). The math is in
-//! `crate::estimation::tight` (NOTES.md eq. 4–5, 8–11 in one position filter).
+//! `crate::estimation::tight` (docs/METHOD.md eq. 4–5, 8–11 in one position filter).
 //!
 //! Slots: a node gets a bias slot on first sight. When more than [`MAX_LINKS`] nodes are heard,
 //! the slot unheard for longest is recycled: its bias restarts at zero with the stationary

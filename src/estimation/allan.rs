@@ -1,4 +1,4 @@
-//! Allan variance of a sampled series, NOTES.md eq. 6, with the χ² confidence interval of eq. 7.
+//! Allan variance of a sampled series, docs/METHOD.md eq. 6, with the χ² confidence interval of eq. 7.
 //!
 //! For a cluster of m samples (τ = m·Δ) the K = ⌊N/m⌋ cluster means μ_k give
 //! `AVAR(τ) = Σ_{k=1}^{K−1} (μ_{k+1} − μ_k)² / (2(K−1))`, non-overlapping clusters, m = 1, 2, 4, …

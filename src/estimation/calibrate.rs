@@ -1,4 +1,4 @@
-//! Channel calibration: least squares of the log-distance model NOTES.md eq. 4–5 with φ + v as the
+//! Channel calibration: least squares of the log-distance model docs/METHOD.md eq. 4–5 with φ + v as the
 //! residual, `y = P0 − 10·γ·log10 d`, over reports whose true distance is known.
 //!
 //! The regression is `y = P0 + γ·x` with `x = −10·log10 d`. It is accumulated online (Welford

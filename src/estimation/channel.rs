@@ -1,4 +1,4 @@
-//! The log-distance channel model, NOTES.md eq. 4–5:
+//! The log-distance channel model, docs/METHOD.md eq. 4–5:
 //! `y = P0 − 10·γ·log10(d/d0) + φ + v`, d0 = 1 m.
 
 /// Smallest distance the model is evaluated at (m); keeps `log10 d` finite and `d` positive.
@@ -33,7 +33,7 @@ impl Channel {
         10f64.powf((self.p0_dbm - rssi_dbm) / (10.0 * self.gamma)).max(MIN_DISTANCE_M)
     }
 
-    /// ∂y/∂d = −10γ/(d·ln10): the `H` entry of NOTES.md eq. 12–23.
+    /// ∂y/∂d = −10γ/(d·ln10): the `H` entry of docs/METHOD.md eq. 12–23.
     #[inline]
     pub fn d_rssi_d_distance(&self, d: f64) -> f64 {
         -10.0 * self.gamma / (d.max(MIN_DISTANCE_M) * LN10)

@@ -1,4 +1,4 @@
-//! Adaptive path-loss exponent, NOTES.md eq. 24–29: damped Gauss–Newton on a window of
+//! Adaptive path-loss exponent, docs/METHOD.md eq. 24–29: damped Gauss–Newton on a window of
 //! `(y_k, d_k)` of one link.
 //!
 //! `e_k = y_k − (P0 − 10·γ·log10 d_k)`, `ε(γ) = Σ e_k²`, `J_k = ∂e_k/∂γ = 10·log10 d_k`,

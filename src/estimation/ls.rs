@@ -1,5 +1,5 @@
 //! The paper's least-squares ranging baseline and the plain moving-mean baseline, per link
-//! (NOTES.md eq. 4–5 inverted over a window; the paper's "least squares ranging" row).
+//! (docs/METHOD.md eq. 4–5 inverted over a window; the paper's "least squares ranging" row).
 //!
 //! * [`LsRanging`]: the distance that best fits the last M seconds of samples through the channel
 //!   model. `Σ (y_k − P0 + 10γ·log10 d)²` is minimised in closed form at

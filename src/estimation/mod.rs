@@ -1,6 +1,6 @@
 //! Pure estimation math: no I/O, no async, no allocation on the per-report hot path.
 //!
-//! Every file names the equations of `../shared/paper/NOTES.md` it implements.
+//! Every file names the equations of `docs/METHOD.md` it implements.
 
 pub mod allan;
 pub mod calibrate;

@@ -1,4 +1,4 @@
-//! Weighted multilateration by Levenberg–Marquardt (NOTES.md "Problem": from ≥ 3 distances, or 3
+//! Weighted multilateration by Levenberg–Marquardt (docs/METHOD.md "Problem": from ≥ 3 distances, or 3
 //! plus an altitude, solve the position).
 //!
 //! Minimises `Σ_j w_j·(d_j − ‖x − r_j‖)² + w_a·(alt − x_z)²` with `w = 1/σ²`. The normal matrix

@@ -1,6 +1,6 @@
-//! Noise parameters of the channel and motion models (NOTES.md eq. 8–13), with documented defaults.
+//! Noise parameters of the channel and motion models (docs/METHOD.md eq. 8–13), with documented defaults.
 //!
-//! They come from configuration or from `swarmloc allan`'s fit of NOTES.md eq. 6–11.
+//! They come from configuration or from `swarmloc allan`'s fit of docs/METHOD.md eq. 6–11.
 
 use serde::{Deserialize, Serialize};
 
@@ -14,7 +14,7 @@ pub struct NoiseParams {
     pub sigma_phi_db: f64,
     /// Correlation time T = 1/β (s) of φ.
     pub tau_s: f64,
-    /// Range random-walk intensity q_d (m²/s): `Var[w] = q_d·Δ` (NOTES.md eq. 12). Default 16: a
+    /// Range random-walk intensity q_d (m²/s): `Var[w] = q_d·Δ` (docs/METHOD.md eq. 12). Default 16: a
     /// UAV at a few m/s whose radial speed (≈ 2 m/s rms) persists for seconds moves its range by
     /// ≈ 4 m in 1 s; on the single-link series of `tests/range_paper_claim.rs` (tuning seeds 11–15,
     /// σφ 4 dB, T 5 s) the q_d sweep 0.05…64 gave the lowest `ekf-colored` range p80 at 16 (white:

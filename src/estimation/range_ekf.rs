@@ -1,4 +1,4 @@
-//! Range EKFs of one link, NOTES.md eq. 12–23: the types they share (innovation, fade gate, step
+//! Range EKFs of one link, docs/METHOD.md eq. 12–23: the types they share (innovation, fade gate, step
 //! outcome, Joseph update, parametrisation) and the re-export of the three filters:
 //!
 //! * [`RangeEkfWhite`] (`range_ekf_white.rs`) — the paper's "white-noise model": state `[d]`, the
@@ -7,7 +7,7 @@
 //!   (eq. 8–11), optional control input ψ (the range change the IMU predicts).
 //! * [`RangeEkfImu`] (`range_ekf_imu.rs`) — state `[d, φ, b]`: the coloured filter plus the
 //!   projected IMU velocity bias b on the link, so that ψ's bias is learned, not integrated
-//!   (NOTES.md "IMU aid" and "Pitfalls").
+//!   (docs/METHOD.md "IMU aid" and "Pitfalls").
 //!
 //! Δ is the difference of report timestamps on the link (a repeated or out-of-order timestamp
 //! gives Δ = 0: no prediction).

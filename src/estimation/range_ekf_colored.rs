@@ -1,8 +1,8 @@
-//! The paper's coloured range EKF of one link, NOTES.md eq. 12–23: state `[d, φ]`, φ first-order
+//! The paper's coloured range EKF of one link, docs/METHOD.md eq. 12–23: state `[d, φ]`, φ first-order
 //! Gauss–Markov (eq. 8–11): `A = [[1,0],[0,a]]`, `a = e^{−Δ/T}`, `Q = diag(q_d·Δ, σφ²(1−a²))`,
 //! `H = [−10γ/(d·ln10), 1]`, `R = σv²`, optional control input ψ (the range change the IMU
 //! predicts), Joseph-form update, `d ≥ MIN_DISTANCE_M`. With [`RangeParam::LogDistance`] the same
-//! filter runs on `ρ = ln d` (NOTES.md's remark: y is linear in ln d, so that filter is exactly a
+//! filter runs on `ρ = ln d` (docs/METHOD.md's remark: y is linear in ln d, so that filter is exactly a
 //! linear Kalman filter in its measurement) — an extra option; the paper's form is the default.
 //!
 //! **Initial covariance.** The print's `P(0) = 1` is in m²: it claims ±1 m after one RSS sample.

@@ -1,10 +1,10 @@
-//! The IMU-aided range EKF of one link (`ekf-colored-imu`): the coloured filter of NOTES.md
+//! The IMU-aided range EKF of one link (`ekf-colored-imu`): the coloured filter of docs/METHOD.md
 //! eq. 12–23 (`range_ekf_colored.rs`) with the range-rate bias of the IMU as a third state.
 //!
-//! NOTES.md "IMU aid": ψ = (v_imu · u)·Δ, u the unit line of sight node → UAV. An inertial velocity
+//! docs/METHOD.md "IMU aid": ψ = (v_imu · u)·Δ, u the unit line of sight node → UAV. An inertial velocity
 //! carries a bias β (a MEMS unit's drifts by centimetres per second per √s), so ψ = (v·u)Δ + (β·u)Δ:
 //! a filter that adds ψ and leaves the error to a small range random walk integrates the bias and
-//! walks away (NOTES.md "Pitfalls": model the bias). Here the projected bias `b = β·u` of the link
+//! walks away (docs/METHOD.md "Pitfalls": model the bias). Here the projected bias `b = β·u` of the link
 //! is a state, a random walk (it moves both with β and with the line of sight):
 //!
 //! * state `x = [d, φ, b]`; `d' = d + ψ − b·Δ`, `φ' = a·φ`, `b' = b`;

@@ -1,4 +1,4 @@
-//! The paper's "white-noise model" range EKF of one link (NOTES.md eq. 12–23 with state `[d]`):
+//! The paper's "white-noise model" range EKF of one link (docs/METHOD.md eq. 12–23 with state `[d]`):
 //! the coloured shadowing φ folded into `R = σv² + σφ²`, optional control input ψ, one-sided fade
 //! gate (`range_ekf.rs`).
 

@@ -7,11 +7,11 @@
 //! ```
 //! - Motion: nearly-constant velocity driven by white acceleration of PSD q (per axis,
 //!   `TightParams::accel_psd_h/v`): `p ← p + Δ·v`, `Q_pp = qΔ³/3, Q_pv = qΔ²/2, Q_vv = qΔ`.
-//! - Link bias b_j: first-order Gauss–Markov in dB, NOTES.md eq. 8–11: `b ← a·b + w`,
+//! - Link bias b_j: first-order Gauss–Markov in dB, docs/METHOD.md eq. 8–11: `b ← a·b + w`,
 //!   `a = e^{−Δ/T}`, `Var w = σφ²(1 − a²)` (σφ, T from [`NoiseParams`]).
 //! - IMU velocity bias b_imu and barometric offset z_off: Gauss–Markov too, with long correlation
 //!   times (a slow drift that stays bounded when the sensor is absent).
-//! - RSS measurement, NOTES.md eq. 4–5 with φ as a state:
+//! - RSS measurement, docs/METHOD.md eq. 4–5 with φ as a state:
 //!   `y = P0_j − 10γ_j·log10 ‖p − r_j‖ + b_j + v`, `H = [−10γ/(ln10·d²)·(p − r_j)ᵀ, 0…, 1 (b_j)]`,
 //!   `R = σv² + 1/12` (integer-dBm quantisation).
 //! - IMU: `v_imu = v + b_imu + n`; baro: `alt = p_z + z_off + n`; GPS: `pos = p + n`.
@@ -22,7 +22,7 @@
 //! column operations. No heap allocation anywhere. After each step the state is checked finite and
 //! the covariance diagonal positive; a failure is a [`NumError`], never a NaN.
 //!
-//! Gating (NOTES.md "pitfalls"): deep fades are one-sided, so only innovations far *below* the
+//! Gating (docs/METHOD.md "pitfalls"): deep fades are one-sided, so only innovations far *below* the
 //! prediction are rejected, and never more than `fade_max_consecutive` in a row on one link (then
 //! they are used down-weighted to the gate); high innovations are Huber down-weighted, never
 //! rejected.

@@ -1,4 +1,4 @@
-//! Channel calibration of a trace (NOTES.md eq. 4–5): per node, the least-squares P0 and γ over
+//! Channel calibration of a trace (docs/METHOD.md eq. 4–5): per node, the least-squares P0 and γ over
 //! every report whose true distance is known (truth interpolated at the report time, see
 //! [`super::truth`]), pooled over the UAVs that node heard; and the model residual per link,
 //! `y − (P0 − 10·γ·log10 d_true)`, which `allan` analyses.

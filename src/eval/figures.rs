@@ -1,6 +1,6 @@
 //! SVG figures: error CDFs of all methods (range and position, like the paper's figures 4–7),
 //! tracks against truth in the x–y plane (one panel per method), and the Allan deviation with its
-//! χ² intervals and the fitted noise model (NOTES.md eq. 6–11).
+//! χ² intervals and the fitted noise model (docs/METHOD.md eq. 6–11).
 
 use super::noise::{LinkNoise, NoiseAnalysis};
 use super::svg::{Axis, PALETTE, Panel, Scale, Series, Style, render};

@@ -1,12 +1,12 @@
 //! Replay a trace causally through the engine and score every method against truth
-//! (`TRACE_FORMAT.md`, "Scoring"); channel calibration and noise analysis of traces.
+//! (`docs/TRACE_FORMAT.md`, "Scoring"); channel calibration and noise analysis of traces.
 //!
 //! `evaluate` is a loop over the engine's streaming API ([`replay`]), one engine per method, the
 //! methods in parallel across cores (`std::thread::scope`), each deterministic. Submodules:
 //! [`replay`] (input stream and the fix-time rule), [`truth`] (interpolated truth), [`score`]
 //! (errors, quantiles, availability, NEES; sorted by `radix`), [`report`] (JSON, table, CSV),
 //! [`figures`] (SVG),
-//! [`calibration`] (P0/γ per node, NOTES.md eq. 4–5), [`noise`] (Allan analysis, eq. 6–11) and
+//! [`calibration`] (P0/γ per node, docs/METHOD.md eq. 4–5), [`noise`] (Allan analysis, eq. 6–11) and
 //! [`nodes_file`] (a `nodes.csv` on its own, for `--nodes FILE`).
 
 pub mod calibration;

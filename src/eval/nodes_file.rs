@@ -1,4 +1,4 @@
-//! A `nodes.csv` on its own (`TRACE_FORMAT.md`: `node,x,y,z,p0_dbm,gamma`): read for
+//! A `nodes.csv` on its own (`docs/TRACE_FORMAT.md`: `node,x,y,z,p0_dbm,gamma`): read for
 //! `evaluate --nodes FILE` / `allan --nodes FILE`, written by `calibrate --out`.
 //!
 //! Errors name the file, the line and the column (1-based index and header name). `x,y,z` all

@@ -1,5 +1,5 @@
 //! Noise analysis of a trace: the Allan curve of each link's model residual and of all links
-//! pooled (NOTES.md eq. 6–7), and the fit of σv, σφ and T to each (eq. 8–11).
+//! pooled (docs/METHOD.md eq. 6–7), and the fit of σv, σφ and T to each (eq. 8–11).
 //!
 //! Report times are irregular: clusters are runs of consecutive reports and τ = m·Δ with Δ the
 //! link's median report interval (the pooled curve uses the median of the links' Δ); gaps longer

@@ -1,4 +1,4 @@
-//! Sorting error samples for the quantiles and RMSE of `score` (`TRACE_FORMAT.md`, "Scoring"):
+//! Sorting error samples for the quantiles and RMSE of `score` (`docs/TRACE_FORMAT.md`, "Scoring"):
 //! an LSD radix sort of `f64` in the order of [`f64::total_cmp`].
 //!
 //! The result is exactly that of `v.sort_by(f64::total_cmp)`: `total_cmp` is a total order under

@@ -1,4 +1,4 @@
-//! Scoring a replay against truth (`TRACE_FORMAT.md`, "Scoring").
+//! Scoring a replay against truth (`docs/TRACE_FORMAT.md`, "Scoring").
 //!
 //! - Range error: `|d̂ − ‖u(t) − r_j(t)‖|` for every range estimate at report time `t`, with the
 //!   UAV's truth interpolated to `t` (where truth covers `t`, see [`super::truth`]) and the node at

@@ -1,5 +1,5 @@
 //! Tokens, roles, per-token rate limits and the bind policy (issue 4, "security by default";
-//! no `NOTES.md` equations here).
+//! no `docs/METHOD.md` equations here).
 //!
 //! - A token carries one [`Role`]; roles are ordered `Read < Ingest < Admin` and a higher role may
 //!   do everything a lower one may (`Admin ⊇ Ingest ⊇ Read`).

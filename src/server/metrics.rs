@@ -1,5 +1,5 @@
 //! Prometheus metrics of one server, kept in atomics and rendered by hand in the text exposition
-//! format 0.0.4 at `GET /metrics` (issue 5; no `NOTES.md` equations here).
+//! format 0.0.4 at `GET /metrics` (issue 5; no `docs/METHOD.md` equations here).
 //!
 //! | metric | type | source |
 //! | --- | --- | --- |

@@ -1,4 +1,4 @@
-//! The OpenAPI 3.0 document of the API of `API.md` (issue 5; no `NOTES.md` equations here),
+//! The OpenAPI 3.0 document of the API of `docs/API.md` (issue 5; no `docs/METHOD.md` equations here),
 //! built with `serde_json::json!`, served at `/api/v1/openapi.json`, with a self-contained viewer
 //! page at `/api/v1/docs` (no downloads). [`ROUTES`] lists every route of the server so the
 //! integration tests can check the router against the document; [`ROUTE_ROLES`] says which role

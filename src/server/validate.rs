@@ -1,4 +1,4 @@
-//! Validation of every ingested item (API.md, "Ingestion"). A batch is all or nothing: every
+//! Validation of every ingested item (docs/API.md, "Ingestion"). A batch is all or nothing: every
 //! problem of the batch is collected (up to [`MAX_DETAILS`]) and the batch is rejected whole.
 //!
 //! Rules:

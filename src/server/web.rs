@@ -2,7 +2,7 @@
 //! that a single executable serves the page with no internet and no files beside it.
 //!
 //! `GET /` is the page; `GET /static/{file}` its ES modules and style sheet. The page reads the
-//! API documented in `API.md` (it has no server-side state of its own).
+//! API documented in `docs/API.md` (it has no server-side state of its own).
 
 use axum::Router;
 use axum::extract::Path;

@@ -97,7 +97,7 @@ impl NodeRecord {
     }
 }
 
-/// A stored position fix (ENU metres, covariance in API.md's order).
+/// A stored position fix (ENU metres, covariance in docs/API.md's order).
 #[derive(Debug, Clone, PartialEq)]
 pub struct FixRecord {
     pub uav: String,

@@ -1,4 +1,4 @@
-//! A small, fast CSV scanner for the trace format (`TRACE_FORMAT.md`): header row, comma
+//! A small, fast CSV scanner for the trace format (`docs/TRACE_FORMAT.md`): header row, comma
 //! separated, no quoting. The whole file is read into memory, lines are found with the standard
 //! library's `memchr`-based byte search, and each value is parsed only when a reader asks for it.
 //! Every error names the file, the line and the column (1-based index and header name).

@@ -1,4 +1,4 @@
-//! Traces: the CSV folder format of `../shared/TRACE_FORMAT.md` — reading with errors that name
+//! Traces: the CSV folder format of `docs/TRACE_FORMAT.md` — reading with errors that name
 //! file, line and column; writing; and the flight simulator that produces them.
 //!
 //! Ids are interned while reading: `nodes[i]` is node `i` in every row, and the engine built from

@@ -1,4 +1,4 @@
-//! Reading trace folders (`TRACE_FORMAT.md`) into a [`Trace`] with interned ids.
+//! Reading trace folders (`docs/TRACE_FORMAT.md`) into a [`Trace`] with interned ids.
 //!
 //! Checks, each an error naming the file, the line and the column: required files (`nodes.csv`,
 //! `rssi.csv`) and columns present; every number finite; no empty file; no duplicate node; no

@@ -1,8 +1,8 @@
 //! Settings of the flight simulator (`simulate.rs`) and its two presets: [`SimConfig::paper`],
-//! the set-up of the paper (NOTES.md "Reported results"), and [`SimConfig::default`], a small
+//! the set-up of the paper (docs/METHOD.md "Reported results"), and [`SimConfig::default`], a small
 //! swarm. Every preset value says where it comes from; none was tuned to an estimator's result.
 //!
-//! The noise parameters are those of NOTES.md eq. 4–11: σv (white), σφ and T (Gauss–Markov).
+//! The noise parameters are those of docs/METHOD.md eq. 4–11: σv (white), σφ and T (Gauss–Markov).
 
 use serde::{Deserialize, Serialize};
 
@@ -132,14 +132,14 @@ impl Default for SimConfig {
 }
 
 impl SimConfig {
-    /// The paper's set-up (NOTES.md "Reported results"; paper section 5): one UAV over an open
+    /// The paper's set-up (docs/METHOD.md "Reported results"; paper section 5): one UAV over an open
     /// lawn, 802.11b/g at 2.462 GHz, 5 dBm, 1 Mb/s, range < 60 m, filter at 10 Hz, IMU and
     /// pressure sensor on board, DGPS as truth.
     ///
     /// - `uavs = 1`: the paper flew one UAV.
     /// - `nodes = 4`, no moving node: the paper ranged to one ground base station; four nodes at
     ///   the corners of the field let positions be scored too (four ranges give a free 3-D fix
-    ///   without the barometer, NOTES.md "Problem"), while every single link is still the
+    ///   without the barometer, docs/METHOD.md "Problem"), while every single link is still the
     ///   paper's link. Heights 0.5–3 m (tripods on the ground).
     /// - `area_m = 36`, altitude 5–25 m: keeps every link under 60 m (at most
     ///   √(2·36² + 25²) ≈ 57 m from a corner node to the opposite corner at top altitude).
@@ -159,7 +159,7 @@ impl SimConfig {
     ///   right end of the plot, which ends at lg τ = 1 (τ = 10 s): the coloured part must still be
     ///   rising at 10 s, so T is tens of seconds (Gauss–Markov AVAR rises for τ ≲ T) — T = 20 s.
     ///   σv = 3 dB is a typical per-packet spread of 802.11 RSSI on a moving link. With these, the
-    ///   minimum of σv²/(fτ) + AVAR_GM(τ) (NOTES.md eq. 11) sits at τ ≈ 2.9 s (lg τ ≈ 0.46), so
+    ///   minimum of σv²/(fτ) + AVAR_GM(τ) (docs/METHOD.md eq. 11) sits at τ ≈ 2.9 s (lg τ ≈ 0.46), so
     ///   the slope is positive over the right half-decade of the plot, as in the figure; σφ = 2 dB
     ///   is the value that puts it there (a test checks this).
     /// - `fade_prob = 0.01`, 10–25 dB; `loss_prob = 0.02`; integer dBm; sensitivity −95 dBm:
@@ -299,7 +299,7 @@ impl SimConfig {
 mod tests {
     use super::*;
 
-    /// σv²/(fτ) + AVAR_GM(τ) (NOTES.md eq. 11), quantisation (1/12 dB²) counted as white.
+    /// σv²/(fτ) + AVAR_GM(τ) (docs/METHOD.md eq. 11), quantisation (1/12 dB²) counted as white.
     fn avar(c: &SimConfig, tau: f64) -> f64 {
         let t = c.tau_s;
         let x = tau / t;

@@ -1,5 +1,5 @@
 //! The flight simulator: a pure, deterministic function from a [`SimConfig`] (seed included) to a
-//! [`Trace`]. It implements the channel of NOTES.md eq. 4–5 with the first-order Gauss–Markov
+//! [`Trace`]. It implements the channel of docs/METHOD.md eq. 4–5 with the first-order Gauss–Markov
 //! shadowing of eq. 8–11, discretised exactly:
 //!
 //! ```text
@@ -63,7 +63,7 @@ fn stream(seed: u64, stream: u64) -> ChaCha8Rng {
     r
 }
 
-/// One exact Gauss–Markov step of length `dt` (NOTES.md eq. 8–11).
+/// One exact Gauss–Markov step of length `dt` (docs/METHOD.md eq. 8–11).
 fn gauss_markov(x: f64, dt: f64, sigma: f64, tau_s: f64, rng: &mut ChaCha8Rng) -> f64 {
     let a = (-dt / tau_s).exp();
     a * x + sigma * (1.0 - a * a).max(0.0).sqrt() * normal(rng)

@@ -1,4 +1,4 @@
-//! Writing trace folders (`TRACE_FORMAT.md`): every file of the format, optional files only when
+//! Writing trace folders (`docs/TRACE_FORMAT.md`): every file of the format, optional files only when
 //! they have rows, `trace.json` only when `meta` is not `null`.
 //!
 //! Floats are written with `f64`'s `Display`, which prints the shortest text that parses back to

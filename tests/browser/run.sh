@@ -18,9 +18,14 @@ if [ ! -d "$here/node_modules/playwright-core" ]; then
   (cd "$here" && PLAYWRIGHT_SKIP_BROWSER_DOWNLOAD=1 npm ci --no-audit --no-fund)
 fi
 
-# The debug binary that `cargo test` already built (a no-op then), else build it.
+# The debug binary that `cargo test` already built (a no-op then), else build it. Cargo names its
+# target directory (CARGO_TARGET_DIR, build.target-dir of a cargo config, or ./target); node,
+# which the test itself needs, reads it from cargo's JSON.
 cargo build --bin swarmloc
-bin="$root/target/debug/swarmloc"
+target_dir="$(cargo metadata --format-version 1 --no-deps \
+  | node -e 'let s = ""; process.stdin.on("data", (d) => (s += d)).on("end", () => console.log(JSON.parse(s).target_directory))')"
+bin="$target_dir/debug/swarmloc"
+[ -x "$bin" ] || { echo "no swarmloc binary at $bin after cargo build"; exit 1; }
 
 work="$(mktemp -d)"
 demo_pid=""

@@ -114,7 +114,7 @@ async fn live(ws: WebSocketUpgrade) -> Response {
     ws.on_upgrade(|mut s: WebSocket| async move { while let Some(Ok(_)) = s.recv().await {} })
 }
 
-/// The bare router: the ingestion routes of API.md, parse-and-answer only.
+/// The bare router: the ingestion routes of docs/API.md, parse-and-answer only.
 pub fn router() -> Router {
     Router::new()
         .route("/api/v1/reports", post(reports))

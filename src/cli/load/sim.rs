@@ -1,5 +1,5 @@
 //! The swarm that `load` and `demo` send: the project's flight simulator
-//! (`crate::trace::simulate`, NOTES.md eq. 4–11) with the swarm's size and rate from the command
+//! (`crate::trace::simulate`, docs/METHOD.md eq. 4–11) with the swarm's size and rate from the command
 //! line and every other setting at its default (one moving relay node, IMU with barometer,
 //! calibrated nodes).
 

@@ -1,7 +1,7 @@
 //! A simulated swarm as a stream of API request bodies in real time: the rows of a [`Trace`]
 //! (RSSI reports, IMU samples, moving-node positions) rebased to the wall clock, looped so the
 //! stream never ends, and cut into batches (at most `batch` reports, none waiting longer than
-//! `max_wait_s`). Used by `swarmloc load` and `swarmloc demo`; JSON field names are API.md's.
+//! `max_wait_s`). Used by `swarmloc load` and `swarmloc demo`; JSON field names are docs/API.md's.
 
 use std::time::{SystemTime, UNIX_EPOCH};
 

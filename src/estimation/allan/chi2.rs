@@ -1,4 +1,4 @@
-//! χ² quantiles for the Allan-variance confidence interval of NOTES.md eq. 7.
+//! χ² quantiles for the Allan-variance confidence interval of docs/METHOD.md eq. 7.
 //!
 //! `χ²_p(F)` solves `P(F/2, x/2) = p`, P the regularised lower incomplete gamma function, computed
 //! by its series (x < a + 1) or its continued fraction (Numerical Recipes §6.2), with ln Γ from a

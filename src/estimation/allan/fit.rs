@@ -1,5 +1,5 @@
 //! Fit of the noise model to an Allan curve: white noise plus first-order Gauss–Markov shadowing
-//! (NOTES.md eq. 8–11), `AVAR(τ) = σv²·Δ/τ + σφ²·g(τ; T)` with
+//! (docs/METHOD.md eq. 8–11), `AVAR(τ) = σv²·Δ/τ + σφ²·g(τ; T)` with
 //! `g(τ; T) = (2T/τ)·[1 − (T/(2τ))·(3 − 4e^{−τ/T} + e^{−2τ/T})]` (Δ = 1/f the sample interval).
 //!
 //! For fixed T the model is linear in (σv², σφ²): a weighted non-negative least squares on two
@@ -178,7 +178,7 @@ mod tests {
         assert_relative_eq!(gm_unit(u * 1.000001, 1.0), closed, max_relative = 1e-3);
     }
 
-    /// White noise σv plus Gauss–Markov φ (σφ, T), sampled every dt: NOTES.md eq. 9.
+    /// White noise σv plus Gauss–Markov φ (σφ, T), sampled every dt: docs/METHOD.md eq. 9.
     fn series(n: usize, dt: f64, sv: f64, sp: f64, t: f64, seed: u64) -> Vec<f64> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let a = (-dt / t).exp();

@@ -1,8 +1,8 @@
 //! Initialisation of the `tight` filter: a small Levenberg–Marquardt multilateration in the RSS
-//! domain (NOTES.md eq. 4–5 inverted jointly over the links, not link by link), with a weak prior
+//! domain (docs/METHOD.md eq. 4–5 inverted jointly over the links, not link by link), with a weak prior
 //! on the node centroid that keeps the normal matrix invertible for any geometry (one node,
 //! collinear nodes), and a choice between the solution above and the mirror solution below the
-//! nodes (NOTES.md "pitfalls": UAVs fly above the nodes; a barometric altitude removes the mirror).
+//! nodes (docs/METHOD.md "pitfalls": UAVs fly above the nodes; a barometric altitude removes the mirror).
 
 use nalgebra::{Matrix3, Vector3};
 

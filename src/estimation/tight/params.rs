@@ -1,5 +1,5 @@
 //! Tuning of the `tight` filter that is not a channel noise parameter (those are
-//! [`crate::estimation::params::NoiseParams`], NOTES.md eq. 8–13): motion model, gating, IMU and
+//! [`crate::estimation::params::NoiseParams`], docs/METHOD.md eq. 8–13): motion model, gating, IMU and
 //! barometer models, initialisation and silence rules. Every default is argued from physics or the
 //! sensor, not fitted to a scored trace.
 

@@ -1,4 +1,4 @@
-//! `paths` of the OpenAPI document: one operation per route of API.md, with its role.
+//! `paths` of the OpenAPI document: one operation per route of docs/API.md, with its role.
 
 use serde_json::{Map, Value, json};
 

@@ -1,5 +1,5 @@
-//! `components` of the OpenAPI document: the JSON schemas of API.md's bodies and frames (field
-//! names of `TRACE_FORMAT.md`), the shared error responses and the security schemes.
+//! `components` of the OpenAPI document: the JSON schemas of docs/API.md's bodies and frames (field
+//! names of `docs/TRACE_FORMAT.md`), the shared error responses and the security schemes.
 
 use serde_json::{Value, json};
 
