@@ -155,6 +155,8 @@ pub trait ReplaySink {
     fn range(&mut self, est: &RangeEstimate);
     /// The result of the fix request for `uav` at grid time `t`.
     fn fix(&mut self, t: f64, uav: UavIx, result: &Result<Fix, NoFix>);
+    /// The engine after the last input and fix (to read its final node channel estimates).
+    fn finished(&mut self, _engine: &Engine) {}
 }
 
 /// Counters of one replay.
@@ -215,6 +217,7 @@ pub fn replay(
     while let Some(g) = clock.due_at_end(stream.t_end) {
         fixes_at(&mut engine, g, &mut stats, sink);
     }
+    sink.finished(&engine);
     stats.inputs = stream.inputs.len();
     progress((stream.inputs.len() % PROGRESS_EVERY) as u64);
     stats.wall_s = started.elapsed().as_secs_f64();

@@ -30,6 +30,8 @@ pub fn to_json(ev: &Evaluation) -> Value {
         let mut position = stats_json(&m.scores.position);
         position.insert("availability".into(), json!(m.scores.availability));
         position.insert("nees_mean".into(), json!(m.scores.nees_mean));
+        position.insert("nees_ci95".into(), json!(m.scores.nees_ci95));
+        position.insert("coverage95".into(), json!(m.scores.coverage95));
         position.insert("nees_failed".into(), json!(m.scores.nees_failed));
         methods.insert(
             m.method.name().into(),
@@ -41,11 +43,13 @@ pub fn to_json(ev: &Evaluation) -> Value {
                 "reports": m.stats.reports,
                 "fix_requests": m.stats.fix_requests,
                 "wall_s": m.stats.wall_s,
+                "channels": if m.method == crate::engine::MethodKind::Tight { json!(m.scores.channels) } else { Value::Null },
             }),
         );
     }
     json!({
         "trace": ev.trace,
+        "default_method": crate::engine::EngineConfig::default().method.name(),
         "methods": methods,
         "t_start": ev.t_start,
         "calibrate_until": ev.calibrate_until,
@@ -64,7 +68,7 @@ pub fn table(ev: &Evaluation) -> String {
         .ok();
     writeln!(
         s,
-        "{:<16} {:>7} {:>7} {:>7} {:>7} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} | {:>10}",
+        "{:<16} {:>7} {:>7} {:>7} {:>7} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>6} | {:>10}",
         "method",
         "rng p50",
         "p80",
@@ -78,6 +82,7 @@ pub fn table(ev: &Evaluation) -> String {
         "n",
         "avail",
         "NEES",
+        "cov95",
         "reports/s"
     )
     .ok();
@@ -85,7 +90,7 @@ pub fn table(ev: &Evaluation) -> String {
         let (r, p) = (&m.scores.range, &m.scores.position);
         writeln!(
             s,
-            "{:<16} {:>7} {:>7} {:>7} {:>7} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} | {:>10.0}",
+            "{:<16} {:>7} {:>7} {:>7} {:>7} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>6} | {:>10.0}",
             m.method.name(),
             cell(r.p50_m),
             cell(r.p80_m),
@@ -99,11 +104,12 @@ pub fn table(ev: &Evaluation) -> String {
             p.n,
             m.scores.availability.map_or("-".into(), |a| format!("{:.1}%", 100.0 * a)),
             cell(m.scores.nees_mean),
+            cell(m.scores.coverage95),
             m.reports_per_s
         )
         .ok();
     }
-    s.push_str("errors in metres; avail = share of truth time with a fix ≤ 1 s old; NEES ≈ 3 when the covariance is consistent\n");
+    s.push_str("errors in metres; avail = share of truth time with a fix ≤ 1 s old; NEES ≈ 3 and cov95 (share of fixes inside their 95 % ellipsoid) ≈ 0.95 when the covariance is consistent\n");
     s
 }
 

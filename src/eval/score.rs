@@ -82,6 +82,45 @@ impl NoFixCounts {
     }
 }
 
+/// The 95 % quantile of χ² with 3 degrees of freedom.
+pub const CHI2_3_95: f64 = 7.814_727_903_251_178;
+
+/// Number of batches for the batch-means interval of the mean NEES.
+pub const NEES_BATCHES: usize = 20;
+
+/// Student t quantile t₀.₉₇₅ with `NEES_BATCHES − 1` = 19 degrees of freedom.
+const T_975_19: f64 = 2.093_024_054_408_263;
+
+/// Batch-means 95 % interval of the mean of `v` (in order); `None` with fewer than
+/// `2·NEES_BATCHES` values.
+pub fn batch_means_ci95(v: &[f64]) -> Option<[f64; 2]> {
+    let n = v.len();
+    if n < 2 * NEES_BATCHES {
+        return None;
+    }
+    let means: Vec<f64> = (0..NEES_BATCHES)
+        .map(|b| {
+            let (lo, hi) = (b * n / NEES_BATCHES, (b + 1) * n / NEES_BATCHES);
+            v[lo..hi].iter().sum::<f64>() / (hi - lo) as f64
+        })
+        .collect();
+    let m = means.iter().sum::<f64>() / NEES_BATCHES as f64;
+    let var = means.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (NEES_BATCHES - 1) as f64;
+    let half = T_975_19 * (var / NEES_BATCHES as f64).sqrt();
+    Some([m - half, m + half])
+}
+
+/// A node's channel estimate (P0, γ with σ) at the end of a replay, and how many reports fed it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ChannelSummary {
+    pub node: String,
+    pub p0_dbm: f64,
+    pub p0_sigma_db: f64,
+    pub gamma: f64,
+    pub gamma_sigma: f64,
+    pub updates: u64,
+}
+
 /// A [`ReplaySink`] that scores on the fly (and optionally records what it scored).
 pub struct Scorer<'a> {
     truth: &'a TruthTable,
@@ -96,6 +135,7 @@ pub struct Scorer<'a> {
     avail_points: usize,
     avail_hits: usize,
     no_fix: NoFixCounts,
+    channels: Vec<ChannelSummary>,
     record: bool,
     pub recorded_ranges: Vec<RangeEstimate>,
     pub recorded_fixes: Vec<Fix>,
@@ -110,9 +150,18 @@ pub struct Scores {
     /// there are no such points.
     pub availability: Option<f64>,
     pub nees_mean: Option<f64>,
+    /// 95 % confidence interval of the mean NEES by batch means ([`NEES_BATCHES`] consecutive
+    /// batches, Student t): the fixes of a flight are correlated in time, so the spread of
+    /// batch means, not of single fixes, measures how well the mean is known.
+    pub nees_ci95: Option<[f64; 2]>,
+    /// Share of fixes whose true position lies inside their 95 % ellipsoid (NEES ≤ χ²₃(0.95) =
+    /// [`CHI2_3_95`]): 0.95 for a consistent covariance.
+    pub coverage95: Option<f64>,
     /// Fixes whose covariance could not be inverted for the NEES.
     pub nees_failed: usize,
     pub no_fix: NoFixCounts,
+    /// Each node's channel estimate at the end of the replay.
+    pub channels: Vec<ChannelSummary>,
     /// Sorted errors, for the CDF figures.
     #[serde(skip)]
     pub range_errors: Vec<f64>,
@@ -136,6 +185,7 @@ impl<'a> Scorer<'a> {
             avail_points: 0,
             avail_hits: 0,
             no_fix: NoFixCounts::default(),
+            channels: Vec::new(),
             record,
             recorded_ranges: Vec::new(),
             recorded_fixes: Vec::new(),
@@ -158,8 +208,12 @@ impl<'a> Scorer<'a> {
             position,
             availability: (self.avail_points > 0).then(|| self.avail_hits as f64 / self.avail_points as f64),
             nees_mean: (!self.nees.is_empty()).then(|| self.nees.iter().sum::<f64>() / self.nees.len() as f64),
+            nees_ci95: batch_means_ci95(&self.nees),
+            coverage95: (!self.nees.is_empty())
+                .then(|| self.nees.iter().filter(|&&v| v <= CHI2_3_95).count() as f64 / self.nees.len() as f64),
             nees_failed: self.nees_failed,
             no_fix: self.no_fix,
+            channels: self.channels,
             range_errors: self.range_err,
             position_errors: self.pos_err,
         };
@@ -175,6 +229,22 @@ pub fn nees(e: &Vector3<f64>, cov: &nalgebra::Matrix3<f64>) -> Option<f64> {
 }
 
 impl ReplaySink for Scorer<'_> {
+    fn finished(&mut self, engine: &crate::engine::Engine) {
+        self.channels = engine
+            .nodes()
+            .entries()
+            .iter()
+            .map(|e| ChannelSummary {
+                node: e.name.clone(),
+                p0_dbm: e.estimate.theta.x,
+                p0_sigma_db: e.estimate.p0_sigma(),
+                gamma: e.estimate.theta.y,
+                gamma_sigma: e.estimate.gamma_sigma(),
+                updates: e.estimate.updates,
+            })
+            .collect();
+    }
+
     fn range(&mut self, est: &RangeEstimate) {
         if self.record {
             self.recorded_ranges.push(*est);
@@ -235,6 +305,24 @@ mod tests {
         assert!((s.p95_m.unwrap() - 10.5).abs() < 1e-12);
         assert!((s.rmse_m.unwrap() - (506.0f64 / 11.0).sqrt()).abs() < 1e-12);
         assert_eq!(ErrorStats::from_errors(&mut []).p50_m, None);
+    }
+
+    #[test]
+    fn batch_means_interval_covers_the_mean_of_iid_chi2() {
+        use rand::{Rng, SeedableRng};
+        use rand_distr::ChiSquared;
+        let mut hits = 0;
+        for seed in 0..200u64 {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+            let v: Vec<f64> = (0..2000).map(|_| rng.sample(ChiSquared::new(3.0).unwrap())).collect();
+            let [lo, hi] = batch_means_ci95(&v).unwrap();
+            hits += usize::from(lo <= 3.0 && 3.0 <= hi);
+            let cover = v.iter().filter(|&&x| x <= CHI2_3_95).count() as f64 / v.len() as f64;
+            assert!((cover - 0.95).abs() < 0.02, "coverage {cover}");
+        }
+        // Nominal 95 %: 190 of 200; allow the binomial spread.
+        assert!((180..=198).contains(&hits), "{hits} of 200 intervals cover the mean");
+        assert!(batch_means_ci95(&[1.0; 10]).is_none());
     }
 
     #[test]

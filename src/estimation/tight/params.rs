@@ -105,10 +105,14 @@ pub struct TightParams {
     /// uncertainty. Default on.
     pub self_calibrate: bool,
     /// Keep updating the node estimates after the GPS period, from the filter's own position
-    /// (with its covariance in the report's variance). Default on.
+    /// (with its covariance in the report's variance). Default off: measured (README, "Self-
+    /// calibration"), it drifts on the real indoor traces (danis-static position p80 5.09 → 10.77 m,
+    /// kolakowski-robot-calibration 5.35 → 12.24 m) where the tag has no IMU and its position is
+    /// solved from the very channel it would calibrate — the circularity the paper's eq. 24–29
+    /// leave open — and it helped by under 25 % on only some of the simulated tuning flights.
     pub self_calibrate_after_gps: bool,
     /// Factor on the variance of a report used for the channel after the GPS period (≥ 1: the
-    /// position it is measured from was itself solved with the same channel). Default 1.
+    /// position it is measured from was itself solved with the same channel). Default 10.
     pub self_calibrate_deweight: f64,
 }
 
@@ -141,8 +145,8 @@ impl Default for TightParams {
             consistency_check_s: 1.0,
             consistency_chi2: 16.3,
             self_calibrate: true,
-            self_calibrate_after_gps: true,
-            self_calibrate_deweight: 1.0,
+            self_calibrate_after_gps: false,
+            self_calibrate_deweight: 10.0,
         }
     }
 }
