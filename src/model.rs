@@ -35,6 +35,17 @@ pub struct ImuSample {
     pub alt: Option<f64>,
 }
 
+/// A trusted position of a UAV (its GPS still works), ENU metres: what the `tight` filter
+/// calibrates the nodes' channels against.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct GpsFix {
+    pub t: f64,
+    pub uav: String,
+    pub x: f64,
+    pub y: f64,
+    pub z: f64,
+}
+
 /// A position of a moving reference node at time `t` (ENU metres).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct NodePosition {

@@ -29,7 +29,7 @@ fn awkward_trace() -> Trace {
         PosRow { t: 0.1, id: 2, pos: [0.3, 0.1, 30.000000000000004] },
     ];
     let meta = serde_json::json!({"origin": {"lat": 52.1, "lon": 21.0, "alt": 100.0}, "note": "x"});
-    Trace { dir: Default::default(), nodes, uavs, node_track, rssi, imu, truth, meta }
+    Trace { dir: Default::default(), nodes, uavs, node_track, rssi, imu, truth, gps: Vec::new(), meta }
 }
 
 fn assert_same(a: &Trace, b: &Trace) {

@@ -87,11 +87,15 @@ pub async fn load(args: &ExportArgs) -> anyhow::Result<Trace> {
     for p in &raw.node_positions {
         node_track.push(PosRow { t: p.t, id: node(&p.node)?, pos: [p.x, p.y, p.z] });
     }
+    let mut gps = Vec::with_capacity(raw.gps.len());
+    for g in &raw.gps {
+        gps.push(PosRow { t: g.t, id: intern(&g.uav), pos: [g.x, g.y, g.z] });
+    }
     let meta = serde_json::json!({
         "source": "swarmloc export",
         "database": args.db.display().to_string(),
         "from": args.from,
         "to": args.to,
     });
-    Ok(Trace { dir: PathBuf::new(), nodes, uavs, node_track, rssi, imu, truth: Vec::new(), meta })
+    Ok(Trace { dir: PathBuf::new(), nodes, uavs, node_track, rssi, imu, truth: Vec::new(), gps, meta })
 }

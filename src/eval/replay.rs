@@ -3,7 +3,8 @@
 //!
 //! # Stream order
 //! All rows of `node_track.csv` (→ [`Input::NodePos`]), `imu.csv` (→ [`Input::Imu`]), the truth
-//! rows with `t < t_start + calibrate_seconds` (→ [`Input::Gps`]: GPS worked, then failed) and
+//! rows with `t < t_start + calibrate_seconds` (→ [`Input::Gps`]: GPS worked, then failed), the
+//! rows of `gps.csv` (→ [`Input::Gps`], as the server received them) and
 //! `rssi.csv` (→ [`Input::Rssi`]) are merged by time with a stable sort. Ties at equal time go
 //! node positions first, then IMU, then GPS, then RSSI, and within one kind by row order.
 //! `t_start` is the earliest time of any row in those four files.
@@ -58,7 +59,7 @@ pub fn input_stream(trace: &Trace, calibrate_seconds: f64) -> Result<InputStream
     for t in trace.rssi.iter().map(|r| r.t).chain(trace.imu.iter().map(|r| r.t)) {
         t_start = t_start.min(t);
     }
-    for r in trace.node_track.iter().chain(&trace.truth) {
+    for r in trace.node_track.iter().chain(&trace.truth).chain(&trace.gps) {
         t_start = t_start.min(r.t);
     }
     if !t_start.is_finite() {
@@ -89,6 +90,13 @@ pub fn input_stream(trace: &Trace, calibrate_seconds: f64) -> Result<InputStream
         if r.t < calibrate_until {
             inputs.push(Input::Gps { t: r.t, uav: r.id, pos: Vector3::from(r.pos) });
         }
+    }
+    for (k, r) in trace.gps.iter().enumerate() {
+        check_t("gps", k, r.t)?;
+        if r.id >= n_uavs {
+            return Err(bad("gps", k, "unknown UAV index"));
+        }
+        inputs.push(Input::Gps { t: r.t, uav: r.id, pos: Vector3::from(r.pos) });
     }
     for (k, r) in trace.rssi.iter().enumerate() {
         check_t("rssi", k, r.t)?;

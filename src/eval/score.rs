@@ -118,7 +118,17 @@ pub struct ChannelSummary {
     pub p0_sigma_db: f64,
     pub gamma: f64,
     pub gamma_sigma: f64,
+    /// Covariance of P0 and γ (dB): they trade off along the ranges flown.
+    pub p0_gamma_cov: f64,
     pub updates: u64,
+}
+
+impl ChannelSummary {
+    /// σ (dB) of the estimated mean RSS at distance `d` (m).
+    pub fn rssi_sigma(&self, d: f64) -> f64 {
+        let l = -10.0 * d.max(crate::estimation::channel::MIN_DISTANCE_M).log10();
+        (self.p0_sigma_db.powi(2) + 2.0 * l * self.p0_gamma_cov + l * l * self.gamma_sigma.powi(2)).max(0.0).sqrt()
+    }
 }
 
 /// A [`ReplaySink`] that scores on the fly (and optionally records what it scored).
@@ -240,6 +250,7 @@ impl ReplaySink for Scorer<'_> {
                 p0_sigma_db: e.estimate.p0_sigma(),
                 gamma: e.estimate.theta.y,
                 gamma_sigma: e.estimate.gamma_sigma(),
+                p0_gamma_cov: e.estimate.cov[(0, 1)],
                 updates: e.estimate.updates,
             })
             .collect();

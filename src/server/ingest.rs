@@ -1,4 +1,4 @@
-//! Ingestion over REST (`POST /api/v1/reports`, `/imu`, `/nodes/{node}/positions`,
+//! Ingestion over REST (`POST /api/v1/reports`, `/imu`, `/gps`, `/nodes/{node}/positions`,
 //! `PUT /api/v1/nodes/{node}`): parse, validate the whole batch, commit through the group-commit
 //! writer, answer `200 {"accepted": N}` only once committed. The same functions serve the
 //! WebSocket ingestion (`ingest_ws.rs`).
@@ -11,7 +11,7 @@ use super::AppState;
 use super::error::{ApiError, AppJson};
 use super::registry::{NodeOut, newest_position};
 use super::validate::{self, TimeRule};
-use crate::model::{ImuSample, NodePosition, NodeSpec, RssiReport};
+use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 use crate::storage::{Batch, NodeRecord};
 
 #[derive(Debug, Deserialize)]
@@ -22,6 +22,11 @@ pub struct ReportsBody {
 #[derive(Debug, Deserialize)]
 pub struct ImuBody {
     pub imu: Vec<ImuSample>,
+}
+
+#[derive(Debug, Deserialize)]
+pub struct GpsBody {
+    pub gps: Vec<GpsFix>,
 }
 
 /// A position of a moving node, as posted (the node is in the path or the frame).
@@ -90,6 +95,11 @@ pub async fn imu(state: &AppState, items: Vec<ImuSample>) -> Result<usize, ApiEr
     commit(state, Batch::Imu(items)).await
 }
 
+pub async fn gps(state: &AppState, items: Vec<GpsFix>) -> Result<usize, ApiError> {
+    rejected(state, items.len(), validate::gps(&items, &rule(state)))?;
+    commit(state, Batch::Gps(items)).await
+}
+
 pub async fn positions(state: &AppState, node: String, items: Vec<PositionIn>) -> Result<usize, ApiError> {
     if let Err(p) = validate::check_id(&node) {
         return rejected(state, items.len(), Err(ApiError::invalid(None, "node", p, "invalid_id")));
@@ -119,6 +129,13 @@ pub async fn post_imu(
     AppJson(body): AppJson<ImuBody>,
 ) -> Result<Json<Accepted>, ApiError> {
     Ok(Json(Accepted { accepted: imu(&state, body.imu).await? }))
+}
+
+pub async fn post_gps(
+    State(state): State<AppState>,
+    AppJson(body): AppJson<GpsBody>,
+) -> Result<Json<Accepted>, ApiError> {
+    Ok(Json(Accepted { accepted: gps(&state, body.gps).await? }))
 }
 
 pub async fn post_positions(

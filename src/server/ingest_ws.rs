@@ -21,7 +21,7 @@ use super::AppState;
 use super::auth::BearerSubprotocol;
 use super::error::{ApiError, parse_json};
 use super::ingest::{self, PositionIn};
-use crate::model::{ImuSample, RssiReport};
+use crate::model::{GpsFix, ImuSample, RssiReport};
 
 /// Frames of one connection waiting for their commit at once.
 pub const IN_FLIGHT: usize = 64;
@@ -32,6 +32,7 @@ struct Frame {
     seq: Value,
     reports: Option<Vec<RssiReport>>,
     imu: Option<Vec<ImuSample>>,
+    gps: Option<Vec<GpsFix>>,
     node: Option<String>,
     positions: Option<Vec<PositionIn>>,
 }
@@ -76,17 +77,18 @@ async fn handle_frame(state: AppState, text: String) -> String {
         }
     };
     let seq = frame.seq;
-    let r = match (frame.reports, frame.imu, frame.positions) {
-        (Some(r), None, None) => ingest::reports(&state, r).await,
-        (None, Some(i), None) => ingest::imu(&state, i).await,
-        (None, None, Some(p)) => match frame.node {
+    let r = match (frame.reports, frame.imu, frame.gps, frame.positions) {
+        (Some(r), None, None, None) => ingest::reports(&state, r).await,
+        (None, Some(i), None, None) => ingest::imu(&state, i).await,
+        (None, None, Some(g), None) => ingest::gps(&state, g).await,
+        (None, None, None, Some(p)) => match frame.node {
             Some(node) => ingest::positions(&state, node, p).await,
             None => Err(ApiError::invalid(None, "node", "a positions frame must name its node", "invalid_value")),
         },
         _ => Err(ApiError::invalid(
             None,
             "reports",
-            "a frame must carry exactly one of reports, imu or positions",
+            "a frame must carry exactly one of reports, imu, gps or positions",
             "invalid_value",
         )),
     };

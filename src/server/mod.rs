@@ -145,6 +145,7 @@ pub fn app(state: AppState) -> Router {
     let ingest = Router::new()
         .route("/api/v1/reports", post(ingest::post_reports))
         .route("/api/v1/imu", post(ingest::post_imu))
+        .route("/api/v1/gps", post(ingest::post_gps))
         .route("/api/v1/nodes/{node}/positions", post(ingest::post_positions))
         .route("/api/v1/ingest", get(ingest_ws::handler))
         .route_layer(from_fn_with_state(a.clone(), auth::require_ingest));

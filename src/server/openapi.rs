@@ -20,6 +20,7 @@ use crate::server::auth::Role;
 pub const ROUTES: &[(&str, &str)] = &[
     ("POST", "/api/v1/reports"),
     ("POST", "/api/v1/imu"),
+    ("POST", "/api/v1/gps"),
     ("PUT", "/api/v1/nodes/{node}"),
     ("POST", "/api/v1/nodes/{node}/positions"),
     ("GET", "/api/v1/nodes"),
@@ -39,6 +40,7 @@ pub const ROUTES: &[(&str, &str)] = &[
 pub const ROUTE_ROLES: &[(&str, &str, Option<Role>)] = &[
     ("POST", "/api/v1/reports", Some(Role::Ingest)),
     ("POST", "/api/v1/imu", Some(Role::Ingest)),
+    ("POST", "/api/v1/gps", Some(Role::Ingest)),
     ("PUT", "/api/v1/nodes/{node}", Some(Role::Admin)),
     ("POST", "/api/v1/nodes/{node}/positions", Some(Role::Ingest)),
     ("GET", "/api/v1/nodes", Some(Role::Read)),

@@ -14,8 +14,8 @@
 //! continue; recomputed fixes the database already holds are ignored (`INSERT OR IGNORE`).
 
 use std::hash::{Hash, Hasher};
-use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tokio::sync::mpsc;
@@ -59,6 +59,41 @@ pub struct PipelineStats {
     pub fixes: AtomicU64,
     /// Per shard: milliseconds since the Unix epoch of its last activity.
     pub heartbeat_ms: Vec<AtomicU64>,
+    /// Per shard: its engine's node channel estimates, refreshed at most every
+    /// [`CHANNEL_PUBLISH_EVERY`] (each shard's UAVs calibrate the shard's copy of the node table).
+    pub channels: Vec<Mutex<Vec<ChannelOut>>>,
+}
+
+/// How often a shard publishes its node channel estimates for `GET /api/v1/nodes`.
+pub const CHANNEL_PUBLISH_EVERY: Duration = Duration::from_millis(500);
+
+/// A node's current channel estimate as `GET /api/v1/nodes` shows it (`channel_estimate`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ChannelOut {
+    #[serde(skip)]
+    pub node: String,
+    pub p0_dbm: f64,
+    pub p0_sigma_db: f64,
+    pub gamma: f64,
+    pub gamma_sigma: f64,
+    /// Reports that have updated it (0: the prior, declared or default).
+    pub reports: u64,
+}
+
+impl PipelineStats {
+    /// The estimate of `node` from the shard whose UAVs taught it most.
+    pub fn channel_of(&self, node: &str) -> Option<ChannelOut> {
+        let mut best: Option<ChannelOut> = None;
+        for shard in &self.channels {
+            let v = shard.lock().unwrap_or_else(PoisonError::into_inner);
+            if let Some(c) = v.iter().find(|c| c.node == node)
+                && best.as_ref().is_none_or(|b| c.reports > b.reports)
+            {
+                best = Some(c.clone());
+            }
+        }
+        best
+    }
 }
 
 impl PipelineStats {
@@ -99,6 +134,7 @@ impl Pipeline {
         let n = cfg.shards.max(1);
         let stats = Arc::new(PipelineStats {
             heartbeat_ms: (0..n).map(|_| AtomicU64::new(now_ms())).collect(),
+            channels: (0..n).map(|_| Mutex::new(Vec::new())).collect(),
             ..Default::default()
         });
         let mut txs = Vec::with_capacity(n);
@@ -142,6 +178,7 @@ impl Pipeline {
             match &it {
                 Item::Rssi(r) => per[shard_of(&r.uav, n)].push(it),
                 Item::Imu(s) => per[shard_of(&s.uav, n)].push(it),
+                Item::Gps(s) => per[shard_of(&s.uav, n)].push(it),
                 Item::NodePos(_) => {
                     for p in per.iter_mut() {
                         p.push(it.clone());
@@ -201,6 +238,7 @@ impl Shard {
         let mut fixes: Vec<Fix> = Vec::new();
         let mut last_input = Instant::now();
         let mut last = self.sched.stats;
+        let mut last_channels: Option<Instant> = None;
         while let Some(msg) = self.rx.blocking_recv() {
             self.stats.heartbeat_ms[self.i].store(now_ms(), Ordering::Relaxed);
             match msg {
@@ -235,6 +273,32 @@ impl Shard {
             if !fixes.is_empty() {
                 self.publish(&mut fixes);
             }
+            if last_channels.is_none_or(|t| t.elapsed() >= CHANNEL_PUBLISH_EVERY) {
+                last_channels = Some(Instant::now());
+                self.publish_channels();
+            }
+        }
+        self.publish_channels();
+    }
+
+    fn publish_channels(&self) {
+        let out: Vec<ChannelOut> = self
+            .sched
+            .engine()
+            .nodes()
+            .entries()
+            .iter()
+            .map(|e| ChannelOut {
+                node: e.name.clone(),
+                p0_dbm: e.estimate.theta.x,
+                p0_sigma_db: e.estimate.p0_sigma(),
+                gamma: e.estimate.theta.y,
+                gamma_sigma: e.estimate.gamma_sigma(),
+                reports: e.estimate.updates,
+            })
+            .collect();
+        if let Some(slot) = self.stats.channels.get(self.i) {
+            *slot.lock().unwrap_or_else(PoisonError::into_inner) = out;
         }
     }
 

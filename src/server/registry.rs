@@ -47,6 +47,10 @@ pub struct NodeOut {
     pub position_t: Option<f64>,
     pub last_heard_t: Option<f64>,
     pub reports_per_s: f64,
+    /// The engine's current estimate of the node's P0 and γ with their σ: the prior (declared,
+    /// or the documented defaults when not declared) until GPS periods calibrate it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub channel_estimate: Option<super::pipeline::ChannelOut>,
 }
 
 /// The item with the largest `t` of `positions` (the last of equal ones, as the database's
@@ -159,6 +163,7 @@ impl Registry {
                     position_t,
                     last_heard_t: s.last_heard_t,
                     reports_per_s: n as f64 / span,
+                    channel_estimate: None,
                 }
             })
             .collect()

@@ -23,13 +23,14 @@ use std::collections::{BinaryHeap, VecDeque};
 use nalgebra::Vector3;
 
 use crate::engine::{Engine, Fix, Input};
-use crate::model::{ImuSample, NodePosition, RssiReport};
+use crate::model::{GpsFix, ImuSample, NodePosition, RssiReport};
 
 /// One input of the engine, with names (interned when applied).
 #[derive(Debug, Clone, PartialEq)]
 pub enum Item {
     Rssi(RssiReport),
     Imu(ImuSample),
+    Gps(GpsFix),
     NodePos(NodePosition),
 }
 
@@ -38,6 +39,7 @@ impl Item {
         match self {
             Item::Rssi(r) => r.t,
             Item::Imu(s) => s.t,
+            Item::Gps(s) => s.t,
             Item::NodePos(p) => p.t,
         }
     }
@@ -57,12 +59,13 @@ struct Pending {
 
 const SEQ_BITS: u32 = 56;
 
-/// Tie order at equal times, as in `eval::replay`: node positions, IMU, RSSI.
+/// Tie order at equal times, as in `eval::replay`: node positions, IMU, GPS, RSSI.
 fn rank(item: &Item) -> u8 {
     match item {
         Item::NodePos(_) => 0,
         Item::Imu(_) => 1,
-        Item::Rssi(_) => 2,
+        Item::Gps(_) => 2,
+        Item::Rssi(_) => 3,
     }
 }
 
@@ -221,6 +224,10 @@ impl Scheduler {
             Item::Imu(s) => {
                 let uav = e.uav_ix(&s.uav);
                 Input::Imu { t: s.t, uav, vel: Vector3::new(s.vx, s.vy, s.vz), alt: s.alt }
+            }
+            Item::Gps(s) => {
+                let uav = e.uav_ix(&s.uav);
+                Input::Gps { t: s.t, uav, pos: Vector3::new(s.x, s.y, s.z) }
             }
             Item::NodePos(p) => {
                 let Some(node) = e.node_ix(&p.node) else {

@@ -33,9 +33,11 @@ pub async fn resume(
         return Ok(());
     }
     let raw = store.raw_rows(from, f64::INFINITY).await?;
-    let mut items: Vec<Item> = Vec::with_capacity(raw.rssi.len() + raw.imu.len() + raw.node_positions.len());
+    let mut items: Vec<Item> =
+        Vec::with_capacity(raw.rssi.len() + raw.imu.len() + raw.gps.len() + raw.node_positions.len());
     items.extend(raw.node_positions.into_iter().map(Item::NodePos));
     items.extend(raw.imu.into_iter().map(Item::Imu));
+    items.extend(raw.gps.into_iter().map(Item::Gps));
     items.extend(raw.rssi.into_iter().map(Item::Rssi));
     items.sort_by(|a, b| a.t().total_cmp(&b.t()));
     tracing::info!(inputs = items.len(), from, "resuming the engine from stored inputs");
@@ -78,6 +80,7 @@ pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, reg
                     items.extend(v.into_iter().map(Item::Rssi));
                 }
                 Batch::Imu(v) => items.extend(v.into_iter().map(Item::Imu)),
+                Batch::Gps(v) => items.extend(v.into_iter().map(Item::Gps)),
                 Batch::NodePositions(v) => items.extend(v.into_iter().map(Item::NodePos)),
             }
         }

@@ -11,7 +11,7 @@
 //!   and a typo would silently create one. UAVs are registered on first sight.
 
 use super::error::{ApiError, MAX_DETAILS, Problem, sentence};
-use crate::model::{ImuSample, NodePosition, NodeSpec, RssiReport};
+use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
 pub const MAX_ID_BYTES: usize = 64;
 pub const RSSI_MIN_DBM: f64 = -130.0;
@@ -121,6 +121,20 @@ pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), ApiError> {
         if let Some(a) = s.alt {
             p.finite(i, "alt", a);
         }
+    }
+    p.finish()
+}
+
+/// Validate GPS positions of UAVs.
+pub fn gps(items: &[GpsFix], rule: &TimeRule) -> Result<(), ApiError> {
+    let mut p = Problems::default();
+    for (i, s) in items.iter().enumerate() {
+        let i = Some(i);
+        p.time(i, s.t, rule);
+        p.id(i, "uav", &s.uav);
+        p.finite(i, "x", s.x);
+        p.finite(i, "y", s.y);
+        p.finite(i, "z", s.z);
     }
     p.finish()
 }

@@ -51,6 +51,7 @@ pub(super) mod sql {
 
     pub static RSSI: Chunks = LazyLock::new(|| build("INSERT INTO rssi (t, uav_id, node_id, rssi_dbm)", 4));
     pub static IMU: Chunks = LazyLock::new(|| build("INSERT INTO imu (t, uav_id, vx, vy, vz, alt)", 6));
+    pub static GPS: Chunks = LazyLock::new(|| build("INSERT INTO gps (t, uav_id, x, y, z)", 5));
     pub static NODE_POS: Chunks = LazyLock::new(|| build("INSERT INTO node_positions (t, node_id, x, y, z)", 5));
     pub static FIX: Chunks = LazyLock::new(|| {
         build("INSERT OR IGNORE INTO fixes (uav_id, t, x, y, z, sxx, syy, szz, sxy, sxz, syz, method, links, gdop)", 14)

@@ -5,13 +5,14 @@ use sqlx::Row;
 use sqlx::sqlite::{SqlitePool, SqliteRow};
 
 use super::{FixRecord, NodeRecord, StorageError, Store};
-use crate::model::{ImuSample, NodePosition, RssiReport};
+use crate::model::{GpsFix, ImuSample, NodePosition, RssiReport};
 
 /// The raw rows of a time range, each table in (t, commit) order.
 #[derive(Debug, Clone, Default)]
 pub struct RawRows {
     pub rssi: Vec<RssiReport>,
     pub imu: Vec<ImuSample>,
+    pub gps: Vec<GpsFix>,
     pub node_positions: Vec<NodePosition>,
 }
 
@@ -149,7 +150,24 @@ impl Store {
             },
         )
         .await?;
-        Ok(RawRows { rssi, imu, node_positions })
+        let gps = rows_between(
+            pool,
+            "SELECT g.t, u.name, g.x, g.y, g.z FROM gps g JOIN uavs u ON u.id = g.uav_id
+             WHERE g.t >= ? AND g.t <= ? ORDER BY g.t, g.rowid",
+            from,
+            to,
+            |r| {
+                Ok(GpsFix {
+                    t: r.try_get(0)?,
+                    uav: r.try_get(1)?,
+                    x: r.try_get(2)?,
+                    y: r.try_get(3)?,
+                    z: r.try_get(4)?,
+                })
+            },
+        )
+        .await?;
+        Ok(RawRows { rssi, imu, gps, node_positions })
     }
 
     /// Per node: the latest report time stored since `since` (for `last_heard_t` after restart).

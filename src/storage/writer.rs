@@ -21,7 +21,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::insert::{insert_chunked, sql};
 use super::{FixRecord, NodeRecord, StorageError, Store};
-use crate::model::{ImuSample, NodePosition, NodeSpec, RssiReport};
+use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
 /// Most rows gathered into one transaction.
 pub const MAX_GROUP_ROWS: usize = 200_000;
@@ -33,6 +33,7 @@ pub const RETAIN_STEP_ROWS: i64 = 50_000;
 pub enum Batch {
     Reports(Vec<RssiReport>),
     Imu(Vec<ImuSample>),
+    Gps(Vec<GpsFix>),
     NodePositions(Vec<NodePosition>),
     Node(NodeSpec),
 }
@@ -43,6 +44,7 @@ impl Batch {
         match self {
             Batch::Reports(v) => v.len(),
             Batch::Imu(v) => v.len(),
+            Batch::Gps(v) => v.len(),
             Batch::NodePositions(v) => v.len(),
             Batch::Node(_) => 1,
         }
@@ -247,6 +249,7 @@ impl Writer {
         let mut rssi = Vec::new();
         let mut imu = Vec::new();
         let mut pos = Vec::new();
+        let mut gps = Vec::new();
         for b in batches {
             match b {
                 Batch::Node(spec) => {
@@ -285,6 +288,12 @@ impl Writer {
                         imu.push((s.t, u, s.vx, s.vy, s.vz, s.alt));
                     }
                 }
+                Batch::Gps(v) => {
+                    for s in v {
+                        let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, &s.uav).await?;
+                        gps.push((s.t, u, s.x, s.y, s.z));
+                    }
+                }
                 Batch::NodePositions(v) => {
                     for p in v {
                         pos.push((p.t, node_id(&self.node_ids, &new_nodes, &p.node)?, p.x, p.y, p.z));
@@ -297,6 +306,7 @@ impl Writer {
             .await?;
         insert_chunked(&mut tx, &sql::NODE_POS, &pos, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4))
             .await?;
+        insert_chunked(&mut tx, &sql::GPS, &gps, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4)).await?;
         tx.commit().await?;
         self.uav_ids.extend(new_uavs);
         self.node_ids.extend(new_nodes);

@@ -57,6 +57,9 @@ pub struct Trace {
     pub rssi: Vec<RssiRow>,
     pub imu: Vec<ImuRow>,
     pub truth: Vec<PosRow>,
+    /// `gps.csv`: trusted positions of UAVs while their GPS worked (same columns as truth.csv),
+    /// pushed to the filters as GPS; what `export` writes for `POST /api/v1/gps`.
+    pub gps: Vec<PosRow>,
     /// `trace.json`, or `null`.
     pub meta: serde_json::Value,
 }

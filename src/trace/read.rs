@@ -220,9 +220,13 @@ pub fn load(dir: &Path) -> Result<Trace, TraceError> {
         Some(f) => read_truth(&f.table()?, &mut uav_ix)?,
         None => Vec::new(),
     };
+    let gps = match CsvFile::open(dir, "gps.csv", false)? {
+        Some(f) => read_truth(&f.table()?, &mut uav_ix)?,
+        None => Vec::new(),
+    };
     let meta = read_meta(dir)?;
 
-    Ok(Trace { dir: dir.to_path_buf(), nodes, uavs, node_track, rssi, imu, truth, meta })
+    Ok(Trace { dir: dir.to_path_buf(), nodes, uavs, node_track, rssi, imu, truth, gps, meta })
 }
 
 fn missing(dir: &Path, name: &str) -> TraceError {

@@ -255,5 +255,15 @@ pub fn simulate(cfg: &SimConfig) -> Result<Trace, SimError> {
         "version": env!("CARGO_PKG_VERSION"),
         "config": cfg,
     });
-    Ok(Trace { dir: Default::default(), nodes: layout.specs, uavs, node_track, rssi, imu, truth, meta })
+    Ok(Trace {
+        dir: Default::default(),
+        nodes: layout.specs,
+        uavs,
+        node_track,
+        rssi,
+        imu,
+        truth,
+        gps: Vec::new(),
+        meta,
+    })
 }

@@ -71,11 +71,13 @@ pub fn write(dir: &Path, trace: &Trace) -> Result<(), TraceError> {
         save(dir, file, &out)?;
     }
 
-    if !trace.truth.is_empty() {
-        let file = "truth.csv";
-        out = String::with_capacity(48 * trace.truth.len() + 32);
+    for (file, rows) in [("truth.csv", &trace.truth), ("gps.csv", &trace.gps)] {
+        if rows.is_empty() {
+            continue;
+        }
+        out = String::with_capacity(48 * rows.len() + 32);
         out.push_str("t,uav,x,y,z\n");
-        for (k, r) in trace.truth.iter().enumerate() {
+        for (k, r) in rows.iter().enumerate() {
             let u = uav(r.id).ok_or_else(|| bad_ix(dir, file, k, "uav"))?;
             writeln!(out, "{},{u},{},{},{}", r.t, r.pos[0], r.pos[1], r.pos[2]).ok();
         }

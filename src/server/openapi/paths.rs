@@ -109,6 +109,8 @@ pub(super) fn paths() -> Value {
             json!({ "description": "Ingest RSSI reports; all or nothing; answered after the commit.", "requestBody": json_body("ReportBatch") })) },
         "/api/v1/imu": { "post": op("POST", "/api/v1/imu", "postImu", "Ingest a batch of IMU samples",
             accepted(), &batch_errors, json!({ "requestBody": json_body("ImuBatch") })) },
+        "/api/v1/gps": { "post": op("POST", "/api/v1/gps", "postGps", "Ingest a batch of GPS positions of UAVs",
+            accepted(), &batch_errors, json!({ "description": "Trusted positions while a UAV's GPS works: position measurements for the default filter, and the reference against which it calibrates each node's P0 and γ.", "requestBody": json_body("GpsBatch") })) },
         "/api/v1/nodes": { "get": op("GET", "/api/v1/nodes", "getNodes", "List the reference nodes with their status",
             ("200", ok_json("Every node.", json!({ "type": "array", "items": schema_ref("Node") }))), &[], json!({})) },
         "/api/v1/nodes/{node}": { "put": op("PUT", "/api/v1/nodes/{node}", "putNode", "Declare or change a reference node",

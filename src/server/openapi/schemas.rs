@@ -70,6 +70,18 @@ pub(super) fn schemas() -> Value {
                 "alt": nullable_num("Barometric altitude in the ENU frame, m; null when unknown."),
             },
         },
+        "GpsFix": {
+            "type": "object", "required": ["t", "uav", "x", "y", "z"],
+            "description": "A trusted position of the UAV while its GPS works (ENU, m): the default filter calibrates the nodes' P0 and γ from the reports heard meanwhile.",
+            "properties": {
+                "t": num(T), "uav": id("UAV id."),
+                "x": num("East, m."), "y": num("North, m."), "z": num("Up, m."),
+            },
+        },
+        "GpsBatch": {
+            "type": "object", "required": ["gps"],
+            "properties": { "gps": { "type": "array", "items": { "$ref": "#/components/schemas/GpsFix" } } },
+        },
         "ImuBatch": {
             "type": "object", "required": ["imu"],
             "properties": { "imu": { "type": "array", "items": { "$ref": "#/components/schemas/ImuSample" } } },
@@ -94,6 +106,16 @@ pub(super) fn schemas() -> Value {
                 "position_t": num("Moving nodes only (absent otherwise): time of the position in x, y, z."),
                 "last_heard_t": nullable_num("Time of the last report heard from this node; null if never."),
                 "reports_per_s": nullable_num("Reports per second over the last 10 s."),
+                "channel_estimate": {
+                    "type": "object",
+                    "description": "The default filter's current estimate of the node's channel: the prior (declared values, or the defaults with wide σ) until GPS periods calibrate it.",
+                    "required": ["p0_dbm", "p0_sigma_db", "gamma", "gamma_sigma", "reports"],
+                    "properties": {
+                        "p0_dbm": num("Estimated RSS at 1 m, dBm."), "p0_sigma_db": num("Its standard deviation, dB."),
+                        "gamma": num("Estimated path-loss exponent."), "gamma_sigma": num("Its standard deviation."),
+                        "reports": { "type": "integer", "minimum": 0, "description": "Reports that have updated the estimate." },
+                    },
+                },
             },
         },
         "NodePosition": {

@@ -1,0 +1,117 @@
+//! Self-calibration of the default filter: nodes declared without P0 and γ, a GPS period at the
+//! start of the flight. The shared node estimates must land on the simulated truth within their
+//! own stated uncertainty, a `gps.csv` in the trace must do what `--calibrate-seconds` does, and
+//! the filter must beat the one that trusts the defaults.
+
+use swarmloc::engine::{EngineConfig, MethodKind};
+use swarmloc::estimation::channel::Channel;
+use swarmloc::eval::{self, EvalOptions};
+use swarmloc::trace::simulate::{SimConfig, simulate};
+
+fn config(seed: u64, calibrated: bool) -> SimConfig {
+    SimConfig {
+        seed,
+        calibrated,
+        p0_spread_db: 1.5,
+        gamma: 2.5,
+        gamma_spread: 0.25,
+        duration_s: 90.0,
+        ..SimConfig::default()
+    }
+}
+
+fn tight(calibrate_seconds: f64, engine: EngineConfig) -> EvalOptions {
+    EvalOptions {
+        methods: vec![MethodKind::Tight],
+        engine,
+        calibrate_seconds,
+        threads: Some(1),
+        ..EvalOptions::default()
+    }
+}
+
+#[test]
+fn gps_period_calibrates_every_node_within_its_sigma() {
+    let mut misses = 0;
+    let mut checked = 0;
+    for seed in [3u64, 4] {
+        let truth = simulate(&config(seed, true)).unwrap();
+        let trace = simulate(&config(seed, false)).unwrap();
+        assert!(trace.nodes.iter().all(|n| n.p0_dbm.is_none() && n.gamma.is_none()));
+        let ev = eval::evaluate(&trace, &tight(45.0, EngineConfig::default()), &|_| {}).unwrap();
+        let channels = &ev.methods[0].scores.channels;
+        for (spec, est) in truth.nodes.iter().zip(channels) {
+            assert_eq!(spec.node, est.node);
+            assert!(est.updates > 100, "{}: only {} calibration reports", est.node, est.updates);
+            let true_ch = Channel::new(spec.p0_dbm.unwrap(), spec.gamma.unwrap());
+            let got = Channel::new(est.p0_dbm, est.gamma);
+            // The prior was −40 dBm / 2.0 with σ 10 dB / 0.6: the GPS period must have taught
+            // (P0 and γ trade off along the flown ranges, so each alone stays wide while the
+            // mean RSS over those ranges is pinned, below).
+            assert!(est.p0_sigma_db < 8.0 && est.gamma_sigma < 0.45, "{est:?}");
+            // The mean RSS within 3 of its own σ at every range: the estimate is as good as it
+            // says (P0 and γ trade off, so the σ is smallest over the ranges flown).
+            for d in [10.0, 20.0, 60.0, 100.0, 150.0] {
+                let e = (got.rssi(d) - true_ch.rssi(d)).abs();
+                let s = est.rssi_sigma(d);
+                assert!(
+                    e < 3.0 * s,
+                    "{}: mean RSS at {d} m off by {e:.2} dB, σ {s:.2} ({est:?}, {true_ch:?})",
+                    est.node
+                );
+            }
+            // P0 itself within 3 of its own σ (γ and P0 trade off along the flown ranges).
+            checked += 1;
+            if (est.p0_dbm - true_ch.p0_dbm).abs() > 3.0 * est.p0_sigma_db {
+                misses += 1;
+            }
+        }
+    }
+    assert!(misses <= 1, "{misses} of {checked} nodes outside 3σ");
+}
+
+#[test]
+fn a_gps_file_calibrates_as_the_gps_period_does() {
+    let mut trace = simulate(&config(5, false)).unwrap();
+    // The first 45 s of truth as gps.csv rows (what `export` writes for POST /api/v1/gps).
+    // The stream starts at the earliest row of any file (as `--calibrate-seconds` counts).
+    let t0 = trace
+        .rssi
+        .iter()
+        .map(|r| r.t)
+        .chain(trace.imu.iter().map(|r| r.t))
+        .chain(trace.truth.iter().map(|r| r.t))
+        .fold(f64::INFINITY, f64::min);
+    trace.gps = trace.truth.iter().filter(|r| r.t < t0 + 45.0).copied().collect();
+    let ev = eval::evaluate(&trace, &tight(0.0, EngineConfig::default()), &|_| {}).unwrap();
+    let from_file = &ev.methods[0].scores.channels;
+    trace.gps.clear();
+    let ev = eval::evaluate(&trace, &tight(45.0, EngineConfig::default()), &|_| {}).unwrap();
+    let from_truth = &ev.methods[0].scores.channels;
+    assert_eq!(from_file, from_truth);
+    assert!(from_file.iter().all(|c| c.updates > 100));
+}
+
+#[test]
+fn self_calibration_beats_trusting_the_defaults() {
+    let mut better = 0;
+    for seed in [6u64, 7] {
+        let trace = simulate(&config(seed, false)).unwrap();
+        let p80 = |engine: EngineConfig| {
+            let ev = eval::evaluate(&trace, &tight(45.0, engine), &|_| {}).unwrap();
+            ev.methods[0].scores.position.p80_m.unwrap()
+        };
+        let on = p80(EngineConfig::default());
+        // The old behaviour: the defaults taken as exact, nothing learned.
+        let mut off = EngineConfig::default();
+        off.tight.self_calibrate = false;
+        off.channel.unknown_p0_sigma_db = 1e-3;
+        off.channel.unknown_gamma_sigma = 1e-4;
+        let off = p80(off);
+        eprintln!("seed {seed}: self-calibrated p80 {on:.2} m, defaults trusted {off:.2} m");
+        if on < 0.8 * off {
+            better += 1;
+        }
+    }
+    assert_eq!(better, 2, "self-calibration must beat trusted defaults by 20 % on both seeds");
+}
