@@ -106,10 +106,9 @@ pub struct TightParams {
     pub self_calibrate: bool,
     /// Keep updating the node estimates after the GPS period, from the filter's own position
     /// (with its covariance in the report's variance). Default off: measured (README, "Self-
-    /// calibration"), it drifts on the real indoor traces (danis-static position p80 5.09 → 10.77 m,
-    /// kolakowski-robot-calibration 5.35 → 12.24 m) where the tag has no IMU and its position is
-    /// solved from the very channel it would calibrate — the circularity the paper's eq. 24–29
-    /// leave open — and it helped by under 25 % on only some of the simulated tuning flights.
+    /// calibration"), it runs away on the real indoor traces without IMU, whose positions come from
+    /// the very channel it would calibrate (kolakowski-robot-calibration, 20 s GPS, undeclared
+    /// channel: position p80 9.95 → 40.68 m), and gained on only one of two simulated tuning flights.
     pub self_calibrate_after_gps: bool,
     /// Factor on the variance of a report used for the channel after the GPS period (≥ 1: the
     /// position it is measured from was itself solved with the same channel). Default 10.
