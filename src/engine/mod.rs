@@ -191,17 +191,45 @@ pub struct Engine {
     uav_names: Vec<String>,
     uav_index: HashMap<String, UavIx>,
     uavs: Vec<Box<dyn UavFilter>>,
+    /// Channel evidence applied here, kept for other engines when [`Engine::share_channel_obs`]
+    /// is on (the server's shards share their node estimates this way).
+    shared_obs: Option<Vec<ChannelObs>>,
 }
 
 impl Engine {
     /// Build an engine over the given nodes.
     pub fn new(config: EngineConfig, nodes: &[NodeSpec]) -> Result<Self, EngineError> {
         let table = NodeTable::new(nodes, &config)?;
-        Ok(Self { config, nodes: table, uav_names: Vec::new(), uav_index: HashMap::new(), uavs: Vec::new() })
+        Ok(Self {
+            config,
+            nodes: table,
+            uav_names: Vec::new(),
+            uav_index: HashMap::new(),
+            uavs: Vec::new(),
+            shared_obs: None,
+        })
     }
 
     pub fn config(&self) -> &EngineConfig {
         &self.config
+    }
+
+    /// Keep every piece of channel evidence this engine applies, for [`Engine::take_shared_obs`]:
+    /// several engines over the same nodes (the server's shards) then calibrate one another.
+    pub fn share_channel_obs(&mut self) {
+        self.shared_obs.get_or_insert_with(Vec::new);
+    }
+
+    /// The channel evidence applied since the last call (empty unless sharing is on).
+    pub fn take_shared_obs(&mut self) -> Vec<ChannelObs> {
+        self.shared_obs.as_mut().map(std::mem::take).unwrap_or_default()
+    }
+
+    /// Apply channel evidence that another engine's UAVs produced.
+    pub fn apply_foreign_obs(&mut self, obs: &[ChannelObs]) {
+        for o in obs {
+            self.nodes.apply_channel_obs(o);
+        }
     }
 
     pub fn nodes(&self) -> &NodeTable {
@@ -248,6 +276,9 @@ impl Engine {
                 let est = f.on_rssi(&self.nodes, t, node, rssi_dbm);
                 if let Some(obs) = f.take_channel_obs() {
                     self.nodes.apply_channel_obs(&obs);
+                    if let Some(v) = self.shared_obs.as_mut() {
+                        v.push(obs);
+                    }
                 }
                 Ok(est)
             }

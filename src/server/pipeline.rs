@@ -3,8 +3,11 @@
 //! Each shard is a std thread owning a [`Scheduler`] (reorder window + fix grid, see
 //! `schedule.rs`) over its own [`Engine`]. A UAV's reports and IMU samples go to shard
 //! `hash(uav) mod N`; node declarations and node positions go to every shard, so each engine
-//! has the full node table. UAV filters are independent of each other, so a UAV's fixes do not
-//! depend on which shard or how many shards run it. The math never runs on the async runtime:
+//! has the full node table. UAV filters are independent of each other except through the nodes'
+//! channel estimates (`tight` self-calibration): the evidence a shard's UAVs produce during GPS
+//! periods is handed to every other shard (applied when that shard takes its next message), so
+//! every UAV calibrates the nodes for all; without GPS input a UAV's fixes do not depend on which
+//! shard or how many shards run it. The math never runs on the async runtime:
 //! the dispatcher only moves batches into bounded channels (back-pressure reaches ingestion).
 //!
 //! Fixes are stored through the writer's [`FixSink`] and published on the [`LiveHub`].
@@ -23,7 +26,7 @@ use tokio::sync::mpsc;
 use super::live::LiveHub;
 use super::metrics::Metrics;
 use super::schedule::{Item, Scheduler};
-use crate::engine::{Engine, EngineConfig, EngineError, Fix};
+use crate::engine::{ChannelObs, Engine, EngineConfig, EngineError, Fix};
 use crate::model::NodeSpec;
 use crate::storage::FixRecord;
 use crate::storage::writer::FixSink;
@@ -139,8 +142,17 @@ impl Pipeline {
         });
         let mut txs = Vec::with_capacity(n);
         let mut threads = Vec::with_capacity(n);
+        // Channel evidence (GPS-period reports) crosses shards, so every UAV calibrates the
+        // nodes for every other: one unbounded queue per shard, fed by all the others.
+        let (obs_txs, mut obs_rxs): (Vec<_>, Vec<_>) =
+            (0..n).map(|_| std::sync::mpsc::channel::<Vec<ChannelObs>>()).map(|(t, r)| (t, Some(r))).unzip();
         for i in 0..n {
-            let engine = Engine::new(cfg.engine.clone(), nodes)?;
+            let mut engine = Engine::new(cfg.engine.clone(), nodes)?;
+            if n > 1 {
+                engine.share_channel_obs();
+            }
+            let peers: Vec<_> = obs_txs.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, t)| t.clone()).collect();
+            let obs_rx = obs_rxs[i].take();
             let sched = Scheduler::new(engine, cfg.reorder_window_s, cfg.fix_rate_hz);
             let (tx, rx) = mpsc::channel(SHARD_QUEUE);
             let shard = Shard {
@@ -152,6 +164,8 @@ impl Pipeline {
                 metrics: metrics.clone(),
                 stats: stats.clone(),
                 idle: cfg.idle_flush,
+                peers,
+                obs_rx,
             };
             let handle = std::thread::Builder::new()
                 .name(format!("engine-{i}"))
@@ -231,9 +245,28 @@ struct Shard {
     metrics: Metrics,
     stats: Arc<PipelineStats>,
     idle: Duration,
+    /// Queues of the other shards for this shard's channel evidence, and this shard's own.
+    peers: Vec<std::sync::mpsc::Sender<Vec<ChannelObs>>>,
+    obs_rx: Option<std::sync::mpsc::Receiver<Vec<ChannelObs>>>,
 }
 
 impl Shard {
+    /// Apply the other shards' channel evidence, and hand them this shard's.
+    fn exchange_channel_obs(&mut self) {
+        if let Some(rx) = &self.obs_rx {
+            while let Ok(v) = rx.try_recv() {
+                self.sched.engine_mut().apply_foreign_obs(&v);
+            }
+        }
+        let mine = self.sched.engine_mut().take_shared_obs();
+        if !mine.is_empty() {
+            for p in &self.peers {
+                // A peer that has stopped (shutdown) no longer needs it.
+                let _ = p.send(mine.clone());
+            }
+        }
+    }
+
     fn run(mut self) {
         let mut fixes: Vec<Fix> = Vec::new();
         let mut last_input = Instant::now();
@@ -241,6 +274,7 @@ impl Shard {
         let mut last_channels: Option<Instant> = None;
         while let Some(msg) = self.rx.blocking_recv() {
             self.stats.heartbeat_ms[self.i].store(now_ms(), Ordering::Relaxed);
+            self.exchange_channel_obs();
             match msg {
                 ShardMsg::Node(spec) => {
                     if let Err(e) = self.sched.engine_mut().upsert_node(&spec) {
