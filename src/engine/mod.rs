@@ -8,6 +8,7 @@
 //! [`UavIx`] the first time they are seen. The hot path works on indices only.
 
 pub mod method;
+pub mod node_links;
 pub mod nodes;
 pub mod range;
 pub mod tight;
@@ -194,6 +195,9 @@ pub struct Engine {
     /// Channel evidence applied here, kept for other engines when [`Engine::share_channel_obs`]
     /// is on (the server's shards share their node estimates this way).
     shared_obs: Option<Vec<ChannelObs>>,
+    /// Per UAV index: the node of that name, when the "UAV" is a reference node heard by others.
+    link_tx: Vec<Option<NodeIx>>,
+    node_links: node_links::NodeLinks,
 }
 
 impl Engine {
@@ -207,6 +211,8 @@ impl Engine {
             uav_index: HashMap::new(),
             uavs: Vec::new(),
             shared_obs: None,
+            link_tx: Vec::new(),
+            node_links: node_links::NodeLinks::default(),
         })
     }
 
@@ -238,7 +244,11 @@ impl Engine {
 
     /// Add or replace a node (server: `PUT /api/v1/nodes/{node}`); returns its index.
     pub fn upsert_node(&mut self, spec: &NodeSpec) -> Result<NodeIx, EngineError> {
-        self.nodes.upsert(spec, &self.config)
+        let ix = self.nodes.upsert(spec, &self.config)?;
+        if let Some(&u) = self.uav_index.get(&spec.node) {
+            self.link_tx[u as usize] = Some(ix);
+        }
+        Ok(ix)
     }
 
     pub fn node_ix(&self, name: &str) -> Option<NodeIx> {
@@ -254,6 +264,7 @@ impl Engine {
         self.uav_names.push(name.to_owned());
         self.uav_index.insert(name.to_owned(), ix);
         self.uavs.push(method::new_filter(&self.config, ix));
+        self.link_tx.push(self.nodes.index(name));
         ix
     }
 
@@ -273,6 +284,17 @@ impl Engine {
                     return Err(EngineError::UnknownNode(node));
                 }
                 let f = self.uavs.get_mut(uav as usize).ok_or(EngineError::UnknownUav(uav))?;
+                if let Some(tx) = self.link_tx[uav as usize] {
+                    // A node heard by a node: channel evidence only (`node_links`).
+                    let noise = self.config.noise;
+                    if let Some(obs) = self.node_links.on_report(&self.nodes, &noise, t, tx, node, rssi_dbm) {
+                        self.nodes.apply_channel_obs(&obs);
+                        if let Some(v) = self.shared_obs.as_mut() {
+                            v.push(obs);
+                        }
+                    }
+                    return Ok(None);
+                }
                 let est = f.on_rssi(&self.nodes, t, node, rssi_dbm);
                 if let Some(obs) = f.take_channel_obs() {
                     self.nodes.apply_channel_obs(&obs);
@@ -301,6 +323,9 @@ impl Engine {
 
     /// The fix of `uav` at time `t` from everything pushed so far.
     pub fn fix(&mut self, uav: UavIx, t: f64) -> Result<Fix, NoFix> {
+        if self.link_tx.get(uav as usize).is_some_and(Option::is_some) {
+            return Err(NoFix::Unavailable("a reference node: its reports calibrate the channel"));
+        }
         match self.uavs.get_mut(uav as usize) {
             Some(f) => f.fix(&self.nodes, t),
             None => Err(NoFix::NotInitialised),
