@@ -144,15 +144,14 @@ impl Pipeline {
         let mut threads = Vec::with_capacity(n);
         // Channel evidence (GPS-period reports) crosses shards, so every UAV calibrates the
         // nodes for every other: one unbounded queue per shard, fed by all the others.
-        let (obs_txs, mut obs_rxs): (Vec<_>, Vec<_>) =
-            (0..n).map(|_| std::sync::mpsc::channel::<Vec<ChannelObs>>()).map(|(t, r)| (t, Some(r))).unzip();
-        for i in 0..n {
+        let (obs_txs, obs_rxs): (Vec<_>, Vec<_>) =
+            (0..n).map(|_| std::sync::mpsc::channel::<Vec<ChannelObs>>()).unzip();
+        for (i, obs_rx) in obs_rxs.into_iter().enumerate() {
             let mut engine = Engine::new(cfg.engine.clone(), nodes)?;
             if n > 1 {
                 engine.share_channel_obs();
             }
             let peers: Vec<_> = obs_txs.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, t)| t.clone()).collect();
-            let obs_rx = obs_rxs[i].take();
             let sched = Scheduler::new(engine, cfg.reorder_window_s, cfg.fix_rate_hz);
             let (tx, rx) = mpsc::channel(SHARD_QUEUE);
             let shard = Shard {
@@ -165,7 +164,7 @@ impl Pipeline {
                 stats: stats.clone(),
                 idle: cfg.idle_flush,
                 peers,
-                obs_rx,
+                obs_rx: Some(obs_rx),
             };
             let handle = std::thread::Builder::new()
                 .name(format!("engine-{i}"))
