@@ -349,7 +349,8 @@ impl UavFilter for TightUav {
             let delta = (ch.p0_dbm - old.p0_dbm) - 10.0 * (ch.gamma - old.gamma) * d.log10();
             f.shift_link_bias(slot, delta);
         }
-        f.set_link_extra_variance(slot, est.rssi_variance(d), fresh_slot);
+        let drift = 10.0 * self.params.gamma_drift_sigma * d.log10().max(0.0);
+        f.set_link_extra_variance(slot, est.rssi_variance(d) + drift * drift, fresh_slot);
         self.slots[slot].used = Some(ch);
         // Evidence for the node's channel from this report at the prior position (before the
         // report moved it): white noise, correlated shadowing and the position's uncertainty.
