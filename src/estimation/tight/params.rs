@@ -108,7 +108,7 @@ pub struct TightParams {
     /// (with its covariance in the report's variance). Default off: measured (README, "Self-
     /// calibration"), it runs away on the real indoor traces without IMU, whose positions come from
     /// the very channel it would calibrate (kolakowski-robot-calibration, 20 s GPS, undeclared
-    /// channel: position p80 9.98 → 51.63 m), and it gained nothing on the simulated tuning flights.
+    /// channel: position p80 9.95 → 40.68 m), and gained on only one of two simulated tuning flights.
     pub self_calibrate_after_gps: bool,
     /// Factor on the variance of a report used for the channel after the GPS period (≥ 1: the
     /// position it is measured from was itself solved with the same channel). Default 10.
@@ -116,11 +116,11 @@ pub struct TightParams {
     /// Stationary σ of a per-link drift of the path-loss exponent (the paper's section 5.3: γ
     /// changes with the geometry under the link), carried in the link bias as the RSS variance
     /// `(10·σ·log10 d)²` it causes at the link's range, with the shadowing's correlation time.
-    /// Default 0.1, chosen on tuning flights only (`simulate` seeds 11, 12, swarm and paper presets,
-    /// and the two calibration traces; position p80 / mean NEES): swarm 13.18 / 4.22 and
-    /// 12.94 / 3.18 m at 0 → 13.22 / 3.19 and 11.20 / 1.94 m at 0.1; paper 5.85 / 5.01 and
-    /// 6.87 / 6.51 → 5.76 / 3.50 and 6.59 / 5.60; with γ drifting by 0.15 coverage95 0.59 / 0.77
-    /// → 0.76 / 0.94; the calibration traces unchanged within 1 %.
+    /// Default 0. Measured at 0.1 (grid of README "The scenario grid", and tuning flights): with γ
+    /// drifting by 0.15, coverage95 0.73 → 0.80; elsewhere the covariance becomes conservative
+    /// (coverage95 0.98–1.00, NEES 1.4–2.0) and on the in-test simulator, which has no drift, the
+    /// filter got worse (a noiseless flight's p95 0.91 → 4.44 m, NEES 4.62 → 9.61 with a biased IMU):
+    /// set it from knowledge of the site, not by default.
     pub gamma_drift_sigma: f64,
 }
 
@@ -155,7 +155,7 @@ impl Default for TightParams {
             self_calibrate: true,
             self_calibrate_after_gps: false,
             self_calibrate_deweight: 10.0,
-            gamma_drift_sigma: 0.1,
+            gamma_drift_sigma: 0.0,
         }
     }
 }
