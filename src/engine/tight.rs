@@ -345,12 +345,15 @@ impl UavFilter for TightUav {
         let diff = prior_pos - pos;
         let d = diff.norm().max(self.params.min_distance_m);
         let fresh_slot = s.used.is_none();
-        if let Some(old) = s.used {
-            let delta = (ch.p0_dbm - old.p0_dbm) - 10.0 * (ch.gamma - old.gamma) * d.log10();
+        let lg = d.log10();
+        if let Some(old) = s.used
+            && old != ch
+        {
+            let delta = (ch.p0_dbm - old.p0_dbm) - 10.0 * (ch.gamma - old.gamma) * lg;
             f.shift_link_bias(slot, delta);
         }
-        let drift = 10.0 * self.params.gamma_drift_sigma * d.log10().max(0.0);
-        f.set_link_extra_variance(slot, est.rssi_variance(d) + drift * drift, fresh_slot);
+        let drift = 10.0 * self.params.gamma_drift_sigma * lg.max(0.0);
+        f.set_link_extra_variance(slot, est.rssi_variance_at_log(lg) + drift * drift, fresh_slot);
         self.slots[slot].used = Some(ch);
         // Evidence for the node's channel from this report at the prior position (before the
         // report moved it): white noise, correlated shadowing and the position's uncertainty.

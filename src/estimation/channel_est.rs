@@ -150,8 +150,13 @@ impl ChannelEstimate {
 
     /// Variance of the mean RSS at distance `d` due to the uncertainty of θ: `h Σ hᵀ`.
     pub fn rssi_variance(&self, d: f64) -> f64 {
-        let h = Vector2::new(1.0, -10.0 * d.max(MIN_DISTANCE_M).log10());
-        (h.transpose() * self.cov * h)[0].max(0.0)
+        self.rssi_variance_at_log(d.max(MIN_DISTANCE_M).log10())
+    }
+
+    /// [`Self::rssi_variance`] at `lg = log10 d` (the caller's logarithm, on the hot path).
+    pub fn rssi_variance_at_log(&self, lg: f64) -> f64 {
+        let l = -10.0 * lg;
+        (self.cov[(0, 0)] + 2.0 * l * self.cov[(0, 1)] + l * l * self.cov[(1, 1)]).max(0.0)
     }
 
     /// Walk to time `t` (no-op for an earlier `t`): `Σ += q·Δ` per parameter, each variance capped
