@@ -116,3 +116,27 @@ fn options_come_from_the_config_file_and_the_environment() {
     common::assert_shape(&v, &[MethodKind::EkfWhite]);
     assert_eq!(v["fix_rate_hz"], 2.0);
 }
+
+#[test]
+fn filter_json_options_name_a_mistyped_field_and_change_the_result() {
+    let track = common::data("danis-straight-01");
+    let run = |extra: &[&str]| {
+        let mut args = vec![os("evaluate"), os(&track), os("--methods"), os("tight"), os("--json")];
+        args.extend(extra.iter().map(os));
+        Command::new(env!("CARGO_BIN_EXE_swarmloc")).args(&args).output().unwrap()
+    };
+    let bad = run(&["--tight", r#"{"self_calibrat": false}"#]);
+    assert!(!bad.status.success());
+    let err = String::from_utf8_lossy(&bad.stderr);
+    assert!(err.contains("unknown field `self_calibrat`") && err.contains("self_calibrate"), "{err}");
+    let bad = run(&["--channel-prior", r#"{"unknown_p0_sigma_db": -1}"#]);
+    assert!(!bad.status.success());
+    assert!(String::from_utf8_lossy(&bad.stderr).contains("unknown_p0_sigma_db"));
+    // A real change of a field changes the fixes.
+    let p80 = |out: &Output| {
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        v["methods"]["tight"]["position"]["p80_m"].as_f64().unwrap()
+    };
+    assert_ne!(p80(&run(&[])), p80(&run(&["--tight", r#"{"accel_psd_h": 4.0}"#])));
+}

@@ -113,13 +113,7 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     }
     let methods = if args.methods.is_empty() { MethodKind::ALL.to_vec() } else { args.methods.clone() };
     let mut engine = EngineConfig { gamma: args.gamma, noise, ..EngineConfig::default() };
-    if let Some(json) = &args.tight {
-        engine.tight = serde_json::from_str(json).with_context(|| format!("--tight {json}"))?;
-    }
-    if let Some(json) = &args.channel_prior {
-        engine.channel = serde_json::from_str(json).with_context(|| format!("--channel-prior {json}"))?;
-        engine.channel.validate().map_err(anyhow::Error::msg)?;
-    }
+    super::serve::apply_filter_json(&mut engine, args.tight.as_deref(), args.channel_prior.as_deref())?;
     let opts = EvalOptions {
         methods,
         engine,

@@ -5,6 +5,7 @@
 use std::net::SocketAddr;
 use std::path::PathBuf;
 
+use anyhow::Context as _;
 use clap::Args;
 
 use crate::engine::{EngineConfig, GammaMode, MethodKind};
@@ -141,10 +142,41 @@ pub struct EngineArgs {
     /// γ assumed for a node without calibration.
     #[arg(long, env = "SWARMLOC_DEFAULT_GAMMA", default_value_t = EngineConfig::default().default_gamma)]
     pub default_gamma: f64,
+    /// Tuning of the `tight` filter as a JSON object of `TightParams` fields, the others at their
+    /// defaults, e.g. `{"self_calibrate": false}` (README "Self-calibration").
+    #[arg(long, env = "SWARMLOC_TIGHT", value_name = "JSON")]
+    pub tight: Option<String>,
+    /// Priors and drift of the node channel estimates as a JSON object of `ChannelPrior` fields,
+    /// e.g. `{"unknown_p0_sigma_db": 6}`.
+    #[arg(long, env = "SWARMLOC_CHANNEL_PRIOR", value_name = "JSON")]
+    pub channel_prior: Option<String>,
+}
+
+/// Apply `--tight` and `--channel-prior` (JSON objects; unknown fields are errors that name them)
+/// to `config`: shared by `serve` and `evaluate`.
+pub fn apply_filter_json(
+    config: &mut EngineConfig,
+    tight: Option<&str>,
+    channel_prior: Option<&str>,
+) -> anyhow::Result<()> {
+    if let Some(json) = tight {
+        config.tight = serde_json::from_str(json).with_context(|| format!("--tight {json}"))?;
+    }
+    if let Some(json) = channel_prior {
+        config.channel = serde_json::from_str(json).with_context(|| format!("--channel-prior {json}"))?;
+        config.channel.validate().map_err(anyhow::Error::msg)?;
+    }
+    Ok(())
 }
 
 impl EngineArgs {
-    pub fn config(&self) -> EngineConfig {
+    pub fn config(&self) -> anyhow::Result<EngineConfig> {
+        let mut c = self.base_config();
+        apply_filter_json(&mut c, self.tight.as_deref(), self.channel_prior.as_deref())?;
+        Ok(c)
+    }
+
+    fn base_config(&self) -> EngineConfig {
         EngineConfig {
             method: self.method,
             gamma: self.gamma,
@@ -184,7 +216,7 @@ impl ServeArgs {
         Ok(ServerConfig {
             bind: self.bind,
             db: self.db.clone(),
-            engine: self.engine.config(),
+            engine: self.engine.config()?,
             auth,
             insecure: self.insecure,
             origin: self.origin,

@@ -22,7 +22,7 @@ use super::channel::{Channel, MIN_DISTANCE_M};
 /// Priors and process noise of the node channel estimates (`EngineConfig::channel`, TOML table
 /// `channel`). Every default is argued below, none fitted to a scored trace.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct ChannelPrior {
     /// σ of a declared P0 (dB). Default 0.05: a declared value is taken as calibrated and the
     /// filters trust it (the link bias stays the shadowing alone). Measured: carrying 1.5 dB (or

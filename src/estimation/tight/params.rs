@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 
 /// Tuning of the `tight` filter (`EngineConfig::tight`, TOML/JSON table `tight`).
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
+#[serde(default, deny_unknown_fields)]
 pub struct TightParams {
     /// Horizontal white-acceleration power spectral density q_h (m²/s³) of the nearly-constant
     /// velocity model: per axis `Q_pp = q·Δ³/3, Q_pv = q·Δ²/2, Q_vv = q·Δ`.
