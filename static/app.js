@@ -109,6 +109,14 @@ function fmtAge(s) {
   return `${(s / 3600).toFixed(1)} h`;
 }
 
+// A declared P0/γ as declared; an undeclared one as the default filter's estimate ± σ (the prior's
+// wide σ until a GPS period calibrates it), marked "est.".
+function channelCell(declared, est, key, sigmaKey, digits) {
+  if (Number.isFinite(declared)) return fmt(declared, digits);
+  if (!est || !Number.isFinite(est[key])) return '—';
+  return `est. ${fmt(est[key], digits)} ± ${fmt(est[sigmaKey], digits)}`;
+}
+
 function renderNodes() {
   const body = $('node-list');
   const now = Date.now() / 1000;
@@ -124,7 +132,8 @@ function renderNodes() {
     const cells = [
       n.moving ? `${n.node} (moving)` : n.node, pos,
       Number.isFinite(age) ? fmtAge(age) : 'never',
-      fmt(n.reports_per_s, 1), fmt(n.p0_dbm, 1), fmt(n.gamma, 2),
+      fmt(n.reports_per_s, 1), channelCell(n.p0_dbm, n.channel_estimate, 'p0_dbm', 'p0_sigma_db', 1),
+      channelCell(n.gamma, n.channel_estimate, 'gamma', 'gamma_sigma', 2),
     ];
     for (const c of cells) {
       const td = document.createElement('td');

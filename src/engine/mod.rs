@@ -231,6 +231,14 @@ impl Engine {
         self.shared_obs.as_mut().map(std::mem::take).unwrap_or_default()
     }
 
+    /// Apply channel evidence produced here, keeping it for the other engines when sharing.
+    fn record_channel_obs(&mut self, obs: ChannelObs) {
+        self.nodes.apply_channel_obs(&obs);
+        if let Some(v) = self.shared_obs.as_mut() {
+            v.push(obs);
+        }
+    }
+
     /// Apply channel evidence that another engine's UAVs produced.
     pub fn apply_foreign_obs(&mut self, obs: &[ChannelObs]) {
         for o in obs {
@@ -288,19 +296,13 @@ impl Engine {
                     // A node heard by a node: channel evidence only (`node_links`).
                     let noise = self.config.noise;
                     if let Some(obs) = self.node_links.on_report(&self.nodes, &noise, t, tx, node, rssi_dbm) {
-                        self.nodes.apply_channel_obs(&obs);
-                        if let Some(v) = self.shared_obs.as_mut() {
-                            v.push(obs);
-                        }
+                        self.record_channel_obs(obs);
                     }
                     return Ok(None);
                 }
                 let est = f.on_rssi(&self.nodes, t, node, rssi_dbm);
                 if let Some(obs) = f.take_channel_obs() {
-                    self.nodes.apply_channel_obs(&obs);
-                    if let Some(v) = self.shared_obs.as_mut() {
-                        v.push(obs);
-                    }
+                    self.record_channel_obs(obs);
                 }
                 Ok(est)
             }

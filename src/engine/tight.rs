@@ -31,7 +31,7 @@ struct Slot {
     /// Initialisation accumulator: sum of RSS and count since the window began.
     sum: f64,
     n: u32,
-    /// The node channel estimate the link's bias was last relative to (see `apply_channel`).
+    /// The node channel estimate the link's bias was last relative to (see `on_rssi`).
     used: Option<Channel>,
     /// Running mean of the interval between the link's reports (s); 0 before the second report.
     interval_s: f64,
