@@ -115,3 +115,32 @@ fn self_calibration_beats_trusting_the_defaults() {
     }
     assert_eq!(better, 2, "self-calibration must beat trusted defaults by 20 % on both seeds");
 }
+
+#[test]
+fn nodes_hearing_each_other_calibrate_without_gps() {
+    let cfg = SimConfig { node_links_hz: 1.0, ..config(8, false) };
+    let with = simulate(&cfg).unwrap();
+    let without = simulate(&SimConfig { node_links_hz: 0.0, ..cfg.clone() }).unwrap();
+    let truth = simulate(&SimConfig { calibrated: true, ..cfg }).unwrap();
+    let ev = |tr| eval::evaluate(tr, &tight(0.0, EngineConfig::default()), &|_| {}).unwrap();
+    let (a, b) = (ev(&with), ev(&without));
+    for (spec, est) in truth.nodes.iter().zip(&a.methods[0].scores.channels) {
+        let Some(pos) = spec.pos else {
+            assert_eq!(est.updates, 0, "the relay hears no node links here");
+            continue;
+        };
+        // Four other ground nodes: at most one observation per pair (static geometry; far pairs
+        // can fall below the receivers' sensitivity), and at least one.
+        assert!((1..=4).contains(&est.updates), "{est:?}");
+        let true_ch = Channel::new(spec.p0_dbm.unwrap(), spec.gamma.unwrap());
+        let got = Channel::new(est.p0_dbm, est.gamma);
+        for other in truth.nodes.iter().filter_map(|n| n.pos).filter(|p| *p != pos) {
+            let d = (0..3).map(|i| (other[i] - pos[i]).powi(2)).sum::<f64>().sqrt();
+            let e = (got.rssi(d) - true_ch.rssi(d)).abs();
+            assert!(e < 3.0 * est.rssi_sigma(d), "{}: {e:.2} dB off at {d:.0} m ({est:?})", est.node);
+        }
+    }
+    let (pa, pb) = (a.methods[0].scores.position.p80_m.unwrap(), b.methods[0].scores.position.p80_m.unwrap());
+    eprintln!("undeclared channel, no GPS: p80 {pb:.2} m without node links, {pa:.2} m with");
+    assert!(pa < pb, "node links must help: {pa} vs {pb}");
+}

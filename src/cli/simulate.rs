@@ -80,6 +80,9 @@ pub struct SimOverrides {
     /// Standard deviation of each report's timestamp error (s): node clock jitter.
     #[arg(long, env = "SWARMLOC_SIMULATE_CLOCK_JITTER_S", value_name = "S")]
     pub clock_jitter_s: Option<f64>,
+    /// Rate (Hz) at which every ground node hears every other one (node-to-node reports; 0 = none).
+    #[arg(long, env = "SWARMLOC_SIMULATE_NODE_LINKS_HZ", value_name = "HZ")]
+    pub node_links_hz: Option<f64>,
     /// Mean RSS at 1 m of the nodes (dBm).
     #[arg(long, env = "SWARMLOC_SIMULATE_P0_DBM", value_name = "X", allow_negative_numbers = true)]
     pub p0_dbm: Option<f64>,
@@ -132,7 +135,7 @@ impl SimulateArgs {
         set!(uavs => uavs, nodes => nodes, duration => duration_s, rate => rate_hz, seed => seed,
              sigma_v_db => sigma_v_db, sigma_phi_db => sigma_phi_db, tau_s => tau_s, path_loss_exponent => gamma,
              gamma_drift => gamma_drift, p0_dbm => p0_dbm, p0_spread_db => p0_spread_db,
-             gamma_spread => gamma_spread, gamma_drift_tau_s => gamma_drift_tau_s, clock_jitter_s => clock_jitter_s, area => area_m, fade_prob => fade_prob,
+             gamma_spread => gamma_spread, gamma_drift_tau_s => gamma_drift_tau_s, clock_jitter_s => clock_jitter_s, node_links_hz => node_links_hz, area => area_m, fade_prob => fade_prob,
              loss_prob => loss_prob, imu_rate => imu_rate_hz, truth_rate => truth_rate_hz);
         if o.moving_node {
             c.moving_node = true;
@@ -152,20 +155,24 @@ pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
     let cfg = args.config();
     let trace = simulate(&cfg).context("simulating")?;
     crate::trace::write(&args.out, &trace).context("writing the trace")?;
-    let broadcasts = trace.uavs.len() as f64 * cfg.nodes as f64 * (cfg.duration_s * cfg.rate_hz).floor().max(1.0);
+    let broadcasts = cfg.uavs as f64 * cfg.nodes as f64 * (cfg.duration_s * cfg.rate_hz).floor().max(1.0);
+    // Node-to-node rows carry a node's name in the `uav` column (UAV indices from `cfg.uavs` on).
+    let node_link_rows = trace.rssi.iter().filter(|r| r.uav as usize >= cfg.uavs).count();
+    let uav_rows = trace.rssi.len() - node_link_rows;
     eprintln!(
         "simulate: wrote {} ({:?} preset, seed {}): {} UAV(s), {} node(s){}, {} s at {} Hz: {} RSSI reports \
-         ({:.1} % of broadcasts), {} IMU rows, {} truth rows",
+         ({:.1} % of broadcasts){}, {} IMU rows, {} truth rows",
         args.out.display(),
         args.preset,
         cfg.seed,
-        trace.uavs.len(),
+        cfg.uavs,
         trace.nodes.len(),
         if cfg.moving_node { " incl. 1 moving" } else { "" },
         cfg.duration_s,
         cfg.rate_hz,
-        trace.rssi.len(),
-        100.0 * trace.rssi.len() as f64 / broadcasts,
+        uav_rows,
+        100.0 * uav_rows as f64 / broadcasts,
+        if node_link_rows > 0 { format!(" and {node_link_rows} node-to-node reports") } else { String::new() },
         trace.imu.len(),
         trace.truth.len(),
     );

@@ -78,6 +78,10 @@ pub struct SimConfig {
     /// against the UAVs' by this much (NTP over Wi-Fi, a BLE gateway's scheduling). The report is
     /// simulated at the true time and written with the jittered one. Default 0.
     pub clock_jitter_s: f64,
+    /// Rate (Hz) at which every ground node hears every other ground node (0 = never): rows of
+    /// `rssi.csv` whose `uav` is the sending node's name, over the same channel model, each pair
+    /// with one constant shadowing draw (static geometry). Default 0.
+    pub node_links_hz: f64,
     /// Probability that a report is in a deep fade, and the fade's depth range (dB, one-sided).
     pub fade_prob: f64,
     pub fade_min_db: f64,
@@ -202,6 +206,7 @@ impl SimConfig {
             sigma_phi_db: 2.0,
             tau_s: 20.0,
             clock_jitter_s: 0.0,
+            node_links_hz: 0.0,
             fade_prob: 0.01,
             fade_min_db: 10.0,
             fade_max_db: 25.0,
@@ -257,6 +262,7 @@ impl SimConfig {
             ("sigma_v_db", self.sigma_v_db),
             ("sigma_phi_db", self.sigma_phi_db),
             ("clock_jitter_s", self.clock_jitter_s),
+            ("node_links_hz", self.node_links_hz),
             ("fade_min_db", self.fade_min_db),
             ("imu_noise_mps", self.imu_noise_mps),
             ("imu_bias_mps", self.imu_bias_mps),

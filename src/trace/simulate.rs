@@ -248,7 +248,38 @@ pub fn simulate(cfg: &SimConfig) -> Result<Trace, SimError> {
     rssi.iter_mut().for_each(|r| r.uav = renumber[r.uav as usize]);
     imu.iter_mut().for_each(|r| r.uav = renumber[r.uav as usize]);
     truth.iter_mut().for_each(|r| r.id = renumber[r.id as usize]);
-    let uavs = (1..=n_uav).map(|k| format!("uav-{k:02}")).collect();
+    let mut uavs: Vec<String> = (1..=n_uav).map(|k| format!("uav-{k:02}")).collect();
+
+    // Ground nodes hearing each other: "UAV" n_uav + k is ground node k sending.
+    if cfg.node_links_hz > 0.0 {
+        let mut rng = stream(cfg.seed, 1 + 8 * n_uav as u64);
+        let ground: Vec<usize> = (0..n_node).filter(|&j| layout.specs[j].pos.is_some()).collect();
+        let mut rows = Vec::new();
+        for (k, &tx) in ground.iter().enumerate() {
+            uavs.push(layout.specs[tx].node.clone());
+            for &rx in ground.iter().filter(|&&rx| rx != tx) {
+                let phi = cfg.sigma_phi_db * normal(&mut rng);
+                let (a, b) = (layout.position(tx, 0.0), layout.position(rx, 0.0));
+                let d = (0..3).map(|i| (a[i] - b[i]).powi(2)).sum::<f64>().sqrt();
+                let mut step = 0u64;
+                loop {
+                    let t = micro((step as f64 + rng.random_range(0.0..1.0)) / cfg.node_links_hz);
+                    if t > cfg.duration_s {
+                        break;
+                    }
+                    let white = cfg.sigma_v_db * normal(&mut rng);
+                    let mut y = layout.channel[rx].rssi(d) + phi + white;
+                    y = if cfg.quantize { y.round() } else { micro(y) };
+                    if y >= cfg.sensitivity_dbm {
+                        rows.push(RssiRow { t, uav: (n_uav + k) as u32, node: rx as u32, rssi_dbm: y });
+                    }
+                    step += 1;
+                }
+            }
+        }
+        rssi.extend(rows);
+        rssi.sort_by(|a, b| a.t.total_cmp(&b.t).then(a.uav.cmp(&b.uav)));
+    }
 
     let meta = serde_json::json!({
         "generator": "swarmloc simulate",
