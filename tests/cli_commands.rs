@@ -140,3 +140,29 @@ fn filter_json_options_name_a_mistyped_field_and_change_the_result() {
     };
     assert_ne!(p80(&run(&[])), p80(&run(&["--tight", r#"{"accel_psd_h": 4.0}"#])));
 }
+
+#[test]
+fn logs_to_a_pipe_carry_no_colour_codes() {
+    use std::io::Read as _;
+    let tmp = tempfile::tempdir().unwrap();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+        .args([os("serve"), os("--bind"), os("127.0.0.1:0"), os("--db"), os(&tmp.path().join("t.db"))])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut stderr = child.stderr.take().unwrap();
+    let started = std::time::Instant::now();
+    let mut log = Vec::new();
+    let mut buf = [0u8; 4096];
+    while !String::from_utf8_lossy(&log).contains("listening") && started.elapsed().as_secs() < 20 {
+        match stderr.read(&mut buf) {
+            Ok(0) | Err(_) => break,
+            Ok(n) => log.extend_from_slice(&buf[..n]),
+        }
+    }
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let text = String::from_utf8_lossy(&log);
+    assert!(text.contains("listening"), "{text}");
+    assert!(!text.contains('\u{1b}'), "colour escape codes in a piped log: {text:?}");
+}
