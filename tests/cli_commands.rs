@@ -166,3 +166,15 @@ fn logs_to_a_pipe_carry_no_colour_codes() {
     assert!(text.contains("listening"), "{text}");
     assert!(!text.contains('\u{1b}'), "colour escape codes in a piped log: {text:?}");
 }
+
+#[test]
+fn evaluate_warns_when_nothing_is_scored() {
+    let track = common::data("danis-straight-01");
+    let out =
+        swarmloc(&[os("evaluate"), os(&track), os("--methods"), os("ls"), os("--calibrate-seconds"), os("100000")]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("warning") && err.contains("nothing is scored"), "{err}");
+    // A normal run has no warning.
+    let out = swarmloc(&[os("evaluate"), os(&track), os("--methods"), os("ls")]);
+    assert!(!String::from_utf8_lossy(&out.stderr).contains("warning"));
+}

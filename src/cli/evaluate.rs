@@ -136,6 +136,9 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     };
     let ev = eval::evaluate_stream(&trace, &stream, &opts, &|n| bar.inc(n))?;
     bar.finish_and_clear();
+    for w in warnings(&ev, stream.t_end) {
+        eprintln!("evaluate: warning: {w}");
+    }
     if let Some(dir) = &args.out {
         report::write_out(dir, &trace, &ev).with_context(|| format!("writing results to {}", dir.display()))?;
     }
@@ -148,4 +151,28 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// What a reader of the result must be told: nothing left to score, or a method that never
+/// produced a scored fix (with why, from its no-fix reasons).
+fn warnings(ev: &eval::Evaluation, t_end: f64) -> Vec<String> {
+    let mut out = Vec::new();
+    if ev.calibrate_until >= t_end {
+        out.push(format!(
+            "the GPS period ends at t = {:.3} s, at or after the trace's last input (t = {t_end:.3} s): nothing is scored",
+            ev.calibrate_until
+        ));
+        return out;
+    }
+    for m in &ev.methods {
+        if m.scores.position.n == 0 {
+            let c = &m.scores.no_fix;
+            out.push(format!(
+                "{}: no scored fix (fix requests without a fix: too few links {}, singular geometry {}, not converged {}, \
+                 not initialised {}, numerical {}, unavailable {})",
+                m.method, c.too_few_links, c.singular_geometry, c.not_converged, c.not_initialised, c.numerical, c.unavailable
+            ));
+        }
+    }
+    out
 }
