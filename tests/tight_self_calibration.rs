@@ -40,9 +40,9 @@ fn gps_period_calibrates_every_node_within_its_sigma() {
         assert!(trace.nodes.iter().all(|n| n.p0_dbm.is_none() && n.gamma.is_none()));
         let ev = eval::evaluate(&trace, &tight(45.0, EngineConfig::default()), &|_| {}).unwrap();
         let channels = &ev.methods[0].scores.channels;
-        for (spec, est) in truth.nodes.iter().zip(channels) {
-            assert_eq!(spec.node, est.node);
-            assert!(est.updates > 100, "{}: only {} calibration reports", est.node, est.updates);
+        for (spec, (name, est)) in truth.nodes.iter().zip(channels) {
+            assert_eq!(&spec.node, name);
+            assert!(est.reports > 100, "{name}: only {} calibration reports", est.reports);
             let true_ch = Channel::new(spec.p0_dbm.unwrap(), spec.gamma.unwrap());
             let got = Channel::new(est.p0_dbm, est.gamma);
             // The prior was −40 dBm / 2.0 with σ 10 dB / 0.6: the GPS period must have taught
@@ -54,11 +54,7 @@ fn gps_period_calibrates_every_node_within_its_sigma() {
             for d in [10.0, 20.0, 60.0, 100.0, 150.0] {
                 let e = (got.rssi(d) - true_ch.rssi(d)).abs();
                 let s = est.rssi_sigma(d);
-                assert!(
-                    e < 3.0 * s,
-                    "{}: mean RSS at {d} m off by {e:.2} dB, σ {s:.2} ({est:?}, {true_ch:?})",
-                    est.node
-                );
+                assert!(e < 3.0 * s, "{name}: mean RSS at {d} m off by {e:.2} dB, σ {s:.2} ({est:?}, {true_ch:?})");
             }
             // P0 itself within 3 of its own σ (γ and P0 trade off along the flown ranges).
             checked += 1;
@@ -89,7 +85,7 @@ fn a_gps_file_calibrates_as_the_gps_period_does() {
     let ev = eval::evaluate(&trace, &tight(45.0, EngineConfig::default()), &|_| {}).unwrap();
     let from_truth = &ev.methods[0].scores.channels;
     assert_eq!(from_file, from_truth);
-    assert!(from_file.iter().all(|c| c.updates > 100));
+    assert!(from_file.iter().all(|(_, c)| c.reports > 100));
 }
 
 #[test]
@@ -124,20 +120,20 @@ fn nodes_hearing_each_other_calibrate_without_gps() {
     let truth = simulate(&SimConfig { calibrated: true, ..cfg }).unwrap();
     let ev = |tr| eval::evaluate(tr, &tight(0.0, EngineConfig::default()), &|_| {}).unwrap();
     let (a, b) = (ev(&with), ev(&without));
-    for (spec, est) in truth.nodes.iter().zip(&a.methods[0].scores.channels) {
+    for (spec, (name, est)) in truth.nodes.iter().zip(&a.methods[0].scores.channels) {
         let Some(pos) = spec.pos else {
-            assert_eq!(est.updates, 0, "the relay hears no node links here");
+            assert_eq!(est.reports, 0, "the relay hears no node links here");
             continue;
         };
         // Four other ground nodes: at most one observation per pair (static geometry; far pairs
         // can fall below the receivers' sensitivity), and at least one.
-        assert!((1..=4).contains(&est.updates), "{est:?}");
+        assert!((1..=4).contains(&est.reports), "{name}: {est:?}");
         let true_ch = Channel::new(spec.p0_dbm.unwrap(), spec.gamma.unwrap());
         let got = Channel::new(est.p0_dbm, est.gamma);
         for other in truth.nodes.iter().filter_map(|n| n.pos).filter(|p| *p != pos) {
             let d = (0..3).map(|i| (other[i] - pos[i]).powi(2)).sum::<f64>().sqrt();
             let e = (got.rssi(d) - true_ch.rssi(d)).abs();
-            assert!(e < 3.0 * est.rssi_sigma(d), "{}: {e:.2} dB off at {d:.0} m ({est:?})", est.node);
+            assert!(e < 3.0 * est.rssi_sigma(d), "{name}: {e:.2} dB off at {d:.0} m ({est:?})");
         }
     }
     let (pa, pb) = (a.methods[0].scores.position.p80_m.unwrap(), b.methods[0].scores.position.p80_m.unwrap());

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use method::{GammaMode, MethodKind};
-pub use nodes::{NodeIx, NodeTable};
+pub use nodes::{ChannelSummary, NodeIx, NodeTable};
 
 use crate::estimation::channel_est::ChannelPrior;
 use crate::estimation::params::NoiseParams;

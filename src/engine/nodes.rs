@@ -7,7 +7,11 @@ use nalgebra::Vector3;
 
 use super::{EngineConfig, EngineError};
 use crate::estimation::channel::Channel;
-use crate::estimation::channel_est::ChannelEstimate;
+use nalgebra::Matrix2;
+use serde::Serialize;
+
+use crate::estimation::channel::MIN_DISTANCE_M;
+use crate::estimation::channel_est::{ChannelEstimate, mean_rssi_variance};
 use crate::model::NodeSpec;
 
 /// Index of a node inside one engine.
@@ -52,6 +56,42 @@ impl NodeEntry {
         let (t1, p1) = tr[i];
         let w = if t1 > t0 { (t - t0) / (t1 - t0) } else { 1.0 };
         Some(p0 + (p1 - p0) * w)
+    }
+}
+
+/// A node's channel estimate as it is reported outside the engine (`evaluate --json`'s
+/// `channels`, `GET /api/v1/nodes`' `channel_estimate`).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ChannelSummary {
+    pub p0_dbm: f64,
+    pub p0_sigma_db: f64,
+    pub gamma: f64,
+    pub gamma_sigma: f64,
+    /// Covariance of P0 and γ (dB): they trade off along the ranges flown.
+    pub p0_gamma_cov: f64,
+    /// Reports that have updated it (0: the prior, declared or default).
+    pub reports: u64,
+}
+
+impl From<&ChannelEstimate> for ChannelSummary {
+    fn from(e: &ChannelEstimate) -> Self {
+        Self {
+            p0_dbm: e.theta.x,
+            p0_sigma_db: e.p0_sigma(),
+            gamma: e.theta.y,
+            gamma_sigma: e.gamma_sigma(),
+            p0_gamma_cov: e.cov[(0, 1)],
+            reports: e.updates,
+        }
+    }
+}
+
+impl ChannelSummary {
+    /// σ (dB) of the estimated mean RSS at distance `d` (m).
+    pub fn rssi_sigma(&self, d: f64) -> f64 {
+        let cov =
+            Matrix2::new(self.p0_sigma_db.powi(2), self.p0_gamma_cov, self.p0_gamma_cov, self.gamma_sigma.powi(2));
+        mean_rssi_variance(&cov, d.max(MIN_DISTANCE_M).log10()).sqrt()
     }
 }
 
@@ -172,6 +212,11 @@ impl NodeTable {
     /// Channel of node `ix` (configured defaults substituted for unknowns).
     pub fn channel(&self, ix: NodeIx) -> Channel {
         self.entries[ix as usize].channel
+    }
+
+    /// Every node's name and current channel estimate, in index order.
+    pub fn channel_summaries(&self) -> Vec<(String, ChannelSummary)> {
+        self.entries.iter().map(|e| (e.name.clone(), ChannelSummary::from(&e.estimate))).collect()
     }
 
     /// Fold one report's evidence into the node's shared channel estimate (walked to its time

@@ -155,8 +155,7 @@ impl ChannelEstimate {
 
     /// [`Self::rssi_variance`] at `lg = log10 d` (the caller's logarithm, on the hot path).
     pub fn rssi_variance_at_log(&self, lg: f64) -> f64 {
-        let l = -10.0 * lg;
-        (self.cov[(0, 0)] + 2.0 * l * self.cov[(0, 1)] + l * l * self.cov[(1, 1)]).max(0.0)
+        mean_rssi_variance(&self.cov, lg)
     }
 
     /// Walk to time `t` (no-op for an earlier `t`): `Σ += q·Δ` per parameter, each variance capped
@@ -209,6 +208,12 @@ impl ChannelEstimate {
         self.updates += 1;
         Ok(())
     }
+}
+
+/// Variance of the mean RSS `P0 − 10·γ·lg` at `lg = log10 d` for a covariance `cov` of [P0, γ].
+pub fn mean_rssi_variance(cov: &Matrix2<f64>, lg: f64) -> f64 {
+    let l = -10.0 * lg;
+    (cov[(0, 0)] + 2.0 * l * cov[(0, 1)] + l * l * cov[(1, 1)]).max(0.0)
 }
 
 /// Variance to give one report of a link when its errors include a Gauss–Markov shadowing of

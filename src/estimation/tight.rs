@@ -136,11 +136,6 @@ impl TightFilter {
         self.P.fixed_view::<3, 3>(IP, IP).into_owned()
     }
 
-    /// The estimated bias of link `slot` (dB).
-    pub fn link_bias(&self, slot: usize) -> f64 {
-        if slot < MAX_LINKS { self.x[IL + slot] } else { 0.0 }
-    }
-
     pub fn params(&self) -> &TightParams {
         &self.params
     }

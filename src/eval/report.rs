@@ -43,7 +43,11 @@ pub fn to_json(ev: &Evaluation) -> Value {
                 "reports": m.stats.reports,
                 "fix_requests": m.stats.fix_requests,
                 "wall_s": m.stats.wall_s,
-                "channels": if m.method == crate::engine::MethodKind::Tight { json!(m.scores.channels) } else { Value::Null },
+                "channels": if m.method == crate::engine::MethodKind::Tight {
+                    Value::Object(m.scores.channels.iter().map(|(node, c)| (node.clone(), json!(c))).collect())
+                } else {
+                    Value::Null
+                },
             }),
         );
     }

@@ -15,7 +15,7 @@ use serde::Serialize;
 
 use super::replay::ReplaySink;
 use super::truth::{TruthCursor, TruthTable};
-use crate::engine::{Fix, NoFix, RangeEstimate, UavIx};
+use crate::engine::{ChannelSummary, Fix, NoFix, RangeEstimate, UavIx};
 
 /// A fix counts as available at a grid point when it is at most this old (s).
 pub const MAX_FIX_AGE_S: f64 = 1.0;
@@ -110,27 +110,6 @@ pub fn batch_means_ci95(v: &[f64]) -> Option<[f64; 2]> {
     Some([m - half, m + half])
 }
 
-/// A node's channel estimate (P0, γ with σ) at the end of a replay, and how many reports fed it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct ChannelSummary {
-    pub node: String,
-    pub p0_dbm: f64,
-    pub p0_sigma_db: f64,
-    pub gamma: f64,
-    pub gamma_sigma: f64,
-    /// Covariance of P0 and γ (dB): they trade off along the ranges flown.
-    pub p0_gamma_cov: f64,
-    pub updates: u64,
-}
-
-impl ChannelSummary {
-    /// σ (dB) of the estimated mean RSS at distance `d` (m).
-    pub fn rssi_sigma(&self, d: f64) -> f64 {
-        let l = -10.0 * d.max(crate::estimation::channel::MIN_DISTANCE_M).log10();
-        (self.p0_sigma_db.powi(2) + 2.0 * l * self.p0_gamma_cov + l * l * self.gamma_sigma.powi(2)).max(0.0).sqrt()
-    }
-}
-
 /// A [`ReplaySink`] that scores on the fly (and optionally records what it scored).
 pub struct Scorer<'a> {
     truth: &'a TruthTable,
@@ -145,7 +124,7 @@ pub struct Scorer<'a> {
     avail_points: usize,
     avail_hits: usize,
     no_fix: NoFixCounts,
-    channels: Vec<ChannelSummary>,
+    channels: Vec<(String, ChannelSummary)>,
     record: bool,
     pub recorded_ranges: Vec<RangeEstimate>,
     pub recorded_fixes: Vec<Fix>,
@@ -170,8 +149,8 @@ pub struct Scores {
     /// Fixes whose covariance could not be inverted for the NEES.
     pub nees_failed: usize,
     pub no_fix: NoFixCounts,
-    /// Each node's channel estimate at the end of the replay.
-    pub channels: Vec<ChannelSummary>,
+    /// Each node's name and channel estimate at the end of the replay.
+    pub channels: Vec<(String, ChannelSummary)>,
     /// Sorted errors, for the CDF figures.
     #[serde(skip)]
     pub range_errors: Vec<f64>,
@@ -240,20 +219,7 @@ pub fn nees(e: &Vector3<f64>, cov: &nalgebra::Matrix3<f64>) -> Option<f64> {
 
 impl ReplaySink for Scorer<'_> {
     fn finished(&mut self, engine: &crate::engine::Engine) {
-        self.channels = engine
-            .nodes()
-            .entries()
-            .iter()
-            .map(|e| ChannelSummary {
-                node: e.name.clone(),
-                p0_dbm: e.estimate.theta.x,
-                p0_sigma_db: e.estimate.p0_sigma(),
-                gamma: e.estimate.theta.y,
-                gamma_sigma: e.estimate.gamma_sigma(),
-                p0_gamma_cov: e.estimate.cov[(0, 1)],
-                updates: e.estimate.updates,
-            })
-            .collect();
+        self.channels = engine.nodes().channel_summaries();
     }
 
     fn range(&mut self, est: &RangeEstimate) {

@@ -26,7 +26,7 @@ use tokio::sync::mpsc;
 use super::live::LiveHub;
 use super::metrics::Metrics;
 use super::schedule::{Item, Scheduler};
-use crate::engine::{ChannelObs, Engine, EngineConfig, EngineError, Fix};
+use crate::engine::{ChannelObs, ChannelSummary, Engine, EngineConfig, EngineError, Fix};
 use crate::model::NodeSpec;
 use crate::storage::FixRecord;
 use crate::storage::writer::FixSink;
@@ -64,35 +64,22 @@ pub struct PipelineStats {
     pub heartbeat_ms: Vec<AtomicU64>,
     /// Per shard: its engine's node channel estimates, refreshed at most every
     /// [`CHANNEL_PUBLISH_EVERY`] (each shard's UAVs calibrate the shard's copy of the node table).
-    pub channels: Vec<Mutex<Vec<ChannelOut>>>,
+    pub channels: Vec<Mutex<Vec<(String, ChannelSummary)>>>,
 }
 
 /// How often a shard publishes its node channel estimates for `GET /api/v1/nodes`.
 pub const CHANNEL_PUBLISH_EVERY: Duration = Duration::from_millis(500);
 
-/// A node's current channel estimate as `GET /api/v1/nodes` shows it (`channel_estimate`).
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
-pub struct ChannelOut {
-    #[serde(skip)]
-    pub node: String,
-    pub p0_dbm: f64,
-    pub p0_sigma_db: f64,
-    pub gamma: f64,
-    pub gamma_sigma: f64,
-    /// Reports that have updated it (0: the prior, declared or default).
-    pub reports: u64,
-}
-
 impl PipelineStats {
     /// The estimate of `node` from the shard whose UAVs taught it most.
-    pub fn channel_of(&self, node: &str) -> Option<ChannelOut> {
-        let mut best: Option<ChannelOut> = None;
+    pub fn channel_of(&self, node: &str) -> Option<ChannelSummary> {
+        let mut best: Option<ChannelSummary> = None;
         for shard in &self.channels {
             let v = shard.lock().unwrap_or_else(PoisonError::into_inner);
-            if let Some(c) = v.iter().find(|c| c.node == node)
-                && best.as_ref().is_none_or(|b| c.reports > b.reports)
+            if let Some((_, c)) = v.iter().find(|(n, _)| n == node)
+                && best.is_none_or(|b| c.reports > b.reports)
             {
-                best = Some(c.clone());
+                best = Some(*c);
             }
         }
         best
@@ -164,7 +151,7 @@ impl Pipeline {
                 stats: stats.clone(),
                 idle: cfg.idle_flush,
                 peers,
-                obs_rx: Some(obs_rx),
+                obs_rx,
             };
             let handle = std::thread::Builder::new()
                 .name(format!("engine-{i}"))
@@ -246,16 +233,14 @@ struct Shard {
     idle: Duration,
     /// Queues of the other shards for this shard's channel evidence, and this shard's own.
     peers: Vec<std::sync::mpsc::Sender<Vec<ChannelObs>>>,
-    obs_rx: Option<std::sync::mpsc::Receiver<Vec<ChannelObs>>>,
+    obs_rx: std::sync::mpsc::Receiver<Vec<ChannelObs>>,
 }
 
 impl Shard {
     /// Apply the other shards' channel evidence, and hand them this shard's.
     fn exchange_channel_obs(&mut self) {
-        if let Some(rx) = &self.obs_rx {
-            while let Ok(v) = rx.try_recv() {
-                self.sched.engine_mut().apply_foreign_obs(&v);
-            }
+        while let Ok(v) = self.obs_rx.try_recv() {
+            self.sched.engine_mut().apply_foreign_obs(&v);
         }
         let mine = self.sched.engine_mut().take_shared_obs();
         if !mine.is_empty() {
@@ -315,21 +300,7 @@ impl Shard {
     }
 
     fn publish_channels(&self) {
-        let out: Vec<ChannelOut> = self
-            .sched
-            .engine()
-            .nodes()
-            .entries()
-            .iter()
-            .map(|e| ChannelOut {
-                node: e.name.clone(),
-                p0_dbm: e.estimate.theta.x,
-                p0_sigma_db: e.estimate.p0_sigma(),
-                gamma: e.estimate.theta.y,
-                gamma_sigma: e.estimate.gamma_sigma(),
-                reports: e.estimate.updates,
-            })
-            .collect();
+        let out = self.sched.engine().nodes().channel_summaries();
         if let Some(slot) = self.stats.channels.get(self.i) {
             *slot.lock().unwrap_or_else(PoisonError::into_inner) = out;
         }

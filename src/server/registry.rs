@@ -50,7 +50,7 @@ pub struct NodeOut {
     /// The engine's current estimate of the node's P0 and γ with their σ: the prior (declared,
     /// or the documented defaults when not declared) until GPS periods calibrate it.
     #[serde(skip_serializing_if = "Option::is_none")]
-    pub channel_estimate: Option<super::pipeline::ChannelOut>,
+    pub channel_estimate: Option<crate::engine::ChannelSummary>,
 }
 
 /// The item with the largest `t` of `positions` (the last of equal ones, as the database's

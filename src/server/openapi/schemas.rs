@@ -109,10 +109,11 @@ pub(super) fn schemas() -> Value {
                 "channel_estimate": {
                     "type": "object",
                     "description": "The default filter's current estimate of the node's channel: the prior (declared values, or the defaults with wide σ) until GPS periods calibrate it.",
-                    "required": ["p0_dbm", "p0_sigma_db", "gamma", "gamma_sigma", "reports"],
+                    "required": ["p0_dbm", "p0_sigma_db", "gamma", "gamma_sigma", "p0_gamma_cov", "reports"],
                     "properties": {
                         "p0_dbm": num("Estimated RSS at 1 m, dBm."), "p0_sigma_db": num("Its standard deviation, dB."),
                         "gamma": num("Estimated path-loss exponent."), "gamma_sigma": num("Its standard deviation."),
+                        "p0_gamma_cov": num("Covariance of P0 and γ, dB (they trade off along the ranges heard)."),
                         "reports": { "type": "integer", "minimum": 0, "description": "Reports that have updated the estimate." },
                     },
                 },
