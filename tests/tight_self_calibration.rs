@@ -71,13 +71,7 @@ fn a_gps_file_calibrates_as_the_gps_period_does() {
     let mut trace = simulate(&config(5, false)).unwrap();
     // The first 45 s of truth as gps.csv rows (what `export` writes for POST /api/v1/gps).
     // The stream starts at the earliest row of any file (as `--calibrate-seconds` counts).
-    let t0 = trace
-        .rssi
-        .iter()
-        .map(|r| r.t)
-        .chain(trace.imu.iter().map(|r| r.t))
-        .chain(trace.truth.iter().map(|r| r.t))
-        .fold(f64::INFINITY, f64::min);
+    let t0 = eval::input_stream(&trace, 0.0).unwrap().t_start;
     trace.gps = trace.truth.iter().filter(|r| r.t < t0 + 45.0).copied().collect();
     let ev = eval::evaluate(&trace, &tight(0.0, EngineConfig::default()), &|_| {}).unwrap();
     let from_file = &ev.methods[0].scores.channels;
