@@ -10,8 +10,10 @@
 //! with `v ~ N(0, σv²)` white, `δγ` a slow Gauss–Markov drift of the exponent per link, one-sided
 //! deep fades, packet loss and a sensitivity floor. UAVs fly smooth random-waypoint paths
 //! (`flight.rs`); each broadcasts at `rate_hz` and every node hears every broadcast unless it is
-//! lost; with `clock_jitter_s` each report's timestamp carries a node clock error. The IMU reports velocity with a random-walk bias and white noise, and a barometric
-//! altitude with a constant offset and white noise. Truth is sampled on its own grid.
+//! lost; with `clock_jitter_s` each report's timestamp carries a node clock error, and with
+//! `node_links_hz` the ground nodes also hear each other. The IMU reports velocity with a
+//! random-walk bias and white noise, and a barometric altitude with a constant offset and white
+//! noise. Truth is sampled on its own grid.
 //!
 //! Every random draw is made whether or not its outcome is used (a packet that is lost still
 //! draws its noise), and each UAV has its own random streams for motion, channel and IMU, so
