@@ -20,7 +20,8 @@ fn every_method_is_causal() {
             let run = |tr: &swarmloc::trace::Trace| {
                 let s = input_stream(tr, 5.0).unwrap();
                 let mut rec = Recorder::default();
-                replay(tr, &s, &config, 10.0, &mut rec, &|_| {}).unwrap();
+                replay(tr, &s, &config, &swarmloc::engine::schedule::ScheduleConfig::default(), &mut rec, &|_| {})
+                    .unwrap();
                 (rec, s.t_end)
             };
             let (a, _) = run(&full);
@@ -72,8 +73,9 @@ fn json_has_the_documented_shape() {
 #[test]
 fn scoring_of_a_perfect_range_sink_is_zero() {
     // Score truth itself through the Scorer: every error must be 0 and availability 1.
+    use swarmloc::engine::schedule::ScheduleSink;
     use swarmloc::engine::{Fix, RangeEstimate};
-    use swarmloc::eval::{ReplaySink, Scorer, TruthTable};
+    use swarmloc::eval::{Scorer, TruthTable};
     let tr = common::synth_trace(1, 3, 5.0, 10.0, 4);
     let truth = TruthTable::new(&tr);
     let mut sc = Scorer::new(&truth, 1, 2.0, false);

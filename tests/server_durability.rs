@@ -21,7 +21,8 @@ fn spawn(db: &std::path::Path, port: u16) -> Child {
     Command::new(env!("CARGO_BIN_EXE_swarmloc"))
         .args(["serve", "--bind", &format!("127.0.0.1:{port}"), "--db"])
         .arg(db)
-        .args(["--reorder-window-s", "2", "--shards", "2"])
+        // Two senders interleave the batches (out of order by up to a batch): the extra hold.
+        .args(["--reorder-window-s", "2", "--min-hold-s", "1", "--max-hold-s", "5", "--shards", "2"])
         .env_remove("SWARMLOC_CONFIG")
         .env("RUST_LOG", "warn")
         .stdout(Stdio::null())
@@ -84,6 +85,8 @@ async fn sigkill_loses_no_acknowledged_report_and_tracks_resume() {
         let (client, base, all, acked) = (client.clone(), base.clone(), all.clone(), acked.clone());
         senders.push(tokio::spawn(async move {
             for (i, (path, body)) in all.iter().enumerate().filter(|(i, _)| i % 2 == lane) {
+                // Paced like a gateway (every 10 ms), so the engine runs while batches arrive.
+                tokio::time::sleep(Duration::from_millis(10)).await;
                 match client.post(format!("{base}{path}")).json(body).send().await {
                     Ok(r) if r.status() == 200 => acked.lock().unwrap().push(i),
                     Ok(r) => panic!("batch {i}: status {}", r.status()),

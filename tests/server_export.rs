@@ -10,7 +10,7 @@ use swarmloc::eval::{Recorder, input_stream, replay};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn export_replays_to_the_live_fixes() {
-    let s = TestServer::start(|c| c.reorder_window_s = 2.0).await;
+    let s = TestServer::start(|_| {}).await;
     let tr = flight(2, 30.0, 11);
     declare_nodes(&s, &tr).await;
     for (path, body) in bodies(&tr, 0.5) {
@@ -35,7 +35,15 @@ async fn export_replays_to_the_live_fixes() {
     // The replay of the exported trace, as `swarmloc evaluate --methods tight` runs it.
     let stream = input_stream(&back, 0.0).unwrap();
     let mut rec = Recorder::default();
-    replay(&back, &stream, &EngineConfig::default(), 10.0, &mut rec, &|_| {}).unwrap();
+    replay(
+        &back,
+        &stream,
+        &EngineConfig::default(),
+        &swarmloc::engine::schedule::ScheduleConfig::default(),
+        &mut rec,
+        &|_| {},
+    )
+    .unwrap();
     let mut replayed: Vec<(String, f64, [f64; 3])> = rec
         .fixes
         .iter()

@@ -12,7 +12,7 @@ use server_support::*;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn gps_period_calibrates_undeclared_nodes_over_the_api() {
-    let s = TestServer::start(|c| c.reorder_window_s = 0.5).await;
+    let s = TestServer::start(|_| {}).await;
     let mut tr = flight(2, 40.0, 11);
     for n in &mut tr.nodes {
         n.p0_dbm = None;

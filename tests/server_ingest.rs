@@ -28,7 +28,15 @@ fn replay_p95(tr: &swarmloc::trace::Trace, from: f64) -> f64 {
     let stream = swarmloc::eval::input_stream(tr, 0.0).unwrap();
     let mut rec = swarmloc::eval::Recorder::default();
     let config = swarmloc::engine::EngineConfig::default();
-    swarmloc::eval::replay(tr, &stream, &config, 10.0, &mut rec, &|_| {}).unwrap();
+    swarmloc::eval::replay(
+        tr,
+        &stream,
+        &config,
+        &swarmloc::engine::schedule::ScheduleConfig::default(),
+        &mut rec,
+        &|_| {},
+    )
+    .unwrap();
     let truth = TruthTable::new(tr);
     let errs: Vec<f64> = rec
         .fixes
@@ -46,7 +54,7 @@ fn p95(mut v: Vec<f64>) -> f64 {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn rest_flight_is_stored_and_live_fixes_converge() {
-    let s = TestServer::start(|c| c.reorder_window_s = 2.0).await;
+    let s = TestServer::start(|_| {}).await;
     let tr = flight(2, 40.0, 7);
     declare_nodes(&s, &tr).await;
 
@@ -129,7 +137,7 @@ async fn rest_flight_is_stored_and_live_fixes_converge() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn websocket_ingestion_acks_every_frame_in_order() {
-    let s = TestServer::start(|c| c.reorder_window_s = 2.0).await;
+    let s = TestServer::start(|_| {}).await;
     let tr = flight(1, 20.0, 3);
     declare_nodes(&s, &tr).await;
     let (mut ws, _) = tokio_tungstenite::connect_async(s.ws_url("/api/v1/ingest")).await.unwrap();

@@ -27,7 +27,6 @@ async fn a_lagging_client_is_told_and_resynced_and_never_stalls_the_others() {
     // A broadcast buffer of 1: every burst of fixes makes a client lag.
     let origin = Origin { lat: 52.2297, lon: 21.0122, alt: 100.0 };
     let s = TestServer::start(|c| {
-        c.reorder_window_s = 2.0;
         c.live_buffer = 1;
         c.origin = Some(origin);
     })

@@ -8,8 +8,8 @@ use anyhow::Context as _;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::engine::{EngineConfig, GammaMode, MethodKind};
-use crate::estimation::params::NoiseParams;
+use super::serve::EngineArgs;
+use crate::engine::MethodKind;
 use crate::eval::{self, EvalOptions, nodes_file, report};
 
 /// Options of `swarmloc evaluate`.
@@ -28,20 +28,14 @@ pub struct EvaluateArgs {
     #[arg(long, env = "SWARMLOC_EVALUATE_NODES", value_name = "FILE")]
     pub nodes: Option<PathBuf>,
 
-    /// Path-loss exponent: `fixed` (from nodes.csv) or `adaptive` (damped Gauss–Newton, docs/METHOD.md
-    /// eq. 24–29).
-    #[arg(long, env = "SWARMLOC_EVALUATE_GAMMA", default_value = "fixed", value_name = "fixed|adaptive")]
-    pub gamma: GammaMode,
-
     /// Truth is given to the methods as GPS for the first N seconds (GPS worked, then failed);
     /// scoring starts after them.
     #[arg(long, env = "SWARMLOC_EVALUATE_CALIBRATE_SECONDS", default_value_t = 0.0, value_name = "N")]
     pub calibrate_seconds: f64,
 
-    /// Rate of the fix grid (Hz): every UAV's fix is requested at t = k/R as soon as the stream
-    /// passes t.
-    #[arg(long, env = "SWARMLOC_EVALUATE_FIX_RATE_HZ", default_value_t = 10.0, value_name = "R")]
-    pub fix_rate_hz: f64,
+    /// The engine and scheduler options of `serve` (its flags, read from `SWARMLOC_EVALUATE_<FLAG>`).
+    #[command(flatten)]
+    pub engine: EngineArgs,
 
     /// Print the result as JSON on stdout (no table, no progress bar).
     #[arg(long, env = "SWARMLOC_EVALUATE_JSON")]
@@ -51,74 +45,25 @@ pub struct EvaluateArgs {
     #[arg(long, env = "SWARMLOC_EVALUATE_OUT", value_name = "DIR")]
     pub out: Option<PathBuf>,
 
-    /// White RSS noise σv (dB) [default: the engine's, see README "Noise parameters"].
-    #[arg(long, env = "SWARMLOC_EVALUATE_SIGMA_V_DB", value_name = "DB")]
-    pub sigma_v_db: Option<f64>,
-
-    /// Stationary σφ (dB) of the Gauss–Markov shadowing.
-    #[arg(long, env = "SWARMLOC_EVALUATE_SIGMA_PHI_DB", value_name = "DB")]
-    pub sigma_phi_db: Option<f64>,
-
-    /// Correlation time T (s) of the shadowing.
-    #[arg(long, env = "SWARMLOC_EVALUATE_TAU_S", value_name = "S")]
-    pub tau_s: Option<f64>,
-
-    /// Range random-walk intensity q_d (m²/s).
-    #[arg(long, env = "SWARMLOC_EVALUATE_Q_D", value_name = "M2_PER_S")]
-    pub q_d: Option<f64>,
-
-    /// Tuning of the `tight` filter as a JSON object of `TightParams` fields, the others at their
-    /// defaults, e.g. `{"self_calibrate": false}`.
-    #[arg(long, env = "SWARMLOC_EVALUATE_TIGHT", value_name = "JSON")]
-    pub tight: Option<String>,
-
-    /// Priors and drift of the node channel estimates as a JSON object of `ChannelPrior`
-    /// fields, e.g. `{"unknown_p0_sigma_db": 6}`.
-    #[arg(long, env = "SWARMLOC_EVALUATE_CHANNEL_PRIOR", value_name = "JSON")]
-    pub channel_prior: Option<String>,
-
     /// Worker threads (default: the available cores, at most one per method).
     #[arg(long, env = "SWARMLOC_EVALUATE_THREADS", value_name = "N")]
     pub threads: Option<usize>,
 }
 
-/// The noise parameters: defaults with the given overrides (each must be finite and positive).
-pub fn noise_params(
-    sigma_v_db: Option<f64>,
-    sigma_phi_db: Option<f64>,
-    tau_s: Option<f64>,
-    q_d: Option<f64>,
-) -> anyhow::Result<NoiseParams> {
-    let mut n = NoiseParams::default();
-    for (flag, v, slot) in [
-        ("--sigma-v-db", sigma_v_db, &mut n.sigma_v_db),
-        ("--sigma-phi-db", sigma_phi_db, &mut n.sigma_phi_db),
-        ("--tau-s", tau_s, &mut n.tau_s),
-        ("--q-d", q_d, &mut n.q_d),
-    ] {
-        if let Some(v) = v {
-            anyhow::ensure!(v.is_finite() && v > 0.0, "{flag} must be a positive number, not {v}");
-            *slot = v;
-        }
-    }
-    Ok(n)
-}
-
 pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
-    let noise = noise_params(args.sigma_v_db, args.sigma_phi_db, args.tau_s, args.q_d)?;
     let mut trace = crate::trace::load(&args.trace)?;
     if let Some(path) = &args.nodes {
         let file_nodes = nodes_file::read_nodes_file(path)?;
         nodes_file::apply_calibration(&mut trace.nodes, &file_nodes, &path.display().to_string())?;
     }
     let methods = if args.methods.is_empty() { MethodKind::ALL.to_vec() } else { args.methods.clone() };
-    let mut engine = EngineConfig { gamma: args.gamma, noise, ..EngineConfig::default() };
-    super::serve::apply_filter_json(&mut engine, args.tight.as_deref(), args.channel_prior.as_deref())?;
+    // The method is replaced by each of `methods` in turn.
+    let engine = args.engine.config(MethodKind::Tight)?;
     let opts = EvalOptions {
         methods,
         engine,
         calibrate_seconds: args.calibrate_seconds,
-        fix_rate_hz: args.fix_rate_hz,
+        schedule: args.engine.schedule()?,
         record: args.out.is_some(),
         threads: args.threads,
     };

@@ -17,7 +17,7 @@ pub mod simulate;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 use crate::telemetry::{self, LogFormat};
 
@@ -60,6 +60,22 @@ pub enum Command {
     Healthcheck(healthcheck::HealthcheckArgs),
 }
 
+/// The command line, with an environment variable on every option that names none itself:
+/// `crate::config::env_name` of its subcommand and flag (the options shared by `serve` and
+/// `evaluate` so read `SWARMLOC_SIGMA_V_DB` in one and `SWARMLOC_EVALUATE_SIGMA_V_DB` in the other).
+pub fn command() -> clap::Command {
+    Cli::command().mut_subcommands(|sub| {
+        let name = sub.get_name().to_owned();
+        sub.mut_args(|a| match a.get_long() {
+            Some(long) if a.get_env().is_none() && long != "help" && long != "version" => {
+                let env: &'static str = Box::leak(crate::config::env_name(Some(&name), long).into_boxed_str());
+                a.env(env)
+            }
+            _ => a,
+        })
+    })
+}
+
 /// Entry point of the binary: config file, logging, dispatch; errors are printed, exit code 1.
 pub fn main() -> ExitCode {
     let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
@@ -67,7 +83,10 @@ pub fn main() -> ExitCode {
         eprintln!("error: {e:#}");
         return ExitCode::from(2);
     }
-    let cli = Cli::parse_from(argv);
+    let cli = match command().try_get_matches_from(argv).and_then(|m| Cli::from_arg_matches(&m)) {
+        Ok(cli) => cli,
+        Err(e) => e.exit(),
+    };
     telemetry::init(cli.log_format, "info");
     match run(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
@@ -96,10 +115,22 @@ pub fn run(command: Command) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clap::CommandFactory;
 
     #[test]
     fn cli_is_consistent() {
-        Cli::command().debug_assert();
+        command().debug_assert();
+    }
+
+    #[test]
+    fn shared_engine_options_read_their_subcommands_variables() {
+        let find = |sub: &str, long: &str| {
+            let c = command();
+            let s = c.find_subcommand(sub).unwrap();
+            let a = s.get_arguments().find(|a| a.get_long() == Some(long)).unwrap();
+            a.get_env().map(|e| e.to_string_lossy().into_owned())
+        };
+        assert_eq!(find("serve", "sigma-v-db").as_deref(), Some("SWARMLOC_SIGMA_V_DB"));
+        assert_eq!(find("evaluate", "sigma-v-db").as_deref(), Some("SWARMLOC_EVALUATE_SIGMA_V_DB"));
+        assert_eq!(find("evaluate", "max-hold-s").as_deref(), Some("SWARMLOC_EVALUATE_MAX_HOLD_S"));
     }
 }

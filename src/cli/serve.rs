@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use clap::Args;
 
+use crate::engine::schedule::ScheduleConfig;
 use crate::engine::{EngineConfig, GammaMode, MethodKind};
 use crate::estimation::params::NoiseParams;
 use crate::model::Origin;
@@ -31,22 +32,16 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_SYNC", default_value = "full")]
     pub sync: SyncMode,
 
+    /// Positioning method: baseline, ls, ekf-white, ekf-colored, ekf-colored-imu or tight.
+    #[arg(long, env = "SWARMLOC_METHOD", default_value = "tight")]
+    pub method: MethodKind,
+
     #[command(flatten)]
     pub engine: EngineArgs,
 
     /// Engine worker threads (UAVs are sharded over them); 0 = one per CPU core.
     #[arg(long, env = "SWARMLOC_SHARDS", default_value_t = 0)]
     pub shards: usize,
-
-    /// Reorder window (s): reports are applied in time order once the newest report is this much
-    /// newer; reports later than that are stored and counted, not applied. Most of the
-    /// report-to-fix latency: lower it only if every gateway batches for much less than it.
-    #[arg(long, env = "SWARMLOC_REORDER_WINDOW_S", default_value_t = crate::server::DEFAULT_REORDER_WINDOW_S)]
-    pub reorder_window_s: f64,
-
-    /// Fixes per second per UAV, on the clock-aligned grid t = k / rate.
-    #[arg(long, env = "SWARMLOC_FIX_RATE_HZ", default_value_t = 10.0)]
-    pub fix_rate_hz: f64,
 
     /// Keep raw reports, IMU samples and node positions this long (s); 0 keeps them forever.
     #[arg(long, env = "SWARMLOC_RETENTION_S", default_value_t = 604_800.0)]
@@ -105,51 +100,70 @@ pub struct ServeArgs {
     pub rate_burst: u32,
 }
 
-/// Engine options shared by the server (method, γ, noise, fix rules).
+/// The engine and scheduler options, shared by `serve` and `evaluate` (everything but the
+/// method), so a server run can be replayed with the very same settings. They carry no `env`
+/// attribute: `cli::command` names their variables per subcommand (`SWARMLOC_SIGMA_V_DB` for
+/// `serve`, `SWARMLOC_EVALUATE_SIGMA_V_DB` for `evaluate`).
 #[derive(Debug, Clone, Args)]
 pub struct EngineArgs {
-    /// Positioning method: baseline, ls, ekf-white, ekf-colored, ekf-colored-imu or tight.
-    #[arg(long, env = "SWARMLOC_METHOD", default_value = "tight")]
-    pub method: MethodKind,
     /// Path-loss exponent γ: `fixed` (from the node registry) or `adaptive` (estimated online).
-    #[arg(long, env = "SWARMLOC_GAMMA", default_value = "fixed")]
+    #[arg(long, default_value = "fixed", value_name = "fixed|adaptive")]
     pub gamma: GammaMode,
     /// White RSS noise σv (dB).
-    #[arg(long, env = "SWARMLOC_SIGMA_V_DB", default_value_t = NoiseParams::default().sigma_v_db)]
+    #[arg(long, default_value_t = NoiseParams::default().sigma_v_db, value_name = "DB")]
     pub sigma_v_db: f64,
     /// Stationary σφ (dB) of the Gauss–Markov shadowing.
-    #[arg(long, env = "SWARMLOC_SIGMA_PHI_DB", default_value_t = NoiseParams::default().sigma_phi_db)]
+    #[arg(long, default_value_t = NoiseParams::default().sigma_phi_db, value_name = "DB")]
     pub sigma_phi_db: f64,
     /// Correlation time T (s) of the shadowing.
-    #[arg(long, env = "SWARMLOC_TAU_S", default_value_t = NoiseParams::default().tau_s)]
+    #[arg(long, default_value_t = NoiseParams::default().tau_s, value_name = "S")]
     pub tau_s: f64,
     /// Range random-walk intensity q_d (m²/s).
-    #[arg(long, env = "SWARMLOC_Q_D", default_value_t = NoiseParams::default().q_d)]
+    #[arg(long, default_value_t = NoiseParams::default().q_d, value_name = "M2_PER_S")]
     pub q_d: f64,
     /// Window M (s) of least-squares ranging and adaptive γ.
-    #[arg(long, env = "SWARMLOC_WINDOW_S", default_value_t = EngineConfig::default().window_s)]
+    #[arg(long, default_value_t = EngineConfig::default().window_s, value_name = "S")]
     pub window_s: f64,
-    /// A link is fresh for a fix when its last report is at most this old (s); a UAV with no
-    /// input for this long gets no fixes.
-    #[arg(long, env = "SWARMLOC_LINK_TIMEOUT_S", default_value_t = EngineConfig::default().link_timeout_s)]
+    /// A link is fresh for a fix when its last report is at most this old (s).
+    #[arg(long, default_value_t = EngineConfig::default().link_timeout_s, value_name = "S")]
     pub link_timeout_s: f64,
     /// Fewest fresh links for a fix.
-    #[arg(long, env = "SWARMLOC_MIN_LINKS", default_value_t = EngineConfig::default().min_links)]
+    #[arg(long, default_value_t = EngineConfig::default().min_links, value_name = "N")]
     pub min_links: usize,
     /// P0 (dBm at 1 m) assumed for a node without calibration.
-    #[arg(long, env = "SWARMLOC_DEFAULT_P0_DBM", default_value_t = EngineConfig::default().default_p0_dbm)]
+    #[arg(long, default_value_t = EngineConfig::default().default_p0_dbm, value_name = "DBM")]
     pub default_p0_dbm: f64,
     /// γ assumed for a node without calibration.
-    #[arg(long, env = "SWARMLOC_DEFAULT_GAMMA", default_value_t = EngineConfig::default().default_gamma)]
+    #[arg(long, default_value_t = EngineConfig::default().default_gamma, value_name = "GAMMA")]
     pub default_gamma: f64,
     /// Tuning of the `tight` filter as a JSON object of `TightParams` fields, the others at their
     /// defaults, e.g. `{"self_calibrate": false}` (README "Self-calibration").
-    #[arg(long, env = "SWARMLOC_TIGHT", value_name = "JSON")]
+    #[arg(long, value_name = "JSON")]
     pub tight: Option<String>,
     /// Priors and drift of the node channel estimates as a JSON object of `ChannelPrior` fields,
     /// e.g. `{"unknown_p0_sigma_db": 6}`.
-    #[arg(long, env = "SWARMLOC_CHANNEL_PRIOR", value_name = "JSON")]
+    #[arg(long, value_name = "JSON")]
     pub channel_prior: Option<String>,
+    /// Fixes per second per UAV, on the clock-aligned grid t = k / rate.
+    #[arg(long, default_value_t = ScheduleConfig::default().fix_rate_hz, value_name = "HZ")]
+    pub fix_rate_hz: f64,
+    /// Extra hold (s) behind the slowest source before inputs are applied. Each node's and UAV's
+    /// inputs are applied as soon as every active source has passed them (README "Scheduling");
+    /// raise this only when one node's reports reach the server out of time order (several
+    /// gateways relaying it).
+    #[arg(long, default_value_t = ScheduleConfig::default().reorder_window_s, value_name = "S")]
+    pub reorder_window_s: f64,
+    /// Shortest time a silent node or UAV link holds back the others' inputs (s); its mean gap
+    /// between deliveries sets the hold above it (README "Scheduling").
+    #[arg(long, default_value_t = ScheduleConfig::default().min_hold_s, value_name = "S")]
+    pub min_hold_s: f64,
+    /// Longest a silent node or UAV link holds back the others' inputs (s).
+    #[arg(long, default_value_t = ScheduleConfig::default().max_hold_s, value_name = "S")]
+    pub max_hold_s: f64,
+    /// A node or UAV link more than this (s) behind the median one holds back no one; its
+    /// inputs behind the others are stored and counted late.
+    #[arg(long, default_value_t = ScheduleConfig::default().max_lag_s, value_name = "S")]
+    pub max_lag_s: f64,
 }
 
 /// Apply `--tight` and `--channel-prior` (JSON objects; unknown fields are errors that name them)
@@ -170,15 +184,30 @@ pub fn apply_filter_json(
 }
 
 impl EngineArgs {
-    pub fn config(&self) -> anyhow::Result<EngineConfig> {
-        let mut c = self.base_config();
+    /// The engine configuration for `method`, checked.
+    pub fn config(&self, method: MethodKind) -> anyhow::Result<EngineConfig> {
+        let mut c = self.base_config(method);
         apply_filter_json(&mut c, self.tight.as_deref(), self.channel_prior.as_deref())?;
         Ok(c)
     }
 
-    fn base_config(&self) -> EngineConfig {
+    /// The scheduler configuration, checked.
+    pub fn schedule(&self) -> anyhow::Result<ScheduleConfig> {
+        let s = ScheduleConfig {
+            fix_rate_hz: self.fix_rate_hz,
+            reorder_window_s: self.reorder_window_s,
+            min_hold_s: self.min_hold_s,
+            max_hold_s: self.max_hold_s,
+            max_lag_s: self.max_lag_s,
+            ..ScheduleConfig::default()
+        };
+        s.validate().map_err(|e| anyhow::anyhow!("--{e}"))?;
+        Ok(s)
+    }
+
+    fn base_config(&self, method: MethodKind) -> EngineConfig {
         EngineConfig {
-            method: self.method,
+            method,
             gamma: self.gamma,
             noise: NoiseParams {
                 sigma_v_db: self.sigma_v_db,
@@ -216,14 +245,13 @@ impl ServeArgs {
         Ok(ServerConfig {
             bind: self.bind,
             db: self.db.clone(),
-            engine: self.engine.config()?,
+            engine: self.engine.config(self.method)?,
+            schedule: self.engine.schedule()?,
             auth,
             insecure: self.insecure,
             origin: self.origin,
             sync: self.sync,
             shards: if self.shards == 0 { d.shards } else { self.shards },
-            reorder_window_s: self.reorder_window_s,
-            fix_rate_hz: self.fix_rate_hz,
             retention_s: self.retention_s,
             resume_s: self.resume_s,
             max_body_bytes: self.max_body_bytes,

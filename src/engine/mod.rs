@@ -11,6 +11,7 @@ pub mod method;
 pub mod node_links;
 pub mod nodes;
 pub mod range;
+pub mod schedule;
 pub mod tight;
 
 use std::collections::HashMap;

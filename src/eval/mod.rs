@@ -25,10 +25,11 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use thiserror::Error;
 
+use crate::engine::schedule::ScheduleConfig;
 use crate::engine::{EngineConfig, EngineError, Fix, MethodKind, RangeEstimate};
 use crate::estimation::NumError;
 use crate::trace::{Trace, TraceError};
-pub use replay::{FixClock, InputStream, Recorder, ReplaySink, ReplayStats, input_stream, replay};
+pub use replay::{InputStream, Recorder, ReplayStats, input_stream, replay};
 pub use score::{ErrorStats, Scorer, Scores};
 pub use truth::TruthTable;
 
@@ -66,8 +67,8 @@ pub struct EvalOptions {
     pub engine: EngineConfig,
     /// Truth is pushed as GPS for the first N s, and scoring starts after them.
     pub calibrate_seconds: f64,
-    /// Fix grid rate (Hz), see [`replay`]'s fix-time rule.
-    pub fix_rate_hz: f64,
+    /// The scheduler's settings (fix grid rate, ...), see [`replay`]'s fix-time rule.
+    pub schedule: ScheduleConfig,
     /// Keep every range estimate and fix (for `--out`).
     pub record: bool,
     /// Worker threads (default: the available cores, at most one per method).
@@ -80,7 +81,7 @@ impl Default for EvalOptions {
             methods: MethodKind::ALL.to_vec(),
             engine: EngineConfig::default(),
             calibrate_seconds: 0.0,
-            fix_rate_hz: 10.0,
+            schedule: ScheduleConfig::default(),
             record: false,
             threads: None,
         }
@@ -167,7 +168,7 @@ pub fn evaluate_stream(
         trace: trace.dir.display().to_string(),
         t_start: stream.t_start,
         calibrate_until: stream.calibrate_until,
-        fix_rate_hz: opts.fix_rate_hz,
+        fix_rate_hz: opts.schedule.fix_rate_hz,
         methods,
     })
 }
@@ -183,9 +184,9 @@ fn run_method(
     let config = EngineConfig { method, ..opts.engine.clone() };
     let mut scorer = Scorer::new(truth, trace.uavs.len(), stream.calibrate_until, opts.record);
     // Upper bounds: one range per report; one fix per UAV and grid time (when the rate is sane).
-    let grid = ((stream.t_end - stream.calibrate_until).max(0.0) * opts.fix_rate_hz).min(1e8) as usize + 1;
+    let grid = ((stream.t_end - stream.calibrate_until).max(0.0) * opts.schedule.fix_rate_hz).min(1e8) as usize + 1;
     scorer.reserve(stream.reports, grid.saturating_mul(trace.uavs.len()).min(stream.inputs.len()));
-    let stats = replay(trace, stream, &config, opts.fix_rate_hz, &mut scorer, progress)?;
+    let stats = replay(trace, stream, &config, &opts.schedule, &mut scorer, progress)?;
     let (scores, ranges, fixes) = scorer.finish();
     let reports_per_s = if stats.wall_s > 0.0 { stats.reports as f64 / stats.wall_s } else { 0.0 };
     Ok(MethodResult { method, scores, stats, reports_per_s, ranges, fixes })

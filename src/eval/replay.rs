@@ -10,20 +10,20 @@
 //! `t_start` is the earliest time of any row in those four files.
 //!
 //! # Fix-time rule
-//! Fixes are requested for every UAV of the trace (in UAV index order) at the grid times
-//! `g_k = k / fix_rate_hz` (k an integer, `g_k ≥ t_start`). The fix at `g_k` is requested as soon
-//! as the stream passes `g_k`: after every input with `t ≤ g_k` has been pushed and before the
-//! first input with `t > g_k`. After the last input, the remaining grid times `≤ t_end` (the last
-//! input's time) are requested. So a fix at `g` sees exactly the data with `t ≤ g` — causal — and
-//! a live server that calls `Engine::fix(uav, g)` under the same rule reproduces these fixes.
-//! [`FixClock`] implements the rule for reuse.
+//! The stream is one ordered source of the engine's scheduler (`crate::engine::schedule`), which
+//! applies it and requests the fixes: for every UAV of the trace (in UAV index order) at the grid
+//! times `g_k = k / fix_rate_hz` (k an integer, `g_k ≥ t_start`), each once the stream passes
+//! `g_k` — after every input with `t ≤ g_k` and before the first input with `t > g_k` — and the
+//! remaining grid times `≤ t_end` after the last input. So a fix at `g` sees exactly the data
+//! with `t ≤ g` — causal — and the live server, which runs the same scheduler, reproduces them.
 
 use std::time::Instant;
 
 use nalgebra::Vector3;
 
 use super::EvalError;
-use crate::engine::{Engine, EngineConfig, Fix, Input, NoFix, RangeEstimate, UavIx};
+use crate::engine::schedule::{ScheduleConfig, ScheduleSink, Scheduler, Source};
+use crate::engine::{Engine, EngineConfig, EngineError, Fix, Input, NoFix, RangeEstimate, UavIx};
 use crate::trace::Trace;
 
 /// How many inputs pass between two progress callbacks.
@@ -111,62 +111,6 @@ pub fn input_stream(trace: &Trace, calibrate_seconds: f64) -> Result<InputStream
     Ok(InputStream { inputs, t_start, t_end, calibrate_until, reports: trace.rssi.len() })
 }
 
-/// The fix-time grid of the module documentation: `g_k = k / rate`, each due once the stream
-/// passes it.
-#[derive(Debug, Clone)]
-pub struct FixClock {
-    rate_hz: f64,
-    next_k: i64,
-}
-
-impl FixClock {
-    /// A clock whose first grid time is the first `k / rate_hz ≥ t_start`.
-    pub fn new(rate_hz: f64, t_start: f64) -> Result<Self, EvalError> {
-        if !(rate_hz.is_finite() && rate_hz > 0.0) {
-            return Err(EvalError::Option(format!("fix-rate-hz must be a positive number, not {rate_hz}")));
-        }
-        let mut next_k = (t_start * rate_hz).ceil() as i64;
-        // Guard the rounding of k/rate against t_start.
-        while (next_k as f64) / rate_hz < t_start {
-            next_k += 1;
-        }
-        Ok(Self { rate_hz, next_k })
-    }
-
-    /// The next grid time not yet handed out.
-    pub fn peek(&self) -> f64 {
-        self.next_k as f64 / self.rate_hz
-    }
-
-    /// Call before pushing an input at time `t`: the next grid time `< t` that is now due.
-    pub fn due_before(&mut self, t: f64) -> Option<f64> {
-        let g = self.peek();
-        (g < t).then(|| {
-            self.next_k += 1;
-            g
-        })
-    }
-
-    /// Call after the last input (time `t_end`): the next remaining grid time `≤ t_end`.
-    pub fn due_at_end(&mut self, t_end: f64) -> Option<f64> {
-        let g = self.peek();
-        (g <= t_end).then(|| {
-            self.next_k += 1;
-            g
-        })
-    }
-}
-
-/// Receives what a replay produces.
-pub trait ReplaySink {
-    /// The range estimate an RSSI report produced.
-    fn range(&mut self, est: &RangeEstimate);
-    /// The result of the fix request for `uav` at grid time `t`.
-    fn fix(&mut self, t: f64, uav: UavIx, result: &Result<Fix, NoFix>);
-    /// The engine after the last input and fix (to read its final node channel estimates).
-    fn finished(&mut self, _engine: &Engine) {}
-}
-
 /// Counters of one replay.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct ReplayStats {
@@ -179,57 +123,74 @@ pub struct ReplayStats {
 }
 
 /// Replay `stream` (built from `trace`) through one fresh engine with `config`, requesting fixes
-/// by the fix-time rule at `fix_rate_hz`. `progress(n)` is called with the number of inputs
-/// pushed since its last call. Deterministic: the same inputs give the same outputs.
+/// by the fix-time rule at `schedule.fix_rate_hz`. `progress(n)` is called with the number of
+/// inputs pushed since its last call. Deterministic: the same inputs give the same outputs.
 pub fn replay(
     trace: &Trace,
     stream: &InputStream,
     config: &EngineConfig,
-    fix_rate_hz: f64,
-    sink: &mut dyn ReplaySink,
+    schedule: &ScheduleConfig,
+    sink: &mut dyn ScheduleSink,
     progress: &(dyn Fn(u64) + Sync),
 ) -> Result<ReplayStats, EvalError> {
     let started = Instant::now();
+    schedule.validate().map_err(EvalError::Option)?;
     let mut engine = Engine::new(config.clone(), &trace.nodes)?;
     for (k, name) in trace.uavs.iter().enumerate() {
         if engine.uav_ix(name) as usize != k {
             return Err(EvalError::BadTrace(format!("UAV {name:?} appears twice in the UAV list")));
         }
     }
-    let n_uavs = trace.uavs.len() as UavIx;
-    let mut clock = FixClock::new(fix_rate_hz, stream.t_start)?;
-    let mut stats = ReplayStats { inputs: 0, reports: 0, range_estimates: 0, fix_requests: 0, wall_s: 0.0 };
-    let fixes_at = |engine: &mut Engine, g: f64, stats: &mut ReplayStats, sink: &mut dyn ReplaySink| {
-        for uav in 0..n_uavs {
-            let r = engine.fix(uav, g);
-            stats.fix_requests += 1;
-            sink.fix(g, uav, &r);
-        }
-    };
+    let mut sched = Scheduler::new(engine, *schedule);
+    for uav in 0..trace.uavs.len() {
+        sched.track_uav(uav as UavIx);
+    }
+    sched.start_grid(stream.t_start);
+    let mut sink = Refusals { inner: sink, first: None };
     for (i, input) in stream.inputs.iter().enumerate() {
         let t = input.t();
-        while let Some(g) = clock.due_before(t) {
-            fixes_at(&mut engine, g, &mut stats, sink);
-        }
-        if let Some(est) = engine.push(input)? {
-            stats.range_estimates += 1;
-            sink.range(&est);
-        }
-        if matches!(input, Input::Rssi { .. }) {
-            stats.reports += 1;
+        sched.offer(*input, Source::Ordered, t);
+        sched.advance(t, &mut sink);
+        if let Some(e) = sink.first.take() {
+            return Err(e.into());
         }
         if (i + 1) % PROGRESS_EVERY == 0 {
             progress(PROGRESS_EVERY as u64);
         }
     }
-    while let Some(g) = clock.due_at_end(stream.t_end) {
-        fixes_at(&mut engine, g, &mut stats, sink);
+    sched.flush(&mut sink);
+    if let Some(e) = sink.first.take() {
+        return Err(e.into());
     }
-    sink.finished(&engine);
-    stats.inputs = stream.inputs.len();
+    sink.inner.finished(sched.engine());
     progress((stream.inputs.len() % PROGRESS_EVERY) as u64);
-    stats.wall_s = started.elapsed().as_secs_f64();
-    Ok(stats)
+    let s = sched.stats;
+    Ok(ReplayStats {
+        inputs: stream.inputs.len(),
+        reports: stream.reports,
+        range_estimates: s.range_estimates as usize,
+        fix_requests: s.fix_requests as usize,
+        wall_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Passes everything on, keeping the first refusal: a replay stops at an input its engine
+/// refuses (the stream's indices were checked, so that is a bug worth reporting).
+struct Refusals<'a> {
+    inner: &'a mut dyn ScheduleSink,
+    first: Option<EngineError>,
+}
+
+impl ScheduleSink for Refusals<'_> {
+    fn range(&mut self, est: &RangeEstimate) {
+        self.inner.range(est);
+    }
+    fn fix(&mut self, t: f64, uav: UavIx, result: &Result<Fix, NoFix>) {
+        self.inner.fix(t, uav, result);
+    }
+    fn refused(&mut self, _input: &Input, error: &EngineError) {
+        self.first.get_or_insert_with(|| error.clone());
+    }
 }
 
 /// A sink that keeps everything (tests, `--out`).
@@ -240,7 +201,7 @@ pub struct Recorder {
     pub fixes: Vec<(f64, UavIx, Result<Fix, NoFix>)>,
 }
 
-impl ReplaySink for Recorder {
+impl ScheduleSink for Recorder {
     fn range(&mut self, est: &RangeEstimate) {
         self.ranges.push(*est);
     }
@@ -294,26 +255,12 @@ mod tests {
     }
 
     #[test]
-    fn fix_clock_follows_the_rule() {
-        let mut c = FixClock::new(10.0, 0.1).unwrap();
-        assert_eq!(c.peek(), 0.1);
-        // Input at 0.1: grid 0.1 is not yet passed (data at t = g are included in the fix at g).
-        assert_eq!(c.due_before(0.1), None);
-        assert_eq!(c.due_before(0.35), Some(0.1));
-        assert_eq!(c.due_before(0.35), Some(0.2));
-        assert_eq!(c.due_before(0.35), Some(0.3));
-        assert_eq!(c.due_before(0.35), None);
-        assert_eq!(c.due_at_end(0.4), Some(0.4));
-        assert_eq!(c.due_at_end(0.4), None);
-        assert!(FixClock::new(0.0, 0.0).is_err());
-    }
-
-    #[test]
     fn replay_requests_fixes_on_the_grid() {
         let tr = trace();
         let s = input_stream(&tr, 0.0).unwrap();
         let mut rec = Recorder::default();
-        let stats = replay(&tr, &s, &EngineConfig::default(), 10.0, &mut rec, &|_| {}).unwrap();
+        let sc = ScheduleConfig { fix_rate_hz: 10.0, ..ScheduleConfig::default() };
+        let stats = replay(&tr, &s, &EngineConfig::default(), &sc, &mut rec, &|_| {}).unwrap();
         assert_eq!(stats.reports, 3);
         // Stream spans 0.1 ..= 5.0 (the last truth row is not an input: 0.25 is the end).
         let times: Vec<f64> = rec.fixes.iter().map(|f| f.0).collect();

@@ -13,8 +13,8 @@
 use nalgebra::Vector3;
 use serde::Serialize;
 
-use super::replay::ReplaySink;
 use super::truth::{TruthCursor, TruthTable};
+use crate::engine::schedule::ScheduleSink;
 use crate::engine::{ChannelSummary, Fix, NoFix, RangeEstimate, UavIx};
 
 /// A fix counts as available at a grid point when it is at most this old (s).
@@ -110,7 +110,7 @@ pub fn batch_means_ci95(v: &[f64]) -> Option<[f64; 2]> {
     Some([m - half, m + half])
 }
 
-/// A [`ReplaySink`] that scores on the fly (and optionally records what it scored).
+/// A [`ScheduleSink`] that scores on the fly (and optionally records what it scored).
 pub struct Scorer<'a> {
     truth: &'a TruthTable,
     cursor: TruthCursor,
@@ -217,7 +217,7 @@ pub fn nees(e: &Vector3<f64>, cov: &nalgebra::Matrix3<f64>) -> Option<f64> {
     v.is_finite().then_some(v)
 }
 
-impl ReplaySink for Scorer<'_> {
+impl ScheduleSink for Scorer<'_> {
     fn finished(&mut self, engine: &crate::engine::Engine) {
         self.channels = engine.nodes().channel_summaries();
     }

@@ -3,7 +3,7 @@
 //! Data path of a report: `ingest.rs` / `ingest_ws.rs` parse and `validate.rs` checks the whole
 //! batch → the group-commit writer (`storage::writer`) commits it, and only then is it
 //! acknowledged → the committed batch goes to `pipeline.rs`, whose shard threads run it through
-//! the reorder window and fix grid (`schedule.rs`) into the engine → fixes are stored (same
+//! the per-source watermarks and fix grid (`crate::engine::schedule`) into the engine → fixes are stored (same
 //! writer) and broadcast (`live.rs`).
 //!
 //! [`run`] serves on a given listener until a shutdown future completes (tests bind
@@ -22,7 +22,6 @@ pub mod openapi;
 pub mod pipeline;
 pub mod read;
 pub mod registry;
-pub mod schedule;
 mod tasks;
 pub mod validate;
 pub mod web;
@@ -49,18 +48,10 @@ use self::metrics::Metrics;
 use self::pipeline::{Pipeline, PipelineConfig, PipelineStats};
 use self::registry::Registry;
 use crate::engine::EngineConfig;
+use crate::engine::schedule::ScheduleConfig;
 use crate::model::{NodeSpec, Origin};
 use crate::storage::writer::Writer;
 use crate::storage::{NodeRecord, Store, SyncMode, WriterHandle};
-
-/// Default reorder window (s): twice what an input of one shard may trail the shard's newest
-/// one in a healthy deployment — a gateway's batching wait (`swarmloc load`'s default
-/// `--max-wait-ms` is 50) plus tens of ms of network jitter and out-of-order group commits. It
-/// is most of the report-to-fix latency (measured with `swarmloc load` at 20 000 reports/s:
-/// p50 56 / 158 / 256 / 554 ms with windows 0 / 0.1 / 0.2 / 0.5 s); with 0 s a quarter of the
-/// reports were late (batches of one 25 ms span committed out of order), with 0.1–0.5 s none
-/// but the generator's lap seam. Raise it for gateways that batch longer or links with more jitter.
-pub const DEFAULT_REORDER_WINDOW_S: f64 = 0.2;
 
 /// Everything the server is configured with (from `swarmloc serve`'s options).
 #[derive(Debug, Clone)]
@@ -78,10 +69,8 @@ pub struct ServerConfig {
     pub sync: SyncMode,
     /// Engine worker threads (UAVs are sharded over them).
     pub shards: usize,
-    /// Reorder window (s) in front of the engine. Default [`DEFAULT_REORDER_WINDOW_S`].
-    pub reorder_window_s: f64,
-    /// Fixes per second per UAV, on the grid k / fix_rate_hz.
-    pub fix_rate_hz: f64,
+    /// When inputs are applied and fixes are due (`crate::engine::schedule`).
+    pub schedule: ScheduleConfig,
     /// Raw rows older than this (s) are deleted; 0 keeps them forever. Fixes are kept.
     pub retention_s: f64,
     /// Seconds of stored inputs replayed into fresh filters at start-up.
@@ -108,8 +97,7 @@ impl Default for ServerConfig {
             origin: None,
             sync: SyncMode::Full,
             shards: std::thread::available_parallelism().map_or(2, |n| n.get()),
-            reorder_window_s: DEFAULT_REORDER_WINDOW_S,
-            fix_rate_hz: 10.0,
+            schedule: ScheduleConfig::default(),
             retention_s: 7.0 * 86_400.0,
             resume_s: 30.0,
             max_body_bytes: 4 << 20,
@@ -186,11 +174,8 @@ pub fn check_bind(config: &ServerConfig, addr: SocketAddr) -> anyhow::Result<()>
 
 fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
     let pos = |v: f64| v.is_finite() && v > 0.0;
-    if !(c.reorder_window_s.is_finite() && c.reorder_window_s >= 0.0) {
-        bail!("--reorder-window-s must be a finite number ≥ 0 (got {})", c.reorder_window_s);
-    }
-    if !(pos(c.fix_rate_hz) && c.fix_rate_hz <= 100.0) {
-        bail!("--fix-rate-hz must be in (0, 100] (got {})", c.fix_rate_hz);
+    if let Err(e) = c.schedule.validate() {
+        bail!("--{e}");
     }
     for (name, v) in [("--future-margin-s", c.future_margin_s), ("--max-age-s", c.max_age_s)] {
         if !pos(v) {
@@ -239,13 +224,8 @@ pub async fn run(
     for f in store.latest_fixes().await? {
         live.publish(&f);
     }
-    let pcfg = PipelineConfig {
-        engine: config.engine.clone(),
-        shards: config.shards.max(1),
-        reorder_window_s: config.reorder_window_s,
-        fix_rate_hz: config.fix_rate_hz,
-        idle_flush: Duration::from_secs_f64((2.0 * config.reorder_window_s).max(0.5)),
-    };
+    let pcfg =
+        PipelineConfig { engine: config.engine.clone(), shards: config.shards.max(1), schedule: config.schedule };
     let pipeline =
         Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
     let engine_stats = pipeline.stats.clone();

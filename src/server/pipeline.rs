@@ -1,9 +1,11 @@
 //! The engine behind the server: UAVs sharded over worker threads, fed with committed batches.
 //!
-//! Each shard is a std thread owning a [`Scheduler`] (reorder window + fix grid, see
-//! `schedule.rs`) over its own [`Engine`]. A UAV's reports and IMU samples go to shard
-//! `hash(uav) mod N`; node declarations and node positions go to every shard, so each engine
-//! has the full node table. UAV filters are independent of each other except through the nodes'
+//! Each shard is a std thread owning a [`Scheduler`] (per-source watermarks + fix grid, see
+//! `crate::engine::schedule`) over its own [`Engine`]. A UAV's reports and IMU samples go to
+//! shard `hash(uav) mod N`; node declarations and node positions go to every shard, so each
+//! engine has the full node table. Every shard also learns every node's watermark (the newest
+//! time of its committed reports), so a node that hears no UAV of a shard does not hold that
+//! shard back. UAV filters are independent of each other except through the nodes'
 //! channel estimates (`tight` self-calibration): the evidence a shard's UAVs produce during GPS
 //! periods is handed to every other shard (applied when that shard takes its next message), so
 //! every UAV calibrates the nodes for all; without GPS input a UAV's fixes do not depend on which
@@ -23,20 +25,43 @@ use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tokio::sync::mpsc;
 
+use nalgebra::Vector3;
+
 use super::live::LiveHub;
 use super::metrics::Metrics;
-use super::schedule::{Item, Scheduler};
-use crate::engine::{ChannelObs, ChannelSummary, Engine, EngineConfig, EngineError, Fix};
-use crate::model::NodeSpec;
+use crate::engine::schedule::{ScheduleConfig, ScheduleSink, Scheduler, Source};
+use crate::engine::{ChannelObs, ChannelSummary, Engine, EngineConfig, EngineError, Fix, Input, NoFix, UavIx};
+use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 use crate::storage::FixRecord;
 use crate::storage::writer::FixSink;
 
 /// Messages queued per shard before the dispatcher waits.
 const SHARD_QUEUE: usize = 256;
 
+/// One committed input, with names (interned by the shard that applies it).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Item {
+    Rssi(RssiReport),
+    Imu(ImuSample),
+    Gps(GpsFix),
+    NodePos(NodePosition),
+}
+
+impl Item {
+    pub fn t(&self) -> f64 {
+        match self {
+            Item::Rssi(r) => r.t,
+            Item::Imu(s) => s.t,
+            Item::Gps(s) => s.t,
+            Item::NodePos(p) => p.t,
+        }
+    }
+}
+
 enum ShardMsg {
     Node(NodeSpec),
-    Items(Vec<Item>),
+    /// A shard's items, and the watermark of every node of the batch (shared by all shards).
+    Items(Vec<Item>, Arc<Vec<(String, f64)>>),
     Tick,
     Flush,
 }
@@ -46,10 +71,7 @@ enum ShardMsg {
 pub struct PipelineConfig {
     pub engine: EngineConfig,
     pub shards: usize,
-    pub reorder_window_s: f64,
-    pub fix_rate_hz: f64,
-    /// Wall-clock quiet time after which a shard applies everything still in its window.
-    pub idle_flush: Duration,
+    pub schedule: ScheduleConfig,
 }
 
 /// Counters shared by the shards (read by `/healthz`).
@@ -139,7 +161,7 @@ impl Pipeline {
                 engine.share_channel_obs();
             }
             let peers: Vec<_> = obs_txs.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, t)| t.clone()).collect();
-            let sched = Scheduler::new(engine, cfg.reorder_window_s, cfg.fix_rate_hz);
+            let sched = Scheduler::new(engine, cfg.schedule);
             let (tx, rx) = mpsc::channel(SHARD_QUEUE);
             let shard = Shard {
                 i,
@@ -149,7 +171,8 @@ impl Pipeline {
                 live: live.clone(),
                 metrics: metrics.clone(),
                 stats: stats.clone(),
-                idle: cfg.idle_flush,
+                started: Instant::now(),
+                unknown: 0,
                 peers,
                 obs_rx,
             };
@@ -170,11 +193,22 @@ impl Pipeline {
         }
     }
 
-    /// Route committed inputs to their shards (node positions to all).
+    /// Route committed inputs to their shards (node positions to all), with every node's
+    /// watermark to every shard.
     pub async fn items(&self, items: Vec<Item>) {
         let n = self.txs.len();
         let mut per: Vec<Vec<Item>> = (0..n).map(|_| Vec::new()).collect();
+        let mut marks: Vec<(String, f64)> = Vec::new();
+        let mut mark = |node: &str, t: f64| match marks.iter_mut().find(|(m, _)| m == node) {
+            Some(m) => m.1 = m.1.max(t),
+            None => marks.push((node.to_owned(), t)),
+        };
         for it in items {
+            match &it {
+                Item::Rssi(r) => mark(&r.node, r.t),
+                Item::NodePos(p) => mark(&p.node, p.t),
+                Item::Imu(_) | Item::Gps(_) => {}
+            }
             match &it {
                 Item::Rssi(r) => per[shard_of(&r.uav, n)].push(it),
                 Item::Imu(s) => per[shard_of(&s.uav, n)].push(it),
@@ -186,10 +220,11 @@ impl Pipeline {
                 }
             }
         }
+        let marks = Arc::new(marks);
         for (tx, v) in self.txs.iter().zip(per) {
-            if !v.is_empty() {
+            if !v.is_empty() || !marks.is_empty() {
                 self.stats.queued.fetch_add(v.len() as i64, Ordering::Relaxed);
-                let _ = tx.send(ShardMsg::Items(v)).await;
+                let _ = tx.send(ShardMsg::Items(v, marks.clone())).await;
             }
         }
     }
@@ -207,6 +242,7 @@ impl Pipeline {
     }
 
     /// Apply everything buffered, emit the last fixes, and stop the shards.
+    /// (Called once the dispatcher has forwarded every committed batch.)
     pub async fn finish(self) {
         for tx in &self.txs {
             let _ = tx.send(ShardMsg::Flush).await;
@@ -222,6 +258,18 @@ impl Pipeline {
     }
 }
 
+/// The successful fixes of a scheduler step.
+#[derive(Default)]
+struct Fixes(Vec<Fix>);
+
+impl ScheduleSink for Fixes {
+    fn fix(&mut self, _t: f64, _uav: UavIx, result: &Result<Fix, NoFix>) {
+        if let Ok(f) = result {
+            self.0.push(*f);
+        }
+    }
+}
+
 struct Shard {
     i: usize,
     sched: Scheduler,
@@ -230,7 +278,10 @@ struct Shard {
     live: LiveHub,
     metrics: Metrics,
     stats: Arc<PipelineStats>,
-    idle: Duration,
+    /// The arrival clock of the scheduler: seconds since the shard started.
+    started: Instant,
+    /// Inputs naming a node this engine does not know.
+    unknown: u64,
     /// Queues of the other shards for this shard's channel evidence, and this shard's own.
     peers: Vec<std::sync::mpsc::Sender<Vec<ChannelObs>>>,
     obs_rx: std::sync::mpsc::Receiver<Vec<ChannelObs>>,
@@ -251,45 +302,69 @@ impl Shard {
         }
     }
 
+    /// Intern the names of `item` in this shard's engine; `None` for an unknown node.
+    fn input(&mut self, item: Item) -> Option<Input> {
+        let e = self.sched.engine_mut();
+        Some(match item {
+            Item::Rssi(r) => {
+                let node = e.node_ix(&r.node)?;
+                Input::Rssi { t: r.t, uav: e.uav_ix(&r.uav), node, rssi_dbm: r.rssi_dbm }
+            }
+            Item::Imu(s) => {
+                Input::Imu { t: s.t, uav: e.uav_ix(&s.uav), vel: Vector3::new(s.vx, s.vy, s.vz), alt: s.alt }
+            }
+            Item::Gps(s) => Input::Gps { t: s.t, uav: e.uav_ix(&s.uav), pos: Vector3::new(s.x, s.y, s.z) },
+            Item::NodePos(p) => Input::NodePos { t: p.t, node: e.node_ix(&p.node)?, pos: Vector3::new(p.x, p.y, p.z) },
+        })
+    }
+
     fn run(mut self) {
-        let mut fixes: Vec<Fix> = Vec::new();
-        let mut last_input = Instant::now();
+        let mut out = Fixes::default();
         let mut last = self.sched.stats;
+        let mut last_unknown = 0;
         let mut last_channels: Option<Instant> = None;
         while let Some(msg) = self.rx.blocking_recv() {
             self.stats.heartbeat_ms[self.i].store(now_ms(), Ordering::Relaxed);
             self.exchange_channel_obs();
+            let now = self.started.elapsed().as_secs_f64();
             match msg {
                 ShardMsg::Node(spec) => {
                     if let Err(e) = self.sched.engine_mut().upsert_node(&spec) {
                         tracing::warn!(error = %e, "engine refused a node declaration");
                     }
                 }
-                ShardMsg::Items(items) => {
+                ShardMsg::Items(items, marks) => {
                     self.stats.queued.fetch_sub(items.len() as i64, Ordering::Relaxed);
                     for it in items {
-                        self.sched.offer(it);
+                        match self.input(it) {
+                            Some(input) => {
+                                self.sched.offer(input, Source::of(&input), now);
+                            }
+                            None => self.unknown += 1,
+                        }
                     }
-                    self.sched.advance(&mut fixes);
-                    last_input = Instant::now();
-                }
-                ShardMsg::Tick => {
-                    if self.sched.pending() > 0 && last_input.elapsed() >= self.idle {
-                        self.sched.flush(&mut fixes);
+                    for (node, t) in marks.iter() {
+                        if let Some(n) = self.sched.engine().node_ix(node) {
+                            self.sched.mark(Source::Node(n), *t, now);
+                        }
                     }
+                    self.sched.advance(now, &mut out);
                 }
-                ShardMsg::Flush => self.sched.flush(&mut fixes),
+                ShardMsg::Tick => self.sched.advance(now, &mut out),
+                ShardMsg::Flush => self.sched.flush(&mut out),
             }
             let s = self.sched.stats;
             if s.late > last.late {
-                // Stored but not applied: behind the reorder window.
+                // Stored but not applied: behind the release point.
                 self.metrics.reports_rejected("too_late", s.late - last.late);
             }
             self.stats.late.fetch_add(s.late - last.late, Ordering::Relaxed);
-            self.stats.refused.fetch_add(s.refused - last.refused, Ordering::Relaxed);
+            let refused = s.refused - last.refused + self.unknown - last_unknown;
+            self.stats.refused.fetch_add(refused, Ordering::Relaxed);
             last = s;
-            if !fixes.is_empty() {
-                self.publish(&mut fixes);
+            last_unknown = self.unknown;
+            if !out.0.is_empty() {
+                self.publish(&mut out.0);
             }
             if last_channels.is_none_or(|t| t.elapsed() >= CHANNEL_PUBLISH_EVERY) {
                 last_channels = Some(Instant::now());

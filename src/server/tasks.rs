@@ -11,9 +11,8 @@ use tokio_util::sync::CancellationToken;
 use super::ServerConfig;
 use super::ingest;
 use super::metrics::Metrics;
-use super::pipeline::Pipeline;
+use super::pipeline::{Item, Pipeline};
 use super::registry::Registry;
-use super::schedule::Item;
 use crate::storage::writer::{Committed, RETAIN_STEP_ROWS};
 use crate::storage::{Batch, Store, WriterHandle};
 
@@ -47,9 +46,13 @@ pub async fn resume(
     Ok(())
 }
 
+/// How often the shards are ticked.
+pub const TICK: Duration = Duration::from_millis(20);
+
 /// Forward committed batches to the engine in commit order; tick the shards; flush at the end.
 pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, registry: Registry, metrics: Metrics) {
-    let mut tick = tokio::time::interval(Duration::from_millis(250));
+    // Ticks let a shard notice a silent source (its hold is ≥ 50 ms) without waiting for input.
+    let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
         let c = tokio::select! {

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use serde_json::{Value, json};
+use swarmloc::engine::schedule::ScheduleConfig;
 use swarmloc::server::{ServerConfig, run};
 use swarmloc::trace::Trace;
 use swarmloc::trace::simulate::{SimConfig, simulate};
@@ -28,8 +29,13 @@ pub fn now() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).unwrap().as_secs_f64()
 }
 
+/// The tests post recorded flights many times faster than they were flown, one request after
+/// another: a slow commit then stalls every source of the flight at once for many seconds of its
+/// data. So a source holds the others for at least 1 s of wall clock here (0.1 s by default),
+/// which no healthy deployment's commit takes, and no report is late.
 pub fn test_config(db: PathBuf) -> ServerConfig {
-    ServerConfig { db, shards: 2, ..ServerConfig::default() }
+    let schedule = ScheduleConfig { min_hold_s: 1.0, max_hold_s: 5.0, ..ScheduleConfig::default() };
+    ServerConfig { db, shards: 2, schedule, ..ServerConfig::default() }
 }
 
 impl TestServer {
