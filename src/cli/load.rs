@@ -73,6 +73,13 @@ pub struct LoadArgs {
     /// Seed of the simulated swarm.
     #[arg(long, env = "SWARMLOC_LOAD_SEED", default_value_t = 1)]
     pub seed: u64,
+    /// Send all nodes' reports as one stream (one gateway relaying every node, batches across
+    /// the workers) instead of one stream per node, each in time order on one worker.
+    #[arg(long, env = "SWARMLOC_LOAD_GATEWAY")]
+    pub gateway: bool,
+    /// Make the first node's clock run this many seconds ahead (its reports carry later times).
+    #[arg(long, env = "SWARMLOC_LOAD_FAST_NODE_S", value_name = "S")]
+    pub fast_node_s: Option<f64>,
     /// Do not subscribe to /api/v1/live (no report-to-fix latency).
     #[arg(long, env = "SWARMLOC_LOAD_NO_LIVE")]
     pub no_live: bool,
@@ -213,7 +220,15 @@ pub async fn measure(
             }
         })
     };
-    let swarm = Swarm::new(trace, unix_now() + 0.05, args.batch, args.max_wait_ms / 1e3)?;
+    let mut swarm = Swarm::new(trace, unix_now() + 0.05, args.batch, args.max_wait_ms / 1e3)?;
+    if args.gateway {
+        swarm = swarm.single_gateway();
+    }
+    if let Some(ahead) = args.fast_node_s {
+        anyhow::ensure!(ahead.is_finite(), "--fast-node-s must be a finite number of seconds");
+        swarm = swarm.clock_ahead(0, ahead)?;
+    }
+    let late_before = late_reports(&client, base, token).await;
     let scheduled = swarm.report_rate();
     let duration = Duration::from_secs_f64(args.duration);
     let bar = progress_bar(duration, args.json);
@@ -237,6 +252,7 @@ pub async fn measure(
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let final_mem = sample_memory(&client, &metrics_url, token, pid).await;
+    let late_after = late_reports(&client, base, token).await;
     let _ = stop_tx.send(true);
     if let Some(t) = live_task {
         let _ = t.await;
@@ -269,6 +285,8 @@ pub async fn measure(
         ack: s.ack.summary(),
         report_to_fix: l.latency.summary(),
         fixes_received: l.fixes,
+        fixes_per_uav_per_s: l.fixes as f64 / (args.uavs.max(1) as f64 * elapsed),
+        late_reports: late_before.zip(late_after).map(|(a, b)| b.saturating_sub(a)),
         send_lag: s.lag.summary(),
         batches_late: s.late,
         generator_behind: behind,
@@ -279,6 +297,17 @@ pub async fn measure(
             source,
         }),
     })
+}
+
+/// The server's count of reports stored but not applied (behind the release point), from
+/// `/healthz`; `None` when it does not say (the bare handler).
+async fn late_reports(client: &reqwest::Client, base: &str, token: Option<&str>) -> Option<u64> {
+    let mut req = client.get(format!("{base}/healthz"));
+    if let Some(t) = token {
+        req = req.bearer_auth(t);
+    }
+    let v: serde_json::Value = req.send().await.ok()?.json().await.ok()?;
+    v.get("late_reports")?.as_u64()
 }
 
 /// `(rss, peak, source)` from /proc when `pid` is given, else from the server's /metrics.

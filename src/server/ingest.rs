@@ -164,7 +164,7 @@ pub async fn put_node(
     state.registry.upsert(record);
     let out = state
         .registry
-        .snapshot()
+        .snapshot(&state.metrics)
         .into_iter()
         .find(|n| n.node == spec.node)
         .ok_or_else(|| ApiError::Internal("node vanished from the registry".into()))?;

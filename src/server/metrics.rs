@@ -11,6 +11,7 @@
 //! | `swarmloc_live_subscribers` | gauge (add delta) | [`Metrics::live_subscribers`] |
 //! | `swarmloc_live_dropped_total` | counter | [`Metrics::live_dropped`] |
 //! | `swarmloc_node_reports_total{node}`, `swarmloc_node_last_heard_timestamp_seconds{node}`, `swarmloc_node_last_heard_age_seconds{node}`, `swarmloc_node_report_rate{node}` | counter, gauges | [`Metrics::node_heard`] |
+//! | `swarmloc_node_clock_lead_seconds{node}`, `swarmloc_node_clock_ahead{node}` | gauges | [`Metrics::node_batch`]: the node's clock against the server's, flagged above 0.5 s |
 //! | `swarmloc_node_reports_untracked_total` | counter | reports of nodes beyond the 10 000 tracked |
 //! | `swarmloc_database_bytes` | gauge (set) | [`Metrics::database_bytes`] |
 //! | `process_resident_memory_bytes` | gauge | `VmRSS` of `/proc/self/status`, read at render |
@@ -119,6 +120,11 @@ impl Metrics {
     pub fn node_heard_n(&self, node: &str, n: u64, t: f64) {
         self.inner.nodes.heard(node, n, t, now() as u64);
     }
+    /// A committed batch: `n` reports of `node`, the newest at time `t`; also times the node's
+    /// clock against the server's (`clock_lead_s`).
+    pub fn node_batch(&self, node: &str, n: u64, t: f64) {
+        self.inner.nodes.batch(node, n, t, now());
+    }
     /// Sets the size of the database files in bytes.
     pub fn database_bytes(&self, bytes: u64) {
         self.inner.database_bytes.store(bytes, Relaxed);
@@ -211,6 +217,20 @@ impl Metrics {
             "Reports per second of each node over the last 10 s.",
             "gauge",
             &|s| Some(fmt_f64(s.reports_per_s)),
+        );
+        labelled(
+            &mut out,
+            "swarmloc_node_clock_lead_seconds",
+            "How far each node's clock runs ahead of the server's (newest report time minus commit time, smoothed).",
+            "gauge",
+            &|s| s.clock_lead_s.map(fmt_f64),
+        );
+        labelled(
+            &mut out,
+            "swarmloc_node_clock_ahead",
+            "1 when a node's clock leads the server's by more than 0.5 s.",
+            "gauge",
+            &|s| s.clock_lead_s.map(|_| u8::from(s.clock_ahead()).to_string()),
         );
         single(
             &mut out,

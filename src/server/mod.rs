@@ -229,11 +229,11 @@ pub async fn run(
     let pipeline =
         Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
     let engine_stats = pipeline.stats.clone();
-    tasks::resume(&store, &config, &registry, &pipeline).await?;
+    tasks::resume(&store, &config, &metrics, &pipeline).await?;
 
     let cancel = CancellationToken::new();
     let tracker = TaskTracker::new();
-    let dispatcher = tokio::spawn(tasks::dispatch(committed_rx, pipeline, registry.clone(), metrics.clone()));
+    let dispatcher = tokio::spawn(tasks::dispatch(committed_rx, pipeline, metrics.clone()));
     let maint = tokio::spawn(tasks::maintenance(
         writer_handle.clone(),
         store.clone(),

@@ -20,7 +20,7 @@ use super::registry::NodeOut;
 pub const MAX_TRACK_FIXES: i64 = 1_000_000;
 
 pub async fn nodes(State(state): State<AppState>) -> Json<Vec<NodeOut>> {
-    let mut nodes = state.registry.snapshot();
+    let mut nodes = state.registry.snapshot(&state.metrics);
     for n in &mut nodes {
         n.channel_estimate = state.engine_stats.channel_of(&n.node);
     }

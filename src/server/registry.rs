@@ -1,33 +1,27 @@
 //! The in-memory node registry: declared nodes (mirror of the `nodes` table, used to validate
-//! reports without a database round trip) and per-node reception statistics for
-//! `GET /api/v1/nodes` (`last_heard_t`, `reports_per_s` over the last [`RATE_WINDOW_S`] seconds),
-//! and, for a moving node, its latest known position (the committed position with the largest
-//! `t`, restored from the database at start-up): `x, y, z` and `position_t` with `moving: true`.
+//! reports without a database round trip) and, for a moving node, its latest known position (the
+//! committed position with the largest `t`, restored from the database at start-up): `x, y, z`
+//! and `position_t` with `moving: true`. Reception statistics (`last_heard_t`, `reports_per_s`,
+//! the clock lead) live in one store, `metrics::nodes`, which [`Registry::snapshot`] reads.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::sync::{Arc, PoisonError, RwLock};
-use std::time::Instant;
 
 use serde::Serialize;
 
+use super::metrics::Metrics;
 use crate::storage::NodeRecord;
-
-/// Seconds of reception history behind `reports_per_s`.
-pub const RATE_WINDOW_S: u64 = 10;
 
 #[derive(Debug)]
 struct NodeState {
     record: NodeRecord,
-    last_heard_t: Option<f64>,
-    /// (whole second since the registry started, reports committed in it)
-    bins: VecDeque<(u64, u64)>,
     /// Latest known position of a moving node: (t, [x, y, z]).
     latest_pos: Option<(f64, [f64; 3])>,
 }
 
 impl NodeState {
     fn new(record: NodeRecord) -> Self {
-        Self { record, last_heard_t: None, bins: VecDeque::new(), latest_pos: None }
+        Self { record, latest_pos: None }
     }
 }
 
@@ -47,6 +41,13 @@ pub struct NodeOut {
     pub position_t: Option<f64>,
     pub last_heard_t: Option<f64>,
     pub reports_per_s: f64,
+    /// How far the node's clock runs ahead of the server's (s; newest report time of a batch
+    /// minus its commit time, smoothed): slightly negative when healthy. Absent until heard.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub clock_lead_s: Option<f64>,
+    /// The clock leads the server's by more than 0.5 s: its reports carry times later than
+    /// they were taken (the scheduler keeps them from delaying the other nodes).
+    pub clock_ahead: bool,
     /// The engine's current estimate of the node's P0 and γ with their σ: the prior (declared,
     /// or the documented defaults when not declared) until GPS periods calibrate it.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -66,13 +67,12 @@ pub fn newest_position(positions: impl Iterator<Item = (f64, [f64; 3])>) -> Opti
 #[derive(Debug, Clone)]
 pub struct Registry {
     nodes: Arc<RwLock<BTreeMap<String, NodeState>>>,
-    start: Instant,
 }
 
 impl Registry {
     pub fn new(records: Vec<NodeRecord>) -> Self {
         let nodes = records.into_iter().map(|r| (r.node.clone(), NodeState::new(r))).collect();
-        Self { nodes: Arc::new(RwLock::new(nodes)), start: Instant::now() }
+        Self { nodes: Arc::new(RwLock::new(nodes)) }
     }
 
     /// `None`: unknown; `Some(moving)`.
@@ -103,24 +103,6 @@ impl Registry {
         }
     }
 
-    /// Record committed reports: `(node, count, latest t)` per node.
-    pub fn heard(&self, per_node: &[(String, u64, f64)]) {
-        let sec = self.start.elapsed().as_secs();
-        let mut g = self.nodes.write().unwrap_or_else(PoisonError::into_inner);
-        for (node, n, t) in per_node {
-            if let Some(s) = g.get_mut(node) {
-                s.last_heard_t = Some(s.last_heard_t.map_or(*t, |l| l.max(*t)));
-                match s.bins.back_mut() {
-                    Some((b, c)) if *b == sec => *c += n,
-                    _ => s.bins.push_back((sec, *n)),
-                }
-                while s.bins.front().is_some_and(|(b, _)| *b + RATE_WINDOW_S <= sec) {
-                    s.bins.pop_front();
-                }
-            }
-        }
-    }
-
     /// Record a committed position of moving `node` at time `t`: it becomes the node's latest
     /// known position unless one with a larger `t` is already known.
     pub fn moved(&self, node: &str, t: f64, pos: [f64; 3]) {
@@ -131,22 +113,12 @@ impl Registry {
         }
     }
 
-    /// Set `last_heard_t` from the database at start-up.
-    pub fn set_last_heard(&self, node: &str, t: f64) {
-        if let Some(s) = self.nodes.write().unwrap_or_else(PoisonError::into_inner).get_mut(node) {
-            s.last_heard_t = Some(t);
-        }
-    }
-
-    pub fn snapshot(&self) -> Vec<NodeOut> {
-        let now = self.start.elapsed();
-        let sec = now.as_secs();
-        // Average over the window, or over the time since start when shorter.
-        let span = (now.as_secs_f64()).clamp(1.0, RATE_WINDOW_S as f64);
+    /// Every declared node with its reception statistics from `metrics`.
+    pub fn snapshot(&self, metrics: &Metrics) -> Vec<NodeOut> {
         let g = self.nodes.read().unwrap_or_else(PoisonError::into_inner);
         g.values()
             .map(|s| {
-                let n: u64 = s.bins.iter().filter(|(b, _)| *b + RATE_WINDOW_S > sec).map(|(_, c)| c).sum();
+                let stat = metrics.node_stat(&s.record.node);
                 let r = &s.record;
                 let (pos, position_t) = match (r.moving, s.latest_pos) {
                     (true, Some((t, p))) => ([Some(p[0]), Some(p[1]), Some(p[2])], Some(t)),
@@ -161,8 +133,10 @@ impl Registry {
                     gamma: r.gamma,
                     moving: r.moving,
                     position_t,
-                    last_heard_t: s.last_heard_t,
-                    reports_per_s: n as f64 / span,
+                    last_heard_t: stat.as_ref().and_then(|st| st.last_heard_t),
+                    reports_per_s: stat.as_ref().map_or(0.0, |st| st.reports_per_s),
+                    clock_lead_s: stat.as_ref().and_then(|st| st.clock_lead_s),
+                    clock_ahead: stat.as_ref().is_some_and(|st| st.clock_ahead()),
                     channel_estimate: None,
                 }
             })

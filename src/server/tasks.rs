@@ -12,7 +12,6 @@ use super::ServerConfig;
 use super::ingest;
 use super::metrics::Metrics;
 use super::pipeline::{Item, Pipeline};
-use super::registry::Registry;
 use crate::storage::writer::{Committed, RETAIN_STEP_ROWS};
 use crate::storage::{Batch, Store, WriterHandle};
 
@@ -20,13 +19,13 @@ use crate::storage::{Batch, Store, WriterHandle};
 pub async fn resume(
     store: &Store,
     config: &ServerConfig,
-    registry: &Registry,
+    metrics: &Metrics,
     pipeline: &Pipeline,
 ) -> anyhow::Result<()> {
     let Some(tmax) = store.latest_report_t().await? else { return Ok(()) };
     let from = tmax - config.resume_s;
     for (node, t) in store.last_heard_since(from).await? {
-        registry.set_last_heard(&node, t);
+        metrics.node_heard_n(&node, 0, t);
     }
     if config.resume_s <= 0.0 {
         return Ok(());
@@ -50,7 +49,7 @@ pub async fn resume(
 pub const TICK: Duration = Duration::from_millis(20);
 
 /// Forward committed batches to the engine in commit order; tick the shards; flush at the end.
-pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, registry: Registry, metrics: Metrics) {
+pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, metrics: Metrics) {
     // Ticks let a shard notice a silent source (its hold is ≥ 50 ms) without waiting for input.
     let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -90,9 +89,8 @@ pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, reg
         pipeline.items(items).await;
         let per_node: Vec<(String, u64, f64)> = heard.into_iter().map(|(k, (n, t))| (k, n, t)).collect();
         for (node, n, t) in &per_node {
-            metrics.node_heard_n(node, *n, *t);
+            metrics.node_batch(node, *n, *t);
         }
-        registry.heard(&per_node);
         metrics.engine_queue_depth(pipeline.queue_depth());
     }
     pipeline.finish().await;

@@ -1,6 +1,7 @@
 //! Open-loop driving of a server: a dispatcher releases each batch of the [`Swarm`] at its due
-//! time into a bounded queue served by `concurrency` workers (HTTP requests on a shared
-//! keep-alive pool, or one ingest WebSocket each). When every worker is busy and the queue is
+//! time into the bounded queue of one of `concurrency` workers (HTTP requests on a shared
+//! keep-alive pool, or one ingest WebSocket each) — always the same worker for one stream (a
+//! node's reports and positions, the IMU), so each stream's batches are sent in order. When every worker is busy and the queue is
 //! full the dispatcher waits — and counts that batch late — rather than silently slowing the
 //! offered rate: the report then says the generator did not keep up.
 
@@ -99,16 +100,16 @@ pub async fn drive(
     progress: &(dyn Fn(Duration) + Sync),
 ) -> anyhow::Result<()> {
     let workers = target.concurrency.max(1);
-    let (tx, rx) = mpsc::channel::<Job>(workers);
-    let rx = Arc::new(tokio::sync::Mutex::new(rx));
+    // One queue per worker; a stream always goes to the same worker, so its batches leave in
+    // order, one at a time.
+    let (txs, rxs): (Vec<_>, Vec<_>) = (0..workers).map(|_| mpsc::channel::<Job>(2)).unzip();
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(workers)
         .tcp_nodelay(true)
         .timeout(Duration::from_secs(30))
         .build()?;
     let mut handles = Vec::new();
-    for _ in 0..workers {
-        let rx = rx.clone();
+    for rx in rxs {
         let shared = shared.clone();
         let target = target.clone();
         let client = client.clone();
@@ -134,6 +135,7 @@ pub async fn drive(
             _ = stop.changed() => break 'run,
         }
         for b in side.drain(..).chain(std::iter::once(batch)) {
+            let tx = &txs[worker_of(&b.stream, workers)];
             let job = Job { due: at(b.due_unix), batch: b };
             match tx.try_send(job) {
                 Ok(()) => {}
@@ -152,15 +154,19 @@ pub async fn drive(
         }
         progress(start.elapsed());
     }
-    drop(tx);
+    drop(txs);
     for h in handles {
         let _ = h.await;
     }
     Ok(())
 }
 
-async fn next_job(rx: &tokio::sync::Mutex<mpsc::Receiver<Job>>) -> Option<Job> {
-    rx.lock().await.recv().await
+/// The worker of a stream (stable for the run).
+fn worker_of(stream: &str, workers: usize) -> usize {
+    use std::hash::{Hash, Hasher};
+    let mut h = std::hash::DefaultHasher::new();
+    stream.hash(&mut h);
+    (h.finish() % workers.max(1) as u64) as usize
 }
 
 /// Book the departure of a job; returns the send instant.
@@ -204,12 +210,12 @@ fn accepted_of(body: &[u8]) -> Result<u64, String> {
 }
 
 async fn http_worker(
-    rx: Arc<tokio::sync::Mutex<mpsc::Receiver<Job>>>,
+    mut rx: mpsc::Receiver<Job>,
     client: &reqwest::Client,
     target: &Target,
     shared: &Shared,
 ) {
-    while let Some(job) = next_job(&rx).await {
+    while let Some(job) = rx.recv().await {
         let body = job.batch.http_body();
         let mut req = client.post(target.http_url(&job.batch.kind)).header("content-type", "application/json");
         if let Some(t) = &target.token {
@@ -232,11 +238,11 @@ async fn http_worker(
 
 type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
-async fn ws_worker(rx: Arc<tokio::sync::Mutex<mpsc::Receiver<Job>>>, target: &Target, shared: &Shared) {
+async fn ws_worker(mut rx: mpsc::Receiver<Job>, target: &Target, shared: &Shared) {
     let url = target.ws_url("/api/v1/ingest");
     let mut socket: Option<Ws> = None;
     let mut seq: u64 = 0;
-    while let Some(job) = next_job(&rx).await {
+    while let Some(job) = rx.recv().await {
         if socket.is_none() {
             socket = tokio_tungstenite::connect_async(url.as_str()).await.ok().map(|(s, _)| s);
         }

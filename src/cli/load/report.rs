@@ -87,6 +87,11 @@ pub struct Report {
     /// From sending the newest report of a UAV before a live fix to receiving that fix.
     pub report_to_fix: Option<Latency>,
     pub fixes_received: u64,
+    /// Live fixes received per UAV per second of the run.
+    pub fixes_per_uav_per_s: f64,
+    /// Reports the server stored but did not apply (behind its release point) during the run;
+    /// `None` when the target does not report it.
+    pub late_reports: Option<u64>,
     /// How late batches left compared with their due time (the generator's own lag).
     pub send_lag: Option<Latency>,
     /// Batches sent more than 10 ms after their due time.
@@ -132,7 +137,8 @@ fn rows(r: &Report) -> Vec<(&'static str, String)> {
         ("report batches sent", r.batches_sent.to_string()),
         ("ack latency p50/p99/max", lat(&r.ack)),
         ("report→fix p50/p99/max", lat(&r.report_to_fix)),
-        ("live fixes received", r.fixes_received.to_string()),
+        ("live fixes received", format!("{} ({:.2} per UAV per s)", r.fixes_received, r.fixes_per_uav_per_s)),
+        ("late reports (server)", r.late_reports.map_or_else(|| "—".into(), |n| n.to_string())),
         ("send lag p50/p99/max", lat(&r.send_lag)),
         ("batches >10 ms late", r.batches_late.to_string()),
     ];

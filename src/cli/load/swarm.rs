@@ -43,6 +43,10 @@ pub struct Batch {
     pub items_json: String,
     /// For report batches: each UAV in the batch with the time of its oldest report in it.
     pub uav_first_t: Vec<(u32, f64)>,
+    /// The stream the batch belongs to (`node/<name>` for a node's reports and positions, `imu`):
+    /// batches of one stream are sent in order, one at a time (each node's stream is in time
+    /// order, as the server's scheduler expects).
+    pub stream: String,
 }
 
 impl Batch {
@@ -107,6 +111,10 @@ pub struct Swarm {
     pos_i: usize,
     batch: usize,
     max_wait_s: f64,
+    /// Cut each report batch by node (one stream per node, the default) or not (one gateway).
+    per_node: bool,
+    /// Per node: seconds its clock runs ahead (added to its report and position times).
+    clock_ahead_s: Vec<f64>,
 }
 
 impl Swarm {
@@ -142,7 +150,24 @@ impl Swarm {
             pos_i: 0,
             batch: batch.max(1),
             max_wait_s: max_wait_s.max(0.0),
+            per_node: true,
+            clock_ahead_s: vec![0.0; n_node],
         })
+    }
+
+    /// Send every node's reports as one stream (a single gateway relaying all nodes) instead of
+    /// one stream per node.
+    pub fn single_gateway(mut self) -> Self {
+        self.per_node = false;
+        self
+    }
+
+    /// Make node `ix`'s clock run `ahead_s` seconds ahead: its reports and positions carry
+    /// times that much later than they were taken (sent on time).
+    pub fn clock_ahead(mut self, ix: usize, ahead_s: f64) -> anyhow::Result<Self> {
+        let slot = self.clock_ahead_s.get_mut(ix).ok_or_else(|| anyhow::anyhow!("no node {ix} in the trace"))?;
+        *slot = ahead_s;
+        Ok(self)
     }
 
     pub fn trace(&self) -> &Trace {
@@ -159,7 +184,9 @@ impl Swarm {
     }
 
     /// The next report batch (looping at the end of the trace), with the IMU samples and node
-    /// positions due up to its time appended to `side` (one batch per kind / node).
+    /// positions due up to its time appended to `side` (one batch per kind / node). With one
+    /// stream per node, the reports of the step are one batch per node: all but the last are
+    /// appended to `side` too, after the IMU and positions.
     pub fn next(&mut self, side: &mut Vec<Batch>) -> Batch {
         if self.rssi_i >= self.trace.rssi.len() {
             // Flush the rest of this lap's IMU and positions, then start the next lap.
@@ -176,25 +203,50 @@ impl Swarm {
         while i1 < rows.len() && i1 - i0 < self.batch && rows[i1].t <= t_limit {
             i1 += 1;
         }
-        let mut uav_first_t: Vec<(u32, f64)> = Vec::new();
-        let mut wire = Vec::with_capacity(i1 - i0);
-        for r in &rows[i0..i1] {
-            let t = self.unix(r.t);
-            if !uav_first_t.iter().any(|(u, _)| *u == r.uav) {
-                uav_first_t.push((r.uav, t));
-            }
-            wire.push(WireReport {
-                t,
-                uav: &self.trace.uavs[r.uav as usize],
-                node: &self.trace.nodes[r.node as usize].node,
-                rssi_dbm: r.rssi_dbm,
-            });
-        }
-        let items_json = serde_json::to_string(&wire).unwrap_or_default();
         let due_unix = self.unix(rows[i1 - 1].t);
+        let groups: Vec<Option<u32>> = if self.per_node {
+            let mut nodes: Vec<u32> = rows[i0..i1].iter().map(|r| r.node).collect();
+            nodes.sort_unstable();
+            nodes.dedup();
+            nodes.into_iter().map(Some).collect()
+        } else {
+            vec![None]
+        };
+        let mut batches: Vec<Batch> = groups
+            .into_iter()
+            .map(|g| {
+                let mut uav_first_t: Vec<(u32, f64)> = Vec::new();
+                let mut wire = Vec::new();
+                for r in rows[i0..i1].iter().filter(|r| g.is_none_or(|n| n == r.node)) {
+                    let t = self.unix(r.t) + self.clock_ahead_s[r.node as usize];
+                    if !uav_first_t.iter().any(|(u, _)| *u == r.uav) {
+                        uav_first_t.push((r.uav, t));
+                    }
+                    wire.push(WireReport {
+                        t,
+                        uav: &self.trace.uavs[r.uav as usize],
+                        node: &self.trace.nodes[r.node as usize].node,
+                        rssi_dbm: r.rssi_dbm,
+                    });
+                }
+                let stream = g.map_or_else(|| "gateway".to_owned(), |n| format!("node/{}", self.trace.nodes[n as usize].node));
+                let n = wire.len();
+                let items_json = serde_json::to_string(&wire).unwrap_or_default();
+                Batch { kind: Kind::Reports, due_unix, n, items_json, uav_first_t, stream }
+            })
+            .collect();
         self.rssi_i = i1;
         self.side_until(rows[i1 - 1].t, side);
-        Batch { kind: Kind::Reports, due_unix, n: i1 - i0, items_json, uav_first_t }
+        let last = batches.pop().unwrap_or_else(|| Batch {
+            kind: Kind::Reports,
+            due_unix,
+            n: 0,
+            items_json: "[]".into(),
+            uav_first_t: Vec::new(),
+            stream: "gateway".into(),
+        });
+        side.extend(batches);
+        last
     }
 
     /// IMU and node-position rows with trace time ≤ `t_end`, as batches.
@@ -219,6 +271,7 @@ impl Swarm {
                 n: wire.len(),
                 items_json: serde_json::to_string(&wire).unwrap_or_default(),
                 uav_first_t: Vec::new(),
+                stream: "imu".into(),
             });
             self.imu_i = i1;
         }
@@ -229,18 +282,20 @@ impl Swarm {
             p1 += 1;
         }
         for (ix, spec) in self.trace.nodes.iter().enumerate() {
+            let ahead = self.clock_ahead_s[ix];
             let wire: Vec<WirePos> = track[p0..p1]
                 .iter()
                 .filter(|r| r.id as usize == ix)
-                .map(|r| WirePos { t: self.unix(r.t), x: r.pos[0], y: r.pos[1], z: r.pos[2] })
+                .map(|r| WirePos { t: self.unix(r.t) + ahead, x: r.pos[0], y: r.pos[1], z: r.pos[2] })
                 .collect();
             if let Some(last) = wire.last() {
                 side.push(Batch {
                     kind: Kind::Positions { node: spec.node.clone() },
-                    due_unix: last.t,
+                    due_unix: last.t - ahead,
                     n: wire.len(),
                     items_json: serde_json::to_string(&wire).unwrap_or_default(),
                     uav_first_t: Vec::new(),
+                    stream: format!("node/{}", spec.node),
                 });
             }
         }
@@ -298,7 +353,7 @@ pub(crate) mod tests {
     #[test]
     fn batches_cover_every_report_in_order_and_loop() {
         let trace = tiny_trace(2, 3); // 30 steps × 2 UAVs × 3 nodes = 180 reports
-        let mut s = Swarm::new(trace, 1000.0, 50, 10.0).unwrap();
+        let mut s = Swarm::new(trace, 1000.0, 50, 10.0).unwrap().single_gateway();
         let mut side = Vec::new();
         let mut n = 0;
         let mut last_due = f64::NEG_INFINITY;
@@ -327,7 +382,7 @@ pub(crate) mod tests {
     #[test]
     fn max_wait_cuts_batches_at_low_rates() {
         let trace = tiny_trace(1, 2);
-        let mut s = Swarm::new(trace, 0.0, 500, 0.1).unwrap();
+        let mut s = Swarm::new(trace, 0.0, 500, 0.1).unwrap().single_gateway();
         let b = s.next(&mut Vec::new());
         // Reports at 100.0, 100.001, 100.002, then 100.1 (within the 0.1 s wait of the first),
         // 100.101 (beyond it): 4 reports, not the 500 the batch size would allow.
@@ -336,6 +391,31 @@ pub(crate) mod tests {
         assert_eq!(frame["seq"], 7);
         assert_eq!(frame["reports"].as_array().unwrap().len(), 4);
         assert_eq!(b.uav_first_t, vec![(0, 0.0)]);
+    }
+
+    #[test]
+    fn per_node_streams_split_each_step_by_node_and_a_fast_clock_shifts_its_times() {
+        let trace = tiny_trace(2, 2);
+        let mut s = Swarm::new(trace, 0.0, 500, 0.1).unwrap().clock_ahead(1, 4.9).unwrap();
+        let mut side = Vec::new();
+        let last = s.next(&mut side);
+        let reports: Vec<&Batch> = side.iter().filter(|b| b.kind == Kind::Reports).chain([&last]).collect();
+        let streams: Vec<&str> = reports.iter().map(|b| b.stream.as_str()).collect();
+        assert_eq!(streams, vec!["node/a", "node/b", "node/m"]);
+        for b in &reports {
+            let v: serde_json::Value = serde_json::from_str(&b.http_body()).unwrap();
+            let items = v["reports"].as_array().unwrap();
+            assert_eq!(items.len(), b.n);
+            assert!(items.iter().all(|r| format!("node/{}", r["node"].as_str().unwrap()) == b.stream));
+            let t0 = items[0]["t"].as_f64().unwrap();
+            if b.stream == "node/b" {
+                assert!((t0 - 4.901).abs() < 1e-9, "node b runs 4.9 s ahead: {t0}");
+            } else {
+                assert!(t0 < 0.1, "{t0}");
+            }
+        }
+        assert_eq!(reports.iter().map(|b| b.n).sum::<usize>(), 8, "4 steps of 0.1 s within the wait, 2 UAVs, 3 nodes");
+        assert!(s.clock_ahead_s.len() == 3 && Swarm::new(tiny_trace(1, 1), 0.0, 1, 0.1).unwrap().clock_ahead(9, 1.0).is_err());
     }
 
     #[test]

@@ -27,12 +27,28 @@ pub struct NodeStat {
     /// Reports per second over the last [`RATE_WINDOW_S`] whole seconds of server time (fewer
     /// if the node was first heard more recently; 0 within its first second).
     pub reports_per_s: f64,
+    /// How far the node's clock runs ahead of the server's (s): the newest report time of each
+    /// committed batch minus the server clock at commit, smoothed over batches. A healthy node is
+    /// slightly negative (its batching and the network); `None` until a batch is timed.
+    pub clock_lead_s: Option<f64>,
+}
+
+/// A node whose clock leads the server's by more than this (s) is flagged `clock_ahead`.
+pub const CLOCK_AHEAD_FLAG_S: f64 = 0.5;
+
+impl NodeStat {
+    /// The node's clock runs ahead of the server's by more than [`CLOCK_AHEAD_FLAG_S`].
+    pub fn clock_ahead(&self) -> bool {
+        self.clock_lead_s.is_some_and(|l| l > CLOCK_AHEAD_FLAG_S)
+    }
 }
 
 #[derive(Debug)]
 struct NodeStats {
     reports: AtomicU64,
     last_t_bits: AtomicU64,
+    /// Smoothed clock lead (f64 bits; NaN until timed).
+    lead_bits: AtomicU64,
     first_sec: u64,
     /// `(second << 32) | count`, indexed by `second % SLOTS`.
     slots: [AtomicU64; SLOTS],
@@ -43,8 +59,32 @@ impl NodeStats {
         NodeStats {
             reports: AtomicU64::new(0),
             last_t_bits: AtomicU64::new(f64::NEG_INFINITY.to_bits()),
+            lead_bits: AtomicU64::new(f64::NAN.to_bits()),
             first_sec: now_s,
             slots: std::array::from_fn(|_| AtomicU64::new(0)),
+        }
+    }
+
+    fn lead(&self, lead: f64) {
+        if lead.is_finite() {
+            let _ = self.lead_bits.fetch_update(Relaxed, Relaxed, |bits| {
+                let old = f64::from_bits(bits);
+                Some((if old.is_nan() { lead } else { 0.8 * old + 0.2 * lead }).to_bits())
+            });
+        }
+    }
+
+    fn clock_lead(&self) -> Option<f64> {
+        Some(f64::from_bits(self.lead_bits.load(Relaxed))).filter(|l| l.is_finite())
+    }
+
+    fn stat(&self, node: &str, now_s: u64) -> NodeStat {
+        NodeStat {
+            node: node.to_string(),
+            reports: self.reports.load(Relaxed),
+            last_heard_t: self.last_t(),
+            reports_per_s: self.rate(now_s),
+            clock_lead_s: self.clock_lead(),
         }
     }
 
@@ -94,10 +134,24 @@ pub(super) struct Nodes {
 impl Nodes {
     /// `n` reports of `node`, the latest at time `t`, received at server second `now_s`.
     pub(super) fn heard(&self, node: &str, n: u64, t: f64, now_s: u64) {
+        self.with(node, n, now_s, |s| s.record(n, t, now_s));
+    }
+
+    /// A committed batch of `n` reports of `node` whose newest has time `t`, committed at
+    /// server time `now` (Unix s): counts them and times the node's clock.
+    pub(super) fn batch(&self, node: &str, n: u64, t: f64, now: f64) {
+        let now_s = now as u64;
+        self.with(node, n, now_s, |s| {
+            s.record(n, t, now_s);
+            s.lead(t - now);
+        });
+    }
+
+    fn with(&self, node: &str, n: u64, now_s: u64, f: impl Fn(&NodeStats)) {
         {
             let map = self.map.read().unwrap_or_else(|e| e.into_inner());
             if let Some(stats) = map.get(node) {
-                stats.record(n, t, now_s);
+                f(stats);
                 return;
             }
         }
@@ -106,21 +160,13 @@ impl Nodes {
             self.overflow.fetch_add(n, Relaxed);
             return;
         }
-        map.entry(node.into()).or_insert_with(|| NodeStats::new(now_s)).record(n, t, now_s);
+        f(map.entry(node.into()).or_insert_with(|| NodeStats::new(now_s)));
     }
 
     /// Snapshots of every node, sorted by name, at server second `now_s`.
     pub(super) fn snapshot(&self, now_s: u64) -> Vec<NodeStat> {
         let map = self.map.read().unwrap_or_else(|e| e.into_inner());
-        let mut out: Vec<NodeStat> = map
-            .iter()
-            .map(|(node, s)| NodeStat {
-                node: node.to_string(),
-                reports: s.reports.load(Relaxed),
-                last_heard_t: s.last_t(),
-                reports_per_s: s.rate(now_s),
-            })
-            .collect();
+        let mut out: Vec<NodeStat> = map.iter().map(|(node, s)| s.stat(node, now_s)).collect();
         out.sort_by(|a, b| a.node.cmp(&b.node));
         out
     }
@@ -128,12 +174,7 @@ impl Nodes {
     /// One node's snapshot.
     pub(super) fn get(&self, node: &str, now_s: u64) -> Option<NodeStat> {
         let map = self.map.read().unwrap_or_else(|e| e.into_inner());
-        map.get(node).map(|s| NodeStat {
-            node: node.to_string(),
-            reports: s.reports.load(Relaxed),
-            last_heard_t: s.last_t(),
-            reports_per_s: s.rate(now_s),
-        })
+        map.get(node).map(|s| s.stat(node, now_s))
     }
 }
 
@@ -177,6 +218,24 @@ mod tests {
         assert_eq!(nodes.get("b", 102).unwrap().last_heard_t, Some(2.0), "a NaN time is not a last-heard time");
         nodes.heard("c", 1, f64::NAN, 102);
         assert_eq!(nodes.get("c", 102).unwrap().last_heard_t, None);
+    }
+
+    #[test]
+    fn a_clock_running_ahead_is_seen_and_flagged() {
+        let nodes = Nodes::default();
+        let now = 1_765_620_000.0;
+        for k in 0..20 {
+            let at = now + f64::from(k) * 0.1;
+            nodes.batch("ok", 5, at - 0.03, at);
+            nodes.batch("fast", 5, at + 4.9 - 0.03, at);
+        }
+        let ok = nodes.get("ok", now as u64 + 2).unwrap();
+        let fast = nodes.get("fast", now as u64 + 2).unwrap();
+        assert!((ok.clock_lead_s.unwrap() + 0.03).abs() < 1e-6 && !ok.clock_ahead(), "{ok:?}");
+        assert!((fast.clock_lead_s.unwrap() - 4.87).abs() < 1e-6 && fast.clock_ahead(), "{fast:?}");
+        assert_eq!(fast.reports, 100);
+        nodes.heard("untimed", 1, now, now as u64);
+        assert_eq!(nodes.get("untimed", now as u64).unwrap().clock_lead_s, None);
     }
 
     #[test]

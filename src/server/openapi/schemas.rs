@@ -106,6 +106,8 @@ pub(super) fn schemas() -> Value {
                 "position_t": num("Moving nodes only (absent otherwise): time of the position in x, y, z."),
                 "last_heard_t": nullable_num("Time of the last report heard from this node; null if never."),
                 "reports_per_s": nullable_num("Reports per second over the last 10 s."),
+                "clock_lead_s": num("How far the node's clock runs ahead of the server's, s (newest report time of a batch minus its commit time, smoothed); slightly negative when healthy; absent until heard."),
+                "clock_ahead": { "type": "boolean", "description": "The node's clock leads the server's by more than 0.5 s." },
                 "channel_estimate": {
                     "type": "object",
                     "description": "The default filter's current estimate of the node's channel: the prior (declared values, or the defaults with wide σ) until GPS periods calibrate it.",
