@@ -23,6 +23,8 @@ pub mod config;
 pub mod engine;
 pub mod estimation;
 pub mod eval;
+pub mod ingest;
+pub mod metrics;
 pub mod model;
 pub mod server;
 pub mod storage;

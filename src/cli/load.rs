@@ -284,6 +284,7 @@ pub async fn measure(
         side_items_sent: s.side_sent,
         ack: s.ack.summary(),
         report_to_fix: l.latency.summary(),
+        due_to_fix: l.due_latency.summary(),
         fixes_received: l.fixes,
         fixes_per_uav_per_s: l.fixes as f64 / (args.uavs.max(1) as f64 * elapsed),
         late_reports: late_before.zip(late_after).map(|(a, b)| b.saturating_sub(a)),

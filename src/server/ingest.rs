@@ -1,46 +1,45 @@
 //! Ingestion over REST (`POST /api/v1/reports`, `/imu`, `/gps`, `/nodes/{node}/positions`,
-//! `PUT /api/v1/nodes/{node}`): parse, validate the whole batch, commit through the group-commit
-//! writer, answer `200 {"accepted": N}` only once committed. The same functions serve the
-//! WebSocket ingestion (`ingest_ws.rs`).
+//! `PUT /api/v1/nodes/{node}`): the bodies are parsed here and submitted to the transport-neutral
+//! ingest service (`crate::ingest`), which validates the whole batch and commits it; the answer
+//! is `200 {"accepted": N}` once committed, or the rejection with its HTTP status.
 
 use axum::Json;
 use axum::extract::{Path, State};
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 
 use super::AppState;
 use super::error::{ApiError, AppJson};
-use super::registry::{NodeOut, newest_position};
-use super::validate::{self, TimeRule};
-use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
-use crate::storage::{Batch, NodeRecord};
+use crate::ingest::registry::NodeOut;
+use crate::ingest::{Accepted, PositionIn, Submission, Until};
+use crate::model::{GpsFix, ImuSample, NodeSpec, RssiReport};
 
+/// Every ingest body may carry `until`: see `crate::ingest`.
 #[derive(Debug, Deserialize)]
 pub struct ReportsBody {
     pub reports: Vec<RssiReport>,
+    pub until: Option<f64>,
+    pub quiet: Option<Vec<String>>,
 }
 
 #[derive(Debug, Deserialize)]
 pub struct ImuBody {
     pub imu: Vec<ImuSample>,
+    pub until: Option<f64>,
+    pub quiet: Option<Vec<String>>,
 }
 
 #[derive(Debug, Deserialize)]
 pub struct GpsBody {
     pub gps: Vec<GpsFix>,
-}
-
-/// A position of a moving node, as posted (the node is in the path or the frame).
-#[derive(Debug, Clone, Deserialize)]
-pub struct PositionIn {
-    pub t: f64,
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
+    pub until: Option<f64>,
+    pub quiet: Option<Vec<String>>,
 }
 
 #[derive(Debug, Deserialize)]
 pub struct PositionsBody {
     pub positions: Vec<PositionIn>,
+    pub until: Option<f64>,
+    pub quiet: Option<Vec<String>>,
 }
 
 /// `PUT /api/v1/nodes/{node}`: x, y, z all null (or absent) for a moving node.
@@ -53,97 +52,39 @@ pub struct NodeBody {
     pub gamma: Option<f64>,
 }
 
-#[derive(Debug, Serialize)]
-pub struct Accepted {
-    pub accepted: usize,
+async fn submit(state: &AppState, s: Submission) -> Result<Json<Accepted>, ApiError> {
+    Ok(Json(state.ingest.submit(s).await?))
 }
 
-/// Server clock, Unix seconds.
-pub fn now() -> f64 {
-    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
-}
-
-fn rule(state: &AppState) -> TimeRule {
-    TimeRule { now: now(), future_margin_s: state.config.future_margin_s, max_age_s: state.config.max_age_s }
-}
-
-fn rejected<T>(state: &AppState, n: usize, r: Result<T, ApiError>) -> Result<T, ApiError> {
-    if let Err(e) = &r {
-        state.metrics.reports_rejected(e.reason(), n.max(1) as u64);
-    }
-    r
-}
-
-async fn commit(state: &AppState, batch: Batch) -> Result<usize, ApiError> {
-    let n = batch.rows();
-    if n == 0 {
-        return Ok(0);
-    }
-    state.writer.commit(batch).await?;
-    state.metrics.reports_accepted(n as u64);
-    Ok(n)
-}
-
-pub async fn reports(state: &AppState, items: Vec<RssiReport>) -> Result<usize, ApiError> {
-    let known = state.registry.known_all(items.iter().map(|r| r.node.as_str()));
-    rejected(state, items.len(), validate::reports(&items, &rule(state), known))?;
-    commit(state, Batch::Reports(items)).await
-}
-
-pub async fn imu(state: &AppState, items: Vec<ImuSample>) -> Result<usize, ApiError> {
-    rejected(state, items.len(), validate::imu(&items, &rule(state)))?;
-    commit(state, Batch::Imu(items)).await
-}
-
-pub async fn gps(state: &AppState, items: Vec<GpsFix>) -> Result<usize, ApiError> {
-    rejected(state, items.len(), validate::gps(&items, &rule(state)))?;
-    commit(state, Batch::Gps(items)).await
-}
-
-pub async fn positions(state: &AppState, node: String, items: Vec<PositionIn>) -> Result<usize, ApiError> {
-    if let Err(p) = validate::check_id(&node) {
-        return rejected(state, items.len(), Err(ApiError::invalid(None, "node", p, "invalid_id")));
-    }
-    let items: Vec<NodePosition> =
-        items.into_iter().map(|p| NodePosition { t: p.t, node: node.clone(), x: p.x, y: p.y, z: p.z }).collect();
-    let known = state.registry.lookup(&node);
-    rejected(state, items.len(), validate::positions(&items, &rule(state), known))?;
-    let newest = newest_position(items.iter().map(|p| (p.t, [p.x, p.y, p.z])));
-    let n = commit(state, Batch::NodePositions(items)).await?;
-    // Committed: `GET /api/v1/nodes` shows it from now on (read-your-writes for the poster).
-    if let Some((t, pos)) = newest {
-        state.registry.moved(&node, t, pos);
-    }
-    Ok(n)
+/// `until` with `quiet`, counted as a rejection when malformed.
+fn until(state: &AppState, until: Option<f64>, quiet: Option<Vec<String>>) -> Result<Option<Until>, ApiError> {
+    Until::from_fields(until, quiet).map_err(|e| {
+        state.ingest.count_rejection(&e, 1);
+        e.into()
+    })
 }
 
 pub async fn post_reports(
     State(state): State<AppState>,
-    AppJson(body): AppJson<ReportsBody>,
+    AppJson(b): AppJson<ReportsBody>,
 ) -> Result<Json<Accepted>, ApiError> {
-    Ok(Json(Accepted { accepted: reports(&state, body.reports).await? }))
+    submit(&state, Submission::Reports { items: b.reports, until: until(&state, b.until, b.quiet)? }).await
 }
 
-pub async fn post_imu(
-    State(state): State<AppState>,
-    AppJson(body): AppJson<ImuBody>,
-) -> Result<Json<Accepted>, ApiError> {
-    Ok(Json(Accepted { accepted: imu(&state, body.imu).await? }))
+pub async fn post_imu(State(state): State<AppState>, AppJson(b): AppJson<ImuBody>) -> Result<Json<Accepted>, ApiError> {
+    submit(&state, Submission::Imu { items: b.imu, until: until(&state, b.until, b.quiet)? }).await
 }
 
-pub async fn post_gps(
-    State(state): State<AppState>,
-    AppJson(body): AppJson<GpsBody>,
-) -> Result<Json<Accepted>, ApiError> {
-    Ok(Json(Accepted { accepted: gps(&state, body.gps).await? }))
+pub async fn post_gps(State(state): State<AppState>, AppJson(b): AppJson<GpsBody>) -> Result<Json<Accepted>, ApiError> {
+    submit(&state, Submission::Gps { items: b.gps, until: until(&state, b.until, b.quiet)? }).await
 }
 
 pub async fn post_positions(
     State(state): State<AppState>,
     Path(node): Path<String>,
-    AppJson(body): AppJson<PositionsBody>,
+    AppJson(b): AppJson<PositionsBody>,
 ) -> Result<Json<Accepted>, ApiError> {
-    Ok(Json(Accepted { accepted: positions(&state, node, body.positions).await? }))
+    submit(&state, Submission::Positions { node, items: b.positions, until: until(&state, b.until, b.quiet)? }).await
 }
 
 /// `PUT /api/v1/nodes/{node}`: declare or replace a node; answers the stored node.
@@ -158,15 +99,13 @@ pub async fn put_node(
         _ => (None, true),
     };
     let spec = NodeSpec { node, pos, p0_dbm: b.p0_dbm, gamma: b.gamma };
-    rejected(&state, 1, validate::node(&spec, partial))?;
-    state.writer.commit(Batch::Node(spec.clone())).await?;
-    let record = NodeRecord::from_spec(&spec);
-    state.registry.upsert(record);
-    let out = state
-        .registry
+    state.ingest.declare_node(spec.clone(), partial).await?;
+    state
+        .ingest
+        .registry()
         .snapshot(&state.metrics)
         .into_iter()
         .find(|n| n.node == spec.node)
-        .ok_or_else(|| ApiError::Internal("node vanished from the registry".into()))?;
-    Ok(Json(out))
+        .map(Json)
+        .ok_or_else(|| ApiError::Rejected(crate::ingest::Rejection::Internal("node vanished from the registry".into())))
 }

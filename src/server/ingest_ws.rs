@@ -19,8 +19,8 @@ use serde_json::{Value, json};
 
 use super::AppState;
 use super::auth::BearerSubprotocol;
-use super::error::{ApiError, parse_json};
-use super::ingest::{self, PositionIn};
+use super::error::{parse_json, status_of};
+use crate::ingest::{PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, RssiReport};
 
 /// Frames of one connection waiting for their commit at once.
@@ -35,6 +35,8 @@ struct Frame {
     gps: Option<Vec<GpsFix>>,
     node: Option<String>,
     positions: Option<Vec<PositionIn>>,
+    until: Option<f64>,
+    quiet: Option<Vec<String>>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -59,10 +61,10 @@ pub async fn handler(
         .on_upgrade(move |socket| tracker.track_future(ingest_loop(state, socket)))
 }
 
-fn error_ack(seq: Value, e: &ApiError) -> String {
+fn error_ack(seq: Value, e: &Rejection) -> String {
     let mut body = e.body();
     if let Value::Object(m) = &mut body {
-        m.insert("status".into(), json!(e.status().as_u16()));
+        m.insert("status".into(), json!(status_of(e).as_u16()));
     }
     json!({"ack": seq, "error": body}).to_string()
 }
@@ -71,29 +73,43 @@ async fn handle_frame(state: AppState, text: String) -> String {
     let frame: Frame = match parse_json(text.as_bytes()) {
         Ok(f) => f,
         Err(e) => {
-            state.metrics.reports_rejected(e.reason(), 1);
+            state.ingest.count_rejection(&e, 1);
             let seq = serde_json::from_str::<SeqOnly>(&text).map(|s| s.seq).unwrap_or(Value::Null);
             return error_ack(seq, &e);
         }
     };
     let seq = frame.seq;
-    let r = match (frame.reports, frame.imu, frame.gps, frame.positions) {
-        (Some(r), None, None, None) => ingest::reports(&state, r).await,
-        (None, Some(i), None, None) => ingest::imu(&state, i).await,
-        (None, None, Some(g), None) => ingest::gps(&state, g).await,
-        (None, None, None, Some(p)) => match frame.node {
-            Some(node) => ingest::positions(&state, node, p).await,
-            None => Err(ApiError::invalid(None, "node", "a positions frame must name its node", "invalid_value")),
+    let until = match Until::from_fields(frame.until, frame.quiet) {
+        Ok(u) => u,
+        Err(e) => {
+            state.ingest.count_rejection(&e, 1);
+            return error_ack(seq, &e);
+        }
+    };
+    let submission = match (frame.reports, frame.imu, frame.gps, frame.positions) {
+        (Some(items), None, None, None) => Ok(Submission::Reports { items, until }),
+        (None, Some(items), None, None) => Ok(Submission::Imu { items, until }),
+        (None, None, Some(items), None) => Ok(Submission::Gps { items, until }),
+        (None, None, None, Some(items)) => match frame.node {
+            Some(node) => Ok(Submission::Positions { node, items, until }),
+            None => Err(Rejection::invalid(None, "node", "a positions frame must name its node", "invalid_value")),
         },
-        _ => Err(ApiError::invalid(
+        _ => Err(Rejection::invalid(
             None,
             "reports",
             "a frame must carry exactly one of reports, imu, gps or positions",
             "invalid_value",
         )),
     };
+    let r = match submission {
+        Ok(s) => state.ingest.submit(s).await,
+        Err(e) => {
+            state.ingest.count_rejection(&e, 1);
+            Err(e)
+        }
+    };
     match r {
-        Ok(n) => json!({"ack": seq, "accepted": n}).to_string(),
+        Ok(a) => json!({"ack": seq, "accepted": a.accepted}).to_string(),
         Err(e) => error_ack(seq, &e),
     }
 }
@@ -121,7 +137,7 @@ async fn ingest_loop(state: AppState, socket: WebSocket) {
                     pending.push_back(handle_frame(st, t.to_string()).boxed());
                 }
                 Some(Ok(Message::Binary(_))) => {
-                    let e = ApiError::Malformed("binary frames are not accepted; send JSON text frames".into());
+                    let e = Rejection::Malformed("binary frames are not accepted; send JSON text frames".into());
                     pending.push_back(async move { error_ack(Value::Null, &e) }.boxed());
                 }
                 Some(Ok(Message::Close(_))) | None => break,

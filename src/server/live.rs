@@ -141,7 +141,7 @@ pub async fn handler(
         Some(s) => {
             let set: HashSet<String> = s.split(',').map(str::to_owned).collect();
             for u in &set {
-                if let Err(p) = super::validate::check_id(u) {
+                if let Err(p) = crate::ingest::validate::check_id(u) {
                     return Err(ApiError::invalid(None, "uav", format!("{u:?} {p}"), "invalid_id"));
                 }
             }

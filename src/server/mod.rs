@@ -17,13 +17,10 @@ pub mod geo;
 pub mod ingest;
 pub mod ingest_ws;
 pub mod live;
-pub mod metrics;
 pub mod openapi;
 pub mod pipeline;
 pub mod read;
-pub mod registry;
 mod tasks;
-pub mod validate;
 pub mod web;
 
 use std::net::SocketAddr;
@@ -44,11 +41,12 @@ use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 
 use self::live::LiveHub;
-use self::metrics::Metrics;
 use self::pipeline::{Pipeline, PipelineConfig, PipelineStats};
-use self::registry::Registry;
 use crate::engine::EngineConfig;
 use crate::engine::schedule::ScheduleConfig;
+use crate::ingest::Ingest;
+use crate::ingest::registry::Registry;
+use crate::metrics::{self, Metrics};
 use crate::model::{NodeSpec, Origin};
 use crate::storage::writer::Writer;
 use crate::storage::{NodeRecord, Store, SyncMode, WriterHandle};
@@ -117,6 +115,8 @@ pub struct AppState {
     pub store: Store,
     pub writer: WriterHandle,
     pub registry: Registry,
+    /// The transport-neutral ingest service every ingest route submits to.
+    pub ingest: Ingest,
     pub live: LiveHub,
     pub metrics: Metrics,
     pub auth: auth::Auth,
@@ -155,12 +155,21 @@ pub fn app(state: AppState) -> Router {
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
         .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, timeout))
         .with_state(state.clone());
-    api.merge(web::router()).merge(openapi::router()).merge(metrics::router(state.metrics.clone())).layer(
+    api.merge(web::router()).merge(openapi::router()).merge(metrics_router(state.metrics.clone())).layer(
         TraceLayer::new_for_http().make_span_with(|req: &Request| {
             let route = req.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str());
             tracing::info_span!("http", method = %req.method(), route)
         }),
     )
+}
+
+async fn serve_metrics(axum::extract::State(m): axum::extract::State<Metrics>) -> impl axum::response::IntoResponse {
+    ([(axum::http::header::CONTENT_TYPE, metrics::CONTENT_TYPE)], m.render())
+}
+
+/// `GET /metrics` (Prometheus text exposition of `crate::metrics`).
+pub(crate) fn metrics_router(m: Metrics) -> Router {
+    Router::new().route("/metrics", get(serve_metrics)).with_state(m)
 }
 
 /// The bind policy: without tokens, only loopback unless `insecure`.
@@ -242,11 +251,14 @@ pub async fn run(
         cancel.clone(),
     ));
     let auth = config.auth.clone();
+    let ingest =
+        Ingest::new(writer_handle.clone(), registry.clone(), metrics.clone(), config.future_margin_s, config.max_age_s);
     let state = AppState {
         config: Arc::new(config),
         store: store.clone(),
         writer: writer_handle,
         registry,
+        ingest,
         live,
         metrics,
         auth,

@@ -45,6 +45,12 @@ pub enum Item {
     Imu(ImuSample),
     Gps(GpsFix),
     NodePos(NodePosition),
+    /// Not an input: the senders of `nodes` and `uavs` have sent everything before `t`.
+    Until {
+        nodes: Vec<String>,
+        uavs: Vec<String>,
+        t: f64,
+    },
 }
 
 impl Item {
@@ -54,6 +60,7 @@ impl Item {
             Item::Imu(s) => s.t,
             Item::Gps(s) => s.t,
             Item::NodePos(p) => p.t,
+            Item::Until { t, .. } => *t,
         }
     }
 }
@@ -208,6 +215,16 @@ impl Pipeline {
                 Item::Rssi(r) => mark(&r.node, r.t),
                 Item::NodePos(p) => mark(&p.node, p.t),
                 Item::Imu(_) | Item::Gps(_) => {}
+                Item::Until { nodes, uavs, t } => {
+                    for node in nodes {
+                        mark(node, *t);
+                    }
+                    // A UAV's watermark matters to its own shard only.
+                    for uav in uavs {
+                        per[shard_of(uav, n)].push(Item::Until { nodes: Vec::new(), uavs: vec![uav.clone()], t: *t });
+                    }
+                    continue;
+                }
             }
             match &it {
                 Item::Rssi(r) => per[shard_of(&r.uav, n)].push(it),
@@ -218,6 +235,7 @@ impl Pipeline {
                         p.push(it.clone());
                     }
                 }
+                Item::Until { .. } => {}
             }
         }
         let marks = Arc::new(marks);
@@ -302,10 +320,12 @@ impl Shard {
         }
     }
 
-    /// Intern the names of `item` in this shard's engine; `None` for an unknown node.
+    /// Intern the names of `item` in this shard's engine; `None` for an unknown node (and for a
+    /// watermark, which [`Shard::run`] applies itself).
     fn input(&mut self, item: Item) -> Option<Input> {
         let e = self.sched.engine_mut();
         Some(match item {
+            Item::Until { .. } => return None,
             Item::Rssi(r) => {
                 let node = e.node_ix(&r.node)?;
                 Input::Rssi { t: r.t, uav: e.uav_ix(&r.uav), node, rssi_dbm: r.rssi_dbm }
@@ -336,6 +356,13 @@ impl Shard {
                 ShardMsg::Items(items, marks) => {
                     self.stats.queued.fetch_sub(items.len() as i64, Ordering::Relaxed);
                     for it in items {
+                        if let Item::Until { uavs, t, .. } = &it {
+                            for uav in uavs {
+                                let u = self.sched.engine_mut().uav_ix(uav);
+                                self.sched.mark(Source::Uav(u), *t, now);
+                            }
+                            continue;
+                        }
                         match self.input(it) {
                             Some(input) => {
                                 self.sched.offer(input, Source::of(&input), now);

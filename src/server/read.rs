@@ -14,7 +14,7 @@ use serde_json::json;
 use super::AppState;
 use super::error::ApiError;
 use super::live::FixOut;
-use super::registry::NodeOut;
+use crate::ingest::registry::NodeOut;
 
 /// Largest track answered at once (ask again from the last `t` for more).
 pub const MAX_TRACK_FIXES: i64 = 1_000_000;

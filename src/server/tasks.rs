@@ -9,9 +9,8 @@ use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
 use super::ServerConfig;
-use super::ingest;
-use super::metrics::Metrics;
 use super::pipeline::{Item, Pipeline};
+use crate::metrics::Metrics;
 use crate::storage::writer::{Committed, RETAIN_STEP_ROWS};
 use crate::storage::{Batch, Store, WriterHandle};
 
@@ -84,6 +83,7 @@ pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, met
                 Batch::Imu(v) => items.extend(v.into_iter().map(Item::Imu)),
                 Batch::Gps(v) => items.extend(v.into_iter().map(Item::Gps)),
                 Batch::NodePositions(v) => items.extend(v.into_iter().map(Item::NodePos)),
+                Batch::Until { nodes, uavs, t } => items.push(Item::Until { nodes, uavs, t }),
             }
         }
         pipeline.items(items).await;
@@ -115,7 +115,7 @@ pub async fn maintenance(
         if retention_s <= 0.0 {
             continue;
         }
-        let cutoff = ingest::now() - retention_s;
+        let cutoff = crate::ingest::now() - retention_s;
         loop {
             match writer.retain(cutoff).await {
                 Ok(n) if n >= RETAIN_STEP_ROWS as u64 => continue,

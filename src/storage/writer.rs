@@ -36,6 +36,13 @@ pub enum Batch {
     Gps(Vec<GpsFix>),
     NodePositions(Vec<NodePosition>),
     Node(NodeSpec),
+    /// No rows: the senders of `nodes` and `uavs` have sent everything up to `t` (a batch's
+    /// `until`), forwarded in commit order right behind the batch it belongs to.
+    Until {
+        nodes: Vec<String>,
+        uavs: Vec<String>,
+        t: f64,
+    },
 }
 
 impl Batch {
@@ -47,6 +54,7 @@ impl Batch {
             Batch::Gps(v) => v.len(),
             Batch::NodePositions(v) => v.len(),
             Batch::Node(_) => 1,
+            Batch::Until { .. } => 0,
         }
     }
 }
@@ -81,6 +89,18 @@ impl WriterHandle {
     pub async fn commit(&self, batch: Batch) -> Result<(), StorageError> {
         let (tx, rx) = oneshot::channel();
         self.jobs.send(Job::Write(batch, tx)).await.map_err(|_| StorageError::WriterGone)?;
+        rx.await.map_err(|_| StorageError::WriterGone)?
+    }
+
+    /// Write `batch`, queue `then` (a [`Batch::Until`]) right behind it, and wait until `batch`
+    /// is committed (not `then`: it writes nothing).
+    pub async fn commit_then(&self, batch: Batch, then: Option<Batch>) -> Result<(), StorageError> {
+        let (tx, rx) = oneshot::channel();
+        self.jobs.send(Job::Write(batch, tx)).await.map_err(|_| StorageError::WriterGone)?;
+        if let Some(b) = then {
+            let (tx2, _) = oneshot::channel();
+            self.jobs.send(Job::Write(b, tx2)).await.map_err(|_| StorageError::WriterGone)?;
+        }
         rx.await.map_err(|_| StorageError::WriterGone)?
     }
 
@@ -207,7 +227,9 @@ impl Writer {
         }
         let start = Instant::now();
         let batches: Vec<&Batch> = writes.iter().map(|(b, _)| b).collect();
-        match self.write_group(&batches).await {
+        let nothing_to_write = batches.iter().all(|b| matches!(b, Batch::Until { .. }));
+        let written = if nothing_to_write { Ok(()) } else { self.write_group(&batches).await };
+        match written {
             Ok(()) => {
                 let seconds = start.elapsed().as_secs_f64();
                 let rows = batches.iter().map(|b| b.rows() as u64).sum();
@@ -273,6 +295,7 @@ impl Writer {
                     .await?;
                     new_nodes.insert(r.node, id);
                 }
+                Batch::Until { .. } => {}
                 Batch::Reports(v) => {
                     rssi.reserve(v.len());
                     for r in v {

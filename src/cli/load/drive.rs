@@ -209,12 +209,7 @@ fn accepted_of(body: &[u8]) -> Result<u64, String> {
     v.get("accepted").and_then(|a| a.as_u64()).ok_or_else(|| "200 without accepted".to_string())
 }
 
-async fn http_worker(
-    mut rx: mpsc::Receiver<Job>,
-    client: &reqwest::Client,
-    target: &Target,
-    shared: &Shared,
-) {
+async fn http_worker(mut rx: mpsc::Receiver<Job>, client: &reqwest::Client, target: &Target, shared: &Shared) {
     while let Some(job) = rx.recv().await {
         let body = job.batch.http_body();
         let mut req = client.post(target.http_url(&job.batch.kind)).header("content-type", "application/json");

@@ -1,7 +1,12 @@
 //! Report-to-live-fix latency: the generator records when each report batch left (per UAV, the
 //! time of its oldest report in the batch), a subscriber on `/api/v1/live` receives fixes, and a
 //! fix of UAV u at time t is matched to the newest batch of u sent before it that holds a report
-//! with time ≤ t. The latency is the fix's arrival minus that batch's departure.
+//! with time ≤ t. The latency is the fix's arrival minus that batch's departure: it includes the
+//! wait for the next grid time (up to `1 / fix rate`), since a report is first in the fix at the
+//! next grid time at or after it. The *due-to-fix* latency leaves that wait out: the fix's
+//! arrival minus its grid time `t` on the wall clock (the swarm's times are the wall clock; the
+//! generator and the server share it), i.e. from the moment the fix's data could all have been
+//! sent to the fix on the subscriber's socket.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
@@ -52,6 +57,8 @@ pub struct LiveStats {
     pub fixes: u64,
     pub unmatched: u64,
     pub latency: Samples,
+    /// Fix arrival minus its grid time (ms).
+    pub due_latency: Samples,
     pub last_fix: Option<Instant>,
 }
 
@@ -89,8 +96,10 @@ pub async fn subscribe(
                 continue;
             }
             let sent = uav_ix.get(f.uav).and_then(|&u| departures.lock().ok()?.departure(u, f.t));
+            let due_ms = (super::swarm::unix_now() - f.t) * 1e3;
             if let Ok(mut s) = stats.lock() {
                 s.fixes += 1;
+                s.due_latency.push(due_ms);
                 s.last_fix = Some(now);
                 match sent {
                     Some(sent) => s.latency.push(now.duration_since(sent).as_secs_f64() * 1e3),

@@ -86,6 +86,8 @@ pub struct Report {
     pub ack: Option<Latency>,
     /// From sending the newest report of a UAV before a live fix to receiving that fix.
     pub report_to_fix: Option<Latency>,
+    /// Live fix arrival minus its grid time: the pipeline's delay once the fix is due.
+    pub due_to_fix: Option<Latency>,
     pub fixes_received: u64,
     /// Live fixes received per UAV per second of the run.
     pub fixes_per_uav_per_s: f64,
@@ -137,6 +139,7 @@ fn rows(r: &Report) -> Vec<(&'static str, String)> {
         ("report batches sent", r.batches_sent.to_string()),
         ("ack latency p50/p99/max", lat(&r.ack)),
         ("report→fix p50/p99/max", lat(&r.report_to_fix)),
+        ("fix due→fix p50/p99/max", lat(&r.due_to_fix)),
         ("live fixes received", format!("{} ({:.2} per UAV per s)", r.fixes_received, r.fixes_per_uav_per_s)),
         ("late reports (server)", r.late_reports.map_or_else(|| "—".into(), |n| n.to_string())),
         ("send lag p50/p99/max", lat(&r.send_lag)),

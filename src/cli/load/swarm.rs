@@ -47,12 +47,24 @@ pub struct Batch {
     /// batches of one stream are sent in order, one at a time (each node's stream is in time
     /// order, as the server's scheduler expects).
     pub stream: String,
+    /// The batch's `until`: its stream has sent everything before this time.
+    pub until: Option<f64>,
+    /// The batch's `quiet` as a JSON array (the UAVs an IMU batch's `until` is also for).
+    pub quiet_json: Option<String>,
 }
 
 impl Batch {
     /// The HTTP body: `{"<key>": [...]}`.
     pub fn http_body(&self) -> String {
-        format!("{{\"{}\":{}}}", self.kind.key(), self.items_json)
+        format!("{{\"{}\":{}{}}}", self.kind.key(), self.items_json, self.until_json())
+    }
+
+    fn until_json(&self) -> String {
+        let Some(u) = self.until.filter(|u| u.is_finite()) else { return String::new() };
+        match &self.quiet_json {
+            Some(q) => format!(",\"until\":{u},\"quiet\":{q}"),
+            None => format!(",\"until\":{u}"),
+        }
     }
 
     /// The ingest WebSocket frame with sequence number `seq`.
@@ -60,9 +72,9 @@ impl Batch {
         match &self.kind {
             Kind::Positions { node } => {
                 let node = serde_json::to_string(node).unwrap_or_else(|_| "\"\"".into());
-                format!("{{\"seq\":{seq},\"node\":{node},\"positions\":{}}}", self.items_json)
+                format!("{{\"seq\":{seq},\"node\":{node},\"positions\":{}{}}}", self.items_json, self.until_json())
             }
-            k => format!("{{\"seq\":{seq},\"{}\":{}}}", k.key(), self.items_json),
+            k => format!("{{\"seq\":{seq},\"{}\":{}{}}}", k.key(), self.items_json, self.until_json()),
         }
     }
 }
@@ -115,6 +127,8 @@ pub struct Swarm {
     per_node: bool,
     /// Per node: seconds its clock runs ahead (added to its report and position times).
     clock_ahead_s: Vec<f64>,
+    /// Every UAV's name as a JSON array.
+    uavs_json: String,
 }
 
 impl Swarm {
@@ -138,6 +152,7 @@ impl Swarm {
         if let Some(r) = trace.rssi.iter().find(|r| r.uav as usize >= n_uav || r.node as usize >= n_node) {
             anyhow::bail!("the simulated trace has a report of unknown UAV {} or node {}", r.uav, r.node);
         }
+        let trace_uavs = trace.uavs.clone();
         // One mean report interval between the last row of a lap and the first of the next.
         let gap = ((t1 - t0) / trace.rssi.len() as f64).clamp(1e-3, 1.0);
         Ok(Self {
@@ -152,6 +167,7 @@ impl Swarm {
             max_wait_s: max_wait_s.max(0.0),
             per_node: true,
             clock_ahead_s: vec![0.0; n_node],
+            uavs_json: serde_json::to_string(&trace_uavs).unwrap_or_else(|_| "[]".into()),
         })
     }
 
@@ -183,14 +199,14 @@ impl Swarm {
         t + self.offset + self.lap as f64 * self.period
     }
 
-    /// The next report batch (looping at the end of the trace), with the IMU samples and node
-    /// positions due up to its time appended to `side` (one batch per kind / node). With one
-    /// stream per node, the reports of the step are one batch per node: all but the last are
-    /// appended to `side` too, after the IMU and positions.
+    /// The next step's batches, in send order: the IMU samples due up to its time, the node
+    /// positions older than its first report, then its reports (one batch per node with
+    /// one stream per node, else one). All but the last are appended to `side`; the last is
+    /// returned and paces the step (it is due with the step's reports).
     pub fn next(&mut self, side: &mut Vec<Batch>) -> Batch {
         if self.rssi_i >= self.trace.rssi.len() {
             // Flush the rest of this lap's IMU and positions, then start the next lap.
-            self.side_until(f64::INFINITY, side);
+            self.side_until(f64::INFINITY, f64::INFINITY, side);
             self.lap += 1;
             self.rssi_i = 0;
             self.imu_i = 0;
@@ -198,7 +214,12 @@ impl Swarm {
         }
         let rows = &self.trace.rssi;
         let i0 = self.rssi_i;
-        let t_limit = rows[i0].t + self.max_wait_s;
+        // A step also ends at the next node position, so that each position is sent between
+        // the reports older and newer than it (a node's reports and positions are one stream,
+        // in time order).
+        let track = &self.trace.node_track;
+        let next_pos = track[self.pos_i.min(track.len())..].iter().map(|p| p.t).find(|&t| t >= rows[i0].t);
+        let t_limit = (rows[i0].t + self.max_wait_s).min(next_pos.unwrap_or(f64::INFINITY));
         let mut i1 = i0;
         while i1 < rows.len() && i1 - i0 < self.batch && rows[i1].t <= t_limit {
             i1 += 1;
@@ -229,35 +250,57 @@ impl Swarm {
                         rssi_dbm: r.rssi_dbm,
                     });
                 }
-                let stream = g.map_or_else(|| "gateway".to_owned(), |n| format!("node/{}", self.trace.nodes[n as usize].node));
+                let stream =
+                    g.map_or_else(|| "gateway".to_owned(), |n| format!("node/{}", self.trace.nodes[n as usize].node));
                 let n = wire.len();
+                // Everything of the stream up to the step's time has been sent (on its clock).
+                let ahead = g.map_or(0.0, |n| self.clock_ahead_s[n as usize]);
+                let until = wire.iter().map(|r| r.t).fold(due_unix + ahead, f64::max);
                 let items_json = serde_json::to_string(&wire).unwrap_or_default();
-                Batch { kind: Kind::Reports, due_unix, n, items_json, uav_first_t, stream }
+                Batch {
+                    kind: Kind::Reports,
+                    due_unix,
+                    n,
+                    items_json,
+                    uav_first_t,
+                    stream,
+                    until: Some(until),
+                    quiet_json: None,
+                }
             })
             .collect();
         self.rssi_i = i1;
-        self.side_until(rows[i1 - 1].t, side);
-        let last = batches.pop().unwrap_or_else(|| Batch {
+        // Send order: the IMU up to the step's time, the node positions before the step's first
+        // report (newer than every report sent so far), then the reports.
+        self.side_until(rows[i1 - 1].t, rows[i0].t, side);
+        let mut last = batches.pop().unwrap_or_else(|| Batch {
             kind: Kind::Reports,
             due_unix,
             n: 0,
             items_json: "[]".into(),
             uav_first_t: Vec::new(),
             stream: "gateway".into(),
+            until: None,
+            quiet_json: None,
         });
         side.extend(batches);
+        // The returned batch paces the step: it is due with the step's reports.
+        last.due_unix = last.due_unix.max(due_unix);
         last
     }
 
-    /// IMU and node-position rows with trace time ≤ `t_end`, as batches.
-    fn side_until(&mut self, t_end: f64, side: &mut Vec<Batch>) {
+    /// IMU rows with trace time ≤ `t_end` and node positions with time < `pos_end` (all when
+    /// infinite), as batches.
+    fn side_until(&mut self, t_end: f64, pos_end: f64, side: &mut Vec<Batch>) {
         let imu = &self.trace.imu;
         let i0 = self.imu_i;
         let mut i1 = i0;
         while i1 < imu.len() && imu[i1].t <= t_end {
             i1 += 1;
         }
-        if i1 > i0 {
+        // Every step tells where the IMU stream is, samples or not (`quiet`: all UAVs), so a fix
+        // never waits for a UAV's next sample to know that nothing earlier is coming.
+        if i1 > i0 || (t_end.is_finite() && !imu.is_empty()) {
             let wire: Vec<WireImu> = imu[i0..i1]
                 .iter()
                 .filter_map(|r| {
@@ -267,18 +310,20 @@ impl Swarm {
                 .collect();
             side.push(Batch {
                 kind: Kind::Imu,
-                due_unix: self.unix(imu[i1 - 1].t),
+                due_unix: if t_end.is_finite() { self.unix(t_end) } else { self.unix(imu[i1 - 1].t) },
                 n: wire.len(),
                 items_json: serde_json::to_string(&wire).unwrap_or_default(),
                 uav_first_t: Vec::new(),
                 stream: "imu".into(),
+                until: Some(if t_end.is_finite() { self.unix(t_end) } else { self.unix(imu[i1 - 1].t) }),
+                quiet_json: Some(self.uavs_json.clone()),
             });
             self.imu_i = i1;
         }
         let track = &self.trace.node_track;
         let p0 = self.pos_i;
         let mut p1 = p0;
-        while p1 < track.len() && track[p1].t <= t_end {
+        while p1 < track.len() && (track[p1].t < pos_end || pos_end == f64::INFINITY) {
             p1 += 1;
         }
         for (ix, spec) in self.trace.nodes.iter().enumerate() {
@@ -296,6 +341,9 @@ impl Swarm {
                     items_json: serde_json::to_string(&wire).unwrap_or_default(),
                     uav_first_t: Vec::new(),
                     stream: format!("node/{}", spec.node),
+                    // The node's report batch of the step says `until` (for both).
+                    until: None,
+                    quiet_json: None,
                 });
             }
         }
@@ -350,6 +398,17 @@ pub(crate) mod tests {
         t
     }
 
+    /// One step's batches in send order, and the step's report batch (single gateway).
+    fn step(s: &mut Swarm, all: &mut Vec<Batch>) -> Batch {
+        let mut side = Vec::new();
+        let last = s.next(&mut side);
+        side.push(last.clone());
+        let reports = side.iter().find(|b| b.kind == Kind::Reports).cloned().unwrap();
+        assert_eq!(last.due_unix, reports.due_unix, "the step is paced by its reports");
+        all.extend(side);
+        reports
+    }
+
     #[test]
     fn batches_cover_every_report_in_order_and_loop() {
         let trace = tiny_trace(2, 3); // 30 steps × 2 UAVs × 3 nodes = 180 reports
@@ -358,7 +417,7 @@ pub(crate) mod tests {
         let mut n = 0;
         let mut last_due = f64::NEG_INFINITY;
         while n < 180 {
-            let b = s.next(&mut side);
+            let b = step(&mut s, &mut side);
             assert!(b.n <= 50 && b.n > 0);
             assert!(b.due_unix >= last_due);
             last_due = b.due_unix;
@@ -371,19 +430,21 @@ pub(crate) mod tests {
         assert!((1000.0..1003.1).contains(&last_due), "rebased to start at 1000: {last_due}");
         let imu: usize = side.iter().filter(|b| b.kind == Kind::Imu).map(|b| b.n).sum();
         assert_eq!(imu, 60, "every IMU row of the lap is sent");
+        // The next lap continues after the first, later in time; its first step sends the
+        // positions of the end of the first lap (they wait for a later step's reports).
+        let b = step(&mut s, &mut side);
         let pos: usize = side.iter().filter(|b| matches!(b.kind, Kind::Positions { .. })).map(|b| b.n).sum();
         assert_eq!(pos, 30, "every node position of the lap is sent");
-        // The next lap continues after the first, later in time.
-        let b = s.next(&mut side);
         let first = b.uav_first_t.iter().map(|(_, t)| *t).fold(f64::INFINITY, f64::min);
         assert!(first > last_due && first < last_due + 0.1, "lap 2 starts {first} just after lap 1 ends {last_due}");
     }
 
     #[test]
     fn max_wait_cuts_batches_at_low_rates() {
-        let trace = tiny_trace(1, 2);
+        let mut trace = tiny_trace(1, 2);
+        trace.node_track.clear(); // positions also end a step (see the next test)
         let mut s = Swarm::new(trace, 0.0, 500, 0.1).unwrap().single_gateway();
-        let b = s.next(&mut Vec::new());
+        let b = step(&mut s, &mut Vec::new());
         // Reports at 100.0, 100.001, 100.002, then 100.1 (within the 0.1 s wait of the first),
         // 100.101 (beyond it): 4 reports, not the 500 the batch size would allow.
         assert_eq!(b.n, 4);
@@ -395,13 +456,15 @@ pub(crate) mod tests {
 
     #[test]
     fn per_node_streams_split_each_step_by_node_and_a_fast_clock_shifts_its_times() {
-        let trace = tiny_trace(2, 2);
+        let mut trace = tiny_trace(2, 2);
+        trace.node_track.clear();
         let mut s = Swarm::new(trace, 0.0, 500, 0.1).unwrap().clock_ahead(1, 4.9).unwrap();
         let mut side = Vec::new();
         let last = s.next(&mut side);
-        let reports: Vec<&Batch> = side.iter().filter(|b| b.kind == Kind::Reports).chain([&last]).collect();
-        let streams: Vec<&str> = reports.iter().map(|b| b.stream.as_str()).collect();
-        assert_eq!(streams, vec!["node/a", "node/b", "node/m"]);
+        side.push(last);
+        let order: Vec<(&str, &str)> = side.iter().map(|b| (b.kind.key(), b.stream.as_str())).collect();
+        assert_eq!(order, vec![("imu", "imu"), ("reports", "node/a"), ("reports", "node/b"), ("reports", "node/m")]);
+        let reports: Vec<&Batch> = side.iter().filter(|b| b.kind == Kind::Reports).collect();
         for b in &reports {
             let v: serde_json::Value = serde_json::from_str(&b.http_body()).unwrap();
             let items = v["reports"].as_array().unwrap();
@@ -413,9 +476,40 @@ pub(crate) mod tests {
             } else {
                 assert!(t0 < 0.1, "{t0}");
             }
+            assert!(v["until"].as_f64().unwrap() >= items.iter().map(|r| r["t"].as_f64().unwrap()).fold(0.0, f64::max));
         }
         assert_eq!(reports.iter().map(|b| b.n).sum::<usize>(), 8, "4 steps of 0.1 s within the wait, 2 UAVs, 3 nodes");
-        assert!(s.clock_ahead_s.len() == 3 && Swarm::new(tiny_trace(1, 1), 0.0, 1, 0.1).unwrap().clock_ahead(9, 1.0).is_err());
+        assert!(Swarm::new(tiny_trace(1, 1), 0.0, 1, 0.1).unwrap().clock_ahead(9, 1.0).is_err());
+    }
+
+    #[test]
+    fn each_stream_is_sent_in_time_order_positions_among_reports() {
+        // Node m moves: its positions (every 0.1 s) and its reports are one stream.
+        let mut s = Swarm::new(tiny_trace(2, 3), 0.0, 500, 0.25).unwrap();
+        let mut sent: Vec<Batch> = Vec::new();
+        while sent.iter().filter(|b| b.kind == Kind::Reports).map(|b| b.n).sum::<usize>() < 180 {
+            let last = s.next(&mut sent);
+            sent.push(last);
+        }
+        let mut newest: std::collections::HashMap<String, f64> = Default::default();
+        let mut positions = 0;
+        for b in &sent {
+            let v: serde_json::Value = serde_json::from_str(&b.http_body()).unwrap();
+            let items = v[b.kind.key()].as_array().unwrap();
+            positions += usize::from(matches!(b.kind, Kind::Positions { .. })) * items.len();
+            for it in items {
+                let t = it["t"].as_f64().unwrap();
+                let n = newest.entry(b.stream.clone()).or_insert(f64::NEG_INFINITY);
+                assert!(t >= *n, "stream {} goes back from {} to {t}", b.stream, *n);
+                *n = t;
+            }
+            if let Some(u) = b.until {
+                let n = newest.entry(b.stream.clone()).or_insert(f64::NEG_INFINITY);
+                assert!(u >= *n);
+                *n = u;
+            }
+        }
+        assert!(positions >= 25, "positions were sent: {positions}");
     }
 
     #[test]

@@ -29,11 +29,6 @@ use std::sync::atomic::{AtomicI64, AtomicU64, Ordering::Relaxed};
 use std::sync::{Arc, Mutex};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-use axum::Router;
-use axum::extract::State;
-use axum::http::header;
-use axum::response::IntoResponse;
-use axum::routing::get;
 
 use histogram::{BATCH_ITEMS, COMMIT_SECONDS, Histogram};
 pub use nodes::{NodeStat, RATE_WINDOW_S};
@@ -251,15 +246,6 @@ impl Metrics {
         }
         out
     }
-}
-
-async fn serve_metrics(State(metrics): State<Metrics>) -> impl IntoResponse {
-    ([(header::CONTENT_TYPE, CONTENT_TYPE)], metrics.render())
-}
-
-/// `GET /metrics`.
-pub fn router(metrics: Metrics) -> Router {
-    Router::new().route("/metrics", get(serve_metrics)).with_state(metrics)
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@
 //!   node are rejected, never auto-registered, because a node without a position cannot be used
 //!   and a typo would silently create one. UAVs are registered on first sight.
 
-use super::error::{ApiError, MAX_DETAILS, Problem, sentence};
+use super::rejection::{MAX_DETAILS, Problem, Rejection, sentence};
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
 pub const MAX_ID_BYTES: usize = 64;
@@ -63,11 +63,11 @@ impl Problems {
         }
     }
 
-    fn finish(self) -> Result<(), ApiError> {
+    fn finish(self) -> Result<(), Rejection> {
         if self.0.is_empty() {
             return Ok(());
         }
-        Err(ApiError::Invalid { message: sentence(&self.0), details: self.0 })
+        Err(Rejection::Invalid { message: sentence(&self.0), details: self.0 })
     }
 }
 
@@ -88,8 +88,49 @@ pub fn check_id(id: &str) -> Result<(), String> {
     Ok(())
 }
 
+/// Validate a batch's `until` (the sender has sent everything up to it): finite, not before any
+/// item of the batch (the items are up to it), and within the accepted time window.
+/// `quiet` ids must be valid, and registered nodes when `known_node` is given (a report batch).
+pub fn until(
+    until: Option<&super::Until>,
+    times: impl Iterator<Item = f64>,
+    rule: &TimeRule,
+    known_node: Option<&impl Fn(&str) -> bool>,
+) -> Result<(), Rejection> {
+    let Some(super::Until { t: u, quiet }) = until else { return Ok(()) };
+    let u = *u;
+    let mut p = Problems::default();
+    for (i, q) in quiet.iter().enumerate() {
+        p.id(Some(i), "quiet", q);
+        if let Some(known) = known_node
+            && check_id(q).is_ok()
+            && !known(q)
+        {
+            p.add(Some(i), "quiet", format!("unknown node {q:?}"), "unknown_node");
+        }
+    }
+    if !u.is_finite() {
+        p.add(None, "until", "must be a finite number (Unix seconds)".into(), "invalid_value");
+    } else if let Some(t) = times.filter(|t| *t > u).reduce(f64::max) {
+        p.add(
+            None,
+            "until",
+            format!("is {:.3} s before the batch's newest item (t = {t}); it must not be", t - u),
+            "invalid_value",
+        );
+    } else if u > rule.now + rule.future_margin_s {
+        p.add(
+            None,
+            "until",
+            format!("{:.3} s ahead of the server clock (limit {} s)", u - rule.now, rule.future_margin_s),
+            "time",
+        );
+    }
+    p.finish()
+}
+
 /// Validate RSSI reports; `known_node` says whether a node is registered.
-pub fn reports(items: &[RssiReport], rule: &TimeRule, known_node: impl Fn(&str) -> bool) -> Result<(), ApiError> {
+pub fn reports(items: &[RssiReport], rule: &TimeRule, known_node: impl Fn(&str) -> bool) -> Result<(), Rejection> {
     let mut p = Problems::default();
     for (i, r) in items.iter().enumerate() {
         let i = Some(i);
@@ -109,7 +150,7 @@ pub fn reports(items: &[RssiReport], rule: &TimeRule, known_node: impl Fn(&str) 
 }
 
 /// Validate IMU samples.
-pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), ApiError> {
+pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), Rejection> {
     let mut p = Problems::default();
     for (i, s) in items.iter().enumerate() {
         let i = Some(i);
@@ -126,7 +167,7 @@ pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), ApiError> {
 }
 
 /// Validate GPS positions of UAVs.
-pub fn gps(items: &[GpsFix], rule: &TimeRule) -> Result<(), ApiError> {
+pub fn gps(items: &[GpsFix], rule: &TimeRule) -> Result<(), Rejection> {
     let mut p = Problems::default();
     for (i, s) in items.iter().enumerate() {
         let i = Some(i);
@@ -140,7 +181,7 @@ pub fn gps(items: &[GpsFix], rule: &TimeRule) -> Result<(), ApiError> {
 }
 
 /// Validate positions of a moving node (`moving`: whether the node is declared as moving).
-pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>) -> Result<(), ApiError> {
+pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>) -> Result<(), Rejection> {
     let mut p = Problems::default();
     if let Some(first) = items.first() {
         match known {
@@ -165,7 +206,7 @@ pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>) -
 }
 
 /// Validate a node declaration.
-pub fn node(spec: &NodeSpec, partial_position: bool) -> Result<(), ApiError> {
+pub fn node(spec: &NodeSpec, partial_position: bool) -> Result<(), Rejection> {
     let mut p = Problems::default();
     p.id(None, "node", &spec.node);
     if partial_position {
@@ -214,7 +255,7 @@ mod tests {
     #[test]
     fn every_problem_is_named_with_index_and_field() {
         let items = [r(999.0, "a", -60.0), r(1006.0, "a", -60.0), r(999.0, "zz", 25.0), r(-3000.0, "a,b", f64::NAN)];
-        let Err(ApiError::Invalid { details, .. }) = reports(&items, &rule(), |n| n == "a") else { panic!() };
+        let Err(Rejection::Invalid { details, .. }) = reports(&items, &rule(), |n| n == "a") else { panic!() };
         let got: Vec<_> = details.iter().map(|p| (p.index.unwrap(), p.field.as_str(), p.reason)).collect();
         assert_eq!(
             got,

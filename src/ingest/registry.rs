@@ -9,7 +9,7 @@ use std::sync::{Arc, PoisonError, RwLock};
 
 use serde::Serialize;
 
-use super::metrics::Metrics;
+use crate::metrics::Metrics;
 use crate::storage::NodeRecord;
 
 #[derive(Debug)]

@@ -256,7 +256,7 @@ fn the_parser_rejects_bad_text() {
 #[tokio::test]
 async fn endpoint_serves_text_format() {
     let m = Metrics::default();
-    let app = router(m.clone());
+    let app = crate::server::metrics_router(m.clone());
     m.reports_accepted(11);
     let res = app.oneshot(Request::get("/metrics").body(Body::empty()).unwrap()).await.unwrap();
     assert_eq!(res.status(), StatusCode::OK);

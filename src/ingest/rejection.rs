@@ -1,0 +1,165 @@
+//! Why a submission is refused ([`Rejection`]: a reason, a sentence, and the problems of the
+//! batch by item and field) and the JSON parsing every transport shares: the body
+//! `{"error": "sentence", "details": [{"index": 3, "field": "rssi_dbm", "problem": ".."}]}`.
+//!
+//! Mapping of JSON problems:
+//! - not JSON at all, truncated, bad syntax: `Malformed` (HTTP 400), the sentence names line and
+//!   column;
+//! - valid JSON of the wrong shape (wrong type such as `"rssi_dbm": "NaN"`, missing field):
+//!   `Invalid` (422) with the item index and field taken from the serde path;
+//! - a number that overflows f64 (`1e999`, the JSON spelling of ∞): `Invalid` on its field, like
+//!   any other non-finite value.
+//!
+//! `Internal` is logged with `tracing` when its body is built; the body never carries internal text.
+
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+use thiserror::Error;
+
+use crate::storage::StorageError;
+
+/// Most problems listed in one error body.
+pub const MAX_DETAILS: usize = 100;
+
+/// One problem of a batch: which item (`index`), which field, and what is wrong.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Problem {
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub index: Option<usize>,
+    pub field: String,
+    pub problem: String,
+    /// Metric label of the rejection ("invalid_value", "unknown_node", "time", ...).
+    #[serde(skip)]
+    pub reason: &'static str,
+}
+
+/// Why a submission was refused, whatever carried it; the edges map it to an HTTP status, a
+/// WebSocket ack or an MQTT error message.
+#[derive(Debug, Error)]
+pub enum Rejection {
+    #[error("{0}")]
+    Malformed(String),
+    #[error("{message}")]
+    Invalid { message: String, details: Vec<Problem> },
+    #[error("request body larger than the server's limit (--max-body-bytes)")]
+    TooLarge,
+    #[error("the server is shutting down")]
+    Unavailable,
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl From<StorageError> for Rejection {
+    fn from(e: StorageError) -> Self {
+        match e {
+            StorageError::WriterGone => Rejection::Unavailable,
+            e => Rejection::Internal(e.to_string()),
+        }
+    }
+}
+
+#[derive(Serialize)]
+pub struct ErrorBody<'a> {
+    pub error: String,
+    pub details: &'a [Problem],
+}
+
+impl Rejection {
+    /// One problem of one item (HTTP 422).
+    pub fn invalid(index: Option<usize>, field: &str, problem: impl Into<String>, reason: &'static str) -> Self {
+        let p = Problem { index, field: field.into(), problem: problem.into(), reason };
+        Rejection::Invalid { message: sentence(std::slice::from_ref(&p)), details: vec![p] }
+    }
+
+    /// The metric label of this rejection.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            Rejection::Malformed(_) => "malformed_json",
+            Rejection::Invalid { details, .. } => details.first().map_or("invalid_value", |p| p.reason),
+            Rejection::TooLarge => "too_large",
+            Rejection::Unavailable => "unavailable",
+            Rejection::Internal(_) => "internal",
+        }
+    }
+
+    /// The JSON body (also used inside WebSocket error acks).
+    pub fn body(&self) -> serde_json::Value {
+        if let Rejection::Internal(e) = self {
+            tracing::error!(error = %e, "internal error");
+        }
+        let (error, details): (String, &[Problem]) = match self {
+            Rejection::Invalid { message, details } => (message.clone(), details),
+            Rejection::Internal(_) => ("internal server error; see the server log".into(), &[]),
+            e => (e.to_string(), &[]),
+        };
+        serde_json::to_value(ErrorBody { error, details }).unwrap_or_default()
+    }
+}
+
+/// "item 3: rssi_dbm must be ..." for the first problem, with a count of the others.
+pub fn sentence(details: &[Problem]) -> String {
+    let Some(p) = details.first() else { return "invalid request".into() };
+    let at = match p.index {
+        Some(i) => format!("item {i}, field {}", p.field),
+        None => format!("field {}", p.field),
+    };
+    match details.len() {
+        1 => format!("invalid batch: {at}: {}", p.problem),
+        n => format!("invalid batch: {at}: {} (and {} more problems)", p.problem, n - 1),
+    }
+}
+
+/// Parse `bytes` as `T`, mapping failures as the module documentation says.
+///
+/// The fast path is plain `serde_json::from_slice` (no path tracking: it costs about a fifth of
+/// the parse on report batches); only a body that fails is parsed again with
+/// `serde_path_to_error` to name the item and field, so the error is the same either way.
+pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Rejection> {
+    if let Ok(v) = serde_json::from_slice::<T>(bytes) {
+        return Ok(v);
+    }
+    let mut de = serde_json::Deserializer::from_slice(bytes);
+    let parsed: Result<T, _> = serde_path_to_error::deserialize(&mut de);
+    let value = match parsed {
+        Ok(v) => v,
+        Err(e) => return Err(json_error(e)),
+    };
+    de.end().map_err(|e| Rejection::Malformed(format!("malformed JSON: {e}")))?;
+    Ok(value)
+}
+
+fn json_error(e: serde_path_to_error::Error<serde_json::Error>) -> Rejection {
+    use serde_json::error::Category;
+    let path = e.path().clone();
+    let inner = e.into_inner();
+    let msg = inner.to_string();
+    let overflow = msg.starts_with("number out of range");
+    match inner.classify() {
+        Category::Data => {}
+        Category::Syntax if overflow => {}
+        Category::Syntax | Category::Eof | Category::Io => {
+            return Rejection::Malformed(format!("malformed JSON: {msg}"));
+        }
+    }
+    let mut index = None;
+    let mut field = None;
+    for seg in path.iter() {
+        match seg {
+            serde_path_to_error::Segment::Seq { index: i } => {
+                index = Some(*i);
+                field = None;
+            }
+            serde_path_to_error::Segment::Map { key } => field = Some(key.clone()),
+            _ => {}
+        }
+    }
+    // "missing field `x`" has the path of the object, not of the field.
+    if let Some(rest) = msg.strip_prefix("missing field `")
+        && let Some(name) = rest.split('`').next()
+    {
+        field = Some(name.to_owned());
+    }
+    let problem = if overflow { format!("must be a finite number ({msg})") } else { msg };
+    let field = field.unwrap_or_else(|| path.to_string());
+    Rejection::invalid(index, &field, problem, "wrong_type")
+}
