@@ -29,7 +29,6 @@ use std::sync::atomic::{AtomicI64, AtomicU64, Ordering::Relaxed};
 use std::sync::{Arc, Mutex};
 use std::time::{SystemTime, UNIX_EPOCH};
 
-
 use histogram::{BATCH_ITEMS, COMMIT_SECONDS, Histogram};
 pub use nodes::{NodeStat, RATE_WINDOW_S};
 use render::{escape_label, fmt_f64, header, single};
@@ -49,6 +48,8 @@ struct Inner {
     dropped: AtomicU64,
     nodes: nodes::Nodes,
     database_bytes: AtomicU64,
+    mqtt_connected: AtomicI64,
+    mqtt_messages: Mutex<BTreeMap<&'static str, u64>>,
 }
 
 impl Default for Inner {
@@ -64,6 +65,8 @@ impl Default for Inner {
             dropped: AtomicU64::new(0),
             nodes: nodes::Nodes::default(),
             database_bytes: AtomicU64::new(0),
+            mqtt_connected: AtomicI64::new(0),
+            mqtt_messages: Mutex::new(BTreeMap::new()),
         }
     }
 }
@@ -119,6 +122,15 @@ impl Metrics {
     /// clock against the server's (`clock_lead_s`).
     pub fn node_batch(&self, node: &str, n: u64, t: f64) {
         self.inner.nodes.batch(node, n, t, now());
+    }
+    /// The MQTT connection is up (`true`) or down.
+    pub fn mqtt_connected(&self, up: bool) {
+        self.inner.mqtt_connected.store(i64::from(up), Relaxed);
+    }
+    /// One MQTT message handled: `accepted`, `rejected` (published on the errors topic) or
+    /// `retried` (not acknowledged: the broker delivers it again).
+    pub fn mqtt_message(&self, outcome: &'static str) {
+        *self.inner.mqtt_messages.lock().unwrap_or_else(|e| e.into_inner()).entry(outcome).or_default() += 1;
     }
     /// Sets the size of the database files in bytes.
     pub fn database_bytes(&self, bytes: u64) {
@@ -234,6 +246,17 @@ impl Metrics {
             "counter",
             m.nodes.overflow.load(Relaxed),
         );
+        single(
+            &mut out,
+            "swarmloc_mqtt_connected",
+            "1 while the MQTT ingestion is connected to its broker.",
+            "gauge",
+            m.mqtt_connected.load(Relaxed),
+        );
+        header(&mut out, "swarmloc_mqtt_messages_total", "MQTT messages handled, by outcome.", "counter");
+        for (outcome, n) in m.mqtt_messages.lock().unwrap_or_else(|e| e.into_inner()).iter() {
+            let _ = writeln!(out, "swarmloc_mqtt_messages_total{{outcome=\"{outcome}\"}} {n}");
+        }
         single(
             &mut out,
             "swarmloc_database_bytes",

@@ -13,10 +13,6 @@ use std::time::Duration;
 use serde_json::Value;
 use server_support::*;
 
-fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()
-}
-
 fn spawn(db: &std::path::Path, port: u16) -> Child {
     Command::new(env!("CARGO_BIN_EXE_swarmloc"))
         .args(["serve", "--bind", &format!("127.0.0.1:{port}"), "--db"])

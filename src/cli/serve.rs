@@ -79,6 +79,15 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_ORIGIN", value_parser = parse_origin)]
     pub origin: Option<Origin>,
 
+    /// Also ingest over MQTT from this broker: `mqtt://host[:port][?client_id=ID]` (README
+    /// "MQTT"). Topics `swarmloc/v1/...` and ESPresense's `espresense/devices/{device}/{room}`.
+    #[arg(long, env = "SWARMLOC_MQTT", value_name = "URL")]
+    pub mqtt: Option<String>,
+
+    /// With --mqtt: publish every live fix on `swarmloc/v1/fixes/{uav}`.
+    #[arg(long, env = "SWARMLOC_MQTT_PUBLISH_FIXES")]
+    pub mqtt_publish_fixes: bool,
+
     /// Serve on a non-loopback address without tokens (anyone on the network may write).
     #[arg(long, env = "SWARMLOC_INSECURE")]
     pub insecure: bool,
@@ -260,6 +269,13 @@ impl ServeArgs {
             max_age_s: self.max_age_s,
             request_timeout_s: self.request_timeout_s,
             live_buffer: self.live_buffer,
+            mqtt: match &self.mqtt {
+                Some(url) => Some(
+                    crate::server::mqtt::MqttConfig::parse(url, self.mqtt_publish_fixes).map_err(anyhow::Error::msg)?,
+                ),
+                None if self.mqtt_publish_fixes => anyhow::bail!("--mqtt-publish-fixes needs --mqtt URL"),
+                None => None,
+            },
         })
     }
 }

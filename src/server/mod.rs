@@ -17,6 +17,7 @@ pub mod geo;
 pub mod ingest;
 pub mod ingest_ws;
 pub mod live;
+pub mod mqtt;
 pub mod openapi;
 pub mod pipeline;
 pub mod read;
@@ -82,6 +83,8 @@ pub struct ServerConfig {
     pub request_timeout_s: f64,
     /// Live fixes buffered per client before it is told it lagged.
     pub live_buffer: usize,
+    /// MQTT ingestion (`--mqtt`), off when `None`.
+    pub mqtt: Option<mqtt::MqttConfig>,
 }
 
 impl Default for ServerConfig {
@@ -104,6 +107,7 @@ impl Default for ServerConfig {
             max_age_s: 3600.0,
             request_timeout_s: 30.0,
             live_buffer: 1024,
+            mqtt: None,
         }
     }
 }
@@ -266,6 +270,11 @@ pub async fn run(
         cancel: cancel.clone(),
         tracker: tracker.clone(),
     };
+    let mqtt_task = state
+        .config
+        .mqtt
+        .clone()
+        .map(|m| tokio::spawn(mqtt::run(m, state.ingest.clone(), state.live.clone(), cancel.clone())));
     tracing::info!(%addr, db = %state.config.db.display(), "swarmloc server listening");
     let c = cancel.clone();
     let served = axum::serve(listener, app(state.clone()).into_make_service_with_connect_info::<SocketAddr>())
@@ -277,6 +286,9 @@ pub async fn run(
     cancel.cancel();
     tracker.close();
     tracker.wait().await;
+    if let Some(t) = mqtt_task {
+        let _ = t.await;
+    }
     let _ = maint.await;
     drop(state);
     writer_stop.cancel();
