@@ -4,11 +4,15 @@
 //!
 //! ```text
 //!   cli ──────────────┐            (clap commands: serve, demo, simulate, evaluate, ...)
-//!   server ── storage │            (axum HTTP/WebSocket transport; SQLite through one interface)
+//!   server            │            (the edges: axum HTTP/WebSocket, MQTT; engine shards, live hub)
+//!      │              │
+//!   ingest ── storage │            (submit → accepted | rejection; SQLite through one interface)
+//!   metrics           │            (counters, per-node statistics, Prometheus text)
 //!      │              │
 //!   eval ─────────────┤            (replay a trace through the engine, score against truth)
 //!      │              │
-//!   engine            │            (per-UAV / per-link filter state, causal streaming API)
+//!   engine            │            (per-UAV / per-link filter state, causal streaming API, and
+//!      │              │             the one scheduler: watermarks and the fix grid)
 //!      │              │
 //!   trace             │            (CSV trace I/O with file/line/column errors, simulator)
 //!      │              │
@@ -16,7 +20,8 @@
 //!   model                          (plain data records shared by every layer)
 //! ```
 //!
-//! See `ARCHITECTURE.md` for the data path of a report through the server.
+//! README.md "Architecture" draws the data path of a report through the server and says how to
+//! add a range filter or a transport.
 
 pub mod cli;
 pub mod config;

@@ -56,16 +56,6 @@ pub struct NodePosition {
     pub z: f64,
 }
 
-/// A true position of a UAV (GPS, DGPS, motion capture): for calibration and scoring only.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct TruthSample {
-    pub t: f64,
-    pub uav: String,
-    pub x: f64,
-    pub y: f64,
-    pub z: f64,
-}
-
 /// WGS84 origin of the local ENU frame, from `trace.json` or the server configuration.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 pub struct Origin {

@@ -69,6 +69,51 @@ impl FromStr for MethodKind {
     }
 }
 
+/// The range methods: a filter per link, then multilateration (`engine::range`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RangeMethod {
+    Baseline,
+    Ls,
+    EkfWhite,
+    EkfColored,
+    EkfColoredImu,
+}
+
+impl RangeMethod {
+    pub const fn kind(self) -> MethodKind {
+        match self {
+            RangeMethod::Baseline => MethodKind::Baseline,
+            RangeMethod::Ls => MethodKind::Ls,
+            RangeMethod::EkfWhite => MethodKind::EkfWhite,
+            RangeMethod::EkfColored => MethodKind::EkfColored,
+            RangeMethod::EkfColoredImu => MethodKind::EkfColoredImu,
+        }
+    }
+}
+
+/// How a method runs: its per-UAV filter family.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Family {
+    /// Per-link range filters and multilateration (`engine::range`, `engine::link_filter`).
+    Range(RangeMethod),
+    /// One filter per UAV on position, velocity and a coloured bias per link (`engine::tight`).
+    Tight,
+}
+
+impl MethodKind {
+    /// The family of the method (an exhaustive match: a new method must say how it runs).
+    pub const fn family(self) -> Family {
+        match self {
+            MethodKind::Baseline => Family::Range(RangeMethod::Baseline),
+            MethodKind::Ls => Family::Range(RangeMethod::Ls),
+            MethodKind::EkfWhite => Family::Range(RangeMethod::EkfWhite),
+            MethodKind::EkfColored => Family::Range(RangeMethod::EkfColored),
+            MethodKind::EkfColoredImu => Family::Range(RangeMethod::EkfColoredImu),
+            MethodKind::Tight => Family::Tight,
+        }
+    }
+}
+
 /// How the path-loss exponent γ is obtained.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -102,8 +147,8 @@ impl fmt::Display for GammaMode {
 
 /// A fresh filter for a newly seen UAV running the configured method.
 pub fn new_filter(config: &EngineConfig, uav: UavIx) -> Box<dyn UavFilter> {
-    match config.method {
-        MethodKind::Tight => Box::new(super::tight::TightUav::new(config, uav)),
-        m => Box::new(super::range::RangeUav::new(config, uav, m)),
+    match config.method.family() {
+        Family::Tight => Box::new(super::tight::TightUav::new(config, uav)),
+        Family::Range(m) => Box::new(super::range::RangeUav::new(config, uav, m)),
     }
 }

@@ -7,6 +7,7 @@
 //! Ids are interned: nodes get a [`NodeIx`] when the engine is built (or when added), UAVs a
 //! [`UavIx`] the first time they are seen. The hot path works on indices only.
 
+pub(crate) mod link_filter;
 pub mod method;
 pub mod node_links;
 pub mod nodes;
@@ -279,10 +280,6 @@ impl Engine {
 
     pub fn uav_name(&self, ix: UavIx) -> Option<&str> {
         self.uav_names.get(ix as usize).map(String::as_str)
-    }
-
-    pub fn uav_count(&self) -> usize {
-        self.uavs.len()
     }
 
     /// Push one input (in time order). Returns the range estimate an RSSI report produced.

@@ -39,14 +39,16 @@
 
 use nalgebra::Vector3;
 
-use super::{EngineConfig, Fix, GammaMode, MethodKind, NoFix, NodeIx, NodeTable, RangeEstimate, UavFilter, UavIx};
+use super::link_filter::{Aid, LinkSettings, RangeFilter, new_link_filter};
+use super::method::RangeMethod;
+use super::{EngineConfig, Fix, GammaMode, NoFix, NodeIx, NodeTable, RangeEstimate, UavFilter, UavIx};
 use crate::estimation::NumError;
 use crate::estimation::channel::Channel;
 use crate::estimation::gamma::{GammaOptions, fit_gamma};
-use crate::estimation::ls::{BaselineMean, LsRanging, Ring, WINDOW_CAPACITY};
+use crate::estimation::ls::{Ring, WINDOW_CAPACITY};
 use crate::estimation::multilat::{self, AltConstraint, MAX_LINKS, MultilatOptions, RangeObs};
 use crate::estimation::params::NoiseParams;
-use crate::estimation::range_ekf::{BiasModel, FadeGate, RangeEkfColored, RangeEkfImu, RangeEkfWhite, RangeParam};
+use crate::estimation::range_ekf::{BiasModel, FadeGate, RangeEkfColored, RangeParam};
 
 /// σ of the barometric altitude constraint (m): a barometer's offset after take-off is a metre or two.
 pub const ALT_SIGMA_M: f64 = 2.0;
@@ -78,20 +80,10 @@ pub const LOS_SIGMA_SCALE: f64 = 4.0;
 // lose on these seeds: the per-link projected bias turns with the line of sight, and a loose b
 // soaks up range error that φ and the RSS cannot tell apart from it. Seeds 1–5 are held out.
 
-#[derive(Debug, Clone, Copy)]
-enum LinkFilter {
-    Baseline(BaselineMean),
-    Ls(LsRanging),
-    White(RangeEkfWhite),
-    Colored(RangeEkfColored),
-    Imu(RangeEkfImu),
-}
-
-#[derive(Debug, Clone, Copy)]
 struct Link {
     heard: bool,
     t_last: f64,
-    filter: LinkFilter,
+    filter: Box<dyn RangeFilter>,
     /// Current γ (adaptive), `None` until first fitted: the node's γ is used.
     gamma: Option<f64>,
     gwin: Ring<(f64, f64, f64), WINDOW_CAPACITY>,
@@ -112,11 +104,10 @@ struct Nav {
 /// The per-UAV filter of every range method.
 pub struct RangeUav {
     uav: UavIx,
-    method: MethodKind,
+    method: RangeMethod,
     gamma_mode: GammaMode,
     noise: NoiseParams,
-    noise_imu: NoiseParams,
-    bias: BiasModel,
+    settings: LinkSettings,
     window_s: f64,
     link_timeout_s: f64,
     min_links: usize,
@@ -133,15 +124,19 @@ pub struct RangeUav {
 }
 
 impl RangeUav {
-    pub fn new(config: &EngineConfig, uav: UavIx, method: MethodKind) -> Self {
+    pub fn new(config: &EngineConfig, uav: UavIx, method: RangeMethod) -> Self {
         let noise = config.noise;
         Self {
             uav,
             method,
             gamma_mode: config.gamma,
             noise,
-            noise_imu: NoiseParams { q_d: noise.q_d.min(IMU_Q_D), ..noise },
-            bias: BiasModel { sigma0_mps: IMU_BIAS_SIGMA0_MPS, q_b: IMU_BIAS_Q },
+            settings: LinkSettings {
+                window_s: config.window_s,
+                noise,
+                noise_imu: NoiseParams { q_d: noise.q_d.min(IMU_Q_D), ..noise },
+                bias: BiasModel { sigma0_mps: IMU_BIAS_SIGMA0_MPS, q_b: IMU_BIAS_Q },
+            },
             window_s: config.window_s,
             link_timeout_s: config.link_timeout_s,
             min_links: config.min_links.max(1),
@@ -163,25 +158,21 @@ impl RangeUav {
         self.resets
     }
 
-    fn new_link_filter(&self) -> LinkFilter {
-        match self.method {
-            MethodKind::Baseline => LinkFilter::Baseline(BaselineMean::new(self.window_s)),
-            MethodKind::Ls => LinkFilter::Ls(LsRanging::new(self.window_s)),
-            MethodKind::EkfWhite => LinkFilter::White(RangeEkfWhite::new(&self.noise)),
-            MethodKind::EkfColoredImu => LinkFilter::Imu(RangeEkfImu::new(&self.noise_imu, self.bias)),
-            _ => LinkFilter::Colored(RangeEkfColored::new(&self.noise, RangeParam::Distance)),
-        }
-    }
-
     fn link_mut(&mut self, node: NodeIx) -> &mut Link {
         let i = node as usize;
-        if i >= self.links.len() {
-            let filter = self.new_link_filter();
-            let los = (self.method == MethodKind::EkfColoredImu)
+        while i >= self.links.len() {
+            let filter = new_link_filter(self.method, &self.settings);
+            let los = (self.method == RangeMethod::EkfColoredImu)
                 .then(|| RangeEkfColored::new(&self.noise, RangeParam::Distance));
-            let blank =
-                Link { heard: false, t_last: 0.0, filter, gamma: None, gwin: Ring::default(), est: (0.0, 0.0), los };
-            self.links.resize(i + 1, blank);
+            self.links.push(Link {
+                heard: false,
+                t_last: 0.0,
+                filter,
+                gamma: None,
+                gwin: Ring::default(),
+                est: (0.0, 0.0),
+                los,
+            });
         }
         &mut self.links[i]
     }
@@ -227,12 +218,9 @@ impl RangeUav {
                 continue;
             }
             let Some(node) = nodes.position_at(i as NodeIx, l.t_last) else { continue };
-            let (d, sigma) = match (&l.filter, l.los.as_ref().filter(|_| los)) {
-                (_, Some(f)) => (f.range().0, f.variance_at(t).sqrt()),
-                (LinkFilter::White(f), None) => (l.est.0, f.variance_at(t).sqrt()),
-                (LinkFilter::Colored(f), None) => (l.est.0, f.variance_at(t).sqrt()),
-                (LinkFilter::Imu(f), None) => (l.est.0, f.variance_at(t).sqrt()),
-                _ => l.est,
+            let (d, sigma) = match l.los.as_ref().filter(|_| los) {
+                Some(f) => (f.range().0, f.variance_at(t).sqrt()),
+                None => l.filter.at(t, l.est),
             };
             fresh += 1;
             let o = RangeObs { node, d, sigma };
@@ -249,7 +237,7 @@ impl RangeUav {
             return Err(NoFix::TooFewLinks { have: fresh, need: self.min_links });
         }
         let obs = &mut obs[..n];
-        if self.method == MethodKind::Baseline {
+        if self.method == RangeMethod::Baseline {
             let rms = (obs.iter().map(|o| o.sigma * o.sigma).sum::<f64>() / n as f64).sqrt();
             obs.iter_mut().for_each(|o| o.sigma = rms);
         }
@@ -264,8 +252,15 @@ impl RangeUav {
             NumError::TooFew { have, need } => NoFix::TooFewLinks { have, need },
             other => NoFix::Numerical(other.to_string()),
         })?;
-        let fix =
-            Fix { t, uav: self.uav, pos: sol.pos, cov: sol.cov, links: n as u32, gdop: sol.gdop, method: self.method };
+        let fix = Fix {
+            t,
+            uav: self.uav,
+            pos: sol.pos,
+            cov: sol.cov,
+            links: n as u32,
+            gdop: sol.gdop,
+            method: self.method.kind(),
+        };
         Ok((fix, n + usize::from(alt.is_some())))
     }
 
@@ -273,7 +268,7 @@ impl RangeUav {
     /// line-of-sight uncertainty: `(|v⊥|·σ_pos/|los|·Δ)²`, σ_pos the fix's √trace(cov) (capped at
     /// the range: an angle error of at most a radian). `(0, 0)` without velocity or position.
     fn control_input(&self, node_pos: Option<Vector3<f64>>, t: f64, dt: f64) -> (f64, f64) {
-        if self.method != MethodKind::EkfColoredImu {
+        if self.method != RangeMethod::EkfColoredImu {
             return (0.0, 0.0);
         }
         let Some((_, v)) = self.vel.filter(|(tv, _)| (t - tv).abs() <= IMU_MAX_AGE_S) else { return (0.0, 0.0) };
@@ -310,7 +305,7 @@ impl UavFilter for RangeUav {
     fn on_rssi(&mut self, nodes: &NodeTable, t: f64, node: NodeIx, rssi_dbm: f64) -> Option<RangeEstimate> {
         let mut ch = nodes.get(node)?.channel;
         let node_pos = nodes.position_at(node, t);
-        if self.method == MethodKind::EkfColoredImu {
+        if self.method == RangeMethod::EkfColoredImu {
             self.refresh_nav(nodes, t);
         }
         if self.gamma_mode == GammaMode::Adaptive {
@@ -324,26 +319,14 @@ impl UavFilter for RangeUav {
         let (psi, psi_var) = self.control_input(node_pos, t, dt);
         let (noise, gate) = (self.noise, self.gate);
         let l = self.link_mut(node);
-        let result = match &mut l.filter {
-            LinkFilter::Baseline(f) => f.push(t, rssi_dbm, &ch).and_then(|_| f.estimate(&ch, &noise)),
-            LinkFilter::Ls(f) => f.push(t, rssi_dbm).and_then(|_| f.estimate(&ch, &noise)),
-            LinkFilter::White(f) => f.step(t, rssi_dbm, &ch, psi, Some(gate)).map(|_| f.range()),
-            LinkFilter::Colored(f) => f.step_aided(t, rssi_dbm, &ch, psi, psi_var, Some(gate)).map(|_| f.range()),
-            LinkFilter::Imu(f) => f.step(t, rssi_dbm, &ch, psi, psi_var, Some(gate)).map(|_| f.range()),
-        };
+        let result = l.filter.report(t, rssi_dbm, &ch, Aid { psi, psi_var, gate: Some(gate) }, &noise);
         let (d, sigma) = match result {
             Ok(e) => e,
             Err(NumError::NonFinite("RSS sample")) => return None,
             Err(_) => {
                 // Re-initialise the link from this report.
-                let mut fresh = self.new_link_filter();
-                let e = match &mut fresh {
-                    LinkFilter::White(f) => f.step(t, rssi_dbm, &ch, 0.0, None).map(|_| f.range()),
-                    LinkFilter::Colored(f) => f.step(t, rssi_dbm, &ch, 0.0, None).map(|_| f.range()),
-                    LinkFilter::Imu(f) => f.step(t, rssi_dbm, &ch, 0.0, 0.0, None).map(|_| f.range()),
-                    LinkFilter::Baseline(f) => f.push(t, rssi_dbm, &ch).and_then(|_| f.estimate(&ch, &noise)),
-                    LinkFilter::Ls(f) => f.push(t, rssi_dbm).and_then(|_| f.estimate(&ch, &noise)),
-                };
+                let mut fresh = new_link_filter(self.method, &self.settings);
+                let e = fresh.report(t, rssi_dbm, &ch, Aid { psi: 0.0, psi_var: 0.0, gate: None }, &noise);
                 self.resets += 1;
                 let l = self.link_mut(node);
                 l.filter = fresh;
@@ -393,24 +376,11 @@ impl UavFilter for RangeUav {
             {
                 self.resets += 1;
             }
-            match &mut l.filter {
-                LinkFilter::White(f) => {
-                    f.set_distance(t, d, var);
-                    l.est = f.range();
+            if let Some((outcome, est)) = l.filter.set_distance(t, d, var) {
+                if outcome.is_err() {
+                    self.resets += 1;
                 }
-                LinkFilter::Colored(f) => {
-                    if f.set_distance(t, d, var).is_err() {
-                        self.resets += 1;
-                    }
-                    l.est = f.range();
-                }
-                LinkFilter::Imu(f) => {
-                    if f.set_distance(t, d, var).is_err() {
-                        self.resets += 1;
-                    }
-                    l.est = f.range();
-                }
-                LinkFilter::Baseline(_) | LinkFilter::Ls(_) => {}
+                l.est = est;
             }
         }
     }
@@ -418,7 +388,7 @@ impl UavFilter for RangeUav {
     fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix> {
         let (fix, _) = self.solve(nodes, t, false)?;
         // The IMU method's internal fix must not depend on when callers ask: leave its guess alone.
-        if self.nav.is_none() && self.method != MethodKind::EkfColoredImu {
+        if self.nav.is_none() && self.method != RangeMethod::EkfColoredImu {
             self.last_pos = Some(fix.pos);
         }
         Ok(fix)

@@ -1,6 +1,7 @@
 //! Tests of `engine/range.rs` through the `UavFilter` interface on small synthetic flights.
 
 use super::*;
+use crate::engine::MethodKind;
 use crate::estimation::channel::Channel;
 use crate::model::NodeSpec;
 use rand::SeedableRng;
@@ -25,6 +26,13 @@ fn table(config: &EngineConfig, gamma_declared: f64) -> NodeTable {
 
 /// The noise assumptions these tests were written against (σv 2, σφ 4 dB, T 5 s, q_d 16), pinned
 /// so that the tests do not move with the product defaults of `NoiseParams`.
+fn range_method(m: MethodKind) -> crate::engine::method::RangeMethod {
+    match m.family() {
+        crate::engine::method::Family::Range(r) => r,
+        crate::engine::method::Family::Tight => panic!("{m} is not a range method"),
+    }
+}
+
 fn config(method: MethodKind) -> EngineConfig {
     let noise = crate::estimation::params::NoiseParams { sigma_v_db: 2.0, sigma_phi_db: 4.0, tau_s: 5.0, q_d: 16.0 };
     EngineConfig { method, noise, ..EngineConfig::default() }
@@ -71,7 +79,7 @@ fn every_method_positions_a_noiseless_flight() {
     {
         let c = config(m);
         let nodes = table(&c, 2.0);
-        let mut f = RangeUav::new(&c, 0, m);
+        let mut f = RangeUav::new(&c, 0, range_method(m));
         // Hovering (w = 0): noiseless ranges must give the position to solver precision.
         let errs = fly_at(&mut f, &nodes, 2.0, 0.0, 10.0, 0.0, 0.0);
         let worst = errs.iter().cloned().fold(0.0, f64::max);
@@ -84,7 +92,7 @@ fn every_method_positions_a_noiseless_flight() {
 fn too_few_and_stale_links_give_a_reason_not_a_position() {
     let c = config(MethodKind::EkfColored);
     let nodes = table(&c, 2.0);
-    let mut f = RangeUav::new(&c, 0, MethodKind::EkfColored);
+    let mut f = RangeUav::new(&c, 0, range_method(MethodKind::EkfColored));
     assert_eq!(f.fix(&nodes, 0.0), Err(NoFix::TooFewLinks { have: 0, need: 3 }));
     // ≈ 32 m from every node: the point (20, 20, 15).
     f.on_rssi(&nodes, 0.0, 0, -70.0).unwrap();
@@ -107,8 +115,8 @@ fn deterministic_for_every_method() {
     {
         let c = EngineConfig { gamma: GammaMode::Adaptive, ..config(m) };
         let nodes = table(&c, 2.0);
-        let mut a = RangeUav::new(&c, 0, m);
-        let mut b = RangeUav::new(&c, 0, m);
+        let mut a = RangeUav::new(&c, 0, range_method(m));
+        let mut b = RangeUav::new(&c, 0, range_method(m));
         let ea = fly(&mut a, &nodes, 2.4, 2.0, 12.0, 4.0);
         let eb = fly(&mut b, &nodes, 2.4, 2.0, 12.0, 4.0);
         assert_eq!(ea, eb, "{m}");
@@ -120,7 +128,7 @@ fn adaptive_gamma_learns_the_true_exponent_during_gps() {
     // Nodes declare γ = 2.0, the channel has 2.8; with GPS for 20 s every link's γ is learnt.
     let c = EngineConfig { gamma: GammaMode::Adaptive, window_s: 2.0, ..config(MethodKind::Ls) };
     let nodes = table(&c, 2.0);
-    let mut f = RangeUav::new(&c, 0, MethodKind::Ls);
+    let mut f = RangeUav::new(&c, 0, range_method(MethodKind::Ls));
     fly(&mut f, &nodes, 2.8, 1.0, 20.0, 20.0);
     for (j, l) in f.links.iter().enumerate() {
         let g = l.gamma.expect("γ fitted");
@@ -128,9 +136,9 @@ fn adaptive_gamma_learns_the_true_exponent_during_gps() {
     }
     // Fixed γ keeps the declared (wrong) exponent and is clearly worse after GPS is gone.
     let fixed = EngineConfig { gamma: GammaMode::Fixed, ..c.clone() };
-    let mut g = RangeUav::new(&fixed, 0, MethodKind::Ls);
+    let mut g = RangeUav::new(&fixed, 0, range_method(MethodKind::Ls));
     let e_fixed = fly(&mut g, &nodes, 2.8, 1.0, 40.0, 20.0);
-    let mut h = RangeUav::new(&c, 0, MethodKind::Ls);
+    let mut h = RangeUav::new(&c, 0, range_method(MethodKind::Ls));
     let e_adapt = fly(&mut h, &nodes, 2.8, 1.0, 40.0, 20.0);
     // Median error over the last 15 s (no GPS since 20 s).
     let median = |v: &[f64]| {
@@ -146,7 +154,7 @@ fn adaptive_gamma_learns_the_true_exponent_during_gps() {
 fn imu_control_input_follows_the_line_of_sight() {
     let c = config(MethodKind::EkfColoredImu);
     let nodes = table(&c, 2.0);
-    let mut f = RangeUav::new(&c, 0, MethodKind::EkfColoredImu);
+    let mut f = RangeUav::new(&c, 0, range_method(MethodKind::EkfColoredImu));
     // No velocity, no position: ψ = 0.
     assert_eq!(f.control_input(Some(Vector3::zeros()), 0.0, 0.1), (0.0, 0.0));
     let pos = Vector3::new(30.0, 0.0, 0.0);
@@ -158,7 +166,7 @@ fn imu_control_input_follows_the_line_of_sight() {
     assert!((psi - 1.0).abs() < 1e-12);
     assert!((var - (LOS_SIGMA_SCALE * 0.5 / 30.0).powi(2)).abs() < 1e-15, "{var}");
     // Other methods never use ψ.
-    let g = RangeUav::new(&config(MethodKind::EkfColored), 0, MethodKind::EkfColored);
+    let g = RangeUav::new(&config(MethodKind::EkfColored), 0, range_method(MethodKind::EkfColored));
     assert_eq!(g.control_input(Some(Vector3::zeros()), 0.0, 0.5), (0.0, 0.0));
 }
 
@@ -198,7 +206,7 @@ fn imu_method_does_not_walk_away_with_a_biased_imu() {
     let run = |m: MethodKind| {
         let c = config(m);
         let nodes = table(&c, 2.0);
-        let mut f = RangeUav::new(&c, 0, m);
+        let mut f = RangeUav::new(&c, 0, range_method(m));
         fly_biased(&mut f, &nodes, 2.0, 180.0, 10.0, bias)
     };
     let median = |v: &[f64]| {

@@ -1,11 +1,15 @@
-//! Live fan-out of fixes: the latest fix of each UAV and a `tokio::sync::broadcast` of new ones,
-//! and the `/api/v1/live?uav=a,b` WebSocket.
+//! Live fixes: the hub ([`LiveHub`]: the latest fix of each UAV, and subscriptions by UAV) and
+//! its WebSocket endpoint `/api/v1/live?uav=a,b` ([`handler`]); MQTT's fix publisher subscribes
+//! to the same hub.
 //!
-//! A client that falls behind the broadcast buffer gets `{"type": "lagged", "missed": N}` and then
-//! the latest fix of each UAV it follows (a resync); it never holds the others back, because
-//! each client reads the broadcast at its own pace and the buffer overwrites what it missed.
+//! Each subscription has its own bounded queue and a filter (the UAVs it asked for, or all): a
+//! fix goes only to the subscriptions that want its UAV, so a subscriber is woken only for those.
+//! A subscriber whose queue is full misses fixes (counted) instead of holding anyone back; its
+//! next receive says so, and the endpoint sends `{"type": "lagged", "missed": N}` and then the
+//! latest fix of each UAV it follows (a resync).
 
 use std::collections::{BTreeMap, HashSet};
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
 
 use axum::Extension;
@@ -14,7 +18,7 @@ use axum::extract::{Query, State};
 use axum::response::Response;
 use futures_util::{SinkExt, StreamExt};
 use serde::{Deserialize, Serialize};
-use tokio::sync::broadcast;
+use tokio::sync::mpsc;
 
 use super::AppState;
 use super::auth::BearerSubprotocol;
@@ -81,18 +85,70 @@ struct Frame<'a> {
 /// The live hub (cheap to clone).
 #[derive(Debug, Clone)]
 pub struct LiveHub {
-    tx: broadcast::Sender<Arc<LiveFix>>,
+    subscribers: Arc<Mutex<Vec<Subscriber>>>,
+    capacity: usize,
     latest: Arc<Mutex<BTreeMap<String, Arc<LiveFix>>>>,
     origin: Option<Origin>,
 }
 
+#[derive(Debug)]
+struct Subscriber {
+    /// The UAVs it follows; `None`: all.
+    filter: Option<HashSet<String>>,
+    tx: mpsc::Sender<Arc<LiveFix>>,
+    missed: Arc<AtomicU64>,
+}
+
+/// One subscription to the hub.
+#[derive(Debug)]
+pub struct Subscription {
+    rx: mpsc::Receiver<Arc<LiveFix>>,
+    missed: Arc<AtomicU64>,
+}
+
+/// What a subscription receives.
+#[derive(Debug)]
+pub enum Live {
+    Fix(Arc<LiveFix>),
+    /// Fixes were missed (the queue was full); what was still queued is dropped with them.
+    Lagged(u64),
+}
+
+impl Subscription {
+    /// The next fix, or the news that some were missed; `None` when the hub is gone.
+    pub async fn recv(&mut self) -> Option<Live> {
+        let missed = self.missed.swap(0, Ordering::Relaxed);
+        if missed > 0 {
+            let mut dropped = 0;
+            while self.rx.try_recv().is_ok() {
+                dropped += 1;
+            }
+            return Some(Live::Lagged(missed + dropped));
+        }
+        self.rx.recv().await.map(Live::Fix)
+    }
+}
+
 impl LiveHub {
+    /// `capacity`: fixes queued per subscriber before it misses some.
     pub fn new(capacity: usize, origin: Option<Origin>) -> Self {
-        let (tx, _) = broadcast::channel(capacity.max(1));
-        Self { tx, latest: Arc::default(), origin }
+        Self { subscribers: Arc::default(), capacity: capacity.max(1), latest: Arc::default(), origin }
     }
 
-    /// Publish a fix: it becomes the UAV's latest and goes to every live client.
+    /// Subscribe to the fixes of `filter`'s UAVs (`None`: every UAV).
+    pub fn subscribe(&self, filter: Option<HashSet<String>>) -> Subscription {
+        let (tx, rx) = mpsc::channel(self.capacity);
+        let missed = Arc::new(AtomicU64::new(0));
+        self.subscribers.lock().unwrap_or_else(PoisonError::into_inner).push(Subscriber {
+            filter,
+            tx,
+            missed: missed.clone(),
+        });
+        Subscription { rx, missed }
+    }
+
+    /// Publish a fix: it becomes the UAV's latest and goes to the subscriptions that follow its
+    /// UAV.
     pub fn publish(&self, f: &FixRecord) {
         let fix = FixOut::new(f, self.origin.as_ref());
         let frame = serde_json::to_string(&Frame { kind: "fix", fix: &fix }).unwrap_or_default();
@@ -106,17 +162,25 @@ impl LiveHub {
                 }
             }
         }
-        // No receiver is fine: nobody is watching.
-        let _ = self.tx.send(live);
+        let mut subs = self.subscribers.lock().unwrap_or_else(PoisonError::into_inner);
+        subs.retain(|s| {
+            if s.filter.as_ref().is_some_and(|f| !f.contains(&live.fix.uav)) {
+                return !s.tx.is_closed();
+            }
+            match s.tx.try_send(live.clone()) {
+                Ok(()) => true,
+                Err(mpsc::error::TrySendError::Full(_)) => {
+                    s.missed.fetch_add(1, Ordering::Relaxed);
+                    true
+                }
+                Err(mpsc::error::TrySendError::Closed(_)) => false,
+            }
+        });
     }
 
     /// The latest fix of each UAV, by name.
     pub fn latest(&self) -> Vec<Arc<LiveFix>> {
         self.latest.lock().unwrap_or_else(PoisonError::into_inner).values().cloned().collect()
-    }
-
-    pub fn subscribe(&self) -> broadcast::Receiver<Arc<LiveFix>> {
-        self.tx.subscribe()
     }
 }
 
@@ -154,7 +218,7 @@ pub async fn handler(
 
 async fn live_loop(state: AppState, socket: WebSocket, filter: Option<HashSet<String>>) {
     let wanted = |uav: &str| filter.as_ref().is_none_or(|f| f.contains(uav));
-    let mut rx = state.live.subscribe();
+    let mut sub = state.live.subscribe(filter.clone());
     let (mut sink, mut stream) = socket.split();
     state.metrics.live_subscribers(1);
     let cancel = state.cancel.clone();
@@ -169,13 +233,13 @@ async fn live_loop(state: AppState, socket: WebSocket, filter: Option<HashSet<St
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
                 Some(Ok(_)) => {} // pings are answered by axum; anything else is ignored
             },
-            fix = rx.recv() => match fix {
-                Ok(f) => {
-                    if wanted(&f.fix.uav) && sink.send(Message::Text(f.frame.clone().into())).await.is_err() {
+            fix = sub.recv() => match fix {
+                Some(Live::Fix(f)) => {
+                    if sink.send(Message::Text(f.frame.clone().into())).await.is_err() {
                         break;
                     }
                 }
-                Err(broadcast::error::RecvError::Lagged(n)) => {
+                Some(Live::Lagged(n)) => {
                     state.metrics.live_dropped(n);
                     let lag = serde_json::json!({"type": "lagged", "missed": n}).to_string();
                     if sink.send(Message::Text(lag.into())).await.is_err() {
@@ -192,7 +256,7 @@ async fn live_loop(state: AppState, socket: WebSocket, filter: Option<HashSet<St
                         break;
                     }
                 }
-                Err(broadcast::error::RecvError::Closed) => break,
+                None => break,
             },
         }
     }

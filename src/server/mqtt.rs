@@ -206,19 +206,19 @@ async fn handle(client: &AsyncClient, ingest: &Ingest, p: Publish) {
 }
 
 async fn publish_fixes(client: AsyncClient, live: LiveHub, cancel: CancellationToken) {
-    let mut rx = live.subscribe();
+    let mut sub = live.subscribe(None);
     loop {
         let f = tokio::select! {
             _ = cancel.cancelled() => return,
-            f = rx.recv() => f,
+            f = sub.recv() => f,
         };
         match f {
-            Ok(f) => {
+            Some(super::live::Live::Fix(f)) => {
                 let topic = format!("swarmloc/v1/fixes/{}", f.fix.uav);
                 let _ = client.try_publish(topic, QoS::AtMostOnce, false, f.frame.as_bytes().to_vec());
             }
-            Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
-            Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+            Some(super::live::Live::Lagged(_)) => {}
+            None => return,
         }
     }
 }

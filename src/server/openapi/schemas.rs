@@ -59,7 +59,7 @@ pub(super) fn schemas() -> Value {
         },
         "ReportBatch": {
             "type": "object", "required": ["reports"],
-            "properties": { "reports": { "type": "array", "items": { "$ref": "#/components/schemas/RssiReport" } } },
+            "properties": { "reports": { "type": "array", "items": { "$ref": "#/components/schemas/RssiReport" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
         },
         "ImuSample": {
             "type": "object", "required": ["t", "uav", "vx", "vy", "vz"],
@@ -80,11 +80,11 @@ pub(super) fn schemas() -> Value {
         },
         "GpsBatch": {
             "type": "object", "required": ["gps"],
-            "properties": { "gps": { "type": "array", "items": { "$ref": "#/components/schemas/GpsFix" } } },
+            "properties": { "gps": { "type": "array", "items": { "$ref": "#/components/schemas/GpsFix" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
         },
         "ImuBatch": {
             "type": "object", "required": ["imu"],
-            "properties": { "imu": { "type": "array", "items": { "$ref": "#/components/schemas/ImuSample" } } },
+            "properties": { "imu": { "type": "array", "items": { "$ref": "#/components/schemas/ImuSample" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
         },
         "NodeDeclaration": {
             "type": "object", "required": ["x", "y", "z"],
@@ -127,7 +127,7 @@ pub(super) fn schemas() -> Value {
         },
         "PositionBatch": {
             "type": "object", "required": ["positions"],
-            "properties": { "positions": { "type": "array", "items": { "$ref": "#/components/schemas/NodePosition" } } },
+            "properties": { "positions": { "type": "array", "items": { "$ref": "#/components/schemas/NodePosition" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
         },
         "Fix": {
             "type": "object", "required": ["uav", "t", "x", "y", "z", "cov", "method"],
