@@ -436,6 +436,17 @@ impl Scheduler {
 
     /// The release point at arrival clock `now`, and whether it is inclusive (nothing active).
     fn release_for(&mut self, now: f64) -> (f64, bool) {
+        // One source (a replay): its watermark, without the median's bookkeeping.
+        if let [slot] = self.known[..]
+            && let Some(s) = self.sources[slot]
+        {
+            // Active within its hold or, alone, within `max_hold_s` (as `active_median`).
+            return if now - s.last_arrival <= self.config.max_hold_s {
+                (s.watermark - self.config.reorder_window_s, false)
+            } else {
+                (s.watermark, true)
+            };
+        }
         let Some(median) = self.active_median(now) else {
             let newest = self
                 .known
