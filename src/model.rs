@@ -15,6 +15,75 @@ pub struct NodeSpec {
     pub gamma: Option<f64>,
 }
 
+/// Longest node or UAV id (bytes).
+pub const MAX_ID_BYTES: usize = 64;
+/// Accepted RSS range (dBm), for reports and a node's P0.
+pub const RSSI_MIN_DBM: f64 = -130.0;
+pub const RSSI_MAX_DBM: f64 = 20.0;
+/// Largest accepted path-loss exponent (free space is 2, dense indoor rarely above 6).
+pub const GAMMA_MAX: f64 = 10.0;
+
+/// Why `id` is not a valid node or UAV id, if it is not: non-empty, at most [`MAX_ID_BYTES`]
+/// bytes, no comma (the trace format is CSV), no control characters.
+pub fn check_id(id: &str) -> Result<(), String> {
+    if id.is_empty() {
+        return Err("must not be empty".into());
+    }
+    if id.len() > MAX_ID_BYTES {
+        return Err(format!("must be at most {MAX_ID_BYTES} bytes (is {})", id.len()));
+    }
+    if id.contains(',') {
+        return Err("must not contain a comma".into());
+    }
+    if id.chars().any(char::is_control) {
+        return Err("must not contain control characters".into());
+    }
+    Ok(())
+}
+
+/// One problem of a node declaration: the field (`node`, `x`, `y`, `z`, `p0_dbm`, `gamma`) and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SpecProblem {
+    pub field: &'static str,
+    pub problem: String,
+}
+
+impl NodeSpec {
+    /// Every problem of this declaration, under the one set of node rules that the routes, the
+    /// trace reader, the nodes file, `export` and the engine all apply: a valid id ([`check_id`]),
+    /// a finite position, P0 within [`RSSI_MIN_DBM`]…[`RSSI_MAX_DBM`], 0 < γ ≤ [`GAMMA_MAX`].
+    pub fn problems(&self) -> Vec<SpecProblem> {
+        let mut out = Vec::new();
+        if let Err(problem) = check_id(&self.node) {
+            out.push(SpecProblem { field: "node", problem });
+        }
+        if let Some(pos) = self.pos {
+            for (field, v) in ["x", "y", "z"].into_iter().zip(pos) {
+                if !v.is_finite() {
+                    out.push(SpecProblem { field, problem: "must be a finite number".into() });
+                }
+            }
+        }
+        if let Some(v) = self.p0_dbm
+            && !(v.is_finite() && (RSSI_MIN_DBM..=RSSI_MAX_DBM).contains(&v))
+        {
+            out.push(SpecProblem {
+                field: "p0_dbm",
+                problem: format!("{v} must be between {RSSI_MIN_DBM} and {RSSI_MAX_DBM} dBm, or empty"),
+            });
+        }
+        if let Some(g) = self.gamma
+            && !(g.is_finite() && g > 0.0 && g <= GAMMA_MAX)
+        {
+            out.push(SpecProblem {
+                field: "gamma",
+                problem: format!("{g} must be a number in (0, {GAMMA_MAX}], or empty"),
+            });
+        }
+        out
+    }
+}
+
 /// One received message: node `node` heard UAV `uav` at time `t` with strength `rssi_dbm`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RssiReport {
@@ -62,4 +131,24 @@ pub struct Origin {
     pub lat: f64,
     pub lon: f64,
     pub alt: f64,
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn one_set_of_node_rules() {
+        let ok = NodeSpec { node: "gs-a".into(), pos: Some([0.0, 1.0, 2.0]), p0_dbm: Some(-40.0), gamma: Some(2.1) };
+        assert!(ok.problems().is_empty());
+        assert!(NodeSpec { pos: None, p0_dbm: None, gamma: None, ..ok.clone() }.problems().is_empty());
+        let bad =
+            NodeSpec { node: "a,b".into(), pos: Some([0.0, f64::NAN, 0.0]), p0_dbm: Some(-200.0), gamma: Some(12.0) };
+        let fields: Vec<&str> = bad.problems().iter().map(|p| p.field).collect();
+        assert_eq!(fields, vec!["node", "y", "p0_dbm", "gamma"]);
+        for g in [0.0, -1.0, f64::INFINITY, 10.000_001] {
+            assert_eq!(NodeSpec { gamma: Some(g), ..ok.clone() }.problems()[0].field, "gamma", "{g}");
+        }
+        assert!(NodeSpec { gamma: Some(10.0), ..ok }.problems().is_empty());
+    }
 }

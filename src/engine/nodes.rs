@@ -112,22 +112,13 @@ impl NodeTable {
     }
 
     fn entry_from(spec: &NodeSpec, config: &EngineConfig) -> Result<NodeEntry, EngineError> {
-        let bad = |problem: &str| EngineError::BadNode { node: spec.node.clone(), problem: problem.into() };
-        let fixed = match spec.pos {
-            Some(p) if p.iter().all(|v| v.is_finite()) => Some(Vector3::new(p[0], p[1], p[2])),
-            Some(_) => return Err(bad("position must be finite")),
-            None => None,
-        };
-        if let Some(g) = spec.gamma
-            && !(g.is_finite() && g > 0.0)
-        {
-            return Err(bad("gamma must be a positive finite number"));
+        if let Some(p) = spec.problems().into_iter().next() {
+            return Err(EngineError::BadNode {
+                node: spec.node.clone(),
+                problem: format!("{} {}", p.field, p.problem),
+            });
         }
-        if let Some(p0) = spec.p0_dbm
-            && !p0.is_finite()
-        {
-            return Err(bad("p0_dbm must be finite"));
-        }
+        let fixed = spec.pos.map(|p| Vector3::new(p[0], p[1], p[2]));
         Ok(NodeEntry {
             name: spec.node.clone(),
             fixed,

@@ -83,12 +83,20 @@ pub fn parse_nodes(file: &str, text: &str) -> Result<Vec<NodeSpec>, EvalError> {
             Some(c) => num(c)?,
             None => None,
         };
-        if let (Some(g), Some(c)) = (gamma, gamma_col)
-            && g <= 0.0
-        {
-            return Err(err(line, c + 1, "gamma", format!("gamma must be positive, not {g}")));
+        let spec = NodeSpec { node: name.to_owned(), pos, p0_dbm, gamma };
+        if let Some(p) = spec.problems().into_iter().next() {
+            let c = match p.field {
+                "p0_dbm" => p0_col,
+                "gamma" => gamma_col,
+                "x" => Some(req[1]),
+                "y" => Some(req[2]),
+                "z" => Some(req[3]),
+                _ => Some(req[0]),
+            };
+            let c = c.unwrap_or(req[0]);
+            return Err(err(line, c + 1, cols[c], format!("{} {}", p.field, p.problem)));
         }
-        out.push(NodeSpec { node: name.to_owned(), pos, p0_dbm, gamma });
+        out.push(spec);
     }
     if out.is_empty() {
         return Err(err(1, 0, "", "no node rows".into()));

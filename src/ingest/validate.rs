@@ -13,9 +13,7 @@
 use super::rejection::{MAX_DETAILS, Problem, Rejection, sentence};
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
-pub const MAX_ID_BYTES: usize = 64;
-pub const RSSI_MIN_DBM: f64 = -130.0;
-pub const RSSI_MAX_DBM: f64 = 20.0;
+pub use crate::model::{MAX_ID_BYTES, RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
 
 /// The time window of accepted data.
 #[derive(Debug, Clone, Copy)]
@@ -69,23 +67,6 @@ impl Problems {
         }
         Err(Rejection::Invalid { message: sentence(&self.0), details: self.0 })
     }
-}
-
-/// Why `id` is not a valid node or UAV id, if it is not.
-pub fn check_id(id: &str) -> Result<(), String> {
-    if id.is_empty() {
-        return Err("must not be empty".into());
-    }
-    if id.len() > MAX_ID_BYTES {
-        return Err(format!("must be at most {MAX_ID_BYTES} bytes (is {})", id.len()));
-    }
-    if id.contains(',') {
-        return Err("must not contain a comma".into());
-    }
-    if id.chars().any(char::is_control) {
-        return Err("must not contain control characters".into());
-    }
-    Ok(())
 }
 
 /// Validate a batch's `until` (the sender has sent everything up to it): finite, not before any
@@ -208,7 +189,6 @@ pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>) -
 /// Validate a node declaration.
 pub fn node(spec: &NodeSpec, partial_position: bool) -> Result<(), Rejection> {
     let mut p = Problems::default();
-    p.id(None, "node", &spec.node);
     if partial_position {
         p.add(
             None,
@@ -217,25 +197,9 @@ pub fn node(spec: &NodeSpec, partial_position: bool) -> Result<(), Rejection> {
             "invalid_value",
         );
     }
-    if let Some(pos) = spec.pos {
-        for (f, v) in ["x", "y", "z"].into_iter().zip(pos) {
-            p.finite(None, f, v);
-        }
-    }
-    if let Some(v) = spec.p0_dbm
-        && !(v.is_finite() && (RSSI_MIN_DBM..=RSSI_MAX_DBM).contains(&v))
-    {
-        p.add(
-            None,
-            "p0_dbm",
-            format!("must be between {RSSI_MIN_DBM} and {RSSI_MAX_DBM} dBm, or null"),
-            "invalid_value",
-        );
-    }
-    if let Some(g) = spec.gamma
-        && !(g.is_finite() && g > 0.0 && g <= 10.0)
-    {
-        p.add(None, "gamma", "must be a number in (0, 10], or null".into(), "invalid_value");
+    for sp in spec.problems() {
+        let reason = if sp.field == "node" { "invalid_id" } else { "invalid_value" };
+        p.add(None, sp.field, sp.problem, reason);
     }
     p.finish()
 }

@@ -255,14 +255,21 @@ fn read_nodes(t: &Table<'_>) -> Result<(Vec<NodeSpec>, Vec<u64>), TraceError> {
         };
         let p0_dbm = r.opt_col_num(c_p0)?;
         let gamma = r.opt_col_num(c_gamma)?;
-        if let (Some(g), Some(c)) = (gamma, c_gamma)
-            && g <= 0.0
-        {
-            return Err(r.err(c, format!("path-loss exponent {g} must be positive")));
+        let spec = NodeSpec { node: node.to_string(), pos, p0_dbm, gamma };
+        if let Some(p) = spec.problems().into_iter().next() {
+            let col = match p.field {
+                "x" => c_x,
+                "y" => c_y,
+                "z" => c_z,
+                "p0_dbm" => c_p0.unwrap_or(c_node),
+                "gamma" => c_gamma.unwrap_or(c_node),
+                _ => c_node,
+            };
+            return Err(r.err(col, format!("{} {}", p.field, p.problem)));
         }
         seen.insert(node.to_string(), r.line);
         lines.push(r.line);
-        nodes.push(NodeSpec { node: node.to_string(), pos, p0_dbm, gamma });
+        nodes.push(spec);
         Ok(())
     })?;
     Ok((nodes, lines))

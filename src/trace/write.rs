@@ -120,6 +120,12 @@ fn bad_ix(dir: &Path, name: &str, row: usize, what: &str) -> TraceError {
 fn check_ids(dir: &Path, trace: &Trace) -> Result<(), TraceError> {
     let bad = |id: &str| id.is_empty() || id.trim_ascii() != id || id.contains([',', '"', '\n', '\r']);
     for n in &trace.nodes {
+        if let Some(p) = n.problems().into_iter().find(|p| p.field != "node") {
+            return Err(TraceError::File {
+                file: dir.join("nodes.csv").display().to_string(),
+                problem: format!("node {:?} cannot be written: {} {}", n.node, p.field, p.problem),
+            });
+        }
         if bad(&n.node) {
             return Err(TraceError::File {
                 file: dir.join("nodes.csv").display().to_string(),
