@@ -232,3 +232,53 @@ async fn non_loopback_bind_without_tokens_is_refused() {
     let config = swarmloc::server::ServerConfig { insecure: true, ..config };
     swarmloc::server::run(config, listener, async {}).await.unwrap();
 }
+
+/// Every route of the router × every credential, against the one role table
+/// (`openapi::ROUTE_ROLES`): none or a wrong token is 401 where a role is needed, a lower role
+/// 403, an adequate one neither (whatever the handler then says); public routes never ask.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_route_answers_every_role_as_the_role_table_says() {
+    use swarmloc::server::openapi::{ROUTE_ROLES, ROUTES};
+    let tokens = vec![(Role::Admin, ADMIN.into()), (Role::Ingest, INGEST.into()), (Role::Read, READ.into())];
+    let auth = Auth::from_tokens(tokens, RateLimit::default()).unwrap();
+    let s = TestServer::start(move |c| c.auth = auth).await;
+    assert_eq!(ROUTE_ROLES.len(), ROUTES.len(), "every route has its role in the table");
+    let creds: [(&str, Option<&str>, Option<Role>); 5] = [
+        ("none", None, None),
+        ("wrong", Some("not-a-token-of-this-server"), None),
+        ("read", Some(READ), Some(Role::Read)),
+        ("ingest", Some(INGEST), Some(Role::Ingest)),
+        ("admin", Some(ADMIN), Some(Role::Admin)),
+    ];
+    for &(method, path, need) in ROUTE_ROLES {
+        let url = s.url(&path.replace("{node}", "gs-x").replace("{uav}", "u-x"));
+        for (name, token, role) in creds {
+            let mut req = match method {
+                "GET" => s.client.get(&url),
+                "POST" => s.client.post(&url),
+                "PUT" => s.client.put(&url),
+                m => panic!("unexpected method {m}"),
+            };
+            if method != "GET" {
+                req = req.header("content-type", "application/json").body("{}");
+            }
+            if let Some(t) = token {
+                req = req.bearer_auth(t);
+            }
+            let status = req.send().await.unwrap().status().as_u16();
+            let expect_ok = match (need, role) {
+                (None, _) => true,
+                (Some(_), None) => {
+                    assert_eq!(status, 401, "{method} {path} with {name} credentials");
+                    continue;
+                }
+                (Some(n), Some(r)) => r >= n,
+            };
+            if expect_ok {
+                assert!(status != 401 && status != 403, "{method} {path} with {name}: {status}");
+            } else {
+                assert_eq!(status, 403, "{method} {path} with {name} credentials");
+            }
+        }
+    }
+}

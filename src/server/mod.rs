@@ -149,7 +149,8 @@ pub fn app(state: AppState) -> Router {
         .route_layer(from_fn_with_state(a.clone(), auth::require_read));
     let admin = Router::new()
         .route("/api/v1/nodes/{node}", put(ingest::put_node))
-        .route_layer(from_fn_with_state(a, auth::require_admin));
+        .route_layer(from_fn_with_state(a.clone(), auth::require_admin));
+    let a_metrics = a;
     let timeout = Duration::from_secs_f64(state.config.request_timeout_s);
     let api = Router::new()
         .merge(ingest)
@@ -159,12 +160,14 @@ pub fn app(state: AppState) -> Router {
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
         .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, timeout))
         .with_state(state.clone());
-    api.merge(web::router()).merge(openapi::router()).merge(metrics_router(state.metrics.clone())).layer(
-        TraceLayer::new_for_http().make_span_with(|req: &Request| {
+    // `/metrics` names nodes and rates: role `read`, like every read route (openapi::ROUTE_ROLES).
+    let metrics = metrics_router(state.metrics.clone()).route_layer(from_fn_with_state(a_metrics, auth::require_read));
+    api.merge(web::router()).merge(openapi::router()).merge(metrics).layer(TraceLayer::new_for_http().make_span_with(
+        |req: &Request| {
             let route = req.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str());
             tracing::info_span!("http", method = %req.method(), route)
-        }),
-    )
+        },
+    ))
 }
 
 async fn serve_metrics(axum::extract::State(m): axum::extract::State<Metrics>) -> impl axum::response::IntoResponse {
