@@ -39,7 +39,7 @@ pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
 #[derive(Debug)]
 struct Inner {
     accepted: AtomicU64,
-    rejected: Mutex<BTreeMap<&'static str, u64>>,
+    rejected: LabelCounts,
     commit_seconds: Histogram,
     batch_items: Histogram,
     queue_depth: AtomicI64,
@@ -49,14 +49,14 @@ struct Inner {
     nodes: nodes::Nodes,
     database_bytes: AtomicU64,
     mqtt_connected: AtomicI64,
-    mqtt_messages: Mutex<BTreeMap<&'static str, u64>>,
+    mqtt_messages: LabelCounts,
 }
 
 impl Default for Inner {
     fn default() -> Self {
         Inner {
             accepted: AtomicU64::new(0),
-            rejected: Mutex::new(BTreeMap::new()),
+            rejected: LabelCounts::default(),
             commit_seconds: Histogram::new(COMMIT_SECONDS),
             batch_items: Histogram::new(BATCH_ITEMS),
             queue_depth: AtomicI64::new(0),
@@ -66,7 +66,7 @@ impl Default for Inner {
             nodes: nodes::Nodes::default(),
             database_bytes: AtomicU64::new(0),
             mqtt_connected: AtomicI64::new(0),
-            mqtt_messages: Mutex::new(BTreeMap::new()),
+            mqtt_messages: LabelCounts::default(),
         }
     }
 }
@@ -88,7 +88,7 @@ impl Metrics {
     }
     /// `n` items refused for `reason` (a short fixed word such as `validation`, `too_late`).
     pub fn reports_rejected(&self, reason: &'static str, n: u64) {
-        *self.inner.rejected.lock().unwrap_or_else(|e| e.into_inner()).entry(reason).or_insert(0) += n;
+        self.inner.rejected.add(reason, n);
     }
     /// One transaction of `items` items committed in `seconds`.
     pub fn batch_committed(&self, items: u64, seconds: f64) {
@@ -130,7 +130,7 @@ impl Metrics {
     /// One MQTT message handled: `accepted`, `rejected` (published on the errors topic) or
     /// `retried` (not acknowledged: the broker delivers it again).
     pub fn mqtt_message(&self, outcome: &'static str) {
-        *self.inner.mqtt_messages.lock().unwrap_or_else(|e| e.into_inner()).entry(outcome).or_default() += 1;
+        self.inner.mqtt_messages.add(outcome, 1);
     }
     /// Sets the size of the database files in bytes.
     pub fn database_bytes(&self, bytes: u64) {
@@ -161,10 +161,7 @@ impl Metrics {
             "counter",
             m.accepted.load(Relaxed),
         );
-        header(&mut out, "swarmloc_reports_rejected_total", "Items refused, by reason.", "counter");
-        for (reason, n) in m.rejected.lock().unwrap_or_else(|e| e.into_inner()).iter() {
-            let _ = writeln!(out, "swarmloc_reports_rejected_total{{reason=\"{}\"}} {n}", escape_label(reason));
-        }
+        m.rejected.render(&mut out, "swarmloc_reports_rejected_total", "Items refused, by reason.", "reason");
         m.commit_seconds.render(&mut out, "swarmloc_batch_commit_seconds", "Time to commit one batch transaction.");
         m.batch_items.render(&mut out, "swarmloc_batch_items", "Items per committed batch transaction.");
         single(
@@ -253,10 +250,12 @@ impl Metrics {
             "gauge",
             m.mqtt_connected.load(Relaxed),
         );
-        header(&mut out, "swarmloc_mqtt_messages_total", "MQTT messages handled, by outcome.", "counter");
-        for (outcome, n) in m.mqtt_messages.lock().unwrap_or_else(|e| e.into_inner()).iter() {
-            let _ = writeln!(out, "swarmloc_mqtt_messages_total{{outcome=\"{outcome}\"}} {n}");
-        }
+        m.mqtt_messages.render(
+            &mut out,
+            "swarmloc_mqtt_messages_total",
+            "MQTT messages handled, by outcome.",
+            "outcome",
+        );
         single(
             &mut out,
             "swarmloc_database_bytes",
@@ -268,6 +267,23 @@ impl Metrics {
             single(&mut out, "process_resident_memory_bytes", "Resident memory of the server process.", "gauge", rss);
         }
         out
+    }
+}
+
+/// A counter family with one label: a count per label value.
+#[derive(Debug, Default)]
+struct LabelCounts(Mutex<BTreeMap<&'static str, u64>>);
+
+impl LabelCounts {
+    fn add(&self, label: &'static str, n: u64) {
+        *self.0.lock().unwrap_or_else(|e| e.into_inner()).entry(label).or_default() += n;
+    }
+
+    fn render(&self, out: &mut String, name: &str, help: &str, label: &str) {
+        header(out, name, help, "counter");
+        for (value, n) in self.0.lock().unwrap_or_else(|e| e.into_inner()).iter() {
+            let _ = writeln!(out, "{name}{{{label}=\"{}\"}} {n}", escape_label(value));
+        }
     }
 }
 

@@ -34,13 +34,17 @@ pub(crate) trait RangeFilter: Send {
         aid: Aid,
         noise: &NoiseParams,
     ) -> Result<(f64, f64), NumError>;
-    /// Range and σ for a fix at `t`; `last` is what the last report gave (filters without a
-    /// range state answer it unchanged; the EKFs propagate σ to `t`).
-    fn at(&self, t: f64, last: (f64, f64)) -> (f64, f64);
+    /// Range and σ for a fix at `t`; `last` is what the last report gave. A filter without a
+    /// range state (a window) answers it unchanged; the EKFs propagate σ to `t`.
+    fn at(&self, _t: f64, last: (f64, f64)) -> (f64, f64) {
+        last
+    }
     /// A trusted distance `d` (m) with variance `var` at `t` (GPS): whether the update worked
-    /// and the range and σ after it, or `None` for filters without a range state (they keep
-    /// their window).
-    fn set_distance(&mut self, t: f64, d: f64, var: f64) -> Option<(Result<(), NumError>, (f64, f64))>;
+    /// and the range and σ after it, or `None` for a filter without a range state (it keeps its
+    /// window).
+    fn set_distance(&mut self, _t: f64, _d: f64, _var: f64) -> Option<(Result<(), NumError>, (f64, f64))> {
+        None
+    }
 }
 
 /// The settings a link filter is built from.
@@ -69,24 +73,12 @@ impl RangeFilter for BaselineMean {
         self.push(t, y, ch)?;
         self.estimate(ch, noise)
     }
-    fn at(&self, _t: f64, last: (f64, f64)) -> (f64, f64) {
-        last
-    }
-    fn set_distance(&mut self, _: f64, _: f64, _: f64) -> Option<(Result<(), NumError>, (f64, f64))> {
-        None
-    }
 }
 
 impl RangeFilter for LsRanging {
     fn report(&mut self, t: f64, y: f64, ch: &Channel, _: Aid, noise: &NoiseParams) -> Result<(f64, f64), NumError> {
         self.push(t, y)?;
         self.estimate(ch, noise)
-    }
-    fn at(&self, _t: f64, last: (f64, f64)) -> (f64, f64) {
-        last
-    }
-    fn set_distance(&mut self, _: f64, _: f64, _: f64) -> Option<(Result<(), NumError>, (f64, f64))> {
-        None
     }
 }
 
@@ -106,10 +98,7 @@ impl RangeFilter for RangeEkfWhite {
 
 impl RangeFilter for RangeEkfColored {
     fn report(&mut self, t: f64, y: f64, ch: &Channel, aid: Aid, _: &NoiseParams) -> Result<(f64, f64), NumError> {
-        match aid.gate {
-            Some(_) => self.step_aided(t, y, ch, aid.psi, aid.psi_var, aid.gate)?,
-            None => self.step(t, y, ch, aid.psi, None)?,
-        };
+        self.step_aided(t, y, ch, aid.psi, aid.psi_var, aid.gate)?;
         Ok(self.range())
     }
     fn at(&self, t: f64, last: (f64, f64)) -> (f64, f64) {

@@ -124,10 +124,9 @@ impl ScheduleConfig {
         if !(self.fix_rate_hz.is_finite() && self.fix_rate_hz > 0.0 && self.fix_rate_hz <= 100.0) {
             return Err(format!("fix-rate-hz must be in (0, 100], not {}", self.fix_rate_hz));
         }
-        for (name, v) in [("reorder-window-s", self.reorder_window_s)] {
-            if !(v.is_finite() && v >= 0.0) {
-                return Err(format!("{name} must be a finite number ≥ 0, not {v}"));
-            }
+        let w = self.reorder_window_s;
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(format!("reorder-window-s must be a finite number ≥ 0, not {w}"));
         }
         for (name, v) in
             [("min-hold-s", self.min_hold_s), ("max-hold-s", self.max_hold_s), ("max-lag-s", self.max_lag_s)]
@@ -233,8 +232,10 @@ impl SourceState {
     }
 }
 
-/// One source as shown to operators: where its watermark is and whether it holds the others.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+/// One source's place among the others (the tests' view; operators see a node's clock lead in
+/// `metrics::nodes`, measured against the server's clock).
+#[cfg(test)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SourceView {
     pub watermark: f64,
     /// Watermark minus the median of the active sources' (s): positive when ahead.
@@ -396,12 +397,16 @@ impl Scheduler {
 
     /// Apply everything buffered (shutdown, end of a replay) and request the fixes up to it.
     pub fn flush(&mut self, sink: &mut dyn ScheduleSink) {
-        let newest =
-            self.known.iter().filter_map(|&s| self.sources[s]).map(|s| s.watermark).fold(f64::NEG_INFINITY, f64::max);
-        self.release_to(newest, true, sink);
+        self.release_to(self.newest(), true, sink);
+    }
+
+    /// The newest watermark of any source.
+    fn newest(&self) -> f64 {
+        self.known.iter().filter_map(|&s| self.sources[s]).map(|s| s.watermark).fold(f64::NEG_INFINITY, f64::max)
     }
 
     /// Watermark, lead over the median and activity of `source` at arrival clock `now`.
+    #[cfg(test)]
     pub fn source_view(&mut self, source: Source, now: f64) -> Option<SourceView> {
         let s = (*self.sources.get(source.slot())?)?;
         let median = self.active_median(now);
@@ -448,13 +453,7 @@ impl Scheduler {
             };
         }
         let Some(median) = self.active_median(now) else {
-            let newest = self
-                .known
-                .iter()
-                .filter_map(|&s| self.sources[s])
-                .map(|s| s.watermark)
-                .fold(f64::NEG_INFINITY, f64::max);
-            return (newest, true);
+            return (self.newest(), true);
         };
         let floor = median - self.config.max_lag_s;
         // The smallest active watermark at or above the lag floor.

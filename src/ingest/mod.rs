@@ -162,22 +162,12 @@ impl Ingest {
             }
             Submission::Imu { items, until } => {
                 validate::imu(&items, &rule)?;
-                validate::until(until.as_ref(), items.iter().map(|r| r.t), &rule, None::<&fn(&str) -> bool>)?;
-                let mark = until.map(|u| Batch::Until {
-                    nodes: Vec::new(),
-                    uavs: distinct(items.iter().map(|r| &r.uav).chain(&u.quiet)),
-                    t: u.t,
-                });
+                let mark = uav_mark(until, items.iter().map(|r| (r.t, &r.uav)), &rule)?;
                 self.commit(Batch::Imu(items), mark).await
             }
             Submission::Gps { items, until } => {
                 validate::gps(&items, &rule)?;
-                validate::until(until.as_ref(), items.iter().map(|r| r.t), &rule, None::<&fn(&str) -> bool>)?;
-                let mark = until.map(|u| Batch::Until {
-                    nodes: Vec::new(),
-                    uavs: distinct(items.iter().map(|r| &r.uav).chain(&u.quiet)),
-                    t: u.t,
-                });
+                let mark = uav_mark(until, items.iter().map(|r| (r.t, &r.uav)), &rule)?;
                 self.commit(Batch::Gps(items), mark).await
             }
             Submission::Positions { node, items, until } => {
@@ -197,7 +187,7 @@ impl Ingest {
                         "invalid_value",
                     ));
                 }
-                validate::until(until.as_ref(), items.iter().map(|p| p.t), &rule, None::<&fn(&str) -> bool>)?;
+                validate::until(until.as_ref(), items.iter().map(|p| p.t), &rule, None)?;
                 let newest = newest_position(items.iter().map(|p| (p.t, [p.x, p.y, p.z])));
                 let mark = until.map(|u| Batch::Until { nodes: vec![node.clone()], uavs: Vec::new(), t: u.t });
                 let a = self.commit(Batch::NodePositions(items), mark).await?;
@@ -237,6 +227,21 @@ impl Ingest {
         }
         Ok(Accepted { accepted: n })
     }
+}
+
+/// The watermark of an IMU or GPS batch (`items`: time and UAV of each), validated: for its
+/// UAVs and the quiet ones.
+fn uav_mark<'a>(
+    until: Option<Until>,
+    items: impl Iterator<Item = (f64, &'a String)> + Clone,
+    rule: &TimeRule,
+) -> Result<Option<Batch>, Rejection> {
+    validate::until(until.as_ref(), items.clone().map(|(t, _)| t), rule, None)?;
+    Ok(until.map(|u| Batch::Until {
+        nodes: Vec::new(),
+        uavs: distinct(items.map(|(_, uav)| uav).chain(&u.quiet)),
+        t: u.t,
+    }))
 }
 
 fn distinct<'a>(names: impl Iterator<Item = &'a String>) -> Vec<String> {

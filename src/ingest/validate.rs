@@ -76,7 +76,7 @@ pub fn until(
     until: Option<&super::Until>,
     times: impl Iterator<Item = f64>,
     rule: &TimeRule,
-    known_node: Option<&impl Fn(&str) -> bool>,
+    known_node: Option<&dyn Fn(&str) -> bool>,
 ) -> Result<(), Rejection> {
     let Some(super::Until { t: u, quiet }) = until else { return Ok(()) };
     let u = *u;

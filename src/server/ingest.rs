@@ -10,7 +10,7 @@ use serde::Deserialize;
 use super::AppState;
 use super::error::{ApiError, AppJson};
 use crate::ingest::registry::NodeOut;
-use crate::ingest::{Accepted, PositionIn, Submission, Until};
+use crate::ingest::{Accepted, PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, NodeSpec, RssiReport};
 
 /// Every ingest body may carry `until`: see `crate::ingest`.
@@ -52,31 +52,51 @@ pub struct NodeBody {
     pub gamma: Option<f64>,
 }
 
-async fn submit(state: &AppState, s: Submission) -> Result<Json<Accepted>, ApiError> {
-    Ok(Json(state.ingest.submit(s).await?))
+impl ReportsBody {
+    /// The submission this body carries (REST, MQTT).
+    pub fn submission(self) -> Result<Submission, Rejection> {
+        Ok(Submission::Reports { items: self.reports, until: Until::from_fields(self.until, self.quiet)? })
+    }
 }
 
-/// `until` with `quiet`, counted as a rejection when malformed.
-fn until(state: &AppState, until: Option<f64>, quiet: Option<Vec<String>>) -> Result<Option<Until>, ApiError> {
-    Until::from_fields(until, quiet).map_err(|e| {
-        state.ingest.count_rejection(&e, 1);
-        e.into()
-    })
+impl ImuBody {
+    pub fn submission(self) -> Result<Submission, Rejection> {
+        Ok(Submission::Imu { items: self.imu, until: Until::from_fields(self.until, self.quiet)? })
+    }
+}
+
+impl GpsBody {
+    pub fn submission(self) -> Result<Submission, Rejection> {
+        Ok(Submission::Gps { items: self.gps, until: Until::from_fields(self.until, self.quiet)? })
+    }
+}
+
+impl PositionsBody {
+    /// The submission of `node`'s positions.
+    pub fn submission(self, node: String) -> Result<Submission, Rejection> {
+        Ok(Submission::Positions { node, items: self.positions, until: Until::from_fields(self.until, self.quiet)? })
+    }
+}
+
+/// Submit what a body carries; a body that carries no valid submission is counted like any refusal.
+async fn submit(state: &AppState, s: Result<Submission, Rejection>) -> Result<Json<Accepted>, ApiError> {
+    let s = s.inspect_err(|e| state.ingest.count_rejection(e, 1))?;
+    Ok(Json(state.ingest.submit(s).await?))
 }
 
 pub async fn post_reports(
     State(state): State<AppState>,
     AppJson(b): AppJson<ReportsBody>,
 ) -> Result<Json<Accepted>, ApiError> {
-    submit(&state, Submission::Reports { items: b.reports, until: until(&state, b.until, b.quiet)? }).await
+    submit(&state, b.submission()).await
 }
 
 pub async fn post_imu(State(state): State<AppState>, AppJson(b): AppJson<ImuBody>) -> Result<Json<Accepted>, ApiError> {
-    submit(&state, Submission::Imu { items: b.imu, until: until(&state, b.until, b.quiet)? }).await
+    submit(&state, b.submission()).await
 }
 
 pub async fn post_gps(State(state): State<AppState>, AppJson(b): AppJson<GpsBody>) -> Result<Json<Accepted>, ApiError> {
-    submit(&state, Submission::Gps { items: b.gps, until: until(&state, b.until, b.quiet)? }).await
+    submit(&state, b.submission()).await
 }
 
 pub async fn post_positions(
@@ -84,7 +104,7 @@ pub async fn post_positions(
     Path(node): Path<String>,
     AppJson(b): AppJson<PositionsBody>,
 ) -> Result<Json<Accepted>, ApiError> {
-    submit(&state, Submission::Positions { node, items: b.positions, until: until(&state, b.until, b.quiet)? }).await
+    submit(&state, b.submission(node)).await
 }
 
 /// `PUT /api/v1/nodes/{node}`: declare or replace a node; answers the stored node.
@@ -107,5 +127,5 @@ pub async fn put_node(
         .into_iter()
         .find(|n| n.node == spec.node)
         .map(Json)
-        .ok_or_else(|| ApiError::Rejected(crate::ingest::Rejection::Internal("node vanished from the registry".into())))
+        .ok_or_else(|| ApiError::Rejected(Rejection::Internal("node vanished from the registry".into())))
 }

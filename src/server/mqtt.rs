@@ -29,7 +29,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::ingest::{GpsBody, ImuBody, PositionsBody, ReportsBody};
 use super::live::LiveHub;
-use crate::ingest::{Ingest, Rejection, Submission, Until, now};
+use crate::ingest::{Ingest, Rejection, Submission, now};
 use crate::model::RssiReport;
 
 /// Topics swarmloc subscribes to.
@@ -90,23 +90,12 @@ struct EspReport {
 fn submission(topic: &str, payload: &[u8]) -> Result<Submission, Rejection> {
     use crate::ingest::rejection::parse_json;
     match topic {
-        "swarmloc/v1/reports" => {
-            let b: ReportsBody = parse_json(payload)?;
-            Ok(Submission::Reports { items: b.reports, until: Until::from_fields(b.until, b.quiet)? })
-        }
-        "swarmloc/v1/imu" => {
-            let b: ImuBody = parse_json(payload)?;
-            Ok(Submission::Imu { items: b.imu, until: Until::from_fields(b.until, b.quiet)? })
-        }
-        "swarmloc/v1/gps" => {
-            let b: GpsBody = parse_json(payload)?;
-            Ok(Submission::Gps { items: b.gps, until: Until::from_fields(b.until, b.quiet)? })
-        }
+        "swarmloc/v1/reports" => parse_json::<ReportsBody>(payload)?.submission(),
+        "swarmloc/v1/imu" => parse_json::<ImuBody>(payload)?.submission(),
+        "swarmloc/v1/gps" => parse_json::<GpsBody>(payload)?.submission(),
         t => {
             if let Some(node) = t.strip_prefix("swarmloc/v1/nodes/").and_then(|r| r.strip_suffix("/positions")) {
-                let b: PositionsBody = parse_json(payload)?;
-                let until = Until::from_fields(b.until, b.quiet)?;
-                return Ok(Submission::Positions { node: node.to_owned(), items: b.positions, until });
+                return parse_json::<PositionsBody>(payload)?.submission(node.to_owned());
             }
             let parts: Vec<&str> =
                 t.strip_prefix("espresense/devices/").map(|r| r.split('/').collect()).unwrap_or_default();
