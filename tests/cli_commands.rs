@@ -24,7 +24,16 @@ fn calibrate_then_evaluate_then_allan() {
     let static_trace = common::data("danis-static-30s");
     let out = swarmloc(&[os("calibrate"), os(&static_trace), os("--out"), os(&nodes)]);
     let table = String::from_utf8_lossy(&out.stdout);
-    assert!(table.contains("sensor10"), "{table}");
+    assert!(table.contains("sensor10") && table.contains("places"), "{table}");
+    // Nine static places: the standard errors count places, not the ~3 000 reports of each, so
+    // they are several times the independent-report ones; implausible exponents are named.
+    let out = swarmloc(&[os("calibrate"), os(&static_trace), os("--json")]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let fit = &v["nodes"][0]["fit"];
+    assert_eq!(fit["clusters"], 9, "{fit}");
+    assert!(fit["se_gamma"].as_f64().unwrap() > 2.0 * fit["se_gamma_iid"].as_f64().unwrap(), "{fit}");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("warning: node sensor31: γ = 0.74") && err.contains("implausible"), "{err}");
     let cal = swarmloc::eval::nodes_file::read_nodes_file(&nodes).unwrap();
     assert_eq!(cal.len(), 12);
     for n in &cal {
@@ -81,6 +90,12 @@ fn calibrate_then_evaluate_then_allan() {
     assert!(v["pooled"]["points"].as_array().is_some_and(|p| p.len() >= 4), "{}", v["pooled"]);
     assert!(v["pooled"]["fit"]["sigma_v"].is_number(), "{}", v["pooled"]["fit"]);
     assert!(v["links"].as_array().is_some_and(|l| l.len() > 12));
+    // The shadowing between the nine places, which the fit over time cannot see.
+    let between = &v["between_places"];
+    assert_eq!(between["places"], 9, "{between}");
+    let sigma = between["sigma_db"].as_f64().unwrap();
+    assert!((2.0..5.0).contains(&sigma), "between-place σ {sigma} dB");
+    assert!(v["pooled"]["fit"]["sigma_phi"].as_f64().unwrap() < 0.5, "the Allan fit sees no coloured noise");
     let csv = std::fs::read_to_string(adir.join("allan.csv")).unwrap();
     assert!(csv.starts_with("uav,node,m,tau_s,adev_db,adev_lo_db,adev_hi_db,dof,fit_adev_db\n"));
     assert!(std::fs::read_to_string(adir.join("allan.svg")).unwrap().contains("<polyline"));
@@ -177,4 +192,60 @@ fn evaluate_warns_when_nothing_is_scored() {
     // A normal run has no warning.
     let out = swarmloc(&[os("evaluate"), os(&track), os("--methods"), os("ls")]);
     assert!(!String::from_utf8_lossy(&out.stderr).contains("warning"));
+}
+
+/// `evaluate` checks the whiteness of `tight`'s RSS innovations: on a flight whose shadowing
+/// (σφ 3 dB, T 20 s) the filter is told about, consecutive innovations of a link are
+/// uncorrelated; told σφ = 0.1 dB, they are strongly correlated and the table says so.
+#[test]
+fn evaluate_flags_innovations_that_are_not_white() {
+    let tmp = tempfile::tempdir().unwrap();
+    let trace = tmp.path().join("flight");
+    swarmloc(&[
+        os("simulate"),
+        os(&trace),
+        os("--uavs"),
+        os("2"),
+        os("--nodes"),
+        os("5"),
+        os("--duration"),
+        os("120"),
+        os("--seed"),
+        os("4"),
+        os("--sigma-phi-db"),
+        os("3"),
+        os("--tau-s"),
+        os("20"),
+    ]);
+    let run = |sigma_phi: &str, json: bool| {
+        let mut args = vec![
+            os("evaluate"),
+            os(&trace),
+            os("--methods"),
+            os("tight,ls"),
+            os("--sigma-phi-db"),
+            os(sigma_phi),
+            os("--tau-s"),
+            os("20"),
+        ];
+        if json {
+            args.push(os("--json"));
+        }
+        swarmloc(&args)
+    };
+    let rho = |sigma_phi: &str| {
+        let v: serde_json::Value = serde_json::from_slice(&run(sigma_phi, true).stdout).unwrap();
+        assert!(v["methods"]["ls"]["innovations"].is_null(), "ls has no RSS innovations: {v}");
+        let i = &v["methods"]["tight"]["innovations"];
+        assert!(i["pairs"].as_u64().unwrap() > 5000, "{i}");
+        i["rho1"].as_f64().unwrap()
+    };
+    let matched = rho("3");
+    assert!(matched.abs() < 0.05, "matched model: rho1 = {matched}");
+    let missed = rho("0.1");
+    assert!(missed > 0.3, "shadowing left out: rho1 = {missed}");
+    let table = String::from_utf8_lossy(&run("0.1", false).stdout).into_owned();
+    assert!(table.contains("warning: tight: consecutive RSS innovations of a link are correlated"), "{table}");
+    let table = String::from_utf8_lossy(&run("3", false).stdout).into_owned();
+    assert!(!table.contains("warning"), "{table}");
 }

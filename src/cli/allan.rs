@@ -91,7 +91,24 @@ fn csv(a: &noise::NoiseAnalysis) -> String {
 const MIN_SIGMA_PHI_DB: f64 = 0.1;
 
 /// The pooled fit as a config file (`crate::config`) for `evaluate --config` and `serve --config`.
-fn noise_toml(trace: &std::path::Path, f: &crate::estimation::allan::fit::NoiseFit) -> String {
+/// The between-places line of the summary.
+fn places_line(p: &calibration::PlaceShadowing) -> String {
+    format!(
+        "between places: σ {:.2} dB over {} places ({} node–cell means, {} m cells of the true position): \
+         shadowing that is constant at a static place, so the fit over time above cannot see it; a target \
+         moving through these places meets it as coloured noise",
+        p.sigma_db,
+        p.places,
+        p.node_cells,
+        calibration::CLUSTER_CELL_M
+    )
+}
+
+fn noise_toml(
+    trace: &std::path::Path,
+    f: &crate::estimation::allan::fit::NoiseFit,
+    places: Option<&calibration::PlaceShadowing>,
+) -> String {
     let mut s = format!(
         "# Noise parameters fitted by `swarmloc allan {}` (pooled over every link).\n\
          # Use: swarmloc evaluate TRACE --config noise.toml (or serve --config noise.toml).\n",
@@ -109,6 +126,9 @@ fn noise_toml(trace: &std::path::Path, f: &crate::estimation::allan::fit::NoiseF
             f.sigma_phi
         )
         .ok();
+    }
+    if let Some(p) = places {
+        writeln!(s, "# {}.", places_line(p)).ok();
     }
     for table in ["evaluate", "serve"] {
         writeln!(
@@ -144,17 +164,24 @@ pub fn run(args: AllanArgs) -> anyhow::Result<()> {
     };
     let residuals = calibration::link_residuals(&trace, &nodes)?;
     let analysis = noise::analyse(&trace, &residuals, args.confidence)?;
+    let places = calibration::place_shadowing(&trace, &nodes)?;
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&analysis)?);
+        let mut v = serde_json::to_value(&analysis)?;
+        v["between_places"] = serde_json::to_value(places)?;
+        println!("{}", serde_json::to_string_pretty(&v)?);
     } else {
-        println!(
+        let header = format!(
             "{:<34} {:>8} {:>8} {:>7} {:>7} {:>7} {:>9}",
             "link (uav/node)", "n", "Δ (s)", "sd dB", "σv dB", "σφ dB", "T (s)"
         );
+        println!("pooled over every link (this fit goes into noise.toml):\n{header}\n{}", row(&analysis.pooled));
+        if let Some(p) = &places {
+            println!("{}", places_line(p));
+        }
+        println!("\nper link:\n{header}");
         for l in &analysis.links {
             println!("{}", row(l));
         }
-        println!("{}", row(&analysis.pooled));
     }
     if let Some(dir) = &args.out {
         std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
@@ -166,7 +193,8 @@ pub fn run(args: AllanArgs) -> anyhow::Result<()> {
         }
         if let Ok(fit) = &analysis.pooled.fit {
             let n = dir.join("noise.toml");
-            std::fs::write(&n, noise_toml(&args.trace, fit)).map_err(|e| anyhow::anyhow!("{}: {e}", n.display()))?;
+            std::fs::write(&n, noise_toml(&args.trace, fit, places.as_ref()))
+                .map_err(|e| anyhow::anyhow!("{}: {e}", n.display()))?;
             if !args.json {
                 println!("wrote {} (use it with --config for evaluate and serve)", n.display());
             }

@@ -38,14 +38,23 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&serde_json::json!({ "trace": args.trace, "nodes": nodes }))?);
     } else {
         println!(
-            "{:<14} {:>8} {:>13} {:>18} {:>14} {:>8}",
-            "node", "n", "d range (m)", "P0 ± se (dBm)", "γ ± se", "σ (dB)"
+            "{:<14} {:>8} {:>7} {:>13} {:>18} {:>14} {:>8}",
+            "node", "n", "places", "d range (m)", "P0 ± se (dBm)", "γ ± se", "σ (dB)"
         );
         for c in &cal {
             match &c.fit {
                 Ok(f) => println!(
-                    "{:<14} {:>8} {:>6.2}–{:<6.2} {:>9.2} ± {:<6.2} {:>6.3} ± {:<5.3} {:>8.2}",
-                    c.node, f.n, f.d_min_m, f.d_max_m, f.p0_dbm, f.se_p0_db, f.gamma, f.se_gamma, f.sigma_db
+                    "{:<14} {:>8} {:>7} {:>6.2}–{:<6.2} {:>9.2} ± {:<6.2} {:>6.3} ± {:<5.3} {:>8.2}",
+                    c.node,
+                    f.n,
+                    f.clusters,
+                    f.d_min_m,
+                    f.d_max_m,
+                    f.p0_dbm,
+                    f.se_p0_db,
+                    f.gamma,
+                    f.se_gamma,
+                    f.sigma_db
                 ),
                 Err(e) => println!("{:<14} error: {e}", c.node),
             }
@@ -57,6 +66,16 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
         if !args.json {
             println!("wrote {}", path.display());
         }
+    }
+    if !args.json {
+        println!(
+            "se: standard errors with the reports of one {} m cell of the true position counted as one place \
+             (their shadowing is shared), never below the independent-report ones",
+            calibration::CLUSTER_CELL_M
+        );
+    }
+    for (node, why) in calibration::warnings(&cal) {
+        eprintln!("warning: node {node}: {why}");
     }
     if !failed.is_empty() {
         eprintln!("warning: no fit for {} node(s): {} (left uncalibrated)", failed.len(), failed.join(", "));

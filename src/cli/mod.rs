@@ -88,6 +88,9 @@ pub fn main() -> ExitCode {
         Err(e) => e.exit(),
     };
     telemetry::init(cli.log_format, "info");
+    if cli.command.is_offline() {
+        quiet_on_closed_stdout();
+    }
     match run(cli.command) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
@@ -96,6 +99,36 @@ pub fn main() -> ExitCode {
         }
     }
 }
+
+impl Command {
+    /// Subcommands that read files and print, and open no sockets.
+    fn is_offline(&self) -> bool {
+        match self {
+            Command::Simulate(_)
+            | Command::Evaluate(_)
+            | Command::Calibrate(_)
+            | Command::Allan(_)
+            | Command::Export(_) => true,
+            Command::Serve(_) | Command::Demo(_) | Command::Load(_) | Command::Healthcheck(_) => false,
+        }
+    }
+}
+
+/// Restore the default action of SIGPIPE (Rust ignores it, so a closed stdout makes `println!`
+/// panic): `swarmloc allan TRACE | head` then ends quietly, like any Unix tool. Only for the
+/// offline subcommands: in the server and the load generator a peer closing a socket must be an
+/// error on that socket, not the end of the process.
+#[cfg(unix)]
+fn quiet_on_closed_stdout() {
+    // SAFETY: `signal` with `SIG_DFL` has no memory-safety preconditions; the disposition is
+    // process-wide and nothing else in swarmloc sets one.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
+#[cfg(not(unix))]
+fn quiet_on_closed_stdout() {}
 
 /// Run one subcommand.
 pub fn run(command: Command) -> anyhow::Result<()> {

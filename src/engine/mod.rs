@@ -26,7 +26,7 @@ pub use nodes::{ChannelSummary, NodeIx, NodeTable};
 
 use crate::estimation::channel_est::ChannelPrior;
 use crate::estimation::params::NoiseParams;
-use crate::estimation::tight::TightParams;
+use crate::estimation::tight::{InnovationStats, TightParams};
 use crate::model::NodeSpec;
 
 /// Index of a UAV inside one [`Engine`].
@@ -174,6 +174,11 @@ pub trait UavFilter: Send {
     fn take_channel_obs(&mut self) -> Option<ChannelObs> {
         None
     }
+    /// The whiteness check of the filter's RSS innovations, for filters that update on RSS
+    /// directly (`tight`); `None` for the others.
+    fn innovations(&self) -> Option<InnovationStats> {
+        None
+    }
 }
 
 /// One report as evidence about a node's channel: RSS `rssi_dbm` at distance `d_m` with error
@@ -246,6 +251,18 @@ impl Engine {
         for o in obs {
             self.nodes.apply_channel_obs(o);
         }
+    }
+
+    /// The whiteness check of the RSS innovations pooled over every UAV, or `None` when the
+    /// method has none.
+    pub fn innovations(&self) -> Option<InnovationStats> {
+        let mut out: Option<InnovationStats> = None;
+        for u in &self.uavs {
+            if let Some(s) = u.innovations() {
+                out.get_or_insert_with(InnovationStats::default).merge(&s);
+            }
+        }
+        out
     }
 
     pub fn nodes(&self) -> &NodeTable {

@@ -13,7 +13,7 @@ use super::{ChannelObs, EngineConfig, Fix, MethodKind, NoFix, NodeIx, NodeTable,
 use crate::estimation::channel::{Channel, LN10};
 use crate::estimation::channel_est::correlated_variance;
 use crate::estimation::params::NoiseParams;
-use crate::estimation::tight::{Gate, InitLink, MAX_LINKS, TightFilter, TightParams, multilaterate};
+use crate::estimation::tight::{Gate, InitLink, InnovationStats, MAX_LINKS, TightFilter, TightParams, multilaterate};
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
 pub const GDOP_CAP: f64 = 1e6;
@@ -72,6 +72,9 @@ pub struct TightUav {
     last_gps_t: f64,
     /// Evidence about a node's channel from the last report, for the engine to apply.
     pending: Option<ChannelObs>,
+    /// Whiteness check of the innovations of the filters already dropped (the live one keeps
+    /// its own).
+    innovations_done: InnovationStats,
 }
 
 impl TightUav {
@@ -94,6 +97,7 @@ impl TightUav {
             last_anchor_t: f64::NEG_INFINITY,
             last_gps_t: f64::NEG_INFINITY,
             pending: None,
+            innovations_done: InnovationStats::default(),
         }
     }
 
@@ -186,7 +190,9 @@ impl TightUav {
     }
 
     fn drop_filter(&mut self, why: Option<String>) {
-        self.filter = None;
+        if let Some(f) = self.filter.take() {
+            self.innovations_done.merge(f.innovations());
+        }
         self.window_start = None;
         for s in &mut self.slots {
             s.sum = 0.0;
@@ -455,6 +461,14 @@ impl UavFilter for TightUav {
 
     fn take_channel_obs(&mut self) -> Option<ChannelObs> {
         self.pending.take()
+    }
+
+    fn innovations(&self) -> Option<InnovationStats> {
+        let mut s = self.innovations_done;
+        if let Some(f) = &self.filter {
+            s.merge(f.innovations());
+        }
+        Some(s)
     }
 
     fn fix(&mut self, nodes: &NodeTable, t: f64) -> Result<Fix, NoFix> {

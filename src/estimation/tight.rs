@@ -58,6 +58,55 @@ pub type StateVec = SVector<f64, NX>;
 #[allow(non_snake_case)]
 pub type StateCov = SMatrix<f64, NX, NX>;
 
+/// Whiteness check of the RSS innovations (Mehra's test): if the filter's noise model is right,
+/// its normalised innovations `e = ν/√S` have unit variance and are uncorrelated in time. A
+/// positive lag-one correlation `rho1` between consecutive reports of one link means that a
+/// slowly varying error (shadowing, a channel error) is not modelled, so the covariance is too
+/// small; a negative one that the link biases absorb too much. Rejected fades are left out.
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct InnovationStats {
+    /// Pairs of consecutive normalised innovations of one link.
+    pub pairs: u64,
+    sum_lag: f64,
+    sum_cur2: f64,
+    sum_prev2: f64,
+}
+
+impl InnovationStats {
+    pub fn add_pair(&mut self, prev: f64, cur: f64) {
+        if prev.is_finite() && cur.is_finite() {
+            self.pairs += 1;
+            self.sum_lag += prev * cur;
+            self.sum_cur2 += cur * cur;
+            self.sum_prev2 += prev * prev;
+        }
+    }
+
+    pub fn merge(&mut self, o: &InnovationStats) {
+        self.pairs += o.pairs;
+        self.sum_lag += o.sum_lag;
+        self.sum_cur2 += o.sum_cur2;
+        self.sum_prev2 += o.sum_prev2;
+    }
+
+    /// Lag-one correlation of consecutive normalised innovations of a link, or `None` without
+    /// pairs.
+    pub fn rho1(&self) -> Option<f64> {
+        let d = (self.sum_cur2 * self.sum_prev2).sqrt();
+        (self.pairs > 0 && d > 0.0).then(|| self.sum_lag / d)
+    }
+
+    /// Mean normalised innovation squared (1 when S is right).
+    pub fn nis_mean(&self) -> Option<f64> {
+        (self.pairs > 0).then(|| self.sum_cur2 / self.pairs as f64)
+    }
+
+    /// Half-width of the 95 % interval of `rho1` under whiteness (`1.96/√pairs`).
+    pub fn rho1_white_ci95(&self) -> Option<f64> {
+        (self.pairs > 0).then(|| 1.96 / (self.pairs as f64).sqrt())
+    }
+}
+
 /// What the gate did with a report.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Gate {
@@ -87,6 +136,9 @@ pub struct TightFilter {
     /// open (`ChannelEstimate::rssi_variance`): added to the link bias's stationary variance, so
     /// an uncertain P0/γ is carried as a slowly varying bias of that size, not taken as known.
     link_extra: [f64; MAX_LINKS],
+    /// Last normalised innovation per link slot (`NaN`: none yet), and the whiteness check.
+    last_innovation: [f64; MAX_LINKS],
+    innovations: InnovationStats,
 }
 
 #[allow(non_snake_case)]
@@ -108,7 +160,18 @@ impl TightFilter {
         for j in 0..MAX_LINKS {
             P[(IL + j, IL + j)] = noise.sigma_phi_db.powi(2);
         }
-        Self { t, x, P, params, noise, rejects: [0; MAX_LINKS], r_adapt: f64::NAN, link_extra: [0.0; MAX_LINKS] }
+        Self {
+            t,
+            x,
+            P,
+            params,
+            noise,
+            rejects: [0; MAX_LINKS],
+            r_adapt: f64::NAN,
+            link_extra: [0.0; MAX_LINKS],
+            last_innovation: [f64::NAN; MAX_LINKS],
+            innovations: InnovationStats::default(),
+        }
     }
 
     /// Set the channel-uncertainty variance of link `slot` (see `link_extra`); with `reset`, also
@@ -129,6 +192,11 @@ impl TightFilter {
         if slot < MAX_LINKS && delta_db.is_finite() {
             self.x[IL + slot] -= delta_db;
         }
+    }
+
+    /// The whiteness check of the RSS innovations so far.
+    pub fn innovations(&self) -> &InnovationStats {
+        &self.innovations
     }
 
     /// The position block of the covariance.
@@ -292,6 +360,10 @@ impl TightFilter {
             let w = 1.0 / self.params.adaptive_r_reports.max(1.0);
             self.r_adapt = ((1.0 - w) * prev + w * sample).clamp(0.25 * r_cfg, 25.0 * r_cfg);
         }
+        if e >= -self.params.fade_gate_sigma {
+            self.innovations.add_pair(self.last_innovation[slot], e);
+            self.last_innovation[slot] = e;
+        }
         let mut gate = Gate::Accepted;
         let mut r = r_db2;
         let low = self.params.fade_gate_sigma;
@@ -403,6 +475,7 @@ impl TightFilter {
         self.P.column_mut(b).fill(0.0);
         self.P[(b, b)] = self.noise.sigma_phi_db.powi(2) + self.link_extra[slot];
         self.rejects[slot] = 0;
+        self.last_innovation[slot] = f64::NAN;
     }
 
     /// The range implied by the state to a node at `node` and its σ (the position covariance
@@ -472,4 +545,33 @@ fn second_order_variance(ppp: &Matrix3<f64>, diff: &Vector3<f64>, gamma: f64, mi
     let hess = (Matrix3::identity() - 2.0 * u * u.transpose()) * (-k / (d * d));
     let hp = hess * ppp;
     0.5 * (hp * hp).trace()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::InnovationStats;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    /// An AR(1) sequence of coefficient a has lag-one correlation a; white noise has none.
+    #[test]
+    fn rho1_measures_the_lag_one_correlation() {
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let n = Normal::new(0.0, 1.0).unwrap();
+        for a in [0.0, 0.3, 0.8] {
+            let mut s = InnovationStats::default();
+            let (mut prev, mut x) = (f64::NAN, 0.0);
+            for _ in 0..50_000 {
+                x = a * x + (1.0f64 - a * a).sqrt() * n.sample(&mut rng);
+                s.add_pair(prev, x);
+                prev = x;
+            }
+            let rho = s.rho1().unwrap();
+            assert!((rho - a).abs() < 3.0 * s.rho1_white_ci95().unwrap(), "a = {a}: rho1 = {rho}");
+            assert!((s.nis_mean().unwrap() - 1.0).abs() < 0.05);
+            assert_eq!(s.pairs, 49_999, "the first value has no predecessor");
+        }
+        assert_eq!(InnovationStats::default().rho1(), None);
+    }
 }

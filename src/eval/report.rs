@@ -5,6 +5,7 @@ use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::Path;
 
+use crate::estimation::tight::InnovationStats;
 use serde_json::{Map, Value, json};
 
 use super::score::ErrorStats;
@@ -43,6 +44,12 @@ pub fn to_json(ev: &Evaluation) -> Value {
                 "reports": m.stats.reports,
                 "fix_requests": m.stats.fix_requests,
                 "wall_s": m.stats.wall_s,
+                "innovations": m.scores.innovations.map(|i| json!({
+                    "pairs": i.pairs,
+                    "rho1": i.rho1(),
+                    "rho1_white_ci95": i.rho1_white_ci95(),
+                    "nis_mean": i.nis_mean(),
+                })),
                 "channels": if m.method == crate::engine::MethodKind::Tight {
                     Value::Object(m.scores.channels.iter().map(|(node, c)| (node.clone(), json!(c))).collect())
                 } else {
@@ -114,7 +121,37 @@ pub fn table(ev: &Evaluation) -> String {
         .ok();
     }
     s.push_str("errors in metres; avail = share of truth time with a fix ≤ 1 s old; NEES ≈ 3 and cov95 (share of fixes inside their 95 % ellipsoid) ≈ 0.95 when the covariance is consistent\n");
+    for m in &ev.methods {
+        if let Some(w) = m.scores.innovations.as_ref().and_then(whiteness_warning) {
+            writeln!(s, "warning: {}: {w}", m.method.name()).ok();
+        }
+    }
     s
+}
+
+/// `|rho1|` above which the innovations are called correlated: the simulated flights, whose
+/// noise model is right, give 0.00–0.04; a model that misses the shadowing gives 0.1 and more.
+pub const RHO1_WARN: f64 = 0.1;
+
+/// A sentence for the user when the whiteness check fails (see [`InnovationStats`]).
+pub fn whiteness_warning(i: &InnovationStats) -> Option<String> {
+    let rho = i.rho1()?;
+    let ci = i.rho1_white_ci95().unwrap_or(0.0);
+    if rho.abs() <= RHO1_WARN.max(ci) {
+        return None;
+    }
+    Some(if rho > 0.0 {
+        format!(
+            "consecutive RSS innovations of a link are correlated (rho1 = {rho:.2}, white: within ±{ci:.2}): \
+             slowly varying shadowing is not modelled, so the covariance is likely too small; fit \
+             --sigma-phi-db/--tau-s with `swarmloc allan` on a calibration trace that moves like this one"
+        )
+    } else {
+        format!(
+            "consecutive RSS innovations of a link are anti-correlated (rho1 = {rho:.2}, white: within ±{ci:.2}): \
+             the link biases absorb more than the shadowing there is (--sigma-phi-db too large or --tau-s too long)"
+        )
+    })
 }
 
 fn create(dir: &Path, name: &str) -> Result<std::io::BufWriter<std::fs::File>, EvalError> {

@@ -16,6 +16,7 @@ use serde::Serialize;
 use super::truth::{TruthCursor, TruthTable};
 use crate::engine::schedule::ScheduleSink;
 use crate::engine::{ChannelSummary, Fix, NoFix, RangeEstimate, UavIx};
+use crate::estimation::tight::InnovationStats;
 
 /// A fix counts as available at a grid point when it is at most this old (s).
 pub const MAX_FIX_AGE_S: f64 = 1.0;
@@ -125,6 +126,7 @@ pub struct Scorer<'a> {
     avail_hits: usize,
     no_fix: NoFixCounts,
     channels: Vec<(String, ChannelSummary)>,
+    innovations: Option<InnovationStats>,
     record: bool,
     pub recorded_ranges: Vec<RangeEstimate>,
     pub recorded_fixes: Vec<Fix>,
@@ -151,6 +153,8 @@ pub struct Scores {
     pub no_fix: NoFixCounts,
     /// Each node's name and channel estimate at the end of the replay.
     pub channels: Vec<(String, ChannelSummary)>,
+    /// The whiteness check of the RSS innovations (`tight`), over the whole replay.
+    pub innovations: Option<InnovationStats>,
     /// Sorted errors, for the CDF figures.
     #[serde(skip)]
     pub range_errors: Vec<f64>,
@@ -175,6 +179,7 @@ impl<'a> Scorer<'a> {
             avail_hits: 0,
             no_fix: NoFixCounts::default(),
             channels: Vec::new(),
+            innovations: None,
             record,
             recorded_ranges: Vec::new(),
             recorded_fixes: Vec::new(),
@@ -203,6 +208,7 @@ impl<'a> Scorer<'a> {
             nees_failed: self.nees_failed,
             no_fix: self.no_fix,
             channels: self.channels,
+            innovations: self.innovations,
             range_errors: self.range_err,
             position_errors: self.pos_err,
         };
@@ -220,6 +226,7 @@ pub fn nees(e: &Vector3<f64>, cov: &nalgebra::Matrix3<f64>) -> Option<f64> {
 impl ScheduleSink for Scorer<'_> {
     fn finished(&mut self, engine: &crate::engine::Engine) {
         self.channels = engine.nodes().channel_summaries();
+        self.innovations = engine.innovations();
     }
 
     fn range(&mut self, est: &RangeEstimate) {
