@@ -249,3 +249,34 @@ fn evaluate_flags_innovations_that_are_not_white() {
     let table = String::from_utf8_lossy(&run("3", false).stdout).into_owned();
     assert!(!table.contains("warning"), "{table}");
 }
+
+/// A typo in a config file is an error that names the key and the nearest valid one, never a
+/// silently ignored setting.
+#[test]
+fn config_file_typos_are_errors_naming_the_key() {
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tmp.path().join("c.toml");
+    let track = common::data("danis-straight-01");
+    for (text, expect) in [
+        ("[evaluate]\nmethds = \"ls\"\n", "[evaluate] has no option \"methds\": did you mean `methods`?"),
+        ("[evaluat]\nmethods = \"ls\"\n", "unknown table [evaluat]: did you mean `evaluate`?"),
+        ("sigma_v_db = 9\n", "no subcommand has an option \"sigma_v_db\": did you mean `sigma-v-db`?"),
+    ] {
+        std::fs::write(&cfg, text).unwrap();
+        let out = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+            .args([os("--config"), os(&cfg), os("evaluate"), os(&track), os("--json")])
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{text:?} was accepted");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(expect) && err.contains("c.toml"), "{text:?}: {err}");
+    }
+    // A key of the export table reaches export (its variables follow the naming rule).
+    std::fs::write(&cfg, "[export]\ndb = \"/nonexistent/dir/x.db\"\n").unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+        .args([os("--config"), os(&cfg), os("export"), os(&tmp.path().join("out"))])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("/nonexistent/dir/x.db"), "{err}");
+}

@@ -17,15 +17,15 @@ use crate::trace::{ImuRow, PosRow, RssiRow, Trace};
 #[derive(Debug, Args)]
 pub struct ExportArgs {
     /// The server's SQLite database.
-    #[arg(long, env = "SWARMLOC_DB", default_value = "./swarmloc.db")]
+    #[arg(long, env = "SWARMLOC_EXPORT_DB", default_value = "./swarmloc.db")]
     pub db: PathBuf,
     /// Folder to write the trace into (created if missing).
     pub out_dir: PathBuf,
     /// Earliest time to export (Unix s); default: everything retained.
-    #[arg(long, env = "SWARMLOC_FROM")]
+    #[arg(long, env = "SWARMLOC_EXPORT_FROM")]
     pub from: Option<f64>,
     /// Latest time to export (Unix s); default: up to the newest row.
-    #[arg(long, env = "SWARMLOC_TO")]
+    #[arg(long, env = "SWARMLOC_EXPORT_TO")]
     pub to: Option<f64>,
 }
 

@@ -79,7 +79,7 @@ pub fn command() -> clap::Command {
 /// Entry point of the binary: config file, logging, dispatch; errors are printed, exit code 1.
 pub fn main() -> ExitCode {
     let argv: Vec<std::ffi::OsString> = std::env::args_os().collect();
-    if let Err(e) = crate::config::apply_config_file(&argv) {
+    if let Err(e) = crate::config::apply_config_file(&argv, &config_schema()) {
         eprintln!("error: {e:#}");
         return ExitCode::from(2);
     }
@@ -97,6 +97,21 @@ pub fn main() -> ExitCode {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE
         }
+    }
+}
+
+/// The keys a configuration file may hold, from the command line's own definition.
+pub fn config_schema() -> crate::config::Schema {
+    let c = command();
+    let longs = |cmd: &clap::Command, global: bool| -> Vec<String> {
+        cmd.get_arguments()
+            .filter(|a| a.is_global_set() == global)
+            .filter_map(|a| a.get_long().map(str::to_string))
+            .collect()
+    };
+    crate::config::Schema {
+        subcommands: c.get_subcommands().map(|s| (s.get_name().to_string(), longs(s, false))).collect(),
+        global: longs(&c, true),
     }
 }
 
@@ -152,6 +167,33 @@ mod tests {
     #[test]
     fn cli_is_consistent() {
         command().debug_assert();
+    }
+
+    /// One rule for every option's variable (README "Configuration"), so that a config-file key,
+    /// which is exported under that rule, always reaches its option.
+    #[test]
+    fn every_option_reads_the_variable_of_the_naming_rule() {
+        let c = command();
+        for sub in c.get_subcommands() {
+            for a in sub.get_arguments() {
+                let Some(long) = a.get_long() else { continue };
+                if a.is_global_set() {
+                    continue;
+                }
+                let env = a.get_env().map(|e| e.to_string_lossy().into_owned());
+                let rule = crate::config::env_name(Some(sub.get_name()), long);
+                assert_eq!(env.as_deref(), Some(rule.as_str()), "{} --{long}", sub.get_name());
+            }
+        }
+    }
+
+    #[test]
+    fn config_schema_lists_each_subcommands_flags() {
+        let s = config_schema();
+        let serve = &s.subcommands.iter().find(|(n, _)| n == "serve").unwrap().1;
+        assert!(serve.iter().any(|f| f == "bind") && serve.iter().any(|f| f == "sigma-v-db"), "{serve:?}");
+        assert!(!serve.iter().any(|f| f == "log-format"), "global flags are listed once");
+        assert!(s.global.iter().any(|f| f == "log-format"), "{:?}", s.global);
     }
 
     #[test]

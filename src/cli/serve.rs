@@ -282,6 +282,32 @@ impl ServeArgs {
 
 pub fn run(args: ServeArgs) -> anyhow::Result<()> {
     let config = args.config()?;
+    log_effective(&config);
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(crate::server::serve(config))
+}
+
+/// What the server will run with, after flags, environment and config file were merged: the
+/// first thing to check when it behaves unlike what was meant.
+fn log_effective(c: &crate::server::ServerConfig) {
+    let (e, n, s) = (&c.engine, &c.engine.noise, &c.schedule);
+    tracing::info!(
+        method = e.method.name(),
+        gamma = ?e.gamma,
+        sigma_v_db = n.sigma_v_db,
+        sigma_phi_db = n.sigma_phi_db,
+        tau_s = n.tau_s,
+        q_d = n.q_d,
+        min_links = e.min_links,
+        fix_rate_hz = s.fix_rate_hz,
+        max_hold_s = s.max_hold_s,
+        reorder_window_s = s.reorder_window_s,
+        sync = ?c.sync,
+        origin = ?c.origin,
+        tokens = c.auth.enabled(),
+        insecure = c.insecure,
+        shards = c.shards,
+        mqtt = c.mqtt.as_ref().map(|m| format!("{}:{}", m.host, m.port)),
+        "effective configuration"
+    );
 }
