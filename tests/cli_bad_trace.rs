@@ -55,6 +55,29 @@ fn missing_file() {
 }
 
 #[test]
+fn a_folder_that_does_not_exist_or_is_a_file() {
+    let d = tempfile::tempdir().unwrap();
+    fails_with("evaluate", &d.path().join("nope"), &["nope: trace folder does not exist"]);
+    let file = d.path().join("f.csv");
+    std::fs::write(&file, "x\n").unwrap();
+    fails_with("calibrate", &file, &["f.csv: is not a folder"]);
+}
+
+#[test]
+fn missing_or_empty_truth_says_which_and_why_it_is_needed() {
+    let d = trace_dir(NODES, Some(RSSI), TRUTH);
+    std::fs::remove_file(d.path().join("truth.csv")).unwrap();
+    fails_with(
+        "evaluate",
+        d.path(),
+        &["truth.csv: is missing: evaluate scores every method against the true positions"],
+    );
+    fails_with("calibrate", d.path(), &["truth.csv: is missing: calibration needs the true distances"]);
+    std::fs::write(d.path().join("truth.csv"), "t,uav,x,y,z\n").unwrap();
+    fails_with("evaluate", d.path(), &["truth.csv: empty file: no data rows"]);
+}
+
+#[test]
 fn missing_column() {
     let d = trace_dir(NODES, Some(&replace_line(RSSI, 1, "t,uav,node,rss")), TRUTH);
     fails_with("evaluate", d.path(), &["rssi.csv:1", "rssi_dbm"]);

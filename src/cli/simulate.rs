@@ -23,8 +23,8 @@ pub struct SimulateArgs {
     /// Folder to write the trace into (created if missing; files of the format are replaced).
     #[arg(value_name = "OUT")]
     pub out: PathBuf,
-    /// Preset to start from (see `SimConfig::paper` / `SimConfig::default` for every value and
-    /// its justification).
+    /// Preset to start from; the flags below override its values, and the written trace.json
+    /// records every value used.
     #[arg(long, env = "SWARMLOC_SIMULATE_PRESET", value_enum, default_value_t = Preset::Swarm)]
     pub preset: Preset,
     /// Overrides of the preset's values (boxed: keeps the `Command` enum small).

@@ -34,7 +34,7 @@ pub struct NodeCalibration {
 pub fn calibrate_trace(trace: &Trace) -> Result<Vec<NodeCalibration>, EvalError> {
     let truth = TruthTable::new(trace);
     if !truth.has_truth() {
-        return Err(EvalError::BadTrace(format!("{}: no truth.csv rows: no true distances", trace.dir.display())));
+        return Err(super::no_truth(trace, "calibration needs the true distances"));
     }
     let mut fitters = vec![ChannelFitter::new(); trace.nodes.len()];
     for r in &trace.rssi {
@@ -185,7 +185,7 @@ pub struct LinkResiduals {
 pub fn link_residuals(trace: &Trace, nodes: &[NodeSpec]) -> Result<Vec<LinkResiduals>, EvalError> {
     let truth = TruthTable::new(trace);
     if !truth.has_truth() {
-        return Err(EvalError::BadTrace(format!("{}: no truth.csv rows: no true distances", trace.dir.display())));
+        return Err(super::no_truth(trace, "the noise analysis needs the true distances"));
     }
     let channels = node_channels(nodes)?;
     let n_nodes = nodes.len();

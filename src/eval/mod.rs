@@ -132,10 +132,7 @@ pub fn evaluate_stream(
     }
     let truth = TruthTable::new(trace);
     if !truth.has_truth() {
-        return Err(EvalError::BadTrace(format!(
-            "{}: no truth.csv rows: nothing to score against",
-            trace.dir.display()
-        )));
+        return Err(no_truth(trace, "evaluate scores every method against the true positions"));
     }
     let cores = std::thread::available_parallelism().map_or(1, usize::from);
     let threads = opts.threads.unwrap_or(cores).clamp(1, opts.methods.len());
@@ -190,4 +187,12 @@ fn run_method(
     let (scores, ranges, fixes) = scorer.finish();
     let reports_per_s = if stats.wall_s > 0.0 { stats.reports as f64 / stats.wall_s } else { 0.0 };
     Ok(MethodResult { method, scores, stats, reports_per_s, ranges, fixes })
+}
+
+/// The error for a trace without true positions: whether `truth.csv` is missing or empty, and
+/// why the command needed it (`need`).
+pub(crate) fn no_truth(trace: &Trace, need: &str) -> EvalError {
+    let file = trace.dir.join("truth.csv");
+    let what = if file.exists() { "has no rows" } else { "is missing" };
+    EvalError::BadTrace(format!("{}: {what}: {need} (docs/TRACE_FORMAT.md, truth.csv)", file.display()))
 }

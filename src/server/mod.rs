@@ -305,8 +305,9 @@ pub async fn run(
 /// Bind `config.bind` and [`run`] until Ctrl-C or SIGTERM.
 pub async fn serve(config: ServerConfig) -> anyhow::Result<()> {
     check_bind(&config, config.bind)?;
-    let listener =
-        tokio::net::TcpListener::bind(config.bind).await.with_context(|| format!("binding {}", config.bind))?;
+    let listener = tokio::net::TcpListener::bind(config.bind)
+        .await
+        .with_context(|| format!("cannot listen on {} (--bind / SWARMLOC_BIND)", config.bind))?;
     run(config, listener, shutdown_signal()).await
 }
 

@@ -175,6 +175,14 @@ impl LastSeen {
 
 /// Read the trace folder `dir`.
 pub fn load(dir: &Path) -> Result<Trace, TraceError> {
+    if !dir.is_dir() {
+        let problem = if dir.exists() {
+            "is not a folder: a trace is a folder holding nodes.csv, rssi.csv and the optional CSVs (docs/TRACE_FORMAT.md)"
+        } else {
+            "trace folder does not exist"
+        };
+        return Err(TraceError::File { file: dir.display().to_string(), problem: problem.into() });
+    }
     let nodes_file = CsvFile::open(dir, "nodes.csv", true)?.ok_or_else(|| missing(dir, "nodes.csv"))?;
     let rssi_file = CsvFile::open(dir, "rssi.csv", true)?.ok_or_else(|| missing(dir, "rssi.csv"))?;
 
