@@ -10,6 +10,7 @@
 //! | `swarmloc_fixes_emitted_total` | counter | [`Metrics::fixes_emitted`] |
 //! | `swarmloc_live_subscribers` | gauge (add delta) | [`Metrics::live_subscribers`] |
 //! | `swarmloc_live_dropped_total` | counter | [`Metrics::live_dropped`] |
+//! | `swarmloc_ws_clients_dropped_total{endpoint}` | counter | [`Metrics::ws_client_dropped`]: WebSocket clients dropped for not reading (write timeout) |
 //! | `swarmloc_node_reports_total{node}`, `swarmloc_node_last_heard_timestamp_seconds{node}`, `swarmloc_node_last_heard_age_seconds{node}`, `swarmloc_node_report_rate{node}` | counter, gauges | [`Metrics::node_heard`] |
 //! | `swarmloc_node_clock_lead_seconds{node}`, `swarmloc_node_clock_ahead{node}` | gauges | [`Metrics::node_batch`]: the node's clock against the server's, flagged above 0.5 s |
 //! | `swarmloc_node_reports_untracked_total` | counter | reports of nodes beyond the 10 000 tracked |
@@ -46,6 +47,7 @@ struct Inner {
     fixes: AtomicU64,
     subscribers: AtomicI64,
     dropped: AtomicU64,
+    ws_dropped: LabelCounts,
     nodes: nodes::Nodes,
     database_bytes: AtomicU64,
     mqtt_connected: AtomicI64,
@@ -63,6 +65,7 @@ impl Default for Inner {
             fixes: AtomicU64::new(0),
             subscribers: AtomicI64::new(0),
             dropped: AtomicU64::new(0),
+            ws_dropped: LabelCounts::default(),
             nodes: nodes::Nodes::default(),
             database_bytes: AtomicU64::new(0),
             mqtt_connected: AtomicI64::new(0),
@@ -106,9 +109,14 @@ impl Metrics {
     pub fn live_subscribers(&self, delta: i64) {
         self.inner.subscribers.fetch_add(delta, Relaxed);
     }
-    /// `n` live messages dropped for a lagging subscriber.
+    /// `n` live messages dropped for a lagging subscriber (or one dropped for not reading).
     pub fn live_dropped(&self, n: u64) {
         self.inner.dropped.fetch_add(n, Relaxed);
+    }
+    /// One WebSocket client of `endpoint` (`live`, `ingest`) dropped: it did not read within the
+    /// write timeout.
+    pub fn ws_client_dropped(&self, endpoint: &'static str) {
+        self.inner.ws_dropped.add(endpoint, 1);
     }
     /// One report of `node` at time `t` accepted (hot path; see `metrics/nodes.rs`).
     pub fn node_heard(&self, node: &str, t: f64) {
@@ -185,6 +193,12 @@ impl Metrics {
             "Live messages dropped for lagging subscribers.",
             "counter",
             m.dropped.load(Relaxed),
+        );
+        m.ws_dropped.render(
+            &mut out,
+            "swarmloc_ws_clients_dropped_total",
+            "WebSocket clients dropped for not reading within the write timeout, by endpoint.",
+            "endpoint",
         );
 
         let stats = m.nodes.snapshot(now as u64);

@@ -71,6 +71,11 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
     pub request_timeout_s: f64,
 
+    /// Time a WebSocket client (live or ingest) has to take one frame before it is dropped with
+    /// close 1008 (s).
+    #[arg(long, env = "SWARMLOC_WS_WRITE_TIMEOUT_S", default_value_t = 10.0)]
+    pub ws_write_timeout_s: f64,
+
     /// Live fixes buffered per WebSocket client before it is told it lagged and resynchronised.
     #[arg(long, env = "SWARMLOC_LIVE_BUFFER", default_value_t = 1024)]
     pub live_buffer: usize,
@@ -268,6 +273,7 @@ impl ServeArgs {
             future_margin_s: self.future_margin_s,
             max_age_s: self.max_age_s,
             request_timeout_s: self.request_timeout_s,
+            ws_write_timeout_s: self.ws_write_timeout_s,
             live_buffer: self.live_buffer,
             mqtt: match &self.mqtt {
                 Some(url) => Some(

@@ -5,11 +5,14 @@
 //!
 //! Frames are pipelined: up to [`IN_FLIGHT`] frames of one connection wait for their commit at
 //! once (all in the same group commits), acks go out in frame order. A frame over the size limit
-//! closes the connection with code 1009 (message too big); a binary frame gets an error ack.
+//! closes the connection with code 1009 (message too big); a binary frame gets an error ack. A
+//! client that does not read its acks is dropped after `--ws-write-timeout-s` with close 1008.
 
 use axum::Extension;
 use axum::extract::State;
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use std::time::Duration;
+
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
 use futures_util::future::{BoxFuture, FutureExt};
 use futures_util::stream::FuturesOrdered;
@@ -20,6 +23,7 @@ use serde_json::{Value, json};
 use super::AppState;
 use super::auth::BearerSubprotocol;
 use super::error::{parse_json, status_of};
+use super::ws::{self, Sent};
 use crate::ingest::{PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, RssiReport};
 
@@ -118,17 +122,21 @@ async fn ingest_loop(state: AppState, socket: WebSocket) {
     let (mut sink, mut stream) = socket.split();
     let mut pending: FuturesOrdered<BoxFuture<'static, String>> = FuturesOrdered::new();
     let cancel = state.cancel.clone();
-    let mut closing: Option<CloseFrame> = None;
+    let wt = Duration::from_secs_f64(state.config.ws_write_timeout_s);
+    let mut closing: Option<(u16, &'static str)> = None;
+    // Every ack send is bounded (`ws.rs`): a client that does not read its acks is dropped.
     loop {
         tokio::select! {
             biased;
             Some(ack) = pending.next(), if !pending.is_empty() => {
-                if sink.send(Message::Text(ack.into())).await.is_err() {
-                    return;
+                match ws::send(&mut sink, Message::Text(ack.into()), wt, &cancel).await {
+                    Sent::Ok => {}
+                    Sent::Closed => return,
+                    Sent::Stalled => return ws::drop_stalled(&mut sink, &state.metrics, "ingest").await,
                 }
             }
             _ = cancel.cancelled(), if closing.is_none() => {
-                closing = Some(CloseFrame { code: 1001, reason: "server shutting down".into() });
+                closing = Some((1001, "server shutting down"));
                 break;
             }
             msg = stream.next(), if pending.len() < IN_FLIGHT => match msg {
@@ -146,20 +154,43 @@ async fn ingest_loop(state: AppState, socket: WebSocket) {
                     tracing::debug!(error = %e, "ingest websocket read error");
                     let text = e.to_string();
                     closing = Some(if text.contains("too long") || text.contains("too big") {
-                        CloseFrame { code: 1009, reason: "frame or message larger than the server's limit".into() }
+                        (1009, "frame or message larger than the server's limit")
                     } else {
-                        CloseFrame { code: 1002, reason: "unreadable frame".into() }
+                        (1002, "unreadable frame")
                     });
                     break;
                 }
             },
         }
     }
-    // Answer every frame already received (their batches are being committed) before closing.
-    while let Some(ack) = pending.next().await {
-        if sink.send(Message::Text(ack.into())).await.is_err() {
-            return;
+    // Answer every frame already received (their batches are being committed) before closing;
+    // once shutdown has begun, for at most `SHUTDOWN_GRACE`.
+    let drain = async {
+        while let Some(ack) = pending.next().await {
+            match ws::send(&mut sink, Message::Text(ack.into()), wt, &cancel).await {
+                Sent::Ok => {}
+                Sent::Closed => return Sent::Closed,
+                Sent::Stalled => return Sent::Stalled,
+            }
         }
+        Sent::Ok
+    };
+    let grace_over = async {
+        cancel.cancelled().await;
+        tokio::time::sleep(ws::SHUTDOWN_GRACE).await;
+    };
+    let drained = tokio::select! {
+        d = drain => d,
+        _ = grace_over => Sent::Stalled,
+    };
+    match drained {
+        Sent::Ok => match closing {
+            Some((code, reason)) => ws::close(&mut sink, code, reason).await,
+            None => {
+                let _ = tokio::time::timeout(ws::CLOSE_TIMEOUT, sink.send(Message::Close(None))).await;
+            }
+        },
+        Sent::Closed => {}
+        Sent::Stalled => ws::drop_stalled(&mut sink, &state.metrics, "ingest").await,
     }
-    let _ = sink.send(Message::Close(closing)).await;
 }

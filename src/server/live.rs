@@ -6,17 +6,19 @@
 //! fix goes only to the subscriptions that want its UAV, so a subscriber is woken only for those.
 //! A subscriber whose queue is full misses fixes (counted) instead of holding anyone back; its
 //! next receive says so, and the endpoint sends `{"type": "lagged", "missed": N}` and then the
-//! latest fix of each UAV it follows (a resync).
+//! latest fix of each UAV it follows (a resync). A client that does not read at all is dropped
+//! after `--ws-write-timeout-s` with close 1008 (`ws.rs`), its backlog counted as dropped.
 
 use std::collections::{BTreeMap, HashSet};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, PoisonError};
+use std::time::Duration;
 
 use axum::Extension;
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
 use axum::response::Response;
-use futures_util::{SinkExt, StreamExt};
+use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
 
@@ -24,6 +26,7 @@ use super::AppState;
 use super::auth::BearerSubprotocol;
 use super::error::ApiError;
 use super::geo::enu_to_wgs84;
+use super::ws::{self, Sent};
 use crate::model::Origin;
 use crate::storage::FixRecord;
 
@@ -127,6 +130,15 @@ impl Subscription {
         }
         self.rx.recv().await.map(Live::Fix)
     }
+
+    /// Give up the subscription's backlog: how many fixes were missed or still queued.
+    pub fn discard(&mut self) -> u64 {
+        let mut n = self.missed.swap(0, Ordering::Relaxed);
+        while self.rx.try_recv().is_ok() {
+            n += 1;
+        }
+        n
+    }
 }
 
 impl LiveHub {
@@ -222,43 +234,49 @@ async fn live_loop(state: AppState, socket: WebSocket, filter: Option<HashSet<St
     let (mut sink, mut stream) = socket.split();
     state.metrics.live_subscribers(1);
     let cancel = state.cancel.clone();
-    loop {
+    let wt = Duration::from_secs_f64(state.config.ws_write_timeout_s);
+    // Every send is bounded (`ws.rs`): a client that does not read is dropped, never waited for.
+    let outcome = loop {
         tokio::select! {
             _ = cancel.cancelled() => {
-                let close = CloseFrame { code: 1001, reason: "server shutting down".into() };
-                let _ = sink.send(Message::Close(Some(close))).await;
-                break;
+                ws::close(&mut sink, 1001, "server shutting down").await;
+                break Sent::Closed;
             }
             msg = stream.next() => match msg {
-                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break,
+                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break Sent::Closed,
                 Some(Ok(_)) => {} // pings are answered by axum; anything else is ignored
             },
             fix = sub.recv() => match fix {
                 Some(Live::Fix(f)) => {
-                    if sink.send(Message::Text(f.frame.clone().into())).await.is_err() {
-                        break;
+                    let sent = ws::send(&mut sink, Message::Text(f.frame.clone().into()), wt, &cancel).await;
+                    if sent != Sent::Ok {
+                        break sent;
                     }
                 }
                 Some(Live::Lagged(n)) => {
                     state.metrics.live_dropped(n);
                     let lag = serde_json::json!({"type": "lagged", "missed": n}).to_string();
-                    if sink.send(Message::Text(lag.into())).await.is_err() {
-                        break;
-                    }
-                    let mut ok = true;
+                    let mut sent = ws::send(&mut sink, Message::Text(lag.into()), wt, &cancel).await;
                     for f in state.live.latest() {
-                        if wanted(&f.fix.uav) && sink.send(Message::Text(f.frame.clone().into())).await.is_err() {
-                            ok = false;
+                        if sent != Sent::Ok {
                             break;
                         }
+                        if wanted(&f.fix.uav) {
+                            sent = ws::send(&mut sink, Message::Text(f.frame.clone().into()), wt, &cancel).await;
+                        }
                     }
-                    if !ok {
-                        break;
+                    if sent != Sent::Ok {
+                        break sent;
                     }
                 }
-                None => break,
+                None => break Sent::Closed,
             },
         }
+    };
+    if outcome == Sent::Stalled {
+        // The frame that could not be sent and everything still queued for it are lost.
+        state.metrics.live_dropped(1 + sub.discard());
+        ws::drop_stalled(&mut sink, &state.metrics, "live").await;
     }
     state.metrics.live_subscribers(-1);
 }

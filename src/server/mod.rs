@@ -23,7 +23,9 @@ pub mod pipeline;
 pub mod read;
 mod tasks;
 pub mod web;
+pub mod ws;
 
+use std::future::IntoFuture;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -81,6 +83,9 @@ pub struct ServerConfig {
     /// Reject data older than this (s).
     pub max_age_s: f64,
     pub request_timeout_s: f64,
+    /// Time a WebSocket client has to take one frame (a live fix, an ack) before it is dropped
+    /// with close 1008 (`ws.rs`).
+    pub ws_write_timeout_s: f64,
     /// Live fixes buffered per client before it is told it lagged.
     pub live_buffer: usize,
     /// MQTT ingestion (`--mqtt`), off when `None`.
@@ -106,6 +111,7 @@ impl Default for ServerConfig {
             future_margin_s: 5.0,
             max_age_s: 3600.0,
             request_timeout_s: 30.0,
+            ws_write_timeout_s: 10.0,
             live_buffer: 1024,
             mqtt: None,
         }
@@ -206,13 +212,20 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
     if !pos(c.request_timeout_s) {
         bail!("--request-timeout-s must be positive (got {})", c.request_timeout_s);
     }
+    if !pos(c.ws_write_timeout_s) {
+        bail!("--ws-write-timeout-s must be positive (got {})", c.ws_write_timeout_s);
+    }
     if c.max_body_bytes == 0 || c.max_ws_message_bytes == 0 {
         bail!("--max-body-bytes and --max-ws-message-bytes must be positive");
     }
     Ok(())
 }
 
-/// Serve on `listener` until `shutdown` completes, then shut down gracefully.
+/// Time in-flight HTTP requests get to finish once shutdown has begun.
+pub const HTTP_DRAIN: Duration = Duration::from_secs(3);
+
+/// Serve on `listener` until `shutdown` completes, then shut down gracefully (in under 5 s
+/// whatever the clients do: `HTTP_DRAIN` for requests, `ws::SHUTDOWN_GRACE` for WebSockets).
 pub async fn run(
     config: ServerConfig,
     listener: tokio::net::TcpListener,
@@ -280,12 +293,25 @@ pub async fn run(
         .map(|m| tokio::spawn(mqtt::run(m, state.ingest.clone(), state.live.clone(), cancel.clone())));
     tracing::info!(%addr, db = %state.config.db.display(), "swarmloc server listening");
     let c = cancel.clone();
-    let served = axum::serve(listener, app(state.clone()).into_make_service_with_connect_info::<SocketAddr>())
+    let serving = axum::serve(listener, app(state.clone()).into_make_service_with_connect_info::<SocketAddr>())
         .with_graceful_shutdown(async move {
             shutdown.await;
             c.cancel();
         })
-        .await;
+        .into_future();
+    // In-flight requests get `HTTP_DRAIN` to finish once shutdown has begun; a client that does
+    // not take its answer is not waited for.
+    let drain_over = async {
+        cancel.cancelled().await;
+        tokio::time::sleep(HTTP_DRAIN).await;
+    };
+    let served = tokio::select! {
+        r = serving => r,
+        _ = drain_over => {
+            tracing::warn!("some HTTP connections did not finish within {HTTP_DRAIN:?} of shutdown; closing them");
+            Ok(())
+        }
+    };
     cancel.cancel();
     tracker.close();
     tracker.wait().await;

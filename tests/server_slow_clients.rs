@@ -1,0 +1,151 @@
+//! Clients that do not read (issue 9 item 2): a live subscriber or an ingest client that never
+//! drains its socket is dropped after the write timeout with close 1008 and counted; shutdown
+//! completes whatever such clients do, and everything acknowledged to the others is stored.
+
+mod server_support;
+
+use std::time::{Duration, Instant};
+
+use futures_util::SinkExt;
+use serde_json::{Value, json};
+use server_support::*;
+use tokio_tungstenite::tungstenite::Message;
+
+type Ws = tokio_tungstenite::WebSocketStream<tokio::net::TcpStream>;
+
+/// A WebSocket client whose socket has a tiny receive buffer, so that a server writing to it
+/// while it does not read soon finds the connection full.
+async fn small_buffer_ws(s: &TestServer, path: &str) -> Ws {
+    let sock = tokio::net::TcpSocket::new_v4().unwrap();
+    sock.set_recv_buffer_size(4096).unwrap();
+    let stream = sock.connect(s.addr).await.unwrap();
+    let (ws, _) = tokio_tungstenite::client_async(s.ws_url(path), stream).await.unwrap();
+    ws
+}
+
+/// Many fixes, quickly: 100 fixes/s per UAV, so that a client that does not read soon fills its
+/// connection (loopback socket buffers grow to megabytes).
+fn many_fixes(c: &mut swarmloc::server::ServerConfig) {
+    c.schedule.fix_rate_hz = 100.0;
+}
+
+/// The value of one sample of `/metrics` (`name` with its labels as printed), 0 when absent.
+async fn metric(s: &TestServer, sample: &str) -> f64 {
+    let text = s.client.get(s.url("/metrics")).send().await.unwrap().text().await.unwrap();
+    text.lines()
+        .filter_map(|l| l.strip_prefix(sample))
+        .filter_map(|rest| rest.strip_prefix(' '))
+        .find_map(|v| v.trim().parse().ok())
+        .unwrap_or(0.0)
+}
+
+/// Post every body of a flight, returning how many items were acknowledged.
+async fn post_flight(s: &TestServer, bodies: &[(String, Value)]) -> i64 {
+    let mut acked = 0;
+    for (path, body) in bodies {
+        let (st, b) = s.post(path, body).await;
+        assert_eq!(st, 200, "{b}");
+        acked += b["accepted"].as_i64().unwrap();
+    }
+    acked
+}
+
+/// Stop the server, which must complete well before the bound (it hung forever before).
+async fn stop_within(s: TestServer, bound: Duration) -> tempfile::TempDir {
+    let t0 = Instant::now();
+    let dir = tokio::time::timeout(bound, s.stop()).await.expect("the server stops although clients do not read");
+    eprintln!("server stopped in {:?}", t0.elapsed());
+    dir
+}
+
+async fn stored_items(db: &std::path::Path) -> i64 {
+    db_scalar(
+        db,
+        "SELECT (SELECT COUNT(*) FROM rssi) + (SELECT COUNT(*) FROM imu) + (SELECT COUNT(*) FROM node_positions)",
+    )
+    .await
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn clients_that_do_not_read_are_dropped_counted_and_never_block_shutdown() {
+    let s = TestServer::start(|c| {
+        many_fixes(c);
+        c.ws_write_timeout_s = 0.5;
+    })
+    .await;
+    let tr = flight(4, 40.0, 21);
+    declare_nodes(&s, &tr).await;
+    // A live subscriber that never reads.
+    let _live = small_buffer_ws(&s, "/api/v1/live").await;
+    // An ingest client that sends frames (whose acks echo a large seq) and never reads the acks.
+    let mut ingest = small_buffer_ws(&s, "/api/v1/ingest").await;
+    let big_seq = "s".repeat(60_000);
+    let mut frames_sent = 0;
+    for i in 0..200 {
+        let frame = json!({"seq": format!("{big_seq}{i}"), "reports": []}).to_string();
+        match tokio::time::timeout(Duration::from_secs(2), ingest.send(Message::Text(frame.into()))).await {
+            Ok(Ok(())) => frames_sent += 1,
+            _ => break, // the server has stopped reading this client (its acks are not taken)
+        }
+    }
+    assert!(frames_sent > 0);
+    // Fixes flow to the live subscriber while a legitimate client posts the flight.
+    let bodies = bodies(&tr, 0.5);
+    let acked = post_flight(&s, &bodies).await;
+    eprintln!("fixes emitted: {}", metric(&s, "swarmloc_fixes_emitted_total").await);
+    let s2 = &s;
+    wait_for("the stalled live client to be dropped and counted", Duration::from_secs(90), || async move {
+        (metric(s2, "swarmloc_ws_clients_dropped_total{endpoint=\"live\"}").await >= 1.0).then_some(())
+    })
+    .await;
+    assert!(
+        metric(&s, "swarmloc_live_dropped_total").await >= 1.0,
+        "the stalled client's fixes are counted as dropped"
+    );
+    wait_for("the stalled ingest client to be dropped and counted", Duration::from_secs(30), || async move {
+        (metric(s2, "swarmloc_ws_clients_dropped_total{endpoint=\"ingest\"}").await >= 1.0).then_some(())
+    })
+    .await;
+    // The server still serves, and stops promptly.
+    assert_eq!(s.get("/healthz").await["status"], "ok");
+    let db = s.db.clone();
+    let dir = stop_within(s, Duration::from_secs(20)).await;
+    assert_eq!(stored_items(&db).await, acked, "everything acknowledged is stored");
+    drop(dir);
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_completes_while_clients_are_blocked_on_a_long_write_timeout() {
+    // The write timeout is far longer than the test: only the shutdown grace can free the sends.
+    let s = TestServer::start(|c| {
+        many_fixes(c);
+        c.ws_write_timeout_s = 3600.0;
+    })
+    .await;
+    let tr = flight(4, 40.0, 22);
+    declare_nodes(&s, &tr).await;
+    let _live = small_buffer_ws(&s, "/api/v1/live").await;
+    let mut ingest = small_buffer_ws(&s, "/api/v1/ingest").await;
+    let big_seq = "s".repeat(60_000);
+    for i in 0..200 {
+        let frame = json!({"seq": format!("{big_seq}{i}"), "reports": []}).to_string();
+        if !matches!(
+            tokio::time::timeout(Duration::from_secs(2), ingest.send(Message::Text(frame.into()))).await,
+            Ok(Ok(()))
+        ) {
+            break;
+        }
+    }
+    let bodies = bodies(&tr, 0.5);
+    let acked = post_flight(&s, &bodies).await;
+    // Let the live subscriber's connection fill up with the flight's fixes.
+    let s2 = &s;
+    wait_for("fixes of the whole flight", Duration::from_secs(60), || async move {
+        (metric(s2, "swarmloc_fixes_emitted_total").await >= 10_000.0).then_some(())
+    })
+    .await;
+    let db = s.db.clone();
+    let dir = stop_within(s, Duration::from_secs(20)).await;
+    assert_eq!(stored_items(&db).await, acked, "everything acknowledged is stored");
+    drop(dir);
+}
