@@ -76,6 +76,16 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_WS_WRITE_TIMEOUT_S", default_value_t = 10.0)]
     pub ws_write_timeout_s: f64,
 
+    /// `/healthz` answers 503 when a commit has been in progress for longer than this (s): the
+    /// disk is stalled.
+    #[arg(long, env = "SWARMLOC_COMMIT_OVERDUE_S", default_value_t = 10.0)]
+    pub commit_overdue_s: f64,
+
+    /// Cap on the database size in bytes (0 = none): writes beyond it are refused with 503 and
+    /// `Retry-After`, as on a full disk.
+    #[arg(long, env = "SWARMLOC_MAX_DB_BYTES", default_value_t = 0)]
+    pub max_db_bytes: u64,
+
     /// Live fixes buffered per WebSocket client before it is told it lagged and resynchronised.
     #[arg(long, env = "SWARMLOC_LIVE_BUFFER", default_value_t = 1024)]
     pub live_buffer: usize,
@@ -274,6 +284,8 @@ impl ServeArgs {
             max_age_s: self.max_age_s,
             request_timeout_s: self.request_timeout_s,
             ws_write_timeout_s: self.ws_write_timeout_s,
+            commit_overdue_s: self.commit_overdue_s,
+            max_db_bytes: self.max_db_bytes,
             live_buffer: self.live_buffer,
             mqtt: match &self.mqtt {
                 Some(url) => Some(

@@ -21,6 +21,9 @@ use crate::storage::StorageError;
 /// Most problems listed in one error body.
 pub const MAX_DETAILS: usize = 100;
 
+/// `Retry-After` (s) of a batch refused because the database is full.
+pub const STORAGE_FULL_RETRY_AFTER_S: u64 = 30;
+
 /// One problem of a batch: which item (`index`), which field, and what is wrong.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Problem {
@@ -45,6 +48,10 @@ pub enum Rejection {
     TooLarge,
     #[error("the server is shutting down")]
     Unavailable,
+    #[error(
+        "the database is full (disk or --max-db-bytes): nothing of this batch was stored; retry in {STORAGE_FULL_RETRY_AFTER_S} s or after space is freed"
+    )]
+    StorageFull,
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -53,6 +60,7 @@ impl From<StorageError> for Rejection {
     fn from(e: StorageError) -> Self {
         match e {
             StorageError::WriterGone => Rejection::Unavailable,
+            e if e.is_full() => Rejection::StorageFull,
             e => Rejection::Internal(e.to_string()),
         }
     }
@@ -71,6 +79,14 @@ impl Rejection {
         Rejection::Invalid { message: sentence(std::slice::from_ref(&p)), details: vec![p] }
     }
 
+    /// Seconds after which a retry may succeed, for the rejections that say so (`Retry-After`).
+    pub fn retry_after_s(&self) -> Option<u64> {
+        match self {
+            Rejection::StorageFull => Some(STORAGE_FULL_RETRY_AFTER_S),
+            _ => None,
+        }
+    }
+
     /// The metric label of this rejection.
     pub fn reason(&self) -> &'static str {
         match self {
@@ -78,6 +94,7 @@ impl Rejection {
             Rejection::Invalid { details, .. } => details.first().map_or("invalid_value", |p| p.reason),
             Rejection::TooLarge => "too_large",
             Rejection::Unavailable => "unavailable",
+            Rejection::StorageFull => "storage_full",
             Rejection::Internal(_) => "internal",
         }
     }

@@ -64,14 +64,20 @@ pub fn status_of(r: &Rejection) -> StatusCode {
         Rejection::Malformed(_) => StatusCode::BAD_REQUEST,
         Rejection::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
         Rejection::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
-        Rejection::Unavailable => StatusCode::SERVICE_UNAVAILABLE,
+        Rejection::Unavailable | Rejection::StorageFull => StatusCode::SERVICE_UNAVAILABLE,
         Rejection::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }
 
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
-        (self.status(), axum::Json(self.body())).into_response()
+        let mut r = (self.status(), axum::Json(self.body())).into_response();
+        if let ApiError::Rejected(rej) = &self
+            && let Some(s) = rej.retry_after_s()
+        {
+            r.headers_mut().insert(axum::http::header::RETRY_AFTER, s.into());
+        }
+        r
     }
 }
 

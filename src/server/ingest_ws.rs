@@ -69,6 +69,9 @@ fn error_ack(seq: Value, e: &Rejection) -> String {
     let mut body = e.body();
     if let Value::Object(m) = &mut body {
         m.insert("status".into(), json!(status_of(e).as_u16()));
+        if let Some(s) = e.retry_after_s() {
+            m.insert("retry_after_s".into(), json!(s));
+        }
     }
     json!({"ack": seq, "error": body}).to_string()
 }

@@ -86,6 +86,11 @@ pub struct ServerConfig {
     /// Time a WebSocket client has to take one frame (a live fix, an ack) before it is dropped
     /// with close 1008 (`ws.rs`).
     pub ws_write_timeout_s: f64,
+    /// `/healthz` is 503 when a commit has been in progress longer than this (s).
+    pub commit_overdue_s: f64,
+    /// Cap on the database size (bytes; 0 = none): writes beyond it are refused like on a full
+    /// disk (503 with `Retry-After`).
+    pub max_db_bytes: u64,
     /// Live fixes buffered per client before it is told it lagged.
     pub live_buffer: usize,
     /// MQTT ingestion (`--mqtt`), off when `None`.
@@ -112,6 +117,8 @@ impl Default for ServerConfig {
             max_age_s: 3600.0,
             request_timeout_s: 30.0,
             ws_write_timeout_s: 10.0,
+            commit_overdue_s: 10.0,
+            max_db_bytes: 0,
             live_buffer: 1024,
             mqtt: None,
         }
@@ -212,6 +219,9 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
     if !pos(c.request_timeout_s) {
         bail!("--request-timeout-s must be positive (got {})", c.request_timeout_s);
     }
+    if !pos(c.commit_overdue_s) {
+        bail!("--commit-overdue-s must be positive (got {})", c.commit_overdue_s);
+    }
     if !pos(c.ws_write_timeout_s) {
         bail!("--ws-write-timeout-s must be positive (got {})", c.ws_write_timeout_s);
     }
@@ -236,7 +246,9 @@ pub async fn run(
     check_config(&config)?;
     let store = Store::open(&config.db, config.sync)
         .await
-        .with_context(|| format!("opening database {}", config.db.display()))?;
+        .with_context(|| format!("opening database {}", config.db.display()))?
+        .with_max_bytes(config.max_db_bytes)
+        .await?;
     let metrics = Metrics::default();
     let (committed_tx, committed_rx) = mpsc::channel(64);
     let (writer, writer_handle, sink) = Writer::connect(&store, 4096, committed_tx).await?;

@@ -108,18 +108,41 @@ fn to_geojson(uav: &str, fixes: &[FixOut]) -> serde_json::Value {
     })
 }
 
-/// `GET /healthz`: `200` when the database answers and every engine shard is alive.
+/// `GET /healthz`: `200` when the database answers, its file is still there, the last commit
+/// succeeded, no commit is overdue (`--commit-overdue-s`) and every engine shard is alive;
+/// otherwise `503` with the `reason` (and `Retry-After` when the database is full).
 pub async fn healthz(State(state): State<AppState>) -> Response {
+    use crate::storage::writer::WriterProblem;
     let db = state.store.check().await.is_ok();
+    let file = state.store.file_problem();
+    let writer = state.writer.health().problem(Duration::from_secs_f64(state.config.commit_overdue_s));
     let s = &state.engine_stats;
     let engine = s.healthy(Duration::from_secs(5));
-    let body = json!({
-        "status": if db && engine { "ok" } else { "unavailable" },
-        "database": db,
+    let reason = if !db {
+        Some("the database does not answer".to_string())
+    } else if let Some(f) = &file {
+        Some(f.clone())
+    } else if let Some(w) = &writer {
+        Some(w.to_string())
+    } else if !engine {
+        Some("an engine shard has stopped or is stuck".to_string())
+    } else {
+        None
+    };
+    let mut body = json!({
+        "status": if reason.is_none() { "ok" } else { "unavailable" },
+        "database": db && file.is_none(),
+        "writer": writer.is_none(),
         "engine": engine,
         "late_reports": s.late.load(std::sync::atomic::Ordering::Relaxed),
         "fixes": s.fixes.load(std::sync::atomic::Ordering::Relaxed),
     });
-    let status = if db && engine { StatusCode::OK } else { StatusCode::SERVICE_UNAVAILABLE };
-    (status, Json(body)).into_response()
+    let Some(reason) = reason else { return (StatusCode::OK, Json(body)).into_response() };
+    body["reason"] = json!(reason);
+    let mut r = (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response();
+    if writer == Some(WriterProblem::Full) {
+        let s = crate::ingest::rejection::STORAGE_FULL_RETRY_AFTER_S;
+        r.headers_mut().insert(header::RETRY_AFTER, s.into());
+    }
+    r
 }

@@ -40,6 +40,19 @@ pub enum StorageError {
     UnknownNode(String),
 }
 
+impl StorageError {
+    /// SQLite refused the write because the database or its disk is full (`SQLITE_FULL`,
+    /// also what `--max-db-bytes` gives).
+    pub fn is_full(&self) -> bool {
+        match self {
+            StorageError::Db(sqlx::Error::Database(e)) => {
+                e.code().and_then(|c| c.parse::<i32>().ok()).is_some_and(|c| c & 0xff == 13)
+            }
+            _ => false,
+        }
+    }
+}
+
 /// How hard each commit is pushed to disk (see the module documentation).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 #[serde(rename_all = "lowercase")]
@@ -115,6 +128,24 @@ pub struct Store {
     pool: SqlitePool,
     options: SqliteConnectOptions,
     path: PathBuf,
+    /// The writer's `PRAGMA max_page_count` (`--max-db-bytes`), if capped.
+    max_pages: Option<u64>,
+    /// Device and inode of the database file when it was opened (to notice its deletion).
+    file_id: Option<(u64, u64)>,
+}
+
+fn file_id(path: &Path) -> Option<(u64, u64)> {
+    let m = std::fs::metadata(path).ok()?;
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::MetadataExt;
+        Some((m.dev(), m.ino()))
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = m;
+        Some((0, 0))
+    }
 }
 
 impl Store {
@@ -132,7 +163,30 @@ impl Store {
             .foreign_keys(true);
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options.clone()).await?;
         sqlx::migrate!().run(&pool).await?;
-        Ok(Self { pool, options, path: path.to_owned() })
+        Ok(Self { pool, options, path: path.to_owned(), max_pages: None, file_id: file_id(path) })
+    }
+
+    /// Cap the database at about `bytes` (the writer's `PRAGMA max_page_count`): writes beyond
+    /// fail like on a full disk. `0` = no cap.
+    pub async fn with_max_bytes(mut self, bytes: u64) -> Result<Self, StorageError> {
+        if bytes > 0 {
+            let page: i64 = sqlx::query_scalar("PRAGMA page_size").fetch_one(&self.pool).await?;
+            self.max_pages = Some((bytes / page.max(512) as u64).max(1));
+        }
+        Ok(self)
+    }
+
+    /// Whether the database file is still the one opened: `Some(problem)` when it was deleted or
+    /// replaced (SQLite would go on writing to the deleted file, and lose everything at exit).
+    pub fn file_problem(&self) -> Option<String> {
+        let opened = self.file_id?;
+        match file_id(&self.path) {
+            None => Some(format!("the database file {} was deleted", self.path.display())),
+            Some(now) if now != opened => {
+                Some(format!("the database file {} was replaced by another file", self.path.display()))
+            }
+            Some(_) => None,
+        }
     }
 
     pub fn pool(&self) -> &SqlitePool {

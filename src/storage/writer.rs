@@ -12,7 +12,8 @@
 //! must never block on the writer while the writer blocks on the engine.
 
 use std::collections::HashMap;
-use std::time::Instant;
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
 
 use sqlx::Connection;
 use sqlx::sqlite::SqliteConnection;
@@ -76,6 +77,74 @@ enum Job {
 #[derive(Debug, Clone)]
 pub struct WriterHandle {
     jobs: mpsc::Sender<Job>,
+    health: Arc<WriterHealth>,
+}
+
+/// What `/healthz` needs to know of the writer: whether its last commit failed (and why), and
+/// since when it has been busy with the write in progress.
+#[derive(Debug, Default)]
+pub struct WriterHealth(Mutex<HealthState>);
+
+#[derive(Debug, Default)]
+struct HealthState {
+    busy_since: Option<Instant>,
+    /// The last write failed: its error, and whether it was a full disk (`SQLITE_FULL`).
+    failed: Option<(String, bool)>,
+}
+
+/// Why the writer is not healthy.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WriterProblem {
+    /// The last commit failed with this error.
+    CommitFailed(String),
+    /// The last commit failed because the disk (or `--max-db-bytes`) is full.
+    Full,
+    /// A write has been in progress for this long (s), longer than allowed.
+    Overdue(f64),
+}
+
+impl std::fmt::Display for WriterProblem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WriterProblem::CommitFailed(e) => write!(f, "the last commit failed: {e}"),
+            WriterProblem::Full => f.write_str("the last commit failed: the database or its disk is full"),
+            WriterProblem::Overdue(s) => {
+                write!(f, "a commit has been in progress for {s:.1} s (the disk may be stalled)")
+            }
+        }
+    }
+}
+
+impl WriterHealth {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HealthState> {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    fn start(&self) {
+        self.lock().busy_since = Some(Instant::now());
+    }
+
+    /// The write in progress ended: `Ok` clears a previous failure.
+    fn done(&self, r: Result<(), &StorageError>) {
+        let mut g = self.lock();
+        g.busy_since = None;
+        g.failed = r.err().map(|e| (e.to_string(), e.is_full()));
+    }
+
+    /// The writer's problem, if any; a write in progress for more than `overdue` is one.
+    pub fn problem(&self, overdue: Duration) -> Option<WriterProblem> {
+        let g = self.lock();
+        if let Some(since) = g.busy_since
+            && since.elapsed() > overdue
+        {
+            return Some(WriterProblem::Overdue(since.elapsed().as_secs_f64()));
+        }
+        match &g.failed {
+            Some((_, true)) => Some(WriterProblem::Full),
+            Some((e, false)) => Some(WriterProblem::CommitFailed(e.clone())),
+            None => None,
+        }
+    }
 }
 
 impl std::fmt::Debug for Job {
@@ -115,6 +184,11 @@ impl WriterHandle {
     pub fn queued(&self) -> usize {
         self.jobs.max_capacity() - self.jobs.capacity()
     }
+
+    /// The writer's health (last commit, write in progress).
+    pub fn health(&self) -> &WriterHealth {
+        &self.health
+    }
 }
 
 /// Where the engine sends fixes to be stored (usable from any thread; never blocks).
@@ -138,6 +212,7 @@ pub struct Writer {
     committed: mpsc::Sender<Committed>,
     uav_ids: HashMap<String, i64>,
     node_ids: HashMap<String, i64>,
+    health: Arc<WriterHealth>,
 }
 
 impl Writer {
@@ -150,6 +225,10 @@ impl Writer {
     ) -> Result<(Self, WriterHandle, FixSink), StorageError> {
         use sqlx::ConnectOptions;
         let mut conn = store.options.connect().await?;
+        if let Some(pages) = store.max_pages {
+            // The cap of `--max-db-bytes`: beyond it SQLite refuses writes with SQLITE_FULL.
+            sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA max_page_count = {pages}"))).execute(&mut conn).await?;
+        }
         let uav_ids = sqlx::query_as::<_, (String, i64)>("SELECT name, id FROM uavs")
             .fetch_all(&mut conn)
             .await?
@@ -162,8 +241,9 @@ impl Writer {
             .collect();
         let (jobs_tx, jobs) = mpsc::channel(queue.max(1));
         let (fix_tx, fixes) = mpsc::unbounded_channel();
-        let w = Self { conn, jobs, fixes, committed, uav_ids, node_ids };
-        Ok((w, WriterHandle { jobs: jobs_tx }, FixSink(fix_tx)))
+        let health = Arc::new(WriterHealth::default());
+        let w = Self { conn, jobs, fixes, committed, uav_ids, node_ids, health: health.clone() };
+        Ok((w, WriterHandle { jobs: jobs_tx, health }, FixSink(fix_tx)))
     }
 
     /// Run until `stop`; then commit every job already queued, refuse new ones, and keep
@@ -218,7 +298,10 @@ impl Writer {
             match j {
                 Job::Write(b, ack) => writes.push((b, ack)),
                 Job::Retain(cutoff, ack) => {
-                    let _ = ack.send(self.retain(cutoff).await);
+                    self.health.start();
+                    let r = self.retain(cutoff).await;
+                    self.health.done(r.as_ref().map(|_| ()));
+                    let _ = ack.send(r);
                 }
             }
         }
@@ -228,7 +311,14 @@ impl Writer {
         let start = Instant::now();
         let batches: Vec<&Batch> = writes.iter().map(|(b, _)| b).collect();
         let nothing_to_write = batches.iter().all(|b| matches!(b, Batch::Until { .. }));
-        let written = if nothing_to_write { Ok(()) } else { self.write_group(&batches).await };
+        let written = if nothing_to_write {
+            Ok(())
+        } else {
+            self.health.start();
+            let w = self.write_group(&batches).await;
+            self.health.done(w.as_ref().map(|_| ()));
+            w
+        };
         match written {
             Ok(()) => {
                 let seconds = start.elapsed().as_secs_f64();
@@ -245,7 +335,10 @@ impl Writer {
                 tracing::warn!(error = %e, "group commit failed; retrying batch by batch");
                 for (b, ack) in writes {
                     let start = Instant::now();
-                    match self.write_group(&[&b]).await {
+                    self.health.start();
+                    let w = self.write_group(&[&b]).await;
+                    self.health.done(w.as_ref().map(|_| ()));
+                    match w {
                         Ok(()) => {
                             let _ = ack.send(Ok(()));
                             let c = Committed { rows: b.rows() as u64, batches: vec![b], seconds: elapsed(start) };
@@ -340,6 +433,7 @@ impl Writer {
         while let Ok(more) = self.fixes.try_recv() {
             fixes.extend(more);
         }
+        self.health.start();
         let r: Result<(), StorageError> = async {
             let mut tx = self.conn.begin().await?;
             let mut new_uavs = HashMap::new();
@@ -361,6 +455,7 @@ impl Writer {
             Ok(())
         }
         .await;
+        self.health.done(r.as_ref().map(|_| ()));
         if let Err(e) = r {
             tracing::error!(error = %e, fixes = fixes.len(), "storing fixes failed");
         }

@@ -146,7 +146,7 @@ pub(super) fn paths() -> Value {
                     "parameters": ingest_params,
                     "x-websocket-client-frames": schema_ref("IngestFrame") })) },
         "/healthz": { "get": op("GET", "/healthz", "healthz", "Health check",
-            ("200", json!({ "description": "The database and the engine are up." })), &["503"], json!({})) },
+            ("200", json!({ "description": "The database and the engine are up, the last commit succeeded and none is overdue; 503 names the `reason`." })), &["503"], json!({})) },
         "/metrics": { "get": op("GET", "/metrics", "metrics", "Prometheus metrics",
             ("200", json!({ "description": "The text exposition format 0.0.4.",
                 "content": { "text/plain; version=0.0.4": { "schema": { "type": "string" } } } })), &[], json!({})) },
