@@ -67,6 +67,11 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_MAX_AGE_S", default_value_t = 3600.0)]
     pub max_age_s: f64,
 
+    /// Refuse positions (node declarations, moving-node positions, GPS) farther than this (m)
+    /// from the origin (0, 0, 0) of the local ENU frame (422 naming the field).
+    #[arg(long, env = "SWARMLOC_SITE_RADIUS_M", default_value_t = crate::ingest::validate::DEFAULT_SITE_RADIUS_M)]
+    pub site_radius_m: f64,
+
     /// Time limit of one HTTP request (s); 408 beyond.
     #[arg(long, env = "SWARMLOC_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
     pub request_timeout_s: f64,
@@ -282,6 +287,7 @@ impl ServeArgs {
             max_ws_message_bytes: self.max_ws_message_bytes,
             future_margin_s: self.future_margin_s,
             max_age_s: self.max_age_s,
+            site_radius_m: self.site_radius_m,
             request_timeout_s: self.request_timeout_s,
             ws_write_timeout_s: self.ws_write_timeout_s,
             commit_overdue_s: self.commit_overdue_s,

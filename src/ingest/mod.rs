@@ -91,6 +91,7 @@ pub struct Ingest {
     metrics: Metrics,
     future_margin_s: f64,
     max_age_s: f64,
+    site_radius_m: f64,
 }
 
 /// Server clock, Unix seconds.
@@ -107,7 +108,13 @@ impl Ingest {
         future_margin_s: f64,
         max_age_s: f64,
     ) -> Self {
-        Self { writer, registry, metrics, future_margin_s, max_age_s }
+        Self { writer, registry, metrics, future_margin_s, max_age_s, site_radius_m: validate::DEFAULT_SITE_RADIUS_M }
+    }
+
+    /// Positions farther than `radius_m` from the site origin are refused (`--site-radius-m`).
+    pub fn with_site_radius(mut self, radius_m: f64) -> Self {
+        self.site_radius_m = radius_m;
+        self
     }
 
     pub fn registry(&self) -> &Registry {
@@ -166,7 +173,7 @@ impl Ingest {
                 self.commit(Batch::Imu(items), mark).await
             }
             Submission::Gps { items, until } => {
-                validate::gps(&items, &rule)?;
+                validate::gps(&items, &rule, self.site_radius_m)?;
                 let mark = uav_mark(until, items.iter().map(|r| (r.t, &r.uav)), &rule)?;
                 self.commit(Batch::Gps(items), mark).await
             }
@@ -178,7 +185,7 @@ impl Ingest {
                     .into_iter()
                     .map(|p| NodePosition { t: p.t, node: node.clone(), x: p.x, y: p.y, z: p.z })
                     .collect();
-                validate::positions(&items, &rule, self.registry.lookup(&node))?;
+                validate::positions(&items, &rule, self.registry.lookup(&node), self.site_radius_m)?;
                 if until.as_ref().is_some_and(|u| !u.quiet.is_empty()) {
                     return Err(Rejection::invalid(
                         None,
@@ -203,7 +210,7 @@ impl Ingest {
     /// Declare or replace a node (`partial`: only some of x, y, z were given).
     pub async fn declare_node(&self, spec: NodeSpec, partial: bool) -> Result<(), Rejection> {
         let r = async {
-            validate::node(&spec, partial)?;
+            validate::node(&spec, partial, self.site_radius_m)?;
             self.writer.commit(Batch::Node(spec.clone())).await?;
             self.registry.upsert(NodeRecord::from_spec(&spec));
             Ok(())

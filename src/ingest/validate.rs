@@ -5,6 +5,9 @@
 //! - ids (`uav`, `node`): non-empty, at most [`MAX_ID_BYTES`] bytes, no comma (the trace format is
 //!   CSV), no control characters;
 //! - numbers finite; `rssi_dbm` within [`RSSI_MIN_DBM`]…[`RSSI_MAX_DBM`];
+//! - positions (a fixed node's declaration, a moving node's positions, GPS) within the site
+//!   radius (`--site-radius-m`, [`DEFAULT_SITE_RADIUS_M`]) of the origin (0, 0, 0) of the local
+//!   frame: a finite but absurd coordinate (1e308) would otherwise poison the estimates;
 //! - `t` at most `future_margin_s` ahead of the server clock and at most `max_age_s` old;
 //! - a report's `node` must be registered (`PUT /api/v1/nodes/{node}`): reports naming an unknown
 //!   node are rejected, never auto-registered, because a node without a position cannot be used
@@ -14,6 +17,14 @@ use super::rejection::{MAX_DETAILS, Problem, Rejection, sentence};
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
 pub use crate::model::{MAX_ID_BYTES, RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
+
+/// Default site radius (m): positions farther from the origin of the local frame are refused.
+pub const DEFAULT_SITE_RADIUS_M: f64 = 100_000.0;
+
+/// Whether `pos` is finite and within `radius` m of the site origin (0, 0, 0).
+pub fn within_site(pos: [f64; 3], radius: f64) -> bool {
+    pos.iter().all(|v| v.is_finite()) && pos.iter().map(|v| v * v).sum::<f64>().sqrt() <= radius
+}
 
 /// The time window of accepted data.
 #[derive(Debug, Clone, Copy)]
@@ -59,6 +70,22 @@ impl Problems {
             let p = format!("{:.3} s old (limit {} s)", rule.now - t, rule.max_age_s);
             self.add(index, "t", p, "time");
         }
+    }
+
+    /// A position (`x`, `y`, `z` finite) within `radius` m of the site's origin (0, 0, 0): the
+    /// problem is put on the coordinate farthest out.
+    fn within(&mut self, index: Option<usize>, pos: [f64; 3], radius: f64) {
+        if !pos.iter().all(|v| v.is_finite()) || within_site(pos, radius) {
+            return; // a non-finite value is already named by `finite`
+        }
+        let d = pos.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let k = (0..3).max_by(|&a, &b| pos[a].abs().total_cmp(&pos[b].abs())).unwrap_or(0);
+        let field = ["x", "y", "z"][k];
+        let p = format!(
+            "the position ({}, {}, {}) is {d:.3e} m from the site origin (0, 0, 0); positions must be within --site-radius-m ({radius} m)",
+            pos[0], pos[1], pos[2]
+        );
+        self.add(index, field, p, "out_of_site");
     }
 
     fn finish(self) -> Result<(), Rejection> {
@@ -147,8 +174,8 @@ pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), Rejection> {
     p.finish()
 }
 
-/// Validate GPS positions of UAVs.
-pub fn gps(items: &[GpsFix], rule: &TimeRule) -> Result<(), Rejection> {
+/// Validate GPS positions of UAVs (within `radius` m of the site origin).
+pub fn gps(items: &[GpsFix], rule: &TimeRule, radius: f64) -> Result<(), Rejection> {
     let mut p = Problems::default();
     for (i, s) in items.iter().enumerate() {
         let i = Some(i);
@@ -157,12 +184,14 @@ pub fn gps(items: &[GpsFix], rule: &TimeRule) -> Result<(), Rejection> {
         p.finite(i, "x", s.x);
         p.finite(i, "y", s.y);
         p.finite(i, "z", s.z);
+        p.within(i, [s.x, s.y, s.z], radius);
     }
     p.finish()
 }
 
-/// Validate positions of a moving node (`moving`: whether the node is declared as moving).
-pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>) -> Result<(), Rejection> {
+/// Validate positions of a moving node (`moving`: whether the node is declared as moving),
+/// within `radius` m of the site origin.
+pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>, radius: f64) -> Result<(), Rejection> {
     let mut p = Problems::default();
     if let Some(first) = items.first() {
         match known {
@@ -182,12 +211,13 @@ pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>) -
         p.finite(i, "x", q.x);
         p.finite(i, "y", q.y);
         p.finite(i, "z", q.z);
+        p.within(i, [q.x, q.y, q.z], radius);
     }
     p.finish()
 }
 
-/// Validate a node declaration.
-pub fn node(spec: &NodeSpec, partial_position: bool) -> Result<(), Rejection> {
+/// Validate a node declaration (a fixed node within `radius` m of the site origin).
+pub fn node(spec: &NodeSpec, partial_position: bool, radius: f64) -> Result<(), Rejection> {
     let mut p = Problems::default();
     if partial_position {
         p.add(
@@ -200,6 +230,9 @@ pub fn node(spec: &NodeSpec, partial_position: bool) -> Result<(), Rejection> {
     for sp in spec.problems() {
         let reason = if sp.field == "node" { "invalid_id" } else { "invalid_value" };
         p.add(None, sp.field, sp.problem, reason);
+    }
+    if let Some(pos) = spec.pos {
+        p.within(None, pos, radius);
     }
     p.finish()
 }
@@ -233,6 +266,19 @@ mod tests {
             ]
         );
         assert!(reports(&items[..1], &rule(), |n| n == "a").is_ok());
+    }
+
+    #[test]
+    fn positions_outside_the_site_are_named_by_index_and_field() {
+        let pos = |t: f64, x: f64, y: f64| NodePosition { t, node: "relay".into(), x, y, z: 10.0 };
+        let items = [pos(999.0, 10.0, 20.0), pos(999.0, 1e308, 0.0), pos(999.0, 3.0, -2e5)];
+        let Err(Rejection::Invalid { details, .. }) = positions(&items, &rule(), Some(true), 1e5) else { panic!() };
+        let got: Vec<_> = details.iter().map(|p| (p.index.unwrap(), p.field.as_str(), p.reason)).collect();
+        assert_eq!(got, vec![(1, "x", "out_of_site"), (2, "y", "out_of_site")]);
+        assert!(positions(&items[..1], &rule(), Some(true), 1e5).is_ok());
+        let far = NodeSpec { node: "gs".into(), pos: Some([0.0, 0.0, 1e6]), p0_dbm: None, gamma: None };
+        let Err(Rejection::Invalid { details, .. }) = node(&far, false, 1e5) else { panic!() };
+        assert_eq!((details[0].field.as_str(), details[0].reason), ("z", "out_of_site"));
     }
 
     #[test]

@@ -82,6 +82,9 @@ pub struct ServerConfig {
     pub future_margin_s: f64,
     /// Reject data older than this (s).
     pub max_age_s: f64,
+    /// Reject positions (node declarations, moving-node positions, GPS) farther than this (m)
+    /// from the origin (0, 0, 0) of the local frame.
+    pub site_radius_m: f64,
     pub request_timeout_s: f64,
     /// Time a WebSocket client has to take one frame (a live fix, an ack) before it is dropped
     /// with close 1008 (`ws.rs`).
@@ -115,6 +118,7 @@ impl Default for ServerConfig {
             max_ws_message_bytes: 4 << 20,
             future_margin_s: 5.0,
             max_age_s: 3600.0,
+            site_radius_m: crate::ingest::validate::DEFAULT_SITE_RADIUS_M,
             request_timeout_s: 30.0,
             ws_write_timeout_s: 10.0,
             commit_overdue_s: 10.0,
@@ -206,7 +210,9 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
     if let Err(e) = c.schedule.validate() {
         bail!("--{e}");
     }
-    for (name, v) in [("--future-margin-s", c.future_margin_s), ("--max-age-s", c.max_age_s)] {
+    for (name, v) in
+        [("--future-margin-s", c.future_margin_s), ("--max-age-s", c.max_age_s), ("--site-radius-m", c.site_radius_m)]
+    {
         if !pos(v) {
             bail!("{name} must be a positive number (got {v})");
         }
@@ -256,7 +262,20 @@ pub async fn run(
     let writer_task = tokio::spawn(writer.run(writer_stop.clone()));
 
     let records = store.nodes().await?;
-    let specs: Vec<NodeSpec> = records.iter().map(NodeRecord::spec).collect();
+    // A node stored outside the site (before `--site-radius-m` existed, or with a larger one)
+    // would poison every fix that uses it: the engine gets it without a position (its reports
+    // are not used) until it is declared again.
+    let specs: Vec<NodeSpec> = records
+        .iter()
+        .map(NodeRecord::spec)
+        .map(|mut s| {
+            if s.pos.is_some_and(|p| !crate::ingest::validate::within_site(p, config.site_radius_m)) {
+                tracing::warn!(node = %s.node, "stored node position outside --site-radius-m; its reports are not used until it is declared again");
+                s.pos = None;
+            }
+            s
+        })
+        .collect();
     let registry = Registry::new(records);
     for (node, t, pos) in store.latest_node_positions().await? {
         registry.moved(&node, t, pos);
@@ -265,8 +284,12 @@ pub async fn run(
     for f in store.latest_fixes().await? {
         live.publish(&f);
     }
-    let pcfg =
-        PipelineConfig { engine: config.engine.clone(), shards: config.shards.max(1), schedule: config.schedule };
+    let pcfg = PipelineConfig {
+        engine: config.engine.clone(),
+        shards: config.shards.max(1),
+        schedule: config.schedule,
+        site_radius_m: config.site_radius_m,
+    };
     let pipeline =
         Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
     let engine_stats = pipeline.stats.clone();
@@ -284,7 +307,8 @@ pub async fn run(
     ));
     let auth = config.auth.clone();
     let ingest =
-        Ingest::new(writer_handle.clone(), registry.clone(), metrics.clone(), config.future_margin_s, config.max_age_s);
+        Ingest::new(writer_handle.clone(), registry.clone(), metrics.clone(), config.future_margin_s, config.max_age_s)
+            .with_site_radius(config.site_radius_m);
     let state = AppState {
         config: Arc::new(config),
         store: store.clone(),

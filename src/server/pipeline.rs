@@ -79,6 +79,9 @@ pub struct PipelineConfig {
     pub engine: EngineConfig,
     pub shards: usize,
     pub schedule: ScheduleConfig,
+    /// Node and GPS positions farther than this from the site origin never reach the engine
+    /// (ingest refuses them; this guards rows stored before the rule, replayed on resume).
+    pub site_radius_m: f64,
 }
 
 /// Counters shared by the shards (read by `/healthz`).
@@ -133,6 +136,7 @@ pub struct Pipeline {
     txs: Vec<mpsc::Sender<ShardMsg>>,
     threads: Vec<std::thread::JoinHandle<()>>,
     pub stats: Arc<PipelineStats>,
+    site_radius_m: f64,
 }
 
 /// Stable shard of a UAV name (SipHash with fixed keys).
@@ -190,7 +194,7 @@ impl Pipeline {
             txs.push(tx);
             threads.push(handle);
         }
-        Ok(Self { txs, threads, stats })
+        Ok(Self { txs, threads, stats, site_radius_m: cfg.site_radius_m })
     }
 
     /// Declare or replace a node in every shard.
@@ -210,6 +214,8 @@ impl Pipeline {
             Some(m) => m.1 = m.1.max(t),
             None => marks.push((node.to_owned(), t)),
         };
+        let mut outside = 0usize;
+        let inside = |p: [f64; 3]| crate::ingest::validate::within_site(p, self.site_radius_m);
         for it in items {
             match &it {
                 Item::Rssi(r) => mark(&r.node, r.t),
@@ -227,6 +233,9 @@ impl Pipeline {
                 }
             }
             match &it {
+                // Out of the site: the watermark above still counts, the position is not applied.
+                Item::NodePos(p) if !inside([p.x, p.y, p.z]) => outside += 1,
+                Item::Gps(g) if !inside([g.x, g.y, g.z]) => outside += 1,
                 Item::Rssi(r) => per[shard_of(&r.uav, n)].push(it),
                 Item::Imu(s) => per[shard_of(&s.uav, n)].push(it),
                 Item::Gps(s) => per[shard_of(&s.uav, n)].push(it),
@@ -237,6 +246,9 @@ impl Pipeline {
                 }
                 Item::Until { .. } => {}
             }
+        }
+        if outside > 0 {
+            tracing::warn!(outside, radius_m = self.site_radius_m, "positions outside the site radius not applied");
         }
         let marks = Arc::new(marks);
         for (tx, v) in self.txs.iter().zip(per) {
