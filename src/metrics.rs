@@ -10,6 +10,7 @@
 //! | `swarmloc_fixes_emitted_total` | counter | [`Metrics::fixes_emitted`] |
 //! | `swarmloc_live_subscribers` | gauge (add delta) | [`Metrics::live_subscribers`] |
 //! | `swarmloc_live_dropped_total` | counter | [`Metrics::live_dropped`] |
+//! | `swarmloc_http_connections_refused_total` | counter | [`Metrics::http_connection_refused`]: connections over `--max-connections` |
 //! | `swarmloc_ws_clients_dropped_total{endpoint}` | counter | [`Metrics::ws_client_dropped`]: WebSocket clients dropped for not reading (write timeout) |
 //! | `swarmloc_node_reports_total{node}`, `swarmloc_node_last_heard_timestamp_seconds{node}`, `swarmloc_node_last_heard_age_seconds{node}`, `swarmloc_node_report_rate{node}` | counter, gauges | [`Metrics::node_heard`] |
 //! | `swarmloc_node_clock_lead_seconds{node}`, `swarmloc_node_clock_ahead{node}` | gauges | [`Metrics::node_batch`]: the node's clock against the server's, flagged above 0.5 s |
@@ -48,6 +49,7 @@ struct Inner {
     subscribers: AtomicI64,
     dropped: AtomicU64,
     ws_dropped: LabelCounts,
+    http_refused: AtomicU64,
     nodes: nodes::Nodes,
     database_bytes: AtomicU64,
     mqtt_connected: AtomicI64,
@@ -66,6 +68,7 @@ impl Default for Inner {
             subscribers: AtomicI64::new(0),
             dropped: AtomicU64::new(0),
             ws_dropped: LabelCounts::default(),
+            http_refused: AtomicU64::new(0),
             nodes: nodes::Nodes::default(),
             database_bytes: AtomicU64::new(0),
             mqtt_connected: AtomicI64::new(0),
@@ -112,6 +115,10 @@ impl Metrics {
     /// `n` live messages dropped for a lagging subscriber (or one dropped for not reading).
     pub fn live_dropped(&self, n: u64) {
         self.inner.dropped.fetch_add(n, Relaxed);
+    }
+    /// One connection refused: `--max-connections` were open.
+    pub fn http_connection_refused(&self) {
+        self.inner.http_refused.fetch_add(1, Relaxed);
     }
     /// One WebSocket client of `endpoint` (`live`, `ingest`) dropped: it did not read within the
     /// write timeout.
@@ -193,6 +200,13 @@ impl Metrics {
             "Live messages dropped for lagging subscribers.",
             "counter",
             m.dropped.load(Relaxed),
+        );
+        single(
+            &mut out,
+            "swarmloc_http_connections_refused_total",
+            "HTTP connections refused because --max-connections were open.",
+            "counter",
+            m.http_refused.load(Relaxed),
         );
         m.ws_dropped.render(
             &mut out,

@@ -76,6 +76,19 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
     pub request_timeout_s: f64,
 
+    /// A client must send a whole request head within this (s), counted from the connection's
+    /// opening or the end of the previous answer; slower ones are disconnected.
+    #[arg(long, env = "SWARMLOC_HEADER_READ_TIMEOUT_S", default_value_t = 10.0)]
+    pub header_read_timeout_s: f64,
+
+    /// Close a keep-alive connection idle (no request, no byte) for this long (s).
+    #[arg(long, env = "SWARMLOC_IDLE_TIMEOUT_S", default_value_t = 60.0)]
+    pub idle_timeout_s: f64,
+
+    /// HTTP connections open at once; one more is answered 503 (Retry-After: 1) and closed.
+    #[arg(long, env = "SWARMLOC_MAX_CONNECTIONS", default_value_t = 512)]
+    pub max_connections: usize,
+
     /// Time a WebSocket client (live or ingest) has to take one frame before it is dropped with
     /// close 1008 (s).
     #[arg(long, env = "SWARMLOC_WS_WRITE_TIMEOUT_S", default_value_t = 10.0)]
@@ -290,6 +303,9 @@ impl ServeArgs {
             site_radius_m: self.site_radius_m,
             request_timeout_s: self.request_timeout_s,
             ws_write_timeout_s: self.ws_write_timeout_s,
+            header_read_timeout_s: self.header_read_timeout_s,
+            idle_timeout_s: self.idle_timeout_s,
+            max_connections: self.max_connections,
             commit_overdue_s: self.commit_overdue_s,
             max_db_bytes: self.max_db_bytes,
             live_buffer: self.live_buffer,

@@ -14,6 +14,7 @@
 pub mod auth;
 pub mod error;
 pub mod geo;
+pub mod http;
 pub mod ingest;
 pub mod ingest_ws;
 pub mod live;
@@ -25,7 +26,6 @@ mod tasks;
 pub mod web;
 pub mod ws;
 
-use std::future::IntoFuture;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -86,6 +86,13 @@ pub struct ServerConfig {
     /// from the origin (0, 0, 0) of the local frame.
     pub site_radius_m: f64,
     pub request_timeout_s: f64,
+    /// A client must send a whole request head within this (s), from the connection's opening or
+    /// the end of the previous answer (`http.rs`).
+    pub header_read_timeout_s: f64,
+    /// A keep-alive connection idle this long (s) is closed.
+    pub idle_timeout_s: f64,
+    /// HTTP connections open at once; one more is answered 503 and closed.
+    pub max_connections: usize,
     /// Time a WebSocket client has to take one frame (a live fix, an ack) before it is dropped
     /// with close 1008 (`ws.rs`).
     pub ws_write_timeout_s: f64,
@@ -121,6 +128,9 @@ impl Default for ServerConfig {
             site_radius_m: crate::ingest::validate::DEFAULT_SITE_RADIUS_M,
             request_timeout_s: 30.0,
             ws_write_timeout_s: 10.0,
+            header_read_timeout_s: 10.0,
+            idle_timeout_s: 60.0,
+            max_connections: 512,
             commit_overdue_s: 10.0,
             max_db_bytes: 0,
             live_buffer: 1024,
@@ -228,6 +238,14 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
     if !pos(c.commit_overdue_s) {
         bail!("--commit-overdue-s must be positive (got {})", c.commit_overdue_s);
     }
+    for (name, v) in [("--header-read-timeout-s", c.header_read_timeout_s), ("--idle-timeout-s", c.idle_timeout_s)] {
+        if !pos(v) {
+            bail!("{name} must be a positive number (got {v})");
+        }
+    }
+    if c.max_connections == 0 {
+        bail!("--max-connections must be at least 1");
+    }
     if !pos(c.ws_write_timeout_s) {
         bail!("--ws-write-timeout-s must be positive (got {})", c.ws_write_timeout_s);
     }
@@ -329,25 +347,17 @@ pub async fn run(
         .map(|m| tokio::spawn(mqtt::run(m, state.ingest.clone(), state.live.clone(), cancel.clone())));
     tracing::info!(%addr, db = %state.config.db.display(), "swarmloc server listening");
     let c = cancel.clone();
-    let serving = axum::serve(listener, app(state.clone()).into_make_service_with_connect_info::<SocketAddr>())
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            c.cancel();
-        })
-        .into_future();
-    // In-flight requests get `HTTP_DRAIN` to finish once shutdown has begun; a client that does
-    // not take its answer is not waited for.
-    let drain_over = async {
-        cancel.cancelled().await;
-        tokio::time::sleep(HTTP_DRAIN).await;
+    tokio::spawn(async move {
+        shutdown.await;
+        c.cancel();
+    });
+    let limits = http::HttpLimits {
+        header_read_timeout: Duration::from_secs_f64(state.config.header_read_timeout_s),
+        idle_timeout: Duration::from_secs_f64(state.config.idle_timeout_s),
+        max_connections: state.config.max_connections,
     };
-    let served = tokio::select! {
-        r = serving => r,
-        _ = drain_over => {
-            tracing::warn!("some HTTP connections did not finish within {HTTP_DRAIN:?} of shutdown; closing them");
-            Ok(())
-        }
-    };
+    // Returns once `cancel` is cancelled and the connections have drained (at most `HTTP_DRAIN`).
+    http::serve(listener, app(state.clone()), limits, state.metrics.clone(), cancel.clone(), HTTP_DRAIN).await;
     cancel.cancel();
     tracker.close();
     tracker.wait().await;
@@ -361,7 +371,7 @@ pub async fn run(
     let _ = dispatcher.await;
     store.close().await;
     tracing::info!("swarmloc server stopped");
-    served.context("serving HTTP")
+    Ok(())
 }
 
 /// Bind `config.bind` and [`run`] until Ctrl-C or SIGTERM.
