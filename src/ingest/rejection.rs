@@ -126,6 +126,144 @@ pub fn sentence(details: &[Problem]) -> String {
     }
 }
 
+/// Most characters of a client's value echoed in an error (then `…`).
+pub const MAX_ECHO_CHARS: usize = 64;
+
+/// `text` with every quoted value longer than [`MAX_ECHO_CHARS`] cut to that many characters and
+/// `…` (a 1 MB wrong-type string is not sent back), and the whole capped at 4 × as much.
+pub fn cap_echo(text: &str) -> String {
+    let mut out = String::with_capacity(text.len().min(4 * MAX_ECHO_CHARS + 64));
+    let mut chars = text.chars().peekable();
+    while let Some(c) = chars.next() {
+        out.push(c);
+        if c != '"' {
+            continue;
+        }
+        // Inside a quoted value (serde prints it with Debug escapes: `\"` inside).
+        let mut n = 0;
+        let mut escaped = false;
+        for c in chars.by_ref() {
+            if !escaped && c == '"' {
+                if n > MAX_ECHO_CHARS {
+                    out.push('…');
+                }
+                out.push('"');
+                break;
+            }
+            escaped = !escaped && c == '\\';
+            n += 1;
+            if n <= MAX_ECHO_CHARS {
+                out.push(c);
+            }
+        }
+    }
+    if out.chars().count() > 4 * MAX_ECHO_CHARS + 64 {
+        out = out.chars().take(4 * MAX_ECHO_CHARS + 64).collect::<String>() + "…";
+    }
+    out
+}
+
+/// [`parse_json`] for a body that must be a JSON object (every body and frame of the API).
+pub fn parse_json_object<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Rejection> {
+    match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
+        Some(b'{') | None => parse_json(bytes),
+        Some(b'[') => Err(Rejection::invalid(
+            None,
+            "body",
+            "must be a JSON object such as {\"reports\": [...]}, not an array",
+            "wrong_type",
+        )),
+        Some(_) => match serde_json::from_slice::<serde::de::IgnoredAny>(bytes) {
+            Err(e) if !e.is_data() => Err(Rejection::Malformed(format!("malformed JSON: {e}"))),
+            _ => Err(Rejection::invalid(None, "body", "must be a JSON object", "wrong_type")),
+        },
+    }
+}
+
+/// `deserialize_with` for a list of items that must each be a JSON object with named fields:
+/// serde's derived structs also accept positional arrays (`[t, "u", "gs-a", -70]`), which the
+/// API does not (a field order is no contract, and a missing field would shift the others).
+pub fn objects<'de, D, T>(d: D) -> Result<Vec<T>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::Deserialize<'de>,
+{
+    d.deserialize_seq(ObjectsVisitor(std::marker::PhantomData))
+}
+
+/// [`objects`] for an optional list (use with `#[serde(default)]`).
+pub fn objects_opt<'de, D, T>(d: D) -> Result<Option<Vec<T>>, D::Error>
+where
+    D: serde::Deserializer<'de>,
+    T: serde::Deserialize<'de>,
+{
+    d.deserialize_option(OptionVisitor(std::marker::PhantomData))
+}
+
+const OBJECT_EXPECTED: &str = "an object with named fields (positional arrays are not accepted)";
+
+struct ObjectsVisitor<T>(std::marker::PhantomData<T>);
+
+impl<'de, T: serde::Deserialize<'de>> serde::de::Visitor<'de> for ObjectsVisitor<T> {
+    type Value = Vec<T>;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("an array of objects")
+    }
+
+    fn visit_seq<A: serde::de::SeqAccess<'de>>(self, mut seq: A) -> Result<Vec<T>, A::Error> {
+        let mut v = Vec::with_capacity(seq.size_hint().unwrap_or(0).min(4096));
+        while let Some(x) = seq.next_element_seed(ObjectSeed(std::marker::PhantomData))? {
+            v.push(x);
+        }
+        Ok(v)
+    }
+}
+
+struct OptionVisitor<T>(std::marker::PhantomData<T>);
+
+impl<'de, T: serde::Deserialize<'de>> serde::de::Visitor<'de> for OptionVisitor<T> {
+    type Value = Option<Vec<T>>;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str("an array of objects or null")
+    }
+
+    fn visit_none<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+        Ok(None)
+    }
+
+    fn visit_unit<E: serde::de::Error>(self) -> Result<Self::Value, E> {
+        Ok(None)
+    }
+
+    fn visit_some<D: serde::Deserializer<'de>>(self, d: D) -> Result<Self::Value, D::Error> {
+        objects(d).map(Some)
+    }
+}
+
+struct ObjectSeed<T>(std::marker::PhantomData<T>);
+
+impl<'de, T: serde::Deserialize<'de>> serde::de::DeserializeSeed<'de> for ObjectSeed<T> {
+    type Value = T;
+
+    fn deserialize<D: serde::Deserializer<'de>>(self, d: D) -> Result<T, D::Error> {
+        d.deserialize_map(self)
+    }
+}
+
+impl<'de, T: serde::Deserialize<'de>> serde::de::Visitor<'de> for ObjectSeed<T> {
+    type Value = T;
+
+    fn expecting(&self, f: &mut std::fmt::Formatter) -> std::fmt::Result {
+        f.write_str(OBJECT_EXPECTED)
+    }
+
+    fn visit_map<A: serde::de::MapAccess<'de>>(self, map: A) -> Result<T, A::Error> {
+        T::deserialize(serde::de::value::MapAccessDeserializer::new(map))
+    }
+}
+
 /// Parse `bytes` as `T`, mapping failures as the module documentation says.
 ///
 /// The fast path is plain `serde_json::from_slice` (no path tracking: it costs about a fifth of
@@ -155,7 +293,7 @@ fn json_error(e: serde_path_to_error::Error<serde_json::Error>) -> Rejection {
         Category::Data => {}
         Category::Syntax if overflow => {}
         Category::Syntax | Category::Eof | Category::Io => {
-            return Rejection::Malformed(format!("malformed JSON: {msg}"));
+            return Rejection::Malformed(format!("malformed JSON: {}", cap_echo(&msg)));
         }
     }
     let mut index = None;
@@ -176,7 +314,7 @@ fn json_error(e: serde_path_to_error::Error<serde_json::Error>) -> Rejection {
     {
         field = Some(name.to_owned());
     }
-    let problem = if overflow { format!("must be a finite number ({msg})") } else { msg };
+    let problem = cap_echo(&if overflow { format!("must be a finite number ({msg})") } else { msg });
     let field = field.unwrap_or_else(|| path.to_string());
     Rejection::invalid(index, &field, problem, "wrong_type")
 }

@@ -20,6 +20,9 @@ pub enum ApiError {
     Rejected(#[from] Rejection),
     #[error("{0}")]
     NotFound(String),
+    /// A query string that does not parse (`400`, with the parameter named).
+    #[error("invalid query string: parameter {field}: {problem}")]
+    BadQuery { field: String, problem: String },
 }
 
 impl From<StorageError> for ApiError {
@@ -33,6 +36,7 @@ impl ApiError {
         match self {
             ApiError::Rejected(r) => status_of(r),
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
+            ApiError::BadQuery { .. } => StatusCode::BAD_REQUEST,
         }
     }
 
@@ -46,6 +50,7 @@ impl ApiError {
         match self {
             ApiError::Rejected(r) => r.reason(),
             ApiError::NotFound(_) => "not_found",
+            ApiError::BadQuery { .. } => "bad_query",
         }
     }
 
@@ -53,6 +58,10 @@ impl ApiError {
     pub fn body(&self) -> serde_json::Value {
         match self {
             ApiError::Rejected(r) => r.body(),
+            ApiError::BadQuery { field, problem } => serde_json::json!({
+                "error": self.to_string(),
+                "details": [{"field": field, "problem": problem}],
+            }),
             e => serde_json::json!({"error": e.to_string(), "details": []}),
         }
     }
@@ -81,7 +90,33 @@ impl IntoResponse for ApiError {
     }
 }
 
-/// JSON body extractor with the server's error body (any content type is accepted).
+/// Query-string extractor with the server's JSON error body (`400`, the parameter named)
+/// instead of the framework's plain text.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct AppQuery<T>(pub T);
+
+impl<S: Send + Sync, T: DeserializeOwned> axum::extract::FromRequestParts<S> for AppQuery<T> {
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut axum::http::request::Parts, _: &S) -> Result<Self, Self::Rejection> {
+        match axum::extract::Query::<T>::try_from_uri(&parts.uri) {
+            Ok(axum::extract::Query(v)) => Ok(AppQuery(v)),
+            Err(e) => {
+                // "Failed to deserialize query string: from: invalid float literal"
+                let text = e.body_text();
+                let detail = text.split_once(": ").map_or(text.as_str(), |(_, d)| d);
+                let (field, problem) = match detail.split_once(": ") {
+                    Some((f, p)) if !f.contains(' ') => (f.to_owned(), p.to_owned()),
+                    _ => ("query".to_owned(), detail.to_owned()),
+                };
+                Err(ApiError::BadQuery { field, problem: crate::ingest::rejection::cap_echo(&problem) })
+            }
+        }
+    }
+}
+
+/// JSON body extractor with the server's error body (any content type is accepted). The body
+/// must be a JSON object: every body of the API is one.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct AppJson<T>(pub T);
 
@@ -100,7 +135,7 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for AppJson<T> {
                 }));
             }
         };
-        Ok(AppJson(parse_json(&bytes)?))
+        Ok(AppJson(crate::ingest::rejection::parse_json_object(&bytes)?))
     }
 }
 

@@ -10,12 +10,14 @@ use serde::Deserialize;
 use super::AppState;
 use super::error::{ApiError, AppJson};
 use crate::ingest::registry::NodeOut;
+use crate::ingest::rejection::objects;
 use crate::ingest::{Accepted, PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, NodeSpec, RssiReport};
 
 /// Every ingest body may carry `until`: see `crate::ingest`.
 #[derive(Debug, Deserialize)]
 pub struct ReportsBody {
+    #[serde(deserialize_with = "objects")]
     pub reports: Vec<RssiReport>,
     pub until: Option<f64>,
     pub quiet: Option<Vec<String>>,
@@ -23,6 +25,7 @@ pub struct ReportsBody {
 
 #[derive(Debug, Deserialize)]
 pub struct ImuBody {
+    #[serde(deserialize_with = "objects")]
     pub imu: Vec<ImuSample>,
     pub until: Option<f64>,
     pub quiet: Option<Vec<String>>,
@@ -30,6 +33,7 @@ pub struct ImuBody {
 
 #[derive(Debug, Deserialize)]
 pub struct GpsBody {
+    #[serde(deserialize_with = "objects")]
     pub gps: Vec<GpsFix>,
     pub until: Option<f64>,
     pub quiet: Option<Vec<String>>,
@@ -37,6 +41,7 @@ pub struct GpsBody {
 
 #[derive(Debug, Deserialize)]
 pub struct PositionsBody {
+    #[serde(deserialize_with = "objects")]
     pub positions: Vec<PositionIn>,
     pub until: Option<f64>,
     pub quiet: Option<Vec<String>>,

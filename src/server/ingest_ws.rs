@@ -5,7 +5,8 @@
 //!
 //! Frames are pipelined: up to [`IN_FLIGHT`] frames of one connection wait for their commit at
 //! once (all in the same group commits), acks go out in frame order. A frame over the size limit
-//! closes the connection with code 1009 (message too big); a binary frame gets an error ack. A
+//! closes the connection with code 1009 (message too big), a text frame that is not UTF-8 with 1007;
+//! a binary frame gets an error ack. A
 //! client that does not read its acks is dropped after `--ws-write-timeout-s` with close 1008.
 
 use axum::Extension;
@@ -22,8 +23,9 @@ use serde_json::{Value, json};
 
 use super::AppState;
 use super::auth::BearerSubprotocol;
-use super::error::{parse_json, status_of};
+use super::error::status_of;
 use super::ws::{self, Sent};
+use crate::ingest::rejection::{objects_opt, parse_json_object};
 use crate::ingest::{PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, RssiReport};
 
@@ -34,10 +36,14 @@ pub const IN_FLIGHT: usize = 64;
 struct Frame {
     #[serde(default)]
     seq: Value,
+    #[serde(default, deserialize_with = "objects_opt")]
     reports: Option<Vec<RssiReport>>,
+    #[serde(default, deserialize_with = "objects_opt")]
     imu: Option<Vec<ImuSample>>,
+    #[serde(default, deserialize_with = "objects_opt")]
     gps: Option<Vec<GpsFix>>,
     node: Option<String>,
+    #[serde(default, deserialize_with = "objects_opt")]
     positions: Option<Vec<PositionIn>>,
     until: Option<f64>,
     quiet: Option<Vec<String>>,
@@ -77,7 +83,7 @@ fn error_ack(seq: Value, e: &Rejection) -> String {
 }
 
 async fn handle_frame(state: AppState, text: String) -> String {
-    let frame: Frame = match parse_json(text.as_bytes()) {
+    let frame: Frame = match parse_json_object(text.as_bytes()) {
         Ok(f) => f,
         Err(e) => {
             state.ingest.count_rejection(&e, 1);
@@ -155,12 +161,7 @@ async fn ingest_loop(state: AppState, socket: WebSocket) {
                 Some(Ok(_)) => {}
                 Some(Err(e)) => {
                     tracing::debug!(error = %e, "ingest websocket read error");
-                    let text = e.to_string();
-                    closing = Some(if text.contains("too long") || text.contains("too big") {
-                        (1009, "frame or message larger than the server's limit")
-                    } else {
-                        (1002, "unreadable frame")
-                    });
+                    closing = Some(ws::close_for_read_error(&e));
                     break;
                 }
             },

@@ -15,8 +15,8 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::Duration;
 
 use axum::Extension;
+use axum::extract::State;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::extract::{Query, State};
 use axum::response::Response;
 use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
@@ -24,7 +24,7 @@ use tokio::sync::mpsc;
 
 use super::AppState;
 use super::auth::BearerSubprotocol;
-use super::error::ApiError;
+use super::error::{ApiError, AppQuery};
 use super::geo::enu_to_wgs84;
 use super::ws::{self, Sent};
 use crate::model::Origin;
@@ -205,7 +205,7 @@ pub struct LiveQuery {
 /// `GET /api/v1/live` (WebSocket).
 pub async fn handler(
     State(state): State<AppState>,
-    Query(q): Query<LiveQuery>,
+    AppQuery(q): AppQuery<LiveQuery>,
     proto: Option<Extension<BearerSubprotocol>>,
     mut ws: WebSocketUpgrade,
 ) -> Result<Response, ApiError> {
@@ -243,7 +243,12 @@ async fn live_loop(state: AppState, socket: WebSocket, filter: Option<HashSet<St
                 break Sent::Closed;
             }
             msg = stream.next() => match msg {
-                Some(Ok(Message::Close(_))) | None | Some(Err(_)) => break Sent::Closed,
+                Some(Ok(Message::Close(_))) | None => break Sent::Closed,
+                Some(Err(e)) => {
+                    let (code, reason) = ws::close_for_read_error(&e);
+                    ws::close(&mut sink, code, reason).await;
+                    break Sent::Closed;
+                }
                 Some(Ok(_)) => {} // pings are answered by axum; anything else is ignored
             },
             fix = sub.recv() => match fix {

@@ -88,7 +88,7 @@ struct EspReport {
 
 /// The submission a message on `topic` carries.
 fn submission(topic: &str, payload: &[u8]) -> Result<Submission, Rejection> {
-    use crate::ingest::rejection::parse_json;
+    use crate::ingest::rejection::parse_json_object as parse_json;
     match topic {
         "swarmloc/v1/reports" => parse_json::<ReportsBody>(payload)?.submission(),
         "swarmloc/v1/imu" => parse_json::<ImuBody>(payload)?.submission(),

@@ -5,14 +5,14 @@ use std::fmt::Write as _;
 use std::time::Duration;
 
 use axum::Json;
-use axum::extract::{Path, Query, State};
+use axum::extract::{Path, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
 use serde::Deserialize;
 use serde_json::json;
 
 use super::AppState;
-use super::error::ApiError;
+use super::error::{ApiError, AppQuery};
 use super::live::FixOut;
 use crate::ingest::registry::NodeOut;
 
@@ -42,7 +42,7 @@ pub struct TrackQuery {
 pub async fn track(
     State(state): State<AppState>,
     Path(uav): Path<String>,
-    Query(q): Query<TrackQuery>,
+    AppQuery(q): AppQuery<TrackQuery>,
 ) -> Result<Response, ApiError> {
     let from = q.from.unwrap_or(f64::NEG_INFINITY);
     let to = q.to.unwrap_or(f64::INFINITY);

@@ -64,3 +64,16 @@ pub async fn drop_stalled(sink: &mut Sink, metrics: &crate::metrics::Metrics, en
     tracing::info!(endpoint, "dropping a WebSocket client that does not read (write timeout)");
     close(sink, 1008, "client does not read; write timeout").await;
 }
+
+/// The close code and reason for a frame that could not be read: 1009 when over the size limit,
+/// 1007 for invalid UTF-8 in a text frame, 1002 (protocol error) otherwise.
+pub fn close_for_read_error(e: &axum::Error) -> (u16, &'static str) {
+    let text = e.to_string();
+    if text.contains("too long") || text.contains("too big") {
+        (1009, "frame or message larger than the server's limit")
+    } else if text.contains("UTF-8") {
+        (1007, "a text frame is not valid UTF-8")
+    } else {
+        (1002, "unreadable frame")
+    }
+}

@@ -2,10 +2,11 @@
 //!
 //! Where tokens are configured, the token is taken from the first of these that is present:
 //! 1. `Authorization: Bearer <token>`;
-//! 2. the query parameter `token` (percent-encoded; it is removed from the URI before the request
-//!    goes on, so inner layers and handlers never see it);
-//! 3. a `Sec-WebSocket-Protocol` entry `bearer.<token>` (browsers cannot set headers on a
-//!    WebSocket). The offered entry is then put in the extensions as [`BearerSubprotocol`]; the
+//! 2. on a WebSocket upgrade only (`GET` with `Upgrade: websocket`), the query parameter `token`
+//!    (percent-encoded; it is removed from the URI before the request goes on, so inner layers and
+//!    handlers never see it — on any request);
+//! 3. on a WebSocket upgrade only, a `Sec-WebSocket-Protocol` entry `bearer.<token>` (browsers
+//!    cannot set headers on a WebSocket). The offered entry is then put in the extensions as [`BearerSubprotocol`]; the
 //!    WebSocket handler must echo it (`ws.set_selected_protocol(p.0.clone())`) or the browser drops
 //!    the connection.
 //!
@@ -126,7 +127,8 @@ impl Auth {
             req.extensions_mut().insert(Role::Admin);
             return Ok(());
         }
-        let (candidate, carrier) = find_token(req.headers(), req.uri())?;
+        let websocket = is_websocket_upgrade(req);
+        let (candidate, carrier) = find_token(req.headers(), req.uri(), websocket)?;
         let index = self.lookup(candidate.as_bytes()).ok_or(Rejection::Invalid)?;
         let role = self.inner.entries[index].role;
         if role < needed {
@@ -134,15 +136,13 @@ impl Auth {
         }
         let caller = Caller { role, token: Some(index), ip };
         self.charge_at(&caller, now).map_err(limited)?;
-        match carrier {
-            Carrier::Header => {}
-            Carrier::Query => {
-                let stripped = strip_token_param(req.uri());
-                *req.uri_mut() = stripped;
-            }
-            Carrier::Subprotocol(value) => {
-                req.extensions_mut().insert(BearerSubprotocol(value));
-            }
+        if let Carrier::Subprotocol(value) = carrier {
+            req.extensions_mut().insert(BearerSubprotocol(value));
+        }
+        // Whatever carried the token, a `token` parameter never reaches the handlers.
+        if query_pairs(req.uri()).any(|(k, _)| k == b"token") {
+            let stripped = strip_token_param(req.uri());
+            *req.uri_mut() = stripped;
         }
         req.extensions_mut().insert(caller);
         req.extensions_mut().insert(role);
@@ -173,8 +173,21 @@ impl Auth {
     }
 }
 
-/// The presented token and its carrier, or `Missing`/`Invalid`.
-fn find_token(headers: &HeaderMap, uri: &Uri) -> Result<(String, Carrier), Rejection> {
+/// A WebSocket upgrade request (`GET` with `Upgrade: websocket`): the only requests that may
+/// carry their token in the query string or the subprotocol (browsers cannot set a header on a
+/// WebSocket; everywhere else a token in a URL ends up in logs and histories).
+fn is_websocket_upgrade(req: &Request) -> bool {
+    req.method() == axum::http::Method::GET
+        && req
+            .headers()
+            .get_all(header::UPGRADE)
+            .iter()
+            .any(|v| v.to_str().is_ok_and(|v| v.split(',').any(|p| p.trim().eq_ignore_ascii_case("websocket"))))
+}
+
+/// The presented token and its carrier, or `Missing`/`Invalid`; the query parameter and the
+/// subprotocol are looked at only for a WebSocket upgrade (`websocket`).
+fn find_token(headers: &HeaderMap, uri: &Uri, websocket: bool) -> Result<(String, Carrier), Rejection> {
     if let Some(value) = headers.get(header::AUTHORIZATION) {
         let value = value.to_str().map_err(|_| Rejection::Invalid)?.trim();
         let (scheme, token) = value.split_once(' ').ok_or(Rejection::Invalid)?;
@@ -182,6 +195,9 @@ fn find_token(headers: &HeaderMap, uri: &Uri) -> Result<(String, Carrier), Rejec
             return Err(Rejection::Invalid);
         }
         return Ok((token.trim().to_string(), Carrier::Header));
+    }
+    if !websocket {
+        return Err(Rejection::Missing);
     }
     let mut in_query = query_pairs(uri).filter(|(k, _)| k == b"token").map(|(_, v)| v);
     if let Some(token) = in_query.next() {

@@ -59,6 +59,12 @@ async fn call(app: &Router, req: Request<Body>) -> Answer {
     Answer { status, headers, body }
 }
 
+/// A WebSocket upgrade request for `path` (the only kind that may carry a query or subprotocol
+/// token).
+fn upgrade(path: impl AsRef<str>) -> axum::http::request::Builder {
+    Request::get(path.as_ref()).header(header::UPGRADE, "websocket").header(header::CONNECTION, "Upgrade")
+}
+
 fn bearer(path: &str, token: &str) -> Request<Body> {
     Request::get(path).header(header::AUTHORIZATION, format!("Bearer {token}")).body(Body::empty()).unwrap()
 }
@@ -99,7 +105,7 @@ async fn wrong_or_malformed_token_is_401() {
     let req = Request::get("/read").header(header::AUTHORIZATION, format!("Basic {READ}")).body(Body::empty()).unwrap();
     assert_eq!(call(&app, req).await.status, StatusCode::UNAUTHORIZED);
     // a wrong header token is not rescued by a right query token
-    let req = Request::get(format!("/read?token={READ}"))
+    let req = upgrade(format!("/read?token={READ}"))
         .header(header::AUTHORIZATION, "Bearer nope-nope-nope-nope")
         .body(Body::empty())
         .unwrap();
@@ -150,40 +156,65 @@ async fn bearer_scheme_is_case_insensitive() {
 #[tokio::test]
 async fn query_token_is_accepted_and_removed_from_the_uri() {
     let app = app(auth(RateLimit::default()));
-    let a = call(&app, Request::get(format!("/read?uav=a,b&token={READ}&x=1")).body(Body::empty()).unwrap()).await;
+    let a = call(&app, upgrade(format!("/read?uav=a,b&token={READ}&x=1")).body(Body::empty()).unwrap()).await;
     assert_eq!(a.status, StatusCode::OK);
     assert_eq!(a.body, "read /read?uav=a,b&x=1 -");
-    let a = call(&app, Request::get(format!("/ingest?token={INGEST}")).body(Body::empty()).unwrap()).await;
+    let a = call(&app, upgrade(format!("/ingest?token={INGEST}")).body(Body::empty()).unwrap()).await;
     assert_eq!(a.body, "ingest /ingest -");
     // percent-encoded token (a `+` must be sent as %2B)
     let encoded: String = READ.bytes().map(|b| format!("%{b:02X}")).collect();
-    let a = call(&app, Request::get(format!("/read?token={encoded}")).body(Body::empty()).unwrap()).await;
+    let a = call(&app, upgrade(format!("/read?token={encoded}")).body(Body::empty()).unwrap()).await;
     assert_eq!(a.status, StatusCode::OK);
     // two tokens: refused
-    let a = call(&app, Request::get(format!("/read?token={READ}&token={ADMIN}")).body(Body::empty()).unwrap()).await;
+    let a = call(&app, upgrade(format!("/read?token={READ}&token={ADMIN}")).body(Body::empty()).unwrap()).await;
     assert_eq!(a.status, StatusCode::UNAUTHORIZED);
     // role still checked
-    let a = call(&app, Request::get(format!("/admin?token={READ}")).body(Body::empty()).unwrap()).await;
+    let a = call(&app, upgrade(format!("/admin?token={READ}")).body(Body::empty()).unwrap()).await;
     assert_eq!(a.status, StatusCode::FORBIDDEN);
 }
 
 #[tokio::test]
 async fn subprotocol_token_is_accepted_and_marked_for_echo() {
     let app = app(auth(RateLimit::default()));
-    let req = Request::get("/read")
+    let req = upgrade("/read")
         .header(header::SEC_WEBSOCKET_PROTOCOL, format!("swarmloc.v1, bearer.{READ}"))
         .body(Body::empty())
         .unwrap();
     let a = call(&app, req).await;
     assert_eq!(a.status, StatusCode::OK);
     assert_eq!(a.body, format!("read /read bearer.{READ}"));
-    let req = Request::get("/ingest")
+    let req = upgrade("/ingest")
         .header(header::SEC_WEBSOCKET_PROTOCOL, format!("bearer.{READ}"))
         .body(Body::empty())
         .unwrap();
     assert_eq!(call(&app, req).await.status, StatusCode::FORBIDDEN);
-    let req = Request::get("/read").header(header::SEC_WEBSOCKET_PROTOCOL, "swarmloc.v1").body(Body::empty()).unwrap();
+    let req = upgrade("/read").header(header::SEC_WEBSOCKET_PROTOCOL, "swarmloc.v1").body(Body::empty()).unwrap();
     assert_eq!(call(&app, req).await.status, StatusCode::UNAUTHORIZED);
+}
+
+#[tokio::test]
+async fn query_and_subprotocol_tokens_are_refused_on_plain_http_requests() {
+    let app = app(auth(RateLimit::default()));
+    let a = call(&app, Request::get(format!("/read?token={READ}")).body(Body::empty()).unwrap()).await;
+    assert_eq!(a.status, StatusCode::UNAUTHORIZED, "a query token on a plain request");
+    assert_error_body(&a);
+    let req =
+        Request::get("/read").header(header::SEC_WEBSOCKET_PROTOCOL, format!("bearer.{READ}")).body(Body::empty());
+    assert_eq!(
+        call(&app, req.unwrap()).await.status,
+        StatusCode::UNAUTHORIZED,
+        "a subprotocol token on a plain request"
+    );
+    // POST with an Upgrade header is no WebSocket upgrade either.
+    let req = Request::post(format!("/read?token={READ}")).header(header::UPGRADE, "websocket").body(Body::empty());
+    assert_eq!(call(&app, req.unwrap()).await.status, StatusCode::UNAUTHORIZED);
+    // With the header, a stray token parameter is still removed before the handler.
+    let req = Request::get(format!("/read?token={ADMIN}&x=1"))
+        .header(header::AUTHORIZATION, format!("Bearer {READ}"))
+        .body(Body::empty())
+        .unwrap();
+    let a = call(&app, req).await;
+    assert_eq!((a.status, a.body.as_str()), (StatusCode::OK, "read /read?x=1 -"));
 }
 
 #[test]
@@ -336,7 +367,7 @@ async fn nested_middlewares_check_once_and_charge_once() {
     let inner = Router::new().route("/x", get(echo)).layer(from_fn_with_state(auth.clone(), require_ingest));
     let app = inner.layer(from_fn_with_state(auth, require_read));
     // the outer layer strips the query token; the inner one must not then answer 401
-    let a = call(&app, Request::get(format!("/x?token={INGEST}")).body(Body::empty()).unwrap()).await;
+    let a = call(&app, upgrade(format!("/x?token={INGEST}")).body(Body::empty()).unwrap()).await;
     assert_eq!((a.status, a.body.as_str()), (StatusCode::OK, "ingest /x -"));
     assert_eq!(call(&app, bearer("/x", INGEST)).await.status, StatusCode::OK, "second request of the burst of 2");
     assert_eq!(call(&app, bearer("/x", INGEST)).await.status, StatusCode::TOO_MANY_REQUESTS);
