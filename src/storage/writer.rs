@@ -109,7 +109,7 @@ impl std::fmt::Display for WriterProblem {
             WriterProblem::CommitFailed(e) => write!(f, "the last commit failed: {e}"),
             WriterProblem::Full => f.write_str("the last commit failed: the database or its disk is full"),
             WriterProblem::Overdue(s) => {
-                write!(f, "a commit has been in progress for {s:.1} s (the disk may be stalled)")
+                write!(f, "a commit has been in progress for {s:.1} s (the disk, or the engine behind it, is stalled)")
             }
         }
     }
@@ -120,15 +120,19 @@ impl WriterHealth {
         self.0.lock().unwrap_or_else(PoisonError::into_inner)
     }
 
+    /// The writer took work (a group of jobs, or fixes): busy until [`WriterHealth::finish`].
     fn start(&self) {
-        self.lock().busy_since = Some(Instant::now());
+        self.lock().busy_since.get_or_insert_with(Instant::now);
     }
 
-    /// The write in progress ended: `Ok` clears a previous failure.
-    fn done(&self, r: Result<(), &StorageError>) {
-        let mut g = self.lock();
-        g.busy_since = None;
-        g.failed = r.err().map(|e| (e.to_string(), e.is_full()));
+    /// The work taken is done (written and forwarded to the engine).
+    fn finish(&self) {
+        self.lock().busy_since = None;
+    }
+
+    /// The outcome of one write: `Ok` clears a previous failure.
+    fn record(&self, r: Result<(), &StorageError>) {
+        self.lock().failed = r.err().map(|e| (e.to_string(), e.is_full()));
     }
 
     /// The writer's problem, if any; a write in progress for more than `overdue` is one.
@@ -292,15 +296,22 @@ impl Writer {
         }
     }
 
+    /// Write `jobs`, acknowledge them, forward them to the engine; the writer counts as busy
+    /// (`/healthz`'s overdue commit) from the start until they are forwarded.
     async fn process(&mut self, jobs: Vec<Job>) {
+        self.health.start();
+        self.process_inner(jobs).await;
+        self.health.finish();
+    }
+
+    async fn process_inner(&mut self, jobs: Vec<Job>) {
         let mut writes = Vec::with_capacity(jobs.len());
         for j in jobs {
             match j {
                 Job::Write(b, ack) => writes.push((b, ack)),
                 Job::Retain(cutoff, ack) => {
-                    self.health.start();
                     let r = self.retain(cutoff).await;
-                    self.health.done(r.as_ref().map(|_| ()));
+                    self.health.record(r.as_ref().map(|_| ()));
                     let _ = ack.send(r);
                 }
             }
@@ -314,9 +325,8 @@ impl Writer {
         let written = if nothing_to_write {
             Ok(())
         } else {
-            self.health.start();
             let w = self.write_group(&batches).await;
-            self.health.done(w.as_ref().map(|_| ()));
+            self.health.record(w.as_ref().map(|_| ()));
             w
         };
         match written {
@@ -335,9 +345,8 @@ impl Writer {
                 tracing::warn!(error = %e, "group commit failed; retrying batch by batch");
                 for (b, ack) in writes {
                     let start = Instant::now();
-                    self.health.start();
                     let w = self.write_group(&[&b]).await;
-                    self.health.done(w.as_ref().map(|_| ()));
+                    self.health.record(w.as_ref().map(|_| ()));
                     match w {
                         Ok(()) => {
                             let _ = ack.send(Ok(()));
@@ -455,7 +464,8 @@ impl Writer {
             Ok(())
         }
         .await;
-        self.health.done(r.as_ref().map(|_| ()));
+        self.health.record(r.as_ref().map(|_| ()));
+        self.health.finish();
         if let Err(e) = r {
             tracing::error!(error = %e, fixes = fixes.len(), "storing fixes failed");
         }
