@@ -60,12 +60,19 @@ async fn a_failed_commit_makes_healthz_503_until_a_commit_succeeds() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deleted_database_file_makes_healthz_503() {
     let s = TestServer::start(|_| {}).await;
+    assert_eq!(s.put_node("gs-a", &json!({"x": 0, "y": 0, "z": 1})).await.0, 200);
+    assert_eq!(s.post("/api/v1/reports", &reports(10, 0)).await.0, 200);
     assert_eq!(health(&s).await.0, 200);
     std::fs::remove_file(&s.db).unwrap();
     let (st, b, _) = health(&s).await;
     assert_eq!(st, 503, "{b}");
     assert_eq!(b["database"], false);
     assert!(b["reason"].as_str().unwrap().contains("was deleted"), "{b}");
+    // Nothing is acknowledged into the deleted file (SQLite would happily commit there).
+    let (st, b) = s.post("/api/v1/reports", &reports(10, 1)).await;
+    assert_eq!(st, 503, "{b}");
+    assert!(b["error"].as_str().unwrap().contains("was deleted"), "{b}");
+    assert!(b["error"].as_str().unwrap().contains("nothing of this batch was stored"), "{b}");
     s.stop().await;
 }
 

@@ -52,6 +52,8 @@ pub enum Rejection {
         "the database is full (disk or --max-db-bytes): nothing of this batch was stored; retry in {STORAGE_FULL_RETRY_AFTER_S} s or after space is freed"
     )]
     StorageFull,
+    #[error("the database cannot take writes: {0}; nothing of this batch was stored")]
+    StorageGone(String),
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -61,6 +63,7 @@ impl From<StorageError> for Rejection {
         match e {
             StorageError::WriterGone => Rejection::Unavailable,
             e if e.is_full() => Rejection::StorageFull,
+            StorageError::FileGone(p) => Rejection::StorageGone(p),
             e => Rejection::Internal(e.to_string()),
         }
     }
@@ -95,6 +98,7 @@ impl Rejection {
             Rejection::TooLarge => "too_large",
             Rejection::Unavailable => "unavailable",
             Rejection::StorageFull => "storage_full",
+            Rejection::StorageGone(_) => "storage_gone",
             Rejection::Internal(_) => "internal",
         }
     }

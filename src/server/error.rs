@@ -73,7 +73,7 @@ pub fn status_of(r: &Rejection) -> StatusCode {
         Rejection::Malformed(_) => StatusCode::BAD_REQUEST,
         Rejection::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
         Rejection::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
-        Rejection::Unavailable | Rejection::StorageFull => StatusCode::SERVICE_UNAVAILABLE,
+        Rejection::Unavailable | Rejection::StorageFull | Rejection::StorageGone(_) => StatusCode::SERVICE_UNAVAILABLE,
         Rejection::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }

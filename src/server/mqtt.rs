@@ -177,7 +177,7 @@ async fn handle(client: &AsyncClient, ingest: &Ingest, p: Publish) {
     };
     match result {
         Ok(()) => metrics.mqtt_message("accepted"),
-        Err(Rejection::Unavailable | Rejection::StorageFull | Rejection::Internal(_)) => {
+        Err(Rejection::Unavailable | Rejection::StorageFull | Rejection::StorageGone(_) | Rejection::Internal(_)) => {
             metrics.mqtt_message("retried");
             return;
         }

@@ -38,6 +38,9 @@ pub enum StorageError {
     WriterGone,
     #[error("unknown node {0:?} (not in the node table)")]
     UnknownNode(String),
+    /// The database file was deleted or replaced: a commit would go to a file nobody will open again.
+    #[error("{0}")]
+    FileGone(String),
 }
 
 impl StorageError {

@@ -217,6 +217,8 @@ pub struct Writer {
     uav_ids: HashMap<String, i64>,
     node_ids: HashMap<String, i64>,
     health: Arc<WriterHealth>,
+    /// To check before each commit that the database file is still there.
+    store: Store,
 }
 
 impl Writer {
@@ -246,7 +248,7 @@ impl Writer {
         let (jobs_tx, jobs) = mpsc::channel(queue.max(1));
         let (fix_tx, fixes) = mpsc::unbounded_channel();
         let health = Arc::new(WriterHealth::default());
-        let w = Self { conn, jobs, fixes, committed, uav_ids, node_ids, health: health.clone() };
+        let w = Self { conn, jobs, fixes, committed, uav_ids, node_ids, health: health.clone(), store: store.clone() };
         Ok((w, WriterHandle { jobs: jobs_tx, health }, FixSink(fix_tx)))
     }
 
@@ -364,6 +366,11 @@ impl Writer {
     }
 
     async fn write_group(&mut self, batches: &[&Batch]) -> Result<(), StorageError> {
+        // SQLite would commit into a deleted file (its descriptor stays open) and acknowledge
+        // data that is lost at the next start: refuse instead (one `stat` per group commit).
+        if let Some(problem) = self.store.file_problem() {
+            return Err(StorageError::FileGone(problem));
+        }
         let mut tx = self.conn.begin().await?;
         let mut new_uavs: HashMap<String, i64> = HashMap::new();
         let mut new_nodes: HashMap<String, i64> = HashMap::new();
