@@ -118,3 +118,34 @@ async fn an_idle_keep_alive_connection_is_closed() {
     assert!(read_to_close(&mut silent, Duration::from_secs(15)).await.is_some(), "a silent connection is still open");
     s.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn websockets_keep_their_place_under_the_cap_until_they_close() {
+    let s = TestServer::start(|c| {
+        c.max_connections = 3;
+        c.header_read_timeout_s = 0.5;
+        c.idle_timeout_s = 0.5;
+    })
+    .await;
+    // The start-up health checks' keep-alive connection is closed by the server when idle.
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let mut open = Vec::new();
+    for _ in 0..3 {
+        open.push(tokio_tungstenite::connect_async(s.ws_url("/api/v1/live")).await.unwrap().0);
+    }
+    let client = reqwest::Client::builder().pool_max_idle_per_host(0).build().unwrap();
+    let r = client.get(s.url("/healthz")).send().await.unwrap();
+    assert_eq!(r.status(), 503, "three open WebSockets fill a cap of three");
+    // One closes: its place is free again.
+    let mut ws = open.pop().unwrap();
+    ws.close(None).await.unwrap();
+    drop(ws);
+    let url = s.url("/healthz");
+    wait_for("a place under the cap once a WebSocket closed", Duration::from_secs(10), || {
+        let (c, u) = (client.clone(), url.clone());
+        async move { c.get(&u).send().await.ok().filter(|r| r.status() == 200).map(|_| ()) }
+    })
+    .await;
+    drop(open);
+    s.stop().await;
+}

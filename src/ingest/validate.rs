@@ -23,7 +23,12 @@ pub const DEFAULT_SITE_RADIUS_M: f64 = 100_000.0;
 
 /// Whether `pos` is finite and within `radius` m of the site origin (0, 0, 0).
 pub fn within_site(pos: [f64; 3], radius: f64) -> bool {
-    pos.iter().all(|v| v.is_finite()) && pos.iter().map(|v| v * v).sum::<f64>().sqrt() <= radius
+    pos.iter().all(|v| v.is_finite()) && distance(pos) <= radius
+}
+
+/// Distance from the origin without overflow (1e308 stays finite).
+fn distance(pos: [f64; 3]) -> f64 {
+    pos[0].hypot(pos[1]).hypot(pos[2])
 }
 
 /// The time window of accepted data.
@@ -78,12 +83,16 @@ impl Problems {
         if !pos.iter().all(|v| v.is_finite()) || within_site(pos, radius) {
             return; // a non-finite value is already named by `finite`
         }
-        let d = pos.iter().map(|v| v * v).sum::<f64>().sqrt();
+        let d = distance(pos);
         let k = (0..3).max_by(|&a, &b| pos[a].abs().total_cmp(&pos[b].abs())).unwrap_or(0);
         let field = ["x", "y", "z"][k];
+        // Short numbers whatever the value (`{}` would print 1e308 with 309 digits).
+        let num = |v: f64| if v.abs() < 1e7 { format!("{v}") } else { format!("{v:e}") };
         let p = format!(
             "the position ({}, {}, {}) is {d:.3e} m from the site origin (0, 0, 0); positions must be within --site-radius-m ({radius} m)",
-            pos[0], pos[1], pos[2]
+            num(pos[0]),
+            num(pos[1]),
+            num(pos[2])
         );
         self.add(index, field, p, "out_of_site");
     }
@@ -275,6 +284,7 @@ mod tests {
         let Err(Rejection::Invalid { details, .. }) = positions(&items, &rule(), Some(true), 1e5) else { panic!() };
         let got: Vec<_> = details.iter().map(|p| (p.index.unwrap(), p.field.as_str(), p.reason)).collect();
         assert_eq!(got, vec![(1, "x", "out_of_site"), (2, "y", "out_of_site")]);
+        assert!(details[0].problem.starts_with("the position (1e308, 0, 10) is 1.000e308 m"), "{}", details[0].problem);
         assert!(positions(&items[..1], &rule(), Some(true), 1e5).is_ok());
         let far = NodeSpec { node: "gs".into(), pos: Some([0.0, 0.0, 1e6]), p0_dbm: None, gamma: None };
         let Err(Rejection::Invalid { details, .. }) = node(&far, false, 1e5) else { panic!() };

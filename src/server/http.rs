@@ -7,11 +7,11 @@
 //! - `--idle-timeout-s` (60 s): a keep-alive connection with no request in flight and no byte
 //!   either way for that long is closed (hyper also starts the header-read timer while it waits
 //!   for the next request, so an idle connection is in fact closed after the shorter of the two).
-//! - `--max-connections` (1024): HTTP connections open at once. One more is answered
+//! - `--max-connections` (512): connections open at once. One more is answered
 //!   `503 Service Unavailable` with `Retry-After: 1`, a short JSON body and `Connection: close`
-//!   (written within 1 s, by at most [`MAX_REFUSING`] tasks; beyond that it is closed at once), and
-//!   counted in `swarmloc_http_connections_refused_total`. Upgraded WebSockets leave the count once
-//!   upgraded (they are bounded by their own write timeout and the rate limit).
+//!   (after the start of its request is read; 1.5 s in all, by at most [`MAX_REFUSING`] tasks,
+//!   beyond which it is closed at once), and counted in `swarmloc_http_connections_refused_total`. An upgraded WebSocket keeps its place
+//!   until it closes ([`ConnSlot`]).
 //!
 //! A failed `accept` (out of file descriptors) is logged and retried after 50 ms instead of
 //! spinning. At shutdown the listener is closed, every connection is asked to finish its request
@@ -28,14 +28,19 @@ use axum::Router;
 use axum::extract::ConnectInfo;
 use hyper::body::Incoming;
 use hyper_util::rt::{TokioIo, TokioTimer};
-use tokio::io::AsyncWriteExt;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::{TcpListener, TcpStream};
-use tokio::sync::Semaphore;
+use tokio::sync::{OwnedSemaphorePermit, Semaphore};
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
 use tower::Service;
 
 use crate::metrics::Metrics;
+
+/// One connection's place under `--max-connections`, in the request extensions: a WebSocket
+/// handler moves it into its task, so an upgraded connection keeps its place until it closes.
+#[derive(Debug, Clone)]
+pub struct ConnSlot(#[allow(dead_code)] Arc<OwnedSemaphorePermit>);
 
 /// Most refusals (the `503` of a connection over the cap) being written at once.
 pub const MAX_REFUSING: usize = 64;
@@ -82,10 +87,7 @@ pub async fn serve(
             Ok(permit) => {
                 let router = router.clone();
                 let stop = conn_stop.clone();
-                conns.spawn(async move {
-                    connection(stream, peer, router, limits, stop).await;
-                    drop(permit);
-                });
+                conns.spawn(connection(stream, peer, router, limits, stop, ConnSlot(Arc::new(permit))));
             }
             Err(_) => {
                 metrics.http_connection_refused();
@@ -111,6 +113,10 @@ async fn refuse(mut stream: TcpStream) {
         "HTTP/1.1 503 Service Unavailable\r\ncontent-type: application/json\r\nretry-after: 1\r\nconnection: close\r\ncontent-length: {}\r\n\r\n{REFUSAL_BODY}",
         REFUSAL_BODY.len()
     );
+    // Take the start of the request first, so that the client reads the 503 as the answer to it
+    // (an answer before the request is sent is a protocol error to most clients).
+    let mut head = [0u8; 4096];
+    let _ = tokio::time::timeout(Duration::from_millis(500), stream.read(&mut head)).await;
     let _ = tokio::time::timeout(Duration::from_secs(1), async {
         stream.write_all(answer.as_bytes()).await?;
         stream.shutdown().await
@@ -137,13 +143,21 @@ impl Activity {
     }
 }
 
-async fn connection(stream: TcpStream, peer: SocketAddr, router: Router, limits: HttpLimits, stop: CancellationToken) {
+async fn connection(
+    stream: TcpStream,
+    peer: SocketAddr,
+    router: Router,
+    limits: HttpLimits,
+    stop: CancellationToken,
+    slot: ConnSlot,
+) {
     let activity =
         Arc::new(Activity { in_flight: AtomicUsize::new(0), last_ms: AtomicU64::new(0), start: Instant::now() });
     let io = TokioIo::new(Watched { inner: stream, activity: activity.clone() });
     let a = activity.clone();
     let svc = hyper::service::service_fn(move |mut req: hyper::Request<Incoming>| {
         req.extensions_mut().insert(ConnectInfo(peer));
+        req.extensions_mut().insert(slot.clone());
         let mut router = router.clone();
         let a = a.clone();
         a.in_flight.fetch_add(1, Ordering::Relaxed);

@@ -59,6 +59,7 @@ struct SeqOnly {
 pub async fn handler(
     State(state): State<AppState>,
     proto: Option<Extension<BearerSubprotocol>>,
+    slot: Option<Extension<super::http::ConnSlot>>,
     mut ws: WebSocketUpgrade,
 ) -> Response {
     if let Some(Extension(p)) = proto {
@@ -66,9 +67,13 @@ pub async fn handler(
     }
     let max = state.config.max_ws_message_bytes;
     let tracker = state.tracker.clone();
-    ws.max_message_size(max)
-        .max_frame_size(max)
-        .on_upgrade(move |socket| tracker.track_future(ingest_loop(state, socket)))
+    ws.max_message_size(max).max_frame_size(max).on_upgrade(move |socket| {
+        tracker.track_future(async move {
+            // The connection keeps its place under --max-connections while the socket is open.
+            let _slot = slot;
+            ingest_loop(state, socket).await
+        })
+    })
 }
 
 fn error_ack(seq: Value, e: &Rejection) -> String {

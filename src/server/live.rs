@@ -207,6 +207,7 @@ pub async fn handler(
     State(state): State<AppState>,
     AppQuery(q): AppQuery<LiveQuery>,
     proto: Option<Extension<BearerSubprotocol>>,
+    slot: Option<Extension<super::http::ConnSlot>>,
     mut ws: WebSocketUpgrade,
 ) -> Result<Response, ApiError> {
     if let Some(Extension(p)) = proto {
@@ -225,7 +226,13 @@ pub async fn handler(
         }
     };
     let tracker = state.tracker.clone();
-    Ok(ws.max_message_size(64 * 1024).on_upgrade(move |socket| tracker.track_future(live_loop(state, socket, filter))))
+    Ok(ws.max_message_size(64 * 1024).on_upgrade(move |socket| {
+        tracker.track_future(async move {
+            // The connection keeps its place under --max-connections while the socket is open.
+            let _slot = slot;
+            live_loop(state, socket, filter).await
+        })
+    }))
 }
 
 async fn live_loop(state: AppState, socket: WebSocket, filter: Option<HashSet<String>>) {
