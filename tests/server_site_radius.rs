@@ -22,7 +22,7 @@ async fn positions_outside_the_site_radius_are_refused_naming_the_field() {
     assert_eq!(st, 422, "{b}");
     let (index, field, problem) = detail(&b);
     assert_eq!((index, field.as_str()), (None, "x"), "{b}");
-    assert!(problem.contains("--site-radius-m"), "{b}");
+    assert!(problem.contains("no local frame reaches beyond 1e7 m"), "{b}");
     assert_eq!(s.db_scalar("SELECT COUNT(*) FROM nodes").await, 0);
     // Inside the radius it is accepted.
     assert_eq!(s.put_node("gs-a", &json!({"x": 4000, "y": 0, "z": 2})).await.0, 200);
@@ -197,5 +197,36 @@ async fn absurd_positions_stored_before_the_rule_do_not_stop_fixes_after_a_resta
     let expected = ((t_end - t_half) * 10.0) as usize;
     assert!(n as f64 >= 0.8 * expected as f64, "{n} fixes of about {expected}");
     assert!(median.is_finite() && median < 100.0, "median error {median:.1} m");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn without_an_origin_the_site_is_where_the_fixed_nodes_are() {
+    // Map-grid coordinates (hundreds of km from (0, 0, 0)) keep working without --origin.
+    let s = TestServer::start(|_| {}).await;
+    for (i, (x, y)) in [(500_000.0, 5_800_000.0), (500_100.0, 5_800_000.0), (500_000.0, 5_800_100.0)].iter().enumerate()
+    {
+        let (st, b) = s.put_node(&format!("gs-{i}"), &json!({"x": x, "y": y, "z": 2})).await;
+        assert_eq!(st, 200, "{b}");
+    }
+    let t = now() - 1.0;
+    let gps = |x: f64, y: f64| json!({"gps": [{"t": t, "uav": "u1", "x": x, "y": y, "z": 30}]});
+    assert_eq!(s.post("/api/v1/gps", &gps(500_050.0, 5_800_050.0)).await.0, 200);
+    // 150 km north of the nodes: refused on y, naming the centre.
+    let (st, b) = s.post("/api/v1/gps", &gps(500_050.0, 5_950_000.0)).await;
+    assert_eq!(st, 422, "{b}");
+    assert_eq!(detail(&b).1, "y", "{b}");
+    assert!(detail(&b).2.contains("median"), "{b}");
+    // A fourth node 1000 km away is refused; one nearby is fine.
+    assert_eq!(s.put_node("gs-far", &json!({"x": 1_500_000.0, "y": 5_800_000.0, "z": 2})).await.0, 422);
+    assert_eq!(s.put_node("gs-3", &json!({"x": 500_200.0, "y": 5_800_200.0, "z": 2})).await.0, 200);
+    s.stop().await;
+    // With --origin the frame is centred on it: the same coordinates are far from (0, 0, 0).
+    let origin = swarmloc::model::Origin { lat: 52.2, lon: 21.0, alt: 100.0 };
+    let s = TestServer::start(move |c| c.origin = Some(origin)).await;
+    let (st, b) = s.put_node("gs-0", &json!({"x": 500_000.0, "y": 5_800_000.0, "z": 2})).await;
+    assert_eq!(st, 422, "{b}");
+    assert!(detail(&b).2.contains("--origin"), "{b}");
+    assert_eq!(s.put_node("gs-0", &json!({"x": 50.0, "y": -20.0, "z": 2})).await.0, 200);
     s.stop().await;
 }

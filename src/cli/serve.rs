@@ -68,7 +68,8 @@ pub struct ServeArgs {
     pub max_age_s: f64,
 
     /// Refuse positions (node declarations, moving-node positions, GPS) farther than this (m)
-    /// from the origin (0, 0, 0) of the local ENU frame (422 naming the field).
+    /// from the site's centre (422 naming the field): (0, 0, 0) with --origin, otherwise the
+    /// declared fixed nodes' median.
     #[arg(long, env = "SWARMLOC_SITE_RADIUS_M", default_value_t = crate::ingest::validate::DEFAULT_SITE_RADIUS_M)]
     pub site_radius_m: f64,
 

@@ -92,6 +92,7 @@ pub struct Ingest {
     future_margin_s: f64,
     max_age_s: f64,
     site_radius_m: f64,
+    site_from_origin: bool,
 }
 
 /// Server clock, Unix seconds.
@@ -108,13 +109,23 @@ impl Ingest {
         future_margin_s: f64,
         max_age_s: f64,
     ) -> Self {
-        Self { writer, registry, metrics, future_margin_s, max_age_s, site_radius_m: validate::DEFAULT_SITE_RADIUS_M }
+        let site_radius_m = validate::DEFAULT_SITE_RADIUS_M;
+        Self { writer, registry, metrics, future_margin_s, max_age_s, site_radius_m, site_from_origin: false }
     }
 
-    /// Positions farther than `radius_m` from the site origin are refused (`--site-radius-m`).
-    pub fn with_site_radius(mut self, radius_m: f64) -> Self {
+    /// Positions farther than `radius_m` from the site's centre are refused (`--site-radius-m`);
+    /// `from_origin`: the centre is the WGS84 origin's (0, 0, 0), not the fixed nodes' median
+    /// ([`validate::Site`]).
+    pub fn with_site(mut self, radius_m: f64, from_origin: bool) -> Self {
         self.site_radius_m = radius_m;
+        self.site_from_origin = from_origin;
         self
+    }
+
+    /// The site as the registry has it now (without `except`, a node being declared).
+    pub fn site(&self, except: Option<&str>) -> validate::Site {
+        let nodes = self.registry.fixed_positions(except);
+        validate::Site::new(self.site_radius_m, self.site_from_origin, nodes.into_iter())
     }
 
     pub fn registry(&self) -> &Registry {
@@ -173,7 +184,7 @@ impl Ingest {
                 self.commit(Batch::Imu(items), mark).await
             }
             Submission::Gps { items, until } => {
-                validate::gps(&items, &rule, self.site_radius_m)?;
+                validate::gps(&items, &rule, &self.site(None))?;
                 let mark = uav_mark(until, items.iter().map(|r| (r.t, &r.uav)), &rule)?;
                 self.commit(Batch::Gps(items), mark).await
             }
@@ -185,7 +196,7 @@ impl Ingest {
                     .into_iter()
                     .map(|p| NodePosition { t: p.t, node: node.clone(), x: p.x, y: p.y, z: p.z })
                     .collect();
-                validate::positions(&items, &rule, self.registry.lookup(&node), self.site_radius_m)?;
+                validate::positions(&items, &rule, self.registry.lookup(&node), &self.site(None))?;
                 if until.as_ref().is_some_and(|u| !u.quiet.is_empty()) {
                     return Err(Rejection::invalid(
                         None,
@@ -210,7 +221,7 @@ impl Ingest {
     /// Declare or replace a node (`partial`: only some of x, y, z were given).
     pub async fn declare_node(&self, spec: NodeSpec, partial: bool) -> Result<(), Rejection> {
         let r = async {
-            validate::node(&spec, partial, self.site_radius_m)?;
+            validate::node(&spec, partial, &self.site(Some(&spec.node)))?;
             self.writer.commit(Batch::Node(spec.clone())).await?;
             self.registry.upsert(NodeRecord::from_spec(&spec));
             Ok(())

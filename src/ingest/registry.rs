@@ -93,6 +93,18 @@ impl Registry {
         move |n: &str| known.contains(n)
     }
 
+    /// The positions of the declared fixed nodes, but `except`'s (for the site's centre).
+    pub fn fixed_positions(&self, except: Option<&str>) -> Vec<[f64; 3]> {
+        let g = self.nodes.read().unwrap_or_else(PoisonError::into_inner);
+        g.values()
+            .filter(|s| Some(s.record.node.as_str()) != except)
+            .filter_map(|s| match (s.record.moving, s.record.x, s.record.y, s.record.z) {
+                (false, Some(x), Some(y), Some(z)) => Some([x, y, z]),
+                _ => None,
+            })
+            .collect()
+    }
+
     pub fn upsert(&self, record: NodeRecord) {
         let mut g = self.nodes.write().unwrap_or_else(PoisonError::into_inner);
         match g.get_mut(&record.node) {

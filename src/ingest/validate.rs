@@ -5,9 +5,9 @@
 //! - ids (`uav`, `node`): non-empty, at most [`MAX_ID_BYTES`] bytes, no comma (the trace format is
 //!   CSV), no control characters;
 //! - numbers finite; `rssi_dbm` within [`RSSI_MIN_DBM`]…[`RSSI_MAX_DBM`];
-//! - positions (a fixed node's declaration, a moving node's positions, GPS) within the site
-//!   radius (`--site-radius-m`, [`DEFAULT_SITE_RADIUS_M`]) of the origin (0, 0, 0) of the local
-//!   frame: a finite but absurd coordinate (1e308) would otherwise poison the estimates;
+//! - positions (a fixed node's declaration, a moving node's positions, GPS) inside the [`Site`]:
+//!   within `--site-radius-m` ([`DEFAULT_SITE_RADIUS_M`]) of its centre and [`MAX_COORD_M`] of
+//!   (0, 0, 0): a finite but absurd coordinate (1e308) would otherwise poison the estimates;
 //! - `t` at most `future_margin_s` ahead of the server clock and at most `max_age_s` old;
 //! - a report's `node` must be registered (`PUT /api/v1/nodes/{node}`): reports naming an unknown
 //!   node are rejected, never auto-registered, because a node without a position cannot be used
@@ -18,12 +18,57 @@ use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
 pub use crate::model::{MAX_ID_BYTES, RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
 
-/// Default site radius (m): positions farther from the origin of the local frame are refused.
+/// Default site radius (m) around the site's centre (see [`Site`]).
 pub const DEFAULT_SITE_RADIUS_M: f64 = 100_000.0;
 
-/// Whether `pos` is finite and within `radius` m of the site origin (0, 0, 0).
-pub fn within_site(pos: [f64; 3], radius: f64) -> bool {
-    pos.iter().all(|v| v.is_finite()) && distance(pos) <= radius
+/// No coordinate of any local frame is farther than this (m) from its (0, 0, 0): beyond the
+/// Earth's radius, whatever the frame (ENU, a map grid, ECEF).
+pub const MAX_COORD_M: f64 = 1e7;
+
+/// Where positions may be: within `radius` m of the site's centre, and never beyond
+/// [`MAX_COORD_M`] of the frame's (0, 0, 0). The centre is (0, 0, 0) when the server has a WGS84
+/// origin (`--origin`: the ENU frame is centred there); otherwise the median, coordinate by
+/// coordinate, of the declared fixed nodes (a robust centroid: one absurd node does not move
+/// it); with neither, only the absolute bound applies.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Site {
+    pub radius: f64,
+    pub center: Option<[f64; 3]>,
+    /// The centre is the WGS84 origin's (0, 0, 0), not the nodes' median.
+    pub from_origin: bool,
+}
+
+impl Site {
+    /// Whether `pos` is finite and inside the site.
+    pub fn contains(&self, pos: [f64; 3]) -> bool {
+        pos.iter().all(|v| v.is_finite())
+            && distance(pos) <= MAX_COORD_M
+            && self.center.is_none_or(|c| distance(sub(pos, c)) <= self.radius)
+    }
+
+    /// The site of `radius` around `origin`'s (0, 0, 0) (`from_origin`), or around the median of
+    /// the fixed node positions `nodes` (those within [`MAX_COORD_M`]).
+    pub fn new(radius: f64, from_origin: bool, nodes: impl Iterator<Item = [f64; 3]>) -> Self {
+        if from_origin {
+            return Site { radius, center: Some([0.0; 3]), from_origin };
+        }
+        let unbounded = Site { radius, center: None, from_origin };
+        let pts: Vec<[f64; 3]> = nodes.filter(|p| unbounded.contains(*p)).collect();
+        if pts.is_empty() {
+            return unbounded;
+        }
+        let median = |k: usize| {
+            let mut v: Vec<f64> = pts.iter().map(|p| p[k]).collect();
+            v.sort_by(f64::total_cmp);
+            let n = v.len();
+            if n % 2 == 1 { v[n / 2] } else { 0.5 * (v[n / 2 - 1] + v[n / 2]) }
+        };
+        Site { radius, center: Some([median(0), median(1), median(2)]), from_origin }
+    }
+}
+
+fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
 }
 
 /// Distance from the origin without overflow (1e308 stays finite).
@@ -77,24 +122,45 @@ impl Problems {
         }
     }
 
-    /// A position (`x`, `y`, `z` finite) within `radius` m of the site's origin (0, 0, 0): the
-    /// problem is put on the coordinate farthest out.
-    fn within(&mut self, index: Option<usize>, pos: [f64; 3], radius: f64) {
-        if !pos.iter().all(|v| v.is_finite()) || within_site(pos, radius) {
+    /// A position (`x`, `y`, `z` finite) inside `site`: the problem is put on the coordinate
+    /// farthest out.
+    fn within(&mut self, index: Option<usize>, pos: [f64; 3], site: &Site) {
+        if !pos.iter().all(|v| v.is_finite()) || site.contains(pos) {
             return; // a non-finite value is already named by `finite`
         }
-        let d = distance(pos);
-        let k = (0..3).max_by(|&a, &b| pos[a].abs().total_cmp(&pos[b].abs())).unwrap_or(0);
-        let field = ["x", "y", "z"][k];
         // Short numbers whatever the value (`{}` would print 1e308 with 309 digits).
         let num = |v: f64| if v.abs() < 1e7 { format!("{v}") } else { format!("{v:e}") };
-        let p = format!(
-            "the position ({}, {}, {}) is {d:.3e} m from the site origin (0, 0, 0); positions must be within --site-radius-m ({radius} m)",
-            num(pos[0]),
-            num(pos[1]),
-            num(pos[2])
-        );
-        self.add(index, field, p, "out_of_site");
+        let at = format!("the position ({}, {}, {})", num(pos[0]), num(pos[1]), num(pos[2]));
+        let (off, p) = match site.center {
+            Some(c) if distance(pos) <= MAX_COORD_M => {
+                let off = sub(pos, c);
+                let from = if site.from_origin {
+                    "the site origin (0, 0, 0) (--origin)".to_string()
+                } else {
+                    format!(
+                        "the site centre ({}, {}, {}), the declared fixed nodes' median",
+                        num(c[0]),
+                        num(c[1]),
+                        num(c[2])
+                    )
+                };
+                let p = format!(
+                    "{at} is {:.3e} m from {from}; positions must be within --site-radius-m ({} m) of it",
+                    distance(off),
+                    site.radius
+                );
+                (off, p)
+            }
+            _ => (
+                pos,
+                format!(
+                    "{at} is {:.3e} m from (0, 0, 0); no local frame reaches beyond {MAX_COORD_M:e} m",
+                    distance(pos)
+                ),
+            ),
+        };
+        let k = (0..3).max_by(|&a, &b| off[a].abs().total_cmp(&off[b].abs())).unwrap_or(0);
+        self.add(index, ["x", "y", "z"][k], p, "out_of_site");
     }
 
     fn finish(self) -> Result<(), Rejection> {
@@ -183,8 +249,8 @@ pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), Rejection> {
     p.finish()
 }
 
-/// Validate GPS positions of UAVs (within `radius` m of the site origin).
-pub fn gps(items: &[GpsFix], rule: &TimeRule, radius: f64) -> Result<(), Rejection> {
+/// Validate GPS positions of UAVs (inside `site`).
+pub fn gps(items: &[GpsFix], rule: &TimeRule, site: &Site) -> Result<(), Rejection> {
     let mut p = Problems::default();
     for (i, s) in items.iter().enumerate() {
         let i = Some(i);
@@ -193,14 +259,14 @@ pub fn gps(items: &[GpsFix], rule: &TimeRule, radius: f64) -> Result<(), Rejecti
         p.finite(i, "x", s.x);
         p.finite(i, "y", s.y);
         p.finite(i, "z", s.z);
-        p.within(i, [s.x, s.y, s.z], radius);
+        p.within(i, [s.x, s.y, s.z], site);
     }
     p.finish()
 }
 
 /// Validate positions of a moving node (`moving`: whether the node is declared as moving),
-/// within `radius` m of the site origin.
-pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>, radius: f64) -> Result<(), Rejection> {
+/// inside `site`.
+pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>, site: &Site) -> Result<(), Rejection> {
     let mut p = Problems::default();
     if let Some(first) = items.first() {
         match known {
@@ -220,13 +286,13 @@ pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>, r
         p.finite(i, "x", q.x);
         p.finite(i, "y", q.y);
         p.finite(i, "z", q.z);
-        p.within(i, [q.x, q.y, q.z], radius);
+        p.within(i, [q.x, q.y, q.z], site);
     }
     p.finish()
 }
 
-/// Validate a node declaration (a fixed node within `radius` m of the site origin).
-pub fn node(spec: &NodeSpec, partial_position: bool, radius: f64) -> Result<(), Rejection> {
+/// Validate a node declaration (a fixed node inside `site`).
+pub fn node(spec: &NodeSpec, partial_position: bool, site: &Site) -> Result<(), Rejection> {
     let mut p = Problems::default();
     if partial_position {
         p.add(
@@ -241,7 +307,7 @@ pub fn node(spec: &NodeSpec, partial_position: bool, radius: f64) -> Result<(), 
         p.add(None, sp.field, sp.problem, reason);
     }
     if let Some(pos) = spec.pos {
-        p.within(None, pos, radius);
+        p.within(None, pos, site);
     }
     p.finish()
 }
@@ -279,16 +345,31 @@ mod tests {
 
     #[test]
     fn positions_outside_the_site_are_named_by_index_and_field() {
+        let site = Site::new(1e5, true, std::iter::empty());
         let pos = |t: f64, x: f64, y: f64| NodePosition { t, node: "relay".into(), x, y, z: 10.0 };
         let items = [pos(999.0, 10.0, 20.0), pos(999.0, 1e308, 0.0), pos(999.0, 3.0, -2e5)];
-        let Err(Rejection::Invalid { details, .. }) = positions(&items, &rule(), Some(true), 1e5) else { panic!() };
+        let Err(Rejection::Invalid { details, .. }) = positions(&items, &rule(), Some(true), &site) else { panic!() };
         let got: Vec<_> = details.iter().map(|p| (p.index.unwrap(), p.field.as_str(), p.reason)).collect();
         assert_eq!(got, vec![(1, "x", "out_of_site"), (2, "y", "out_of_site")]);
         assert!(details[0].problem.starts_with("the position (1e308, 0, 10) is 1.000e308 m"), "{}", details[0].problem);
-        assert!(positions(&items[..1], &rule(), Some(true), 1e5).is_ok());
+        assert!(positions(&items[..1], &rule(), Some(true), &site).is_ok());
         let far = NodeSpec { node: "gs".into(), pos: Some([0.0, 0.0, 1e6]), p0_dbm: None, gamma: None };
-        let Err(Rejection::Invalid { details, .. }) = node(&far, false, 1e5) else { panic!() };
+        let Err(Rejection::Invalid { details, .. }) = node(&far, false, &site) else { panic!() };
         assert_eq!((details[0].field.as_str(), details[0].reason), ("z", "out_of_site"));
+    }
+
+    #[test]
+    fn without_an_origin_the_site_is_centred_on_the_fixed_nodes_median() {
+        // A map grid: the nodes are half a million metres from (0, 0, 0).
+        let nodes = [[500_000.0, 5_800_000.0, 100.0], [500_100.0, 5_800_050.0, 110.0], [1e308, 0.0, 0.0]];
+        let site = Site::new(1e5, false, nodes.into_iter());
+        assert_eq!(site.center, Some([500_050.0, 5_800_025.0, 105.0]), "the absurd node is not in the median");
+        assert!(site.contains([520_000.0, 5_790_000.0, 50.0]));
+        assert!(!site.contains([0.0, 0.0, 0.0]), "(0, 0, 0) is far from this site");
+        assert!(!site.contains([500_000.0, 5_950_000.0, 100.0]));
+        // No fixed node yet: only the absolute bound.
+        let open = Site::new(1e5, false, std::iter::empty());
+        assert!(open.contains([500_000.0, 5_800_000.0, 100.0]) && !open.contains([2e7, 0.0, 0.0]));
     }
 
     #[test]

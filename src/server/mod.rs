@@ -83,7 +83,7 @@ pub struct ServerConfig {
     /// Reject data older than this (s).
     pub max_age_s: f64,
     /// Reject positions (node declarations, moving-node positions, GPS) farther than this (m)
-    /// from the origin (0, 0, 0) of the local frame.
+    /// from the site's centre: (0, 0, 0) with an `origin`, else the fixed nodes' median.
     pub site_radius_m: f64,
     pub request_timeout_s: f64,
     /// A client must send a whole request head within this (s), from the connection's opening or
@@ -283,12 +283,17 @@ pub async fn run(
     // A node stored outside the site (before `--site-radius-m` existed, or with a larger one)
     // would poison every fix that uses it: the engine gets it without a position (its reports
     // are not used) until it is declared again.
+    let site = crate::ingest::validate::Site::new(
+        config.site_radius_m,
+        config.origin.is_some(),
+        records.iter().filter_map(|r| r.spec().pos),
+    );
     let specs: Vec<NodeSpec> = records
         .iter()
         .map(NodeRecord::spec)
         .map(|mut s| {
-            if s.pos.is_some_and(|p| !crate::ingest::validate::within_site(p, config.site_radius_m)) {
-                tracing::warn!(node = %s.node, "stored node position outside --site-radius-m; its reports are not used until it is declared again");
+            if s.pos.is_some_and(|p| !site.contains(p)) {
+                tracing::warn!(node = %s.node, "stored node position outside the site (--site-radius-m); its reports are not used until it is declared again");
                 s.pos = None;
             }
             s
@@ -302,11 +307,14 @@ pub async fn run(
     for f in store.latest_fixes().await? {
         live.publish(&f);
     }
+    // The nodes' median moves when nodes are declared again: past start-up the engine's own
+    // guard keeps to what cannot move (the origin's site, or the absolute bound).
+    let engine_site = if site.from_origin { site } else { crate::ingest::validate::Site { center: None, ..site } };
     let pcfg = PipelineConfig {
         engine: config.engine.clone(),
         shards: config.shards.max(1),
         schedule: config.schedule,
-        site_radius_m: config.site_radius_m,
+        site: engine_site,
     };
     let pipeline =
         Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
@@ -326,7 +334,7 @@ pub async fn run(
     let auth = config.auth.clone();
     let ingest =
         Ingest::new(writer_handle.clone(), registry.clone(), metrics.clone(), config.future_margin_s, config.max_age_s)
-            .with_site_radius(config.site_radius_m);
+            .with_site(config.site_radius_m, config.origin.is_some());
     let state = AppState {
         config: Arc::new(config),
         store: store.clone(),

@@ -79,9 +79,9 @@ pub struct PipelineConfig {
     pub engine: EngineConfig,
     pub shards: usize,
     pub schedule: ScheduleConfig,
-    /// Node and GPS positions farther than this from the site origin never reach the engine
-    /// (ingest refuses them; this guards rows stored before the rule, replayed on resume).
-    pub site_radius_m: f64,
+    /// Node and GPS positions outside this site never reach the engine (ingest refuses them;
+    /// this guards rows stored before the rule, replayed on resume).
+    pub site: crate::ingest::validate::Site,
 }
 
 /// Counters shared by the shards (read by `/healthz`).
@@ -136,7 +136,7 @@ pub struct Pipeline {
     txs: Vec<mpsc::Sender<ShardMsg>>,
     threads: Vec<std::thread::JoinHandle<()>>,
     pub stats: Arc<PipelineStats>,
-    site_radius_m: f64,
+    site: crate::ingest::validate::Site,
 }
 
 /// Stable shard of a UAV name (SipHash with fixed keys).
@@ -194,7 +194,7 @@ impl Pipeline {
             txs.push(tx);
             threads.push(handle);
         }
-        Ok(Self { txs, threads, stats, site_radius_m: cfg.site_radius_m })
+        Ok(Self { txs, threads, stats, site: cfg.site })
     }
 
     /// Declare or replace a node in every shard.
@@ -215,7 +215,7 @@ impl Pipeline {
             None => marks.push((node.to_owned(), t)),
         };
         let mut outside = 0usize;
-        let inside = |p: [f64; 3]| crate::ingest::validate::within_site(p, self.site_radius_m);
+        let inside = |p: [f64; 3]| self.site.contains(p);
         for it in items {
             match &it {
                 Item::Rssi(r) => mark(&r.node, r.t),
@@ -248,7 +248,7 @@ impl Pipeline {
             }
         }
         if outside > 0 {
-            tracing::warn!(outside, radius_m = self.site_radius_m, "positions outside the site radius not applied");
+            tracing::warn!(outside, radius_m = self.site.radius, "positions outside the site not applied");
         }
         let marks = Arc::new(marks);
         for (tx, v) in self.txs.iter().zip(per) {
