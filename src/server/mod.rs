@@ -8,6 +8,9 @@
 //!
 //! [`run`] serves on a given listener until a shutdown future completes (tests bind
 //! `127.0.0.1:0`); [`serve`] binds the configured address and stops on Ctrl-C or SIGTERM.
+//! Connections are served by `http.rs` (header-read and idle timeouts, a connection cap);
+//! every WebSocket send is bounded by `ws.rs` (write timeout, shutdown grace), so shutdown
+//! completes in under 5 s whatever the clients do.
 //! Shutdown order: stop accepting and close WebSockets (1001), finish in-flight requests, commit
 //! everything queued, flush the engine's window and store the last fixes, checkpoint the WAL.
 

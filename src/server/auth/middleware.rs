@@ -67,9 +67,16 @@ async fn require(auth: Auth, needed: Role, mut req: Request, next: Next) -> Resp
 #[derive(Debug, PartialEq)]
 pub(super) enum Rejection {
     Missing,
+    /// A token in the query string or the subprotocol of a request that is no WebSocket upgrade.
+    NotAnUpgrade,
     Invalid,
-    Forbidden { have: Role, needed: Role },
-    Limited { retry_after_s: u64 },
+    Forbidden {
+        have: Role,
+        needed: Role,
+    },
+    Limited {
+        retry_after_s: u64,
+    },
 }
 
 /// Where the token came from.
@@ -197,7 +204,12 @@ fn find_token(headers: &HeaderMap, uri: &Uri, websocket: bool) -> Result<(String
         return Ok((token.trim().to_string(), Carrier::Header));
     }
     if !websocket {
-        return Err(Rejection::Missing);
+        let in_url = query_pairs(uri).any(|(k, _)| k == b"token");
+        let in_proto = headers
+            .get_all(header::SEC_WEBSOCKET_PROTOCOL)
+            .iter()
+            .any(|v| v.to_str().is_ok_and(|l| l.split(',').any(|p| p.trim().starts_with("bearer."))));
+        return Err(if in_url || in_proto { Rejection::NotAnUpgrade } else { Rejection::Missing });
     }
     let mut in_query = query_pairs(uri).filter(|(k, _)| k == b"token").map(|(_, v)| v);
     if let Some(token) = in_query.next() {
@@ -278,6 +290,13 @@ impl IntoResponse for Rejection {
                 StatusCode::UNAUTHORIZED,
                 "a token is required: send `Authorization: Bearer <token>` (or, for WebSockets, the query \
                  parameter `token` or the subprotocol `bearer.<token>`)"
+                    .to_string(),
+                Some(r#"Bearer realm="swarmloc""#),
+            ),
+            Rejection::NotAnUpgrade => (
+                StatusCode::UNAUTHORIZED,
+                "a token in the query string or the subprotocol is accepted on WebSocket upgrades only; \
+                 send `Authorization: Bearer <token>`"
                     .to_string(),
                 Some(r#"Bearer realm="swarmloc""#),
             ),

@@ -198,6 +198,7 @@ async fn query_and_subprotocol_tokens_are_refused_on_plain_http_requests() {
     let a = call(&app, Request::get(format!("/read?token={READ}")).body(Body::empty()).unwrap()).await;
     assert_eq!(a.status, StatusCode::UNAUTHORIZED, "a query token on a plain request");
     assert_error_body(&a);
+    assert!(a.json()["error"].as_str().unwrap().contains("WebSocket upgrades only"), "{}", a.body);
     let req =
         Request::get("/read").header(header::SEC_WEBSOCKET_PROTOCOL, format!("bearer.{READ}")).body(Body::empty());
     assert_eq!(
