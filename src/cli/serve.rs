@@ -67,9 +67,43 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_MAX_AGE_S", default_value_t = 3600.0)]
     pub max_age_s: f64,
 
+    /// Refuse positions (node declarations, moving-node positions, GPS) farther than this (m)
+    /// from the site's centre (422 naming the field): (0, 0, 0) with --origin, otherwise the
+    /// declared fixed nodes' median.
+    #[arg(long, env = "SWARMLOC_SITE_RADIUS_M", default_value_t = crate::ingest::validate::DEFAULT_SITE_RADIUS_M)]
+    pub site_radius_m: f64,
+
     /// Time limit of one HTTP request (s); 408 beyond.
     #[arg(long, env = "SWARMLOC_REQUEST_TIMEOUT_S", default_value_t = 30.0)]
     pub request_timeout_s: f64,
+
+    /// A client must send a whole request head within this (s), counted from the connection's
+    /// opening or the end of the previous answer; slower ones are disconnected.
+    #[arg(long, env = "SWARMLOC_HEADER_READ_TIMEOUT_S", default_value_t = 10.0)]
+    pub header_read_timeout_s: f64,
+
+    /// Close a keep-alive connection idle (no request, no byte) for this long (s).
+    #[arg(long, env = "SWARMLOC_IDLE_TIMEOUT_S", default_value_t = 60.0)]
+    pub idle_timeout_s: f64,
+
+    /// HTTP connections open at once; one more is answered 503 (Retry-After: 1) and closed.
+    #[arg(long, env = "SWARMLOC_MAX_CONNECTIONS", default_value_t = 512)]
+    pub max_connections: usize,
+
+    /// Time a WebSocket client (live or ingest) has to take one frame before it is dropped with
+    /// close 1008 (s).
+    #[arg(long, env = "SWARMLOC_WS_WRITE_TIMEOUT_S", default_value_t = 10.0)]
+    pub ws_write_timeout_s: f64,
+
+    /// `/healthz` answers 503 when a commit has been in progress for longer than this (s): the
+    /// disk is stalled.
+    #[arg(long, env = "SWARMLOC_COMMIT_OVERDUE_S", default_value_t = 10.0)]
+    pub commit_overdue_s: f64,
+
+    /// Cap on the database size in bytes (0 = none): writes beyond it are refused with 503 and
+    /// `Retry-After`, as on a full disk.
+    #[arg(long, env = "SWARMLOC_MAX_DB_BYTES", default_value_t = 0)]
+    pub max_db_bytes: u64,
 
     /// Live fixes buffered per WebSocket client before it is told it lagged and resynchronised.
     #[arg(long, env = "SWARMLOC_LIVE_BUFFER", default_value_t = 1024)]
@@ -267,7 +301,14 @@ impl ServeArgs {
             max_ws_message_bytes: self.max_ws_message_bytes,
             future_margin_s: self.future_margin_s,
             max_age_s: self.max_age_s,
+            site_radius_m: self.site_radius_m,
             request_timeout_s: self.request_timeout_s,
+            ws_write_timeout_s: self.ws_write_timeout_s,
+            header_read_timeout_s: self.header_read_timeout_s,
+            idle_timeout_s: self.idle_timeout_s,
+            max_connections: self.max_connections,
+            commit_overdue_s: self.commit_overdue_s,
+            max_db_bytes: self.max_db_bytes,
             live_buffer: self.live_buffer,
             mqtt: match &self.mqtt {
                 Some(url) => Some(

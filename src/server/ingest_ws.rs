@@ -5,11 +5,15 @@
 //!
 //! Frames are pipelined: up to [`IN_FLIGHT`] frames of one connection wait for their commit at
 //! once (all in the same group commits), acks go out in frame order. A frame over the size limit
-//! closes the connection with code 1009 (message too big); a binary frame gets an error ack.
+//! closes the connection with code 1009 (message too big), a text frame that is not UTF-8 with 1007;
+//! a binary frame gets an error ack. A
+//! client that does not read its acks is dropped after `--ws-write-timeout-s` with close 1008.
 
 use axum::Extension;
 use axum::extract::State;
-use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use std::time::Duration;
+
+use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
 use futures_util::future::{BoxFuture, FutureExt};
 use futures_util::stream::FuturesOrdered;
@@ -19,7 +23,9 @@ use serde_json::{Value, json};
 
 use super::AppState;
 use super::auth::BearerSubprotocol;
-use super::error::{parse_json, status_of};
+use super::error::status_of;
+use super::ws::{self, Sent};
+use crate::ingest::rejection::{objects_opt, parse_json_object};
 use crate::ingest::{PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, RssiReport};
 
@@ -30,10 +36,14 @@ pub const IN_FLIGHT: usize = 64;
 struct Frame {
     #[serde(default)]
     seq: Value,
+    #[serde(default, deserialize_with = "objects_opt")]
     reports: Option<Vec<RssiReport>>,
+    #[serde(default, deserialize_with = "objects_opt")]
     imu: Option<Vec<ImuSample>>,
+    #[serde(default, deserialize_with = "objects_opt")]
     gps: Option<Vec<GpsFix>>,
     node: Option<String>,
+    #[serde(default, deserialize_with = "objects_opt")]
     positions: Option<Vec<PositionIn>>,
     until: Option<f64>,
     quiet: Option<Vec<String>>,
@@ -49,6 +59,7 @@ struct SeqOnly {
 pub async fn handler(
     State(state): State<AppState>,
     proto: Option<Extension<BearerSubprotocol>>,
+    slot: Option<Extension<super::http::ConnSlot>>,
     mut ws: WebSocketUpgrade,
 ) -> Response {
     if let Some(Extension(p)) = proto {
@@ -56,21 +67,28 @@ pub async fn handler(
     }
     let max = state.config.max_ws_message_bytes;
     let tracker = state.tracker.clone();
-    ws.max_message_size(max)
-        .max_frame_size(max)
-        .on_upgrade(move |socket| tracker.track_future(ingest_loop(state, socket)))
+    ws.max_message_size(max).max_frame_size(max).on_upgrade(move |socket| {
+        tracker.track_future(async move {
+            // The connection keeps its place under --max-connections while the socket is open.
+            let _slot = slot;
+            ingest_loop(state, socket).await
+        })
+    })
 }
 
 fn error_ack(seq: Value, e: &Rejection) -> String {
     let mut body = e.body();
     if let Value::Object(m) = &mut body {
         m.insert("status".into(), json!(status_of(e).as_u16()));
+        if let Some(s) = e.retry_after_s() {
+            m.insert("retry_after_s".into(), json!(s));
+        }
     }
     json!({"ack": seq, "error": body}).to_string()
 }
 
 async fn handle_frame(state: AppState, text: String) -> String {
-    let frame: Frame = match parse_json(text.as_bytes()) {
+    let frame: Frame = match parse_json_object(text.as_bytes()) {
         Ok(f) => f,
         Err(e) => {
             state.ingest.count_rejection(&e, 1);
@@ -118,17 +136,21 @@ async fn ingest_loop(state: AppState, socket: WebSocket) {
     let (mut sink, mut stream) = socket.split();
     let mut pending: FuturesOrdered<BoxFuture<'static, String>> = FuturesOrdered::new();
     let cancel = state.cancel.clone();
-    let mut closing: Option<CloseFrame> = None;
+    let wt = Duration::from_secs_f64(state.config.ws_write_timeout_s);
+    let mut closing: Option<(u16, &'static str)> = None;
+    // Every ack send is bounded (`ws.rs`): a client that does not read its acks is dropped.
     loop {
         tokio::select! {
             biased;
             Some(ack) = pending.next(), if !pending.is_empty() => {
-                if sink.send(Message::Text(ack.into())).await.is_err() {
-                    return;
+                match ws::send(&mut sink, Message::Text(ack.into()), wt, &cancel).await {
+                    Sent::Ok => {}
+                    Sent::Closed => return,
+                    Sent::Stalled => return ws::drop_stalled(&mut sink, &state.metrics, "ingest").await,
                 }
             }
             _ = cancel.cancelled(), if closing.is_none() => {
-                closing = Some(CloseFrame { code: 1001, reason: "server shutting down".into() });
+                closing = Some((1001, "server shutting down"));
                 break;
             }
             msg = stream.next(), if pending.len() < IN_FLIGHT => match msg {
@@ -144,22 +166,40 @@ async fn ingest_loop(state: AppState, socket: WebSocket) {
                 Some(Ok(_)) => {}
                 Some(Err(e)) => {
                     tracing::debug!(error = %e, "ingest websocket read error");
-                    let text = e.to_string();
-                    closing = Some(if text.contains("too long") || text.contains("too big") {
-                        CloseFrame { code: 1009, reason: "frame or message larger than the server's limit".into() }
-                    } else {
-                        CloseFrame { code: 1002, reason: "unreadable frame".into() }
-                    });
+                    closing = Some(ws::close_for_read_error(&e));
                     break;
                 }
             },
         }
     }
-    // Answer every frame already received (their batches are being committed) before closing.
-    while let Some(ack) = pending.next().await {
-        if sink.send(Message::Text(ack.into())).await.is_err() {
-            return;
+    // Answer every frame already received (their batches are being committed) before closing;
+    // once shutdown has begun, for at most `SHUTDOWN_GRACE`.
+    let drain = async {
+        while let Some(ack) = pending.next().await {
+            match ws::send(&mut sink, Message::Text(ack.into()), wt, &cancel).await {
+                Sent::Ok => {}
+                Sent::Closed => return Sent::Closed,
+                Sent::Stalled => return Sent::Stalled,
+            }
         }
+        Sent::Ok
+    };
+    let grace_over = async {
+        cancel.cancelled().await;
+        tokio::time::sleep(ws::SHUTDOWN_GRACE).await;
+    };
+    let drained = tokio::select! {
+        d = drain => d,
+        _ = grace_over => Sent::Stalled,
+    };
+    match drained {
+        Sent::Ok => match closing {
+            Some((code, reason)) => ws::close(&mut sink, code, reason).await,
+            None => {
+                let _ = tokio::time::timeout(ws::CLOSE_TIMEOUT, sink.send(Message::Close(None))).await;
+            }
+        },
+        Sent::Closed => {}
+        Sent::Stalled => ws::drop_stalled(&mut sink, &state.metrics, "ingest").await,
     }
-    let _ = sink.send(Message::Close(closing)).await;
 }

@@ -8,12 +8,16 @@
 //!
 //! [`run`] serves on a given listener until a shutdown future completes (tests bind
 //! `127.0.0.1:0`); [`serve`] binds the configured address and stops on Ctrl-C or SIGTERM.
+//! Connections are served by `http.rs` (header-read and idle timeouts, a connection cap);
+//! every WebSocket send is bounded by `ws.rs` (write timeout, shutdown grace), so shutdown
+//! completes in under 5 s whatever the clients do.
 //! Shutdown order: stop accepting and close WebSockets (1001), finish in-flight requests, commit
 //! everything queued, flush the engine's window and store the last fixes, checkpoint the WAL.
 
 pub mod auth;
 pub mod error;
 pub mod geo;
+pub mod http;
 pub mod ingest;
 pub mod ingest_ws;
 pub mod live;
@@ -23,6 +27,7 @@ pub mod pipeline;
 pub mod read;
 mod tasks;
 pub mod web;
+pub mod ws;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -80,7 +85,25 @@ pub struct ServerConfig {
     pub future_margin_s: f64,
     /// Reject data older than this (s).
     pub max_age_s: f64,
+    /// Reject positions (node declarations, moving-node positions, GPS) farther than this (m)
+    /// from the site's centre: (0, 0, 0) with an `origin`, else the fixed nodes' median.
+    pub site_radius_m: f64,
     pub request_timeout_s: f64,
+    /// A client must send a whole request head within this (s), from the connection's opening or
+    /// the end of the previous answer (`http.rs`).
+    pub header_read_timeout_s: f64,
+    /// A keep-alive connection idle this long (s) is closed.
+    pub idle_timeout_s: f64,
+    /// HTTP connections open at once; one more is answered 503 and closed.
+    pub max_connections: usize,
+    /// Time a WebSocket client has to take one frame (a live fix, an ack) before it is dropped
+    /// with close 1008 (`ws.rs`).
+    pub ws_write_timeout_s: f64,
+    /// `/healthz` is 503 when a commit has been in progress longer than this (s).
+    pub commit_overdue_s: f64,
+    /// Cap on the database size (bytes; 0 = none): writes beyond it are refused like on a full
+    /// disk (503 with `Retry-After`).
+    pub max_db_bytes: u64,
     /// Live fixes buffered per client before it is told it lagged.
     pub live_buffer: usize,
     /// MQTT ingestion (`--mqtt`), off when `None`.
@@ -105,7 +128,14 @@ impl Default for ServerConfig {
             max_ws_message_bytes: 4 << 20,
             future_margin_s: 5.0,
             max_age_s: 3600.0,
+            site_radius_m: crate::ingest::validate::DEFAULT_SITE_RADIUS_M,
             request_timeout_s: 30.0,
+            ws_write_timeout_s: 10.0,
+            header_read_timeout_s: 10.0,
+            idle_timeout_s: 60.0,
+            max_connections: 512,
+            commit_overdue_s: 10.0,
+            max_db_bytes: 0,
             live_buffer: 1024,
             mqtt: None,
         }
@@ -193,7 +223,9 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
     if let Err(e) = c.schedule.validate() {
         bail!("--{e}");
     }
-    for (name, v) in [("--future-margin-s", c.future_margin_s), ("--max-age-s", c.max_age_s)] {
+    for (name, v) in
+        [("--future-margin-s", c.future_margin_s), ("--max-age-s", c.max_age_s), ("--site-radius-m", c.site_radius_m)]
+    {
         if !pos(v) {
             bail!("{name} must be a positive number (got {v})");
         }
@@ -206,13 +238,31 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
     if !pos(c.request_timeout_s) {
         bail!("--request-timeout-s must be positive (got {})", c.request_timeout_s);
     }
+    if !pos(c.commit_overdue_s) {
+        bail!("--commit-overdue-s must be positive (got {})", c.commit_overdue_s);
+    }
+    for (name, v) in [("--header-read-timeout-s", c.header_read_timeout_s), ("--idle-timeout-s", c.idle_timeout_s)] {
+        if !pos(v) {
+            bail!("{name} must be a positive number (got {v})");
+        }
+    }
+    if c.max_connections == 0 {
+        bail!("--max-connections must be at least 1");
+    }
+    if !pos(c.ws_write_timeout_s) {
+        bail!("--ws-write-timeout-s must be positive (got {})", c.ws_write_timeout_s);
+    }
     if c.max_body_bytes == 0 || c.max_ws_message_bytes == 0 {
         bail!("--max-body-bytes and --max-ws-message-bytes must be positive");
     }
     Ok(())
 }
 
-/// Serve on `listener` until `shutdown` completes, then shut down gracefully.
+/// Time in-flight HTTP requests get to finish once shutdown has begun.
+pub const HTTP_DRAIN: Duration = Duration::from_secs(3);
+
+/// Serve on `listener` until `shutdown` completes, then shut down gracefully (in under 5 s
+/// whatever the clients do: `HTTP_DRAIN` for requests, `ws::SHUTDOWN_GRACE` for WebSockets).
 pub async fn run(
     config: ServerConfig,
     listener: tokio::net::TcpListener,
@@ -223,7 +273,9 @@ pub async fn run(
     check_config(&config)?;
     let store = Store::open(&config.db, config.sync)
         .await
-        .with_context(|| format!("opening database {}", config.db.display()))?;
+        .with_context(|| format!("opening database {}", config.db.display()))?
+        .with_max_bytes(config.max_db_bytes)
+        .await?;
     let metrics = Metrics::default();
     let (committed_tx, committed_rx) = mpsc::channel(64);
     let (writer, writer_handle, sink) = Writer::connect(&store, 4096, committed_tx).await?;
@@ -231,7 +283,25 @@ pub async fn run(
     let writer_task = tokio::spawn(writer.run(writer_stop.clone()));
 
     let records = store.nodes().await?;
-    let specs: Vec<NodeSpec> = records.iter().map(NodeRecord::spec).collect();
+    // A node stored outside the site (before `--site-radius-m` existed, or with a larger one)
+    // would poison every fix that uses it: the engine gets it without a position (its reports
+    // are not used) until it is declared again.
+    let site = crate::ingest::validate::Site::new(
+        config.site_radius_m,
+        config.origin.is_some(),
+        records.iter().filter_map(|r| r.spec().pos),
+    );
+    let specs: Vec<NodeSpec> = records
+        .iter()
+        .map(NodeRecord::spec)
+        .map(|mut s| {
+            if s.pos.is_some_and(|p| !site.contains(p)) {
+                tracing::warn!(node = %s.node, "stored node position outside the site (--site-radius-m); its reports are not used until it is declared again");
+                s.pos = None;
+            }
+            s
+        })
+        .collect();
     let registry = Registry::new(records);
     for (node, t, pos) in store.latest_node_positions().await? {
         registry.moved(&node, t, pos);
@@ -240,8 +310,15 @@ pub async fn run(
     for f in store.latest_fixes().await? {
         live.publish(&f);
     }
-    let pcfg =
-        PipelineConfig { engine: config.engine.clone(), shards: config.shards.max(1), schedule: config.schedule };
+    // The nodes' median moves when nodes are declared again: past start-up the engine's own
+    // guard keeps to what cannot move (the origin's site, or the absolute bound).
+    let engine_site = if site.from_origin { site } else { crate::ingest::validate::Site { center: None, ..site } };
+    let pcfg = PipelineConfig {
+        engine: config.engine.clone(),
+        shards: config.shards.max(1),
+        schedule: config.schedule,
+        site: engine_site,
+    };
     let pipeline =
         Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
     let engine_stats = pipeline.stats.clone();
@@ -259,7 +336,8 @@ pub async fn run(
     ));
     let auth = config.auth.clone();
     let ingest =
-        Ingest::new(writer_handle.clone(), registry.clone(), metrics.clone(), config.future_margin_s, config.max_age_s);
+        Ingest::new(writer_handle.clone(), registry.clone(), metrics.clone(), config.future_margin_s, config.max_age_s)
+            .with_site(config.site_radius_m, config.origin.is_some());
     let state = AppState {
         config: Arc::new(config),
         store: store.clone(),
@@ -280,12 +358,17 @@ pub async fn run(
         .map(|m| tokio::spawn(mqtt::run(m, state.ingest.clone(), state.live.clone(), cancel.clone())));
     tracing::info!(%addr, db = %state.config.db.display(), "swarmloc server listening");
     let c = cancel.clone();
-    let served = axum::serve(listener, app(state.clone()).into_make_service_with_connect_info::<SocketAddr>())
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            c.cancel();
-        })
-        .await;
+    tokio::spawn(async move {
+        shutdown.await;
+        c.cancel();
+    });
+    let limits = http::HttpLimits {
+        header_read_timeout: Duration::from_secs_f64(state.config.header_read_timeout_s),
+        idle_timeout: Duration::from_secs_f64(state.config.idle_timeout_s),
+        max_connections: state.config.max_connections,
+    };
+    // Returns once `cancel` is cancelled and the connections have drained (at most `HTTP_DRAIN`).
+    http::serve(listener, app(state.clone()), limits, state.metrics.clone(), cancel.clone(), HTTP_DRAIN).await;
     cancel.cancel();
     tracker.close();
     tracker.wait().await;
@@ -299,7 +382,7 @@ pub async fn run(
     let _ = dispatcher.await;
     store.close().await;
     tracing::info!("swarmloc server stopped");
-    served.context("serving HTTP")
+    Ok(())
 }
 
 /// Bind `config.bind` and [`run`] until Ctrl-C or SIGTERM.

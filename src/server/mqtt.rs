@@ -88,7 +88,7 @@ struct EspReport {
 
 /// The submission a message on `topic` carries.
 fn submission(topic: &str, payload: &[u8]) -> Result<Submission, Rejection> {
-    use crate::ingest::rejection::parse_json;
+    use crate::ingest::rejection::parse_json_object as parse_json;
     match topic {
         "swarmloc/v1/reports" => parse_json::<ReportsBody>(payload)?.submission(),
         "swarmloc/v1/imu" => parse_json::<ImuBody>(payload)?.submission(),
@@ -177,7 +177,7 @@ async fn handle(client: &AsyncClient, ingest: &Ingest, p: Publish) {
     };
     match result {
         Ok(()) => metrics.mqtt_message("accepted"),
-        Err(Rejection::Unavailable | Rejection::Internal(_)) => {
+        Err(Rejection::Unavailable | Rejection::StorageFull | Rejection::StorageGone(_) | Rejection::Internal(_)) => {
             metrics.mqtt_message("retried");
             return;
         }

@@ -12,7 +12,8 @@
 //! must never block on the writer while the writer blocks on the engine.
 
 use std::collections::HashMap;
-use std::time::Instant;
+use std::sync::{Arc, Mutex, PoisonError};
+use std::time::{Duration, Instant};
 
 use sqlx::Connection;
 use sqlx::sqlite::SqliteConnection;
@@ -76,6 +77,78 @@ enum Job {
 #[derive(Debug, Clone)]
 pub struct WriterHandle {
     jobs: mpsc::Sender<Job>,
+    health: Arc<WriterHealth>,
+}
+
+/// What `/healthz` needs to know of the writer: whether its last commit failed (and why), and
+/// since when it has been busy with the write in progress.
+#[derive(Debug, Default)]
+pub struct WriterHealth(Mutex<HealthState>);
+
+#[derive(Debug, Default)]
+struct HealthState {
+    busy_since: Option<Instant>,
+    /// The last write failed: its error, and whether it was a full disk (`SQLITE_FULL`).
+    failed: Option<(String, bool)>,
+}
+
+/// Why the writer is not healthy.
+#[derive(Debug, Clone, PartialEq)]
+pub enum WriterProblem {
+    /// The last commit failed with this error.
+    CommitFailed(String),
+    /// The last commit failed because the disk (or `--max-db-bytes`) is full.
+    Full,
+    /// A write has been in progress for this long (s), longer than allowed.
+    Overdue(f64),
+}
+
+impl std::fmt::Display for WriterProblem {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            WriterProblem::CommitFailed(e) => write!(f, "the last commit failed: {e}"),
+            WriterProblem::Full => f.write_str("the last commit failed: the database or its disk is full"),
+            WriterProblem::Overdue(s) => {
+                write!(f, "a commit has been in progress for {s:.1} s (the disk, or the engine behind it, is stalled)")
+            }
+        }
+    }
+}
+
+impl WriterHealth {
+    fn lock(&self) -> std::sync::MutexGuard<'_, HealthState> {
+        self.0.lock().unwrap_or_else(PoisonError::into_inner)
+    }
+
+    /// The writer took work (a group of jobs, or fixes): busy until [`WriterHealth::finish`].
+    fn start(&self) {
+        self.lock().busy_since.get_or_insert_with(Instant::now);
+    }
+
+    /// The work taken is done (written and forwarded to the engine).
+    fn finish(&self) {
+        self.lock().busy_since = None;
+    }
+
+    /// The outcome of one write: `Ok` clears a previous failure.
+    fn record(&self, r: Result<(), &StorageError>) {
+        self.lock().failed = r.err().map(|e| (e.to_string(), e.is_full()));
+    }
+
+    /// The writer's problem, if any; a write in progress for more than `overdue` is one.
+    pub fn problem(&self, overdue: Duration) -> Option<WriterProblem> {
+        let g = self.lock();
+        if let Some(since) = g.busy_since
+            && since.elapsed() > overdue
+        {
+            return Some(WriterProblem::Overdue(since.elapsed().as_secs_f64()));
+        }
+        match &g.failed {
+            Some((_, true)) => Some(WriterProblem::Full),
+            Some((e, false)) => Some(WriterProblem::CommitFailed(e.clone())),
+            None => None,
+        }
+    }
 }
 
 impl std::fmt::Debug for Job {
@@ -115,6 +188,11 @@ impl WriterHandle {
     pub fn queued(&self) -> usize {
         self.jobs.max_capacity() - self.jobs.capacity()
     }
+
+    /// The writer's health (last commit, write in progress).
+    pub fn health(&self) -> &WriterHealth {
+        &self.health
+    }
 }
 
 /// Where the engine sends fixes to be stored (usable from any thread; never blocks).
@@ -138,6 +216,9 @@ pub struct Writer {
     committed: mpsc::Sender<Committed>,
     uav_ids: HashMap<String, i64>,
     node_ids: HashMap<String, i64>,
+    health: Arc<WriterHealth>,
+    /// To check before each commit that the database file is still there.
+    store: Store,
 }
 
 impl Writer {
@@ -150,6 +231,10 @@ impl Writer {
     ) -> Result<(Self, WriterHandle, FixSink), StorageError> {
         use sqlx::ConnectOptions;
         let mut conn = store.options.connect().await?;
+        if let Some(pages) = store.max_pages {
+            // The cap of `--max-db-bytes`: beyond it SQLite refuses writes with SQLITE_FULL.
+            sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA max_page_count = {pages}"))).execute(&mut conn).await?;
+        }
         let uav_ids = sqlx::query_as::<_, (String, i64)>("SELECT name, id FROM uavs")
             .fetch_all(&mut conn)
             .await?
@@ -162,8 +247,9 @@ impl Writer {
             .collect();
         let (jobs_tx, jobs) = mpsc::channel(queue.max(1));
         let (fix_tx, fixes) = mpsc::unbounded_channel();
-        let w = Self { conn, jobs, fixes, committed, uav_ids, node_ids };
-        Ok((w, WriterHandle { jobs: jobs_tx }, FixSink(fix_tx)))
+        let health = Arc::new(WriterHealth::default());
+        let w = Self { conn, jobs, fixes, committed, uav_ids, node_ids, health: health.clone(), store: store.clone() };
+        Ok((w, WriterHandle { jobs: jobs_tx, health }, FixSink(fix_tx)))
     }
 
     /// Run until `stop`; then commit every job already queued, refuse new ones, and keep
@@ -212,13 +298,23 @@ impl Writer {
         }
     }
 
+    /// Write `jobs`, acknowledge them, forward them to the engine; the writer counts as busy
+    /// (`/healthz`'s overdue commit) from the start until they are forwarded.
     async fn process(&mut self, jobs: Vec<Job>) {
+        self.health.start();
+        self.process_inner(jobs).await;
+        self.health.finish();
+    }
+
+    async fn process_inner(&mut self, jobs: Vec<Job>) {
         let mut writes = Vec::with_capacity(jobs.len());
         for j in jobs {
             match j {
                 Job::Write(b, ack) => writes.push((b, ack)),
                 Job::Retain(cutoff, ack) => {
-                    let _ = ack.send(self.retain(cutoff).await);
+                    let r = self.retain(cutoff).await;
+                    self.health.record(r.as_ref().map(|_| ()));
+                    let _ = ack.send(r);
                 }
             }
         }
@@ -228,7 +324,13 @@ impl Writer {
         let start = Instant::now();
         let batches: Vec<&Batch> = writes.iter().map(|(b, _)| b).collect();
         let nothing_to_write = batches.iter().all(|b| matches!(b, Batch::Until { .. }));
-        let written = if nothing_to_write { Ok(()) } else { self.write_group(&batches).await };
+        let written = if nothing_to_write {
+            Ok(())
+        } else {
+            let w = self.write_group(&batches).await;
+            self.health.record(w.as_ref().map(|_| ()));
+            w
+        };
         match written {
             Ok(()) => {
                 let seconds = start.elapsed().as_secs_f64();
@@ -245,7 +347,9 @@ impl Writer {
                 tracing::warn!(error = %e, "group commit failed; retrying batch by batch");
                 for (b, ack) in writes {
                     let start = Instant::now();
-                    match self.write_group(&[&b]).await {
+                    let w = self.write_group(&[&b]).await;
+                    self.health.record(w.as_ref().map(|_| ()));
+                    match w {
                         Ok(()) => {
                             let _ = ack.send(Ok(()));
                             let c = Committed { rows: b.rows() as u64, batches: vec![b], seconds: elapsed(start) };
@@ -262,6 +366,11 @@ impl Writer {
     }
 
     async fn write_group(&mut self, batches: &[&Batch]) -> Result<(), StorageError> {
+        // SQLite would commit into a deleted file (its descriptor stays open) and acknowledge
+        // data that is lost at the next start: refuse instead (one `stat` per group commit).
+        if let Some(problem) = self.store.file_problem() {
+            return Err(StorageError::FileGone(problem));
+        }
         let mut tx = self.conn.begin().await?;
         let mut new_uavs: HashMap<String, i64> = HashMap::new();
         let mut new_nodes: HashMap<String, i64> = HashMap::new();
@@ -340,6 +449,7 @@ impl Writer {
         while let Ok(more) = self.fixes.try_recv() {
             fixes.extend(more);
         }
+        self.health.start();
         let r: Result<(), StorageError> = async {
             let mut tx = self.conn.begin().await?;
             let mut new_uavs = HashMap::new();
@@ -361,6 +471,8 @@ impl Writer {
             Ok(())
         }
         .await;
+        self.health.record(r.as_ref().map(|_| ()));
+        self.health.finish();
         if let Err(e) = r {
             tracing::error!(error = %e, fixes = fixes.len(), "storing fixes failed");
         }
