@@ -5,6 +5,7 @@
 //! | --- | --- | --- |
 //! | `swarmloc_reports_accepted_total` | counter | [`Metrics::reports_accepted`] |
 //! | `swarmloc_reports_rejected_total{reason}` | counter | [`Metrics::reports_rejected`] |
+//! | `swarmloc_no_fix_total{reason}` | counter | [`Metrics::no_fix`] |
 //! | `swarmloc_batch_commit_seconds`, `swarmloc_batch_items` | histogram | [`Metrics::batch_committed`] |
 //! | `swarmloc_engine_queue_depth` | gauge (set) | [`Metrics::engine_queue_depth`] |
 //! | `swarmloc_fixes_emitted_total` | counter | [`Metrics::fixes_emitted`] |
@@ -42,6 +43,7 @@ pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
 struct Inner {
     accepted: AtomicU64,
     rejected: LabelCounts,
+    no_fix: LabelCounts,
     commit_seconds: Histogram,
     batch_items: Histogram,
     queue_depth: AtomicI64,
@@ -61,6 +63,7 @@ impl Default for Inner {
         Inner {
             accepted: AtomicU64::new(0),
             rejected: LabelCounts::default(),
+            no_fix: LabelCounts::default(),
             commit_seconds: Histogram::new(COMMIT_SECONDS),
             batch_items: Histogram::new(BATCH_ITEMS),
             queue_depth: AtomicI64::new(0),
@@ -104,6 +107,10 @@ impl Metrics {
     /// Sets the number of reports waiting for the engine.
     pub fn engine_queue_depth(&self, depth: i64) {
         self.inner.queue_depth.store(depth, Relaxed);
+    }
+    /// A fix was due for a UAV and none could be given, for `reason` (`NoFix::code`).
+    pub fn no_fix(&self, reason: &'static str, n: u64) {
+        self.inner.no_fix.add(reason, n);
     }
     pub fn fixes_emitted(&self, n: u64) {
         self.inner.fixes.fetch_add(n, Relaxed);
@@ -177,6 +184,7 @@ impl Metrics {
             m.accepted.load(Relaxed),
         );
         m.rejected.render(&mut out, "swarmloc_reports_rejected_total", "Items refused, by reason.", "reason");
+        m.no_fix.render(&mut out, "swarmloc_no_fix_total", "Fixes due that could not be given, by reason.", "reason");
         m.commit_seconds.render(&mut out, "swarmloc_batch_commit_seconds", "Time to commit one batch transaction.");
         m.batch_items.render(&mut out, "swarmloc_batch_items", "Items per committed batch transaction.");
         single(

@@ -36,10 +36,29 @@ map.canvas.addEventListener('pointermove', (ev) => { if (ev.buttons) state.userM
 function uavRecord(id) {
   let u = state.uavs.get(id);
   if (!u) {
-    u = { uav: id, color: PALETTE[state.uavs.size % PALETTE.length], fix: null, trail: [] };
+    u = { uav: id, color: PALETTE[state.uavs.size % PALETTE.length], fix: null, trail: [], status: null };
     state.uavs.set(id, u);
   }
   return u;
+}
+
+// Whiteness check of the filter (GET /api/v1/uavs status.innovation_rho1): above this the
+// covariance — the ellipse — is likely too small (docs/METHOD.md, "Checking the noise model").
+const RHO1_WARN = 0.1;
+
+// Every UAV's status (fix given or why not), every NODE_REFRESH_MS, also for UAVs never fixed.
+async function refreshStatus() {
+  try {
+    const list = await getJson('api/v1/uavs?all=true');
+    if (!Array.isArray(list)) return;
+    for (const e of list) {
+      if (!e || typeof e.uav !== 'string' || !e.status) continue;
+      uavRecord(e.uav).status = e.status;
+      if (validFix(e)) applyFix(e);
+    }
+  } catch (_) {
+    // The live stream's state shows connection trouble; the status simply stays as it was.
+  }
 }
 
 function validFix(f) {
@@ -160,7 +179,7 @@ function renderUavs() {
   let order = false;
   for (const id of ids) {
     const u = state.uavs.get(id);
-    if (!u.fix) continue;
+    if (!u.fix && !u.status) continue;
     let tr = rowsByUav.get(id);
     if (!tr) {
       tr = document.createElement('tr');
@@ -171,6 +190,19 @@ function renderUavs() {
       order = true;
     }
     const f = u.fix;
+    const st = u.status;
+    // No fix now: say why (the last position, if any, stays on the map as it was).
+    const noFix = st && st.fix === false && (!f || st.t > f.t) ? String(st.detail ?? st.reason ?? 'no fix') : '';
+    tr.dataset.nofix = noFix;
+    if (!f) {
+      tr.dataset.fixless = 'true';
+      tr.children[0].replaceChildren(id);
+      tr.children[1].textContent = `no fix: ${noFix}`;
+      tr.children[1].className = 'dead';
+      for (const i of [2, 3, 4]) tr.children[i].textContent = '—';
+      continue;
+    }
+    delete tr.dataset.fixless;
     const [sx, sy] = map.toScreen(f.x, f.y);
     Object.assign(tr.dataset, {
       x: String(f.x), y: String(f.y), z: String(f.z), t: String(f.t), method: String(f.method ?? ''),
@@ -184,7 +216,17 @@ function renderUavs() {
     sw.style.background = u.color;
     tr.children[0].append(sw, id);
     tr.children[1].textContent = `${fmt(f.x, 1)}, ${fmt(f.y, 1)}, ${fmt(f.z, 1)}`;
+    tr.children[1].className = noFix ? 'stale' : '';
+    tr.children[1].title = noFix ? `no fix now: ${noFix}` : '';
     tr.children[2].textContent = e ? `${fmt(e.a, 1)} × ${fmt(e.b, 1)}` : '—';
+    const rho = st && Number.isFinite(st.innovation_rho1) ? st.innovation_rho1 : NaN;
+    const understated = rho > RHO1_WARN;
+    tr.children[2].className = understated ? 'stale' : '';
+    tr.children[2].dataset.understated = String(understated);
+    tr.children[2].title = understated
+      ? `likely too small: the filter's innovations are correlated (ρ1 = ${rho.toFixed(2)}), shadowing it does not model`
+      : '';
+    if (understated) tr.children[2].textContent += ' ⚠';
     tr.children[3].textContent = String(f.method ?? '—');
     tr.children[4].textContent = fmtAge(age);
     tr.children[4].className = age > 10 ? 'dead' : age > 2 ? 'stale' : '';
@@ -329,6 +371,8 @@ async function start() {
   }
   refreshNodes();
   setInterval(refreshNodes, NODE_REFRESH_MS);
+  refreshStatus();
+  setInterval(refreshStatus, NODE_REFRESH_MS);
   setInterval(() => {
     renderUavs();
     renderNodes();

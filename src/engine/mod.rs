@@ -147,6 +147,20 @@ pub enum NoFix {
     Unavailable(&'static str),
 }
 
+impl NoFix {
+    /// The reason as a short label (`too_few_links`, ...), as in the JSON of `evaluate`.
+    pub fn code(&self) -> &'static str {
+        match self {
+            NoFix::TooFewLinks { .. } => "too_few_links",
+            NoFix::SingularGeometry => "singular_geometry",
+            NoFix::NotConverged => "not_converged",
+            NoFix::NotInitialised => "not_initialised",
+            NoFix::Numerical(_) => "numerical",
+            NoFix::Unavailable(_) => "unavailable",
+        }
+    }
+}
+
 /// Errors in using the engine (as opposed to [`NoFix`], which is a normal outcome).
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum EngineError {
@@ -251,6 +265,16 @@ impl Engine {
         for o in obs {
             self.nodes.apply_channel_obs(o);
         }
+    }
+
+    /// The whiteness check of UAV `uav`'s RSS innovations, or `None` when its method has none.
+    pub fn uav_innovations(&self, uav: UavIx) -> Option<InnovationStats> {
+        self.uavs.get(uav as usize)?.innovations()
+    }
+
+    /// Number of UAVs the engine has seen (indices `0..n`).
+    pub fn uavs_seen(&self) -> usize {
+        self.uavs.len()
     }
 
     /// The whiteness check of the RSS innovations pooled over every UAV, or `None` when the

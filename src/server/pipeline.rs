@@ -31,6 +31,7 @@ use super::live::LiveHub;
 use super::metrics::Metrics;
 use crate::engine::schedule::{ScheduleConfig, ScheduleSink, Scheduler, Source};
 use crate::engine::{ChannelObs, ChannelSummary, Engine, EngineConfig, EngineError, Fix, Input, NoFix, UavIx};
+use crate::estimation::tight::InnovationStats;
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 use crate::storage::FixRecord;
 use crate::storage::writer::FixSink;
@@ -97,6 +98,40 @@ pub struct PipelineStats {
     /// Per shard: its engine's node channel estimates, refreshed at most every
     /// [`CHANNEL_PUBLISH_EVERY`] (each shard's UAVs calibrate the shard's copy of the node table).
     pub channels: Vec<Mutex<Vec<(String, ChannelSummary)>>>,
+    /// Every UAV the shards have seen, by name.
+    pub uav_status: Mutex<std::collections::HashMap<String, UavStatus>>,
+}
+
+/// What the engine last said about one UAV (`GET /api/v1/uavs`): whether the last fix that was
+/// due could be given, why not, and the whiteness check of its filter.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct UavStatus {
+    /// Time of the last fix that was due (s).
+    pub t: f64,
+    /// Whether it could be given.
+    pub fix: bool,
+    /// Why not (`too_few_links`, ...) and the sentence for it ("too few fresh links: 2 of 3").
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<&'static str>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub detail: Option<String>,
+    /// Time of the last fix given (s), if any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub last_fix_t: Option<f64>,
+    /// Lag-one correlation of the filter's consecutive normalised RSS innovations and how many
+    /// pairs it rests on (`tight`; docs/METHOD.md "Checking the noise model"): above
+    /// [`crate::eval::report::RHO1_WARN`] the covariance is likely understated.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub innovation_rho1: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub innovation_pairs: Option<u64>,
+}
+
+impl UavStatus {
+    fn set_innovations(&mut self, i: Option<InnovationStats>) {
+        self.innovation_rho1 = i.and_then(|i| i.rho1());
+        self.innovation_pairs = i.map(|i| i.pairs);
+    }
 }
 
 /// How often a shard publishes its node channel estimates for `GET /api/v1/nodes`.
@@ -137,6 +172,26 @@ pub struct Pipeline {
     threads: Vec<std::thread::JoinHandle<()>>,
     pub stats: Arc<PipelineStats>,
     site: crate::ingest::validate::Site,
+}
+
+fn status_entry<'a>(
+    map: &'a mut std::collections::HashMap<String, UavStatus>,
+    name: &str,
+    t: f64,
+) -> &'a mut UavStatus {
+    if !map.contains_key(name) {
+        let blank = UavStatus {
+            t,
+            fix: false,
+            reason: None,
+            detail: None,
+            last_fix_t: None,
+            innovation_rho1: None,
+            innovation_pairs: None,
+        };
+        map.insert(name.to_owned(), blank);
+    }
+    map.get_mut(name).expect("inserted above")
 }
 
 /// Stable shard of a UAV name (SipHash with fixed keys).
@@ -288,14 +343,15 @@ impl Pipeline {
     }
 }
 
-/// The successful fixes of a scheduler step.
+/// The fixes of a scheduler step, and the fixes due that could not be given.
 #[derive(Default)]
-struct Fixes(Vec<Fix>);
+struct Fixes(Vec<Fix>, Vec<(UavIx, f64, NoFix)>);
 
 impl ScheduleSink for Fixes {
-    fn fix(&mut self, _t: f64, _uav: UavIx, result: &Result<Fix, NoFix>) {
-        if let Ok(f) = result {
-            self.0.push(*f);
+    fn fix(&mut self, t: f64, uav: UavIx, result: &Result<Fix, NoFix>) {
+        match result {
+            Ok(f) => self.0.push(*f),
+            Err(e) => self.1.push((uav, t, e.clone())),
         }
     }
 }
@@ -402,15 +458,57 @@ impl Shard {
             self.stats.refused.fetch_add(refused, Ordering::Relaxed);
             last = s;
             last_unknown = self.unknown;
+            self.record_status(&out);
+            out.1.clear();
             if !out.0.is_empty() {
                 self.publish(&mut out.0);
             }
             if last_channels.is_none_or(|t| t.elapsed() >= CHANNEL_PUBLISH_EVERY) {
                 last_channels = Some(Instant::now());
                 self.publish_channels();
+                self.publish_innovations();
             }
         }
         self.publish_channels();
+    }
+
+    /// The status of every UAV a fix was due for in this step, and the no-fix counters.
+    fn record_status(&self, out: &Fixes) {
+        if out.0.is_empty() && out.1.is_empty() {
+            return;
+        }
+        let engine = self.sched.engine();
+        let mut map = self.stats.uav_status.lock().unwrap_or_else(PoisonError::into_inner);
+        for f in &out.0 {
+            let Some(name) = engine.uav_name(f.uav) else { continue };
+            let s = status_entry(&mut map, name, f.t);
+            if f.t >= s.t {
+                (s.t, s.fix, s.reason, s.detail) = (f.t, true, None, None);
+            }
+            s.last_fix_t = Some(s.last_fix_t.map_or(f.t, |l| l.max(f.t)));
+        }
+        for (uav, t, why) in &out.1 {
+            self.metrics.no_fix(why.code(), 1);
+            let Some(name) = engine.uav_name(*uav) else { continue };
+            let s = status_entry(&mut map, name, *t);
+            if *t >= s.t {
+                (s.t, s.fix, s.reason, s.detail) = (*t, false, Some(why.code()), Some(why.to_string()));
+            }
+        }
+    }
+
+    /// Refresh the whiteness check of this shard's UAVs in their status.
+    fn publish_innovations(&self) {
+        let engine = self.sched.engine();
+        let mut map = self.stats.uav_status.lock().unwrap_or_else(PoisonError::into_inner);
+        for ix in 0..engine.uavs_seen() {
+            let ix = ix as UavIx;
+            if let (Some(name), Some(i)) = (engine.uav_name(ix), engine.uav_innovations(ix))
+                && let Some(s) = map.get_mut(name)
+            {
+                s.set_innovations(Some(i));
+            }
+        }
     }
 
     fn publish_channels(&self) {

@@ -27,8 +27,36 @@ pub async fn nodes(State(state): State<AppState>) -> Json<Vec<NodeOut>> {
     Json(nodes)
 }
 
-pub async fn uavs(State(state): State<AppState>) -> Json<Vec<FixOut>> {
-    Json(state.live.latest().iter().map(|f| f.fix.clone()).collect())
+#[derive(Debug, Deserialize)]
+pub struct UavsQuery {
+    /// `all=true`: also the UAVs heard that have no fix yet (entries without a position).
+    pub all: Option<bool>,
+}
+
+/// `GET /api/v1/uavs`: the latest fix of each UAV (API version 1), each with its `status` (is
+/// the last fix due given, and if not why; the whiteness check of its filter). With `all=true`,
+/// also the UAVs that have never had a fix, as `{"uav", "status"}`.
+pub async fn uavs(State(state): State<AppState>, AppQuery(q): AppQuery<UavsQuery>) -> Response {
+    let status = state.engine_stats.uav_status.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
+    let mut out: Vec<(String, serde_json::Value)> = Vec::new();
+    let mut with_fix = std::collections::HashSet::new();
+    for f in state.live.latest().iter() {
+        let mut v = serde_json::to_value(&f.fix).unwrap_or_default();
+        if let Some(s) = status.get(&f.fix.uav) {
+            v["status"] = json!(s);
+        }
+        with_fix.insert(f.fix.uav.clone());
+        out.push((f.fix.uav.clone(), v));
+    }
+    if q.all == Some(true) {
+        for (uav, s) in &status {
+            if !with_fix.contains(uav) {
+                out.push((uav.clone(), json!({ "uav": uav, "status": s })));
+            }
+        }
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    Json(out.into_iter().map(|(_, v)| v).collect::<Vec<_>>()).into_response()
 }
 
 #[derive(Debug, Deserialize)]

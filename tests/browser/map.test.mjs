@@ -56,8 +56,8 @@ try {
 
   let first = {};
   await check('UAV markers appear with finite positions', async () => {
-    await page.waitForFunction(() => document.querySelectorAll('#uav-list tr[data-uav]').length >= 2, null, { timeout: T });
-    first = await page.$$eval('#uav-list tr[data-uav]', (rows) => Object.fromEntries(
+    await page.waitForFunction(() => document.querySelectorAll('#uav-list tr[data-uav]:not([data-fixless])').length >= 2, null, { timeout: T });
+    first = await page.$$eval('#uav-list tr[data-uav]:not([data-fixless])', (rows) => Object.fromEntries(
       rows.map((r) => [r.dataset.uav, [Number(r.dataset.x), Number(r.dataset.y), Number(r.dataset.t)]])));
     for (const [uav, [x, y, t]] of Object.entries(first)) {
       if (![x, y, t].every(Number.isFinite)) throw new Error(`${uav} has position ${x}, ${y} at ${t}`);
@@ -66,7 +66,7 @@ try {
 
   await check('UAVs move: a later DOM read has newer fixes at other positions', async () => {
     await page.waitForFunction((before) => {
-      const rows = [...document.querySelectorAll('#uav-list tr[data-uav]')];
+      const rows = [...document.querySelectorAll('#uav-list tr[data-uav]:not([data-fixless])')];
       const moved = rows.filter((r) => {
         const b = before[r.dataset.uav];
         return b && Number(r.dataset.t) >= b[2] + 2
@@ -76,11 +76,18 @@ try {
     }, first, { timeout: T, polling: 500 });
   });
 
+  await check('UAV statuses load (GET /api/v1/uavs?all=true): each fixed row has its covariance check', async () => {
+    await page.waitForFunction(() => {
+      const rows = [...document.querySelectorAll('#uav-list tr[data-uav]:not([data-fixless])')];
+      return rows.length >= 2 && rows.every((r) => ['true', 'false'].includes(r.children[2].dataset.understated));
+    }, null, { timeout: T, polling: 500 });
+  });
+
   let picked = null;
   await check('clicking a UAV marker on the map selects it', async () => {
     const box = await page.locator('#map').boundingBox();
     // The marker of the first UAV whose mirrored screen position is inside the map.
-    const rows = await page.$$eval('#uav-list tr[data-uav]', (rs) => rs.map((r) => ({
+    const rows = await page.$$eval('#uav-list tr[data-uav]:not([data-fixless])', (rs) => rs.map((r) => ({
       uav: r.dataset.uav, sx: Number(r.dataset.sx), sy: Number(r.dataset.sy),
     })));
     const target = rows.find((r) => r.sx > 20 && r.sy > 20 && r.sx < box.width - 20 && r.sy < box.height - 20);
@@ -95,7 +102,7 @@ try {
   await check('the selected UAV shows its stored track and altitude plot', async () => {
     if (!picked) {
       // Fall back to the list, so that the track is still checked.
-      picked = await page.$eval('#uav-list tr[data-uav]', (r) => r.dataset.uav);
+      picked = await page.$eval('#uav-list tr[data-uav]:not([data-fixless])', (r) => r.dataset.uav);
       await page.click(`#uav-list tr[data-uav="${picked}"]`);
     }
     await page.waitForFunction(() => {
@@ -138,9 +145,9 @@ try {
         });
       };
       start();
-      const t0 = await page.$eval('#uav-list tr[data-uav]', (r) => Number(r.dataset.t));
+      const t0 = await page.$eval('#uav-list tr[data-uav]:not([data-fixless])', (r) => Number(r.dataset.t));
       await page.waitForSelector('#conn[data-state="open"]', { timeout: 60000 });
-      await page.waitForFunction((t) => Number(document.querySelector('#uav-list tr[data-uav]').dataset.t) > t + 1,
+      await page.waitForFunction((t) => Number(document.querySelector('#uav-list tr[data-uav]:not([data-fixless])').dataset.t) > t + 1,
         t0, { timeout: T });
       // While the server was down the browser logs refused connections; nothing else.
       const other = consoleErrors.slice(before).filter((e) => !/ERR_CONNECTION_REFUSED|WebSocket connection to/.test(e));

@@ -119,8 +119,13 @@ pub(super) fn paths() -> Value {
         "/api/v1/nodes/{node}/positions": { "post": op("POST", "/api/v1/nodes/{node}/positions", "postNodePositions",
             "Ingest positions of a moving reference node", accepted(), &batch_errors,
             json!({ "parameters": [node_param], "requestBody": json_body("PositionBatch") })) },
-        "/api/v1/uavs": { "get": op("GET", "/api/v1/uavs", "getUavs", "The latest fix of every UAV",
-            ("200", ok_json("Latest fix per UAV.", json!({ "type": "array", "items": schema_ref("Fix") }))), &[], json!({})) },
+        "/api/v1/uavs": { "get": op("GET", "/api/v1/uavs", "getUavs", "The latest fix of every UAV, with its status",
+            ("200", ok_json("Latest fix per UAV, each with `status` (`UavStatus`); with `all=true` also `{uav, status}` for the UAVs that never had a fix.",
+                json!({ "type": "array", "items": { "oneOf": [schema_ref("Fix"), schema_ref("UavWithoutFix")] } }))),
+            &["400"],
+            json!({ "parameters": [
+                query_param("all", "Also list the UAVs heard that have no fix yet.", json!({ "type": "boolean", "default": false })),
+            ] })) },
         "/api/v1/uavs/{uav}/track": { "get": op("GET", "/api/v1/uavs/{uav}/track", "getTrack", "The stored fixes of one UAV in a time window",
             ("200", json!({ "description": "The fixes in time order.", "content": {
                 "application/json": { "schema": { "type": "array", "items": schema_ref("Fix") } },

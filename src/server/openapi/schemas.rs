@@ -129,6 +129,24 @@ pub(super) fn schemas() -> Value {
             "type": "object", "required": ["positions"],
             "properties": { "positions": { "type": "array", "items": { "$ref": "#/components/schemas/NodePosition" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
         },
+        "UavStatus": {
+            "type": "object", "required": ["t", "fix"],
+            "description": "What the engine last said about a UAV: whether the last fix due could be given, why not, and the whiteness check of its filter (`tight`).",
+            "properties": {
+                "t": num("Time of the last fix that was due, Unix s."),
+                "fix": { "type": "boolean", "description": "Whether it could be given." },
+                "reason": { "type": "string", "enum": ["too_few_links", "singular_geometry", "not_converged", "not_initialised", "numerical", "unavailable"], "description": "Why not." },
+                "detail": { "type": "string", "description": "The reason as a sentence, e.g. `too few fresh links: 2 of 3`." },
+                "last_fix_t": num("Time of the last fix given, Unix s."),
+                "innovation_rho1": num("Lag-one correlation of the filter's consecutive normalised RSS innovations of a link; above 0.1 the covariance is likely understated (shadowing not modelled)."),
+                "innovation_pairs": { "type": "integer", "minimum": 0, "description": "Pairs of innovations behind `innovation_rho1`." },
+            }
+        },
+        "UavWithoutFix": {
+            "type": "object", "required": ["uav", "status"],
+            "description": "A UAV heard that has never had a fix (listed with `all=true`).",
+            "properties": { "uav": id("UAV id."), "status": { "$ref": "#/components/schemas/UavStatus" } }
+        },
         "Fix": {
             "type": "object", "required": ["uav", "t", "x", "y", "z", "cov", "method"],
             "description": "A position estimate of one UAV in the local ENU frame; lat/lon/alt only when the server has a WGS84 origin.",
@@ -141,6 +159,7 @@ pub(super) fn schemas() -> Value {
                 "links": { "type": "integer", "minimum": 0, "description": "Links (nodes) that contributed." },
                 "gdop": { "type": "number", "description": "Geometric dilution of precision of the contributing nodes." },
                 "lat": num("WGS84 latitude, degrees."), "lon": num("WGS84 longitude, degrees."), "alt": num("WGS84 altitude, m."),
+                "status": { "$ref": "#/components/schemas/UavStatus" },
             },
         },
         "GeoJsonTrack": {
