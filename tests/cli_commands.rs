@@ -248,6 +248,35 @@ fn evaluate_flags_innovations_that_are_not_white() {
     assert!(table.contains("warning: tight: consecutive RSS innovations of a link are correlated"), "{table}");
     let table = String::from_utf8_lossy(&run("3", false).stdout).into_owned();
     assert!(!table.contains("warning"), "{table}");
+
+    // The correction for correlated innovations widens the covariance where the model missed the
+    // shadowing, and leaves it alone where the model is right; the positions never change.
+    let tight = |sigma_phi: &str, correct: bool| {
+        let out = swarmloc(&[
+            os("evaluate"),
+            os(&trace),
+            os("--methods"),
+            os("tight"),
+            os("--json"),
+            os("--sigma-phi-db"),
+            os(sigma_phi),
+            os("--tau-s"),
+            os("20"),
+            os("--tight"),
+            os(&format!(r#"{{"correlation_correction": {correct}}}"#)),
+        ]);
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        v["methods"]["tight"]["position"].clone()
+    };
+    let (off, on) = (tight("0.1", false), tight("0.1", true));
+    assert_eq!(off["p80_m"], on["p80_m"], "the state is not touched");
+    let nees = |p: &serde_json::Value| p["nees_mean"].as_f64().unwrap();
+    assert!(nees(&on) < 0.5 * nees(&off), "missed shadowing: NEES {} → {}", nees(&off), nees(&on));
+    // White innovations: the check stays within its white bound nearly all the time (it leaves
+    // it by chance now and then, 5 % of the time by construction), so the NEES hardly moves.
+    let (off, on) = (tight("3", false), tight("3", true));
+    assert_eq!(off["p80_m"], on["p80_m"]);
+    assert!((nees(&on) / nees(&off) - 1.0).abs() < 0.02, "matched model: NEES {} → {}", nees(&off), nees(&on));
 }
 
 /// A typo in a config file is an error that names the key and the nearest valid one, never a

@@ -486,7 +486,10 @@ impl UavFilter for TightUav {
         if !(t.is_finite() && t - self.last_obs_t <= self.params.silence_s) {
             return Err(NoFix::TooFewLinks { have: fresh, need: self.min_links });
         }
-        let (mut pos, cov) = f.position_at(t);
+        let (mut pos, mut cov) = f.position_at(t);
+        if self.params.correlation_correction {
+            cov *= f.correlation_factor();
+        }
         if let Some(g) = self.params.ground_z_m {
             pos.z = pos.z.max(g);
         }

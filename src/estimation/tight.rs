@@ -139,7 +139,15 @@ pub struct TightFilter {
     /// Last normalised innovation per link slot (`NaN`: none yet), and the whiteness check.
     last_innovation: [f64; MAX_LINKS],
     innovations: InnovationStats,
+    /// Exponentially weighted (memory [`RECENT_PAIRS`]) sums of `e_k·e_{k−1}`, `e_k²`, `e_{k−1}²`
+    /// and the weight: the recent whiteness check, for [`TightFilter::correlation_factor`].
+    recent: [f64; 4],
 }
+
+/// Memory of the recent whiteness check, in innovation pairs.
+pub const RECENT_PAIRS: f64 = 2000.0;
+/// Fewest (weighted) pairs before the recent check changes anything.
+pub const RECENT_MIN_PAIRS: f64 = 200.0;
 
 #[allow(non_snake_case)]
 impl TightFilter {
@@ -171,6 +179,7 @@ impl TightFilter {
             link_extra: [0.0; MAX_LINKS],
             last_innovation: [f64::NAN; MAX_LINKS],
             innovations: InnovationStats::default(),
+            recent: [0.0; 4],
         }
     }
 
@@ -197,6 +206,26 @@ impl TightFilter {
     /// The whiteness check of the RSS innovations so far.
     pub fn innovations(&self) -> &InnovationStats {
         &self.innovations
+    }
+
+    /// The factor by which the information of the reports is overstated when their innovations
+    /// are positively correlated: a filter that takes AR(1) samples of lag-one correlation ρ as
+    /// independent credits them with `(1+ρ)/(1−ρ)` times the information they carry (the
+    /// effective sample size of a correlated series), so the covariance it reports is that much
+    /// too small. From the recent whiteness check (memory [`RECENT_PAIRS`]); 1 while it rests
+    /// on fewer than [`RECENT_MIN_PAIRS`] pairs, when ρ ≤ 0, or when ρ is within what a white
+    /// sequence gives (1.96/√pairs). ρ is capped at 0.8 (factor ≤ 9).
+    pub fn correlation_factor(&self) -> f64 {
+        let [lag, cur2, prev2, w] = self.recent;
+        if w < RECENT_MIN_PAIRS || cur2 <= 0.0 || prev2 <= 0.0 {
+            return 1.0;
+        }
+        let rho = lag / (cur2 * prev2).sqrt();
+        if !(rho.is_finite() && rho > 1.96 / w.sqrt()) {
+            return 1.0;
+        }
+        let rho = rho.min(0.8);
+        (1.0 + rho) / (1.0 - rho)
     }
 
     /// The position block of the covariance.
@@ -361,7 +390,14 @@ impl TightFilter {
             self.r_adapt = ((1.0 - w) * prev + w * sample).clamp(0.25 * r_cfg, 25.0 * r_cfg);
         }
         if e >= -self.params.fade_gate_sigma {
-            self.innovations.add_pair(self.last_innovation[slot], e);
+            let prev = self.last_innovation[slot];
+            self.innovations.add_pair(prev, e);
+            if prev.is_finite() {
+                let k = 1.0 - 1.0 / RECENT_PAIRS;
+                for (acc, v) in self.recent.iter_mut().zip([prev * e, e * e, prev * prev, 1.0]) {
+                    *acc = k * *acc + v;
+                }
+            }
             self.last_innovation[slot] = e;
         }
         let mut gate = Gate::Accepted;

@@ -122,6 +122,15 @@ pub struct TightParams {
     /// filter got worse (a noiseless flight's p95 0.91 → 4.44 m, NEES 4.62 → 9.61 with a biased IMU):
     /// set it from knowledge of the site, not by default.
     pub gamma_drift_sigma: f64,
+    /// Report each fix's covariance multiplied by `TightFilter::correlation_factor`: when the
+    /// recent RSS innovations of a link are positively correlated (lag-one ρ beyond what a white
+    /// sequence gives), the filter has credited the reports with `(1+ρ)/(1−ρ)` times the
+    /// information they carry, so its covariance is that much too small. Only the reported
+    /// covariance changes, never the state. Default on. Measured (`evaluate`, README "Honest
+    /// uncertainty"): coverage95 on the five danis tracks calibrated on danis-static 0.73–0.91 →
+    /// 0.86–0.98; the simulated grid, whose innovations are white, unchanged except γ drift
+    /// (0.62–0.83 → 0.65–0.84); position errors identical.
+    pub correlation_correction: bool,
 }
 
 impl Default for TightParams {
@@ -156,6 +165,7 @@ impl Default for TightParams {
             self_calibrate_after_gps: false,
             self_calibrate_deweight: 10.0,
             gamma_drift_sigma: 0.0,
+            correlation_correction: true,
         }
     }
 }
