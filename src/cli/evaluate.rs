@@ -19,9 +19,8 @@ pub struct EvaluateArgs {
     #[arg(value_name = "TRACE")]
     pub trace: PathBuf,
 
-    /// Methods to run, comma-separated (default: all): baseline, ls, ekf-white, ekf-colored,
-    /// ekf-colored-imu, tight.
-    #[arg(long, env = "SWARMLOC_EVALUATE_METHODS", value_delimiter = ',', value_name = "A,B,..")]
+    /// Methods to run, comma-separated (default: all).
+    #[arg(long, env = "SWARMLOC_EVALUATE_METHODS", value_enum, value_delimiter = ',', value_name = "A,B,..")]
     pub methods: Vec<MethodKind>,
 
     /// A nodes.csv (e.g. from `swarmloc calibrate`) whose p0_dbm and gamma replace the trace's.

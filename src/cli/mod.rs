@@ -115,6 +115,18 @@ pub fn config_schema() -> crate::config::Schema {
     }
 }
 
+/// The methods on the command line: their names and order come from `MethodKind::ALL` alone
+/// (help, errors and completion list them from it).
+impl clap::ValueEnum for crate::engine::MethodKind {
+    fn value_variants<'a>() -> &'a [Self] {
+        &crate::engine::MethodKind::ALL
+    }
+
+    fn to_possible_value(&self) -> Option<clap::builder::PossibleValue> {
+        Some(clap::builder::PossibleValue::new(self.name()))
+    }
+}
+
 impl Command {
     /// Subcommands that read files and print, and open no sockets.
     fn is_offline(&self) -> bool {

@@ -32,8 +32,8 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_SYNC", default_value = "full")]
     pub sync: SyncMode,
 
-    /// Positioning method: baseline, ls, ekf-white, ekf-colored, ekf-colored-imu or tight.
-    #[arg(long, env = "SWARMLOC_METHOD", default_value = "tight")]
+    /// Positioning method.
+    #[arg(long, env = "SWARMLOC_METHOD", value_enum, default_value = "tight")]
     pub method: MethodKind,
 
     #[command(flatten)]

@@ -8,25 +8,21 @@ use serde::{Deserialize, Serialize};
 use super::{EngineConfig, UavFilter, UavIx};
 
 /// The positioning methods. Their names are part of the CLI and JSON interface.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+/// Their names live in [`MethodKind::name`] alone: JSON, the command line (`clap::ValueEnum` in
+/// `cli`) and the OpenAPI document read them from there.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum MethodKind {
     /// Plain baseline: invert each sample, 1 s moving mean, least-squares multilateration.
-    #[serde(rename = "baseline")]
     Baseline,
     /// The paper's least-squares ranging over the last M samples.
-    #[serde(rename = "ls")]
     Ls,
     /// Range EKF, state [d], coloured noise folded into R.
-    #[serde(rename = "ekf-white")]
     EkfWhite,
     /// Range EKF, state [d, φ], φ first-order Gauss–Markov (docs/METHOD.md eq. 12–23).
-    #[serde(rename = "ekf-colored")]
     EkfColored,
     /// The same with the IMU velocity projected on the line of sight as control input ψ.
-    #[serde(rename = "ekf-colored-imu")]
     EkfColoredImu,
     /// Ours: one filter per UAV on position and velocity plus a coloured bias per link.
-    #[serde(rename = "tight")]
     Tight,
 }
 
@@ -56,6 +52,19 @@ impl MethodKind {
 impl fmt::Display for MethodKind {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         f.write_str(self.name())
+    }
+}
+
+impl Serialize for MethodKind {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(self.name())
+    }
+}
+
+impl<'de> Deserialize<'de> for MethodKind {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        let s = <std::borrow::Cow<'de, str>>::deserialize(d)?;
+        s.parse().map_err(serde::de::Error::custom)
     }
 }
 
@@ -150,5 +159,22 @@ pub fn new_filter(config: &EngineConfig, uav: UavIx) -> Box<dyn UavFilter> {
     match config.method.family() {
         Family::Tight => Box::new(super::tight::TightUav::new(config, uav)),
         Family::Range(m) => Box::new(super::range::RangeUav::new(config, uav, m)),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::MethodKind;
+
+    #[test]
+    fn json_names_are_the_method_names_and_round_trip() {
+        for m in MethodKind::ALL {
+            let j = serde_json::to_value(m).unwrap();
+            assert_eq!(j, serde_json::Value::String(m.name().into()));
+            assert_eq!(serde_json::from_value::<MethodKind>(j).unwrap(), m);
+            assert_eq!(m.name().parse::<MethodKind>().unwrap(), m);
+        }
+        let e = serde_json::from_str::<MethodKind>("\"ekf\"").unwrap_err().to_string();
+        assert!(e.contains("unknown method \"ekf\"; expected one of baseline, ls"), "{e}");
     }
 }

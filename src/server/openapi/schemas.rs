@@ -155,7 +155,7 @@ pub(super) fn schemas() -> Value {
                 "x": num("East, m."), "y": num("North, m."), "z": num("Up, m."),
                 "cov": { "type": "array", "items": { "type": "number" }, "minItems": 6, "maxItems": 6,
                          "description": "Position covariance, m²: [sxx, syy, szz, sxy, sxz, syz]." },
-                "method": { "type": "string", "enum": ["baseline", "ls", "ekf-white", "ekf-colored", "ekf-colored-imu", "tight"] },
+                "method": { "type": "string", "enum": crate::engine::MethodKind::ALL.map(|m| m.name()) },
                 "links": { "type": "integer", "minimum": 0, "description": "Links (nodes) that contributed." },
                 "gdop": { "type": "number", "description": "Geometric dilution of precision of the contributing nodes." },
                 "lat": num("WGS84 latitude, degrees."), "lon": num("WGS84 longitude, degrees."), "alt": num("WGS84 altitude, m."),
