@@ -5,6 +5,8 @@
 //! | --- | --- | --- |
 //! | `swarmloc_reports_accepted_total` | counter | [`Metrics::reports_accepted`] |
 //! | `swarmloc_reports_rejected_total{reason}` | counter | [`Metrics::reports_rejected`] |
+//! | `swarmloc_reports_duplicate_total` | counter | [`Metrics::reports_duplicate`]: reports already stored (same UAV, node, t), not stored or applied again |
+//! | `swarmloc_batch_replays_total` | counter | [`Metrics::batch_replayed`]: retries of a batch id answered with the first answer |
 //! | `swarmloc_batch_commit_seconds`, `swarmloc_batch_items` | histogram | [`Metrics::batch_committed`] |
 //! | `swarmloc_engine_queue_depth` | gauge (set) | [`Metrics::engine_queue_depth`] |
 //! | `swarmloc_fixes_emitted_total` | counter | [`Metrics::fixes_emitted`] |
@@ -41,6 +43,8 @@ pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
 #[derive(Debug)]
 struct Inner {
     accepted: AtomicU64,
+    duplicate: AtomicU64,
+    replays: AtomicU64,
     rejected: LabelCounts,
     commit_seconds: Histogram,
     batch_items: Histogram,
@@ -60,6 +64,8 @@ impl Default for Inner {
     fn default() -> Self {
         Inner {
             accepted: AtomicU64::new(0),
+            duplicate: AtomicU64::new(0),
+            replays: AtomicU64::new(0),
             rejected: LabelCounts::default(),
             commit_seconds: Histogram::new(COMMIT_SECONDS),
             batch_items: Histogram::new(BATCH_ITEMS),
@@ -91,6 +97,14 @@ impl Metrics {
     /// `n` reports (or IMU samples, node positions) committed.
     pub fn reports_accepted(&self, n: u64) {
         self.inner.accepted.fetch_add(n, Relaxed);
+    }
+    /// `n` reports of accepted batches were already stored (same UAV, node, t).
+    pub fn reports_duplicate(&self, n: u64) {
+        self.inner.duplicate.fetch_add(n, Relaxed);
+    }
+    /// A retry of a batch id was answered with its first answer, storing nothing.
+    pub fn batch_replayed(&self) {
+        self.inner.replays.fetch_add(1, Relaxed);
     }
     /// `n` items refused for `reason` (a short fixed word such as `validation`, `too_late`).
     pub fn reports_rejected(&self, reason: &'static str, n: u64) {
@@ -175,6 +189,20 @@ impl Metrics {
             "Items accepted and committed.",
             "counter",
             m.accepted.load(Relaxed),
+        );
+        single(
+            &mut out,
+            "swarmloc_reports_duplicate_total",
+            "Reports of accepted batches already stored (same UAV, node and t): not stored or applied again.",
+            "counter",
+            m.duplicate.load(Relaxed),
+        );
+        single(
+            &mut out,
+            "swarmloc_batch_replays_total",
+            "Retries of a batch id answered with the first answer, storing nothing.",
+            "counter",
+            m.replays.load(Relaxed),
         );
         m.rejected.render(&mut out, "swarmloc_reports_rejected_total", "Items refused, by reason.", "reason");
         m.commit_seconds.render(&mut out, "swarmloc_batch_commit_seconds", "Time to commit one batch transaction.");

@@ -132,7 +132,8 @@ async fn every_rule_has_its_status_and_body_and_stores_nothing() {
     assert!(b["error"].as_str().unwrap().contains("limit"), "{b}");
 
     // After all that, a good batch is accepted.
-    let (st, b) = s.post(path, &json!({"reports": [good(t), good(t)]})).await;
+    // (Two distinct reports: an exact duplicate would be stored once, tests/server_idempotency.rs.)
+    let (st, b) = s.post(path, &json!({"reports": [good(t), good(t - 0.5)]})).await;
     assert_eq!((st, b["accepted"].as_u64()), (200, Some(2)), "{b}");
     assert_eq!(s.db_scalar("SELECT COUNT(*) FROM rssi").await, 2);
     s.stop().await;

@@ -23,6 +23,7 @@ pub use self::rejection::Rejection;
 use self::validate::TimeRule;
 use crate::metrics::Metrics;
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
+use crate::storage::writer::{BatchKey, Outcome, StoredAnswer};
 use crate::storage::{Batch, NodeRecord, WriterHandle};
 
 /// One batch as a transport delivers it.
@@ -76,10 +77,91 @@ pub struct PositionIn {
     pub z: f64,
 }
 
-/// What an accepted batch was.
+/// What an accepted batch was: `accepted` items, of which `duplicates` reports were already
+/// stored (same UAV, node and t) and were not stored or applied again (omitted when 0, so a
+/// version 1 answer is unchanged).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct Accepted {
     pub accepted: usize,
+    #[serde(skip_serializing_if = "is_zero")]
+    pub duplicates: usize,
+}
+
+fn is_zero(n: &usize) -> bool {
+    *n == 0
+}
+
+/// Longest batch id (bytes).
+pub const MAX_BATCH_ID_LEN: usize = 128;
+
+/// The id a client gives a batch so that a retry is answered as the first time without storing
+/// again (docs/API.md "Retries and batch ids"): `batch_id` / `Idempotency-Key`, or a WebSocket
+/// frame's `seq` with the connection's `client_id`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BatchId {
+    Explicit(String),
+    Seq { client: String, seq: String },
+}
+
+impl BatchId {
+    /// A batch id as given in `field`: 1 to [`MAX_BATCH_ID_LEN`] printable ASCII characters.
+    pub fn check(id: &str, field: &str) -> Result<(), Rejection> {
+        if id.is_empty() || id.len() > MAX_BATCH_ID_LEN || !id.bytes().all(|b| (0x20..0x7f).contains(&b)) {
+            return Err(Rejection::invalid(
+                None,
+                field,
+                format!("must be 1 to {MAX_BATCH_ID_LEN} printable ASCII characters"),
+                "invalid_batch_id",
+            ));
+        }
+        Ok(())
+    }
+
+    /// The explicit id of a body's `batch_id` and/or an `Idempotency-Key` header: both given
+    /// must agree.
+    pub fn from_parts(body: Option<String>, header: Option<String>) -> Result<Option<Self>, Rejection> {
+        if let Some(b) = &body {
+            Self::check(b, "batch_id")?;
+        }
+        if let Some(h) = &header {
+            Self::check(h, "Idempotency-Key")?;
+        }
+        match (body, header) {
+            (Some(b), Some(h)) if b != h => Err(Rejection::invalid(
+                None,
+                "batch_id",
+                "differs from the Idempotency-Key header; send one, or the same in both",
+                "invalid_batch_id",
+            )),
+            (b, h) => Ok(b.or(h).map(BatchId::Explicit)),
+        }
+    }
+
+    fn key(&self) -> String {
+        match self {
+            BatchId::Explicit(id) => format!("b:{id}"),
+            BatchId::Seq { client, seq } => format!("ws:{}:{client}:{seq}", client.len()),
+        }
+    }
+
+    fn field(&self) -> &'static str {
+        match self {
+            BatchId::Explicit(_) => "batch_id",
+            BatchId::Seq { .. } => "seq",
+        }
+    }
+}
+
+/// A stable fingerprint of a submission's content (FNV-1a 64 of its debug text, which writes
+/// every f64 exactly): the same batch sent again has the same one.
+fn fingerprint(s: &Submission) -> String {
+    let text = format!("{s:?}");
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0000_0100_0000_01b3);
+    }
+    format!("{h:016x}")
 }
 
 /// The ingest service (cheap to clone): validation rules, the writer, the node registry, the
@@ -147,20 +229,66 @@ impl Ingest {
 
     /// Validate, commit and accept one batch; a refused batch is counted and nothing of it kept.
     pub async fn submit(&self, s: Submission) -> Result<Accepted, Rejection> {
+        self.submit_with_id(s, None).await
+    }
+
+    /// [`Ingest::submit`] under a batch id: a batch id already committed (within 24 h) is
+    /// answered as the first time, before validation, and nothing is stored again; the same id
+    /// with a different content is a 422 (`batch_id_reused`).
+    pub async fn submit_with_id(&self, s: Submission, id: Option<BatchId>) -> Result<Accepted, Rejection> {
         let n = match &s {
             Submission::Reports { items, .. } => items.len(),
             Submission::Imu { items, .. } => items.len(),
             Submission::Gps { items, .. } => items.len(),
             Submission::Positions { items, .. } => items.len(),
         };
-        let r = self.submit_inner(s).await;
+        let r = async {
+            let key = match &id {
+                None => None,
+                Some(id) => {
+                    let key = BatchKey { key: id.key(), fingerprint: fingerprint(&s) };
+                    if let Some(a) = self.writer.lookup(&key.key).await? {
+                        return self.replay(id, &key, a);
+                    }
+                    Some(key)
+                }
+            };
+            match self.submit_inner(s, key.clone()).await? {
+                (a, None) => Ok(a),
+                (_, Some(stored)) => match (&id, &key) {
+                    (Some(id), Some(key)) => self.replay(id, key, stored),
+                    _ => Err(Rejection::Internal("a replay of a batch without a batch id".into())),
+                },
+            }
+        }
+        .await;
         if let Err(e) = &r {
             self.count_rejection(e, n);
         }
         r
     }
 
-    async fn submit_inner(&self, s: Submission) -> Result<Accepted, Rejection> {
+    /// The first answer of a batch id, if the content is the same.
+    fn replay(&self, id: &BatchId, key: &BatchKey, a: StoredAnswer) -> Result<Accepted, Rejection> {
+        if a.fingerprint != key.fingerprint {
+            return Err(Rejection::invalid(
+                None,
+                id.field(),
+                "was already used for a different batch in the last 24 h; give each batch its own id",
+                "batch_id_reused",
+            ));
+        }
+        self.metrics.batch_replayed();
+        Ok(Accepted { accepted: a.accepted, duplicates: a.duplicates })
+    }
+
+    /// The batch's answer, or (`Some`) the stored answer of its batch id when the writer found
+    /// it already committed (a concurrent retry).
+    async fn submit_inner(
+        &self,
+        s: Submission,
+        key: Option<BatchKey>,
+    ) -> Result<(Accepted, Option<StoredAnswer>), Rejection> {
         let rule = self.rule();
         match s {
             Submission::Reports { items, until } => {
@@ -176,17 +304,17 @@ impl Ingest {
                     uavs: Vec::new(),
                     t: u.t,
                 });
-                self.commit(Batch::Reports(items), mark).await
+                self.commit(Batch::Reports(items), key, mark).await
             }
             Submission::Imu { items, until } => {
                 validate::imu(&items, &rule)?;
                 let mark = uav_mark(until, items.iter().map(|r| (r.t, &r.uav)), &rule)?;
-                self.commit(Batch::Imu(items), mark).await
+                self.commit(Batch::Imu(items), key, mark).await
             }
             Submission::Gps { items, until } => {
                 validate::gps(&items, &rule, &self.site(None))?;
                 let mark = uav_mark(until, items.iter().map(|r| (r.t, &r.uav)), &rule)?;
-                self.commit(Batch::Gps(items), mark).await
+                self.commit(Batch::Gps(items), key, mark).await
             }
             Submission::Positions { node, items, until } => {
                 if let Err(p) = validate::check_id(&node) {
@@ -208,7 +336,7 @@ impl Ingest {
                 validate::until(until.as_ref(), items.iter().map(|p| p.t), &rule, None)?;
                 let newest = newest_position(items.iter().map(|p| (p.t, [p.x, p.y, p.z])));
                 let mark = until.map(|u| Batch::Until { nodes: vec![node.clone()], uavs: Vec::new(), t: u.t });
-                let a = self.commit(Batch::NodePositions(items), mark).await?;
+                let a = self.commit(Batch::NodePositions(items), key, mark).await?;
                 // Committed: `GET /api/v1/nodes` shows it from now on (read-your-writes).
                 if let Some((t, pos)) = newest {
                     self.registry.moved(&node, t, pos);
@@ -235,15 +363,28 @@ impl Ingest {
 
     /// Commit `batch`; its watermark (if any) follows it through the writer, in order, without
     /// waiting for a commit of its own.
-    async fn commit(&self, batch: Batch, mark: Option<Batch>) -> Result<Accepted, Rejection> {
+    /// `key`: the batch's batch id; `Some(answer)` back when it was already committed.
+    async fn commit(
+        &self,
+        batch: Batch,
+        key: Option<BatchKey>,
+        mark: Option<Batch>,
+    ) -> Result<(Accepted, Option<StoredAnswer>), Rejection> {
         let n = batch.rows();
+        let mut duplicates = 0;
         if n > 0 {
-            self.writer.commit_then(batch, mark).await?;
+            match self.writer.commit_then(batch, key, mark).await? {
+                Outcome::Stored { duplicates: d } => duplicates = d,
+                Outcome::Replay(a) => {
+                    return Ok((Accepted { accepted: a.accepted, duplicates: a.duplicates }, Some(a)));
+                }
+            }
             self.metrics.reports_accepted(n as u64);
+            self.metrics.reports_duplicate(duplicates as u64);
         } else if let Some(m) = mark {
-            self.writer.commit_then(m, None).await?;
+            self.writer.commit_then(m, None, None).await?;
         }
-        Ok(Accepted { accepted: n })
+        Ok((Accepted { accepted: n, duplicates }, None))
     }
 }
 

@@ -5,13 +5,14 @@
 
 use axum::Json;
 use axum::extract::{Path, State};
+use axum::http::HeaderMap;
 use serde::Deserialize;
 
 use super::AppState;
 use super::error::{ApiError, AppJson};
 use crate::ingest::registry::NodeOut;
 use crate::ingest::rejection::objects;
-use crate::ingest::{Accepted, PositionIn, Rejection, Submission, Until};
+use crate::ingest::{Accepted, BatchId, PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, NodeSpec, RssiReport};
 
 /// Every ingest body may carry `until`: see `crate::ingest`.
@@ -21,6 +22,8 @@ pub struct ReportsBody {
     pub reports: Vec<RssiReport>,
     pub until: Option<f64>,
     pub quiet: Option<Vec<String>>,
+    /// The batch's id for retries (or the `Idempotency-Key` header): `crate::ingest::BatchId`.
+    pub batch_id: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -29,6 +32,8 @@ pub struct ImuBody {
     pub imu: Vec<ImuSample>,
     pub until: Option<f64>,
     pub quiet: Option<Vec<String>>,
+    /// The batch's id for retries (or the `Idempotency-Key` header): `crate::ingest::BatchId`.
+    pub batch_id: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -37,6 +42,8 @@ pub struct GpsBody {
     pub gps: Vec<GpsFix>,
     pub until: Option<f64>,
     pub quiet: Option<Vec<String>>,
+    /// The batch's id for retries (or the `Idempotency-Key` header): `crate::ingest::BatchId`.
+    pub batch_id: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -45,6 +52,8 @@ pub struct PositionsBody {
     pub positions: Vec<PositionIn>,
     pub until: Option<f64>,
     pub quiet: Option<Vec<String>>,
+    /// The batch's id for retries (or the `Idempotency-Key` header): `crate::ingest::BatchId`.
+    pub batch_id: Option<String>,
 }
 
 /// `PUT /api/v1/nodes/{node}`: x, y, z all null (or absent) for a moving node.
@@ -83,33 +92,71 @@ impl PositionsBody {
     }
 }
 
-/// Submit what a body carries; a body that carries no valid submission is counted like any refusal.
-async fn submit(state: &AppState, s: Result<Submission, Rejection>) -> Result<Json<Accepted>, ApiError> {
-    let s = s.inspect_err(|e| state.ingest.count_rejection(e, 1))?;
-    Ok(Json(state.ingest.submit(s).await?))
+/// The header that may carry a batch id instead of the body's `batch_id`.
+pub const IDEMPOTENCY_KEY: &str = "idempotency-key";
+
+/// Submit what a body carries under its batch id (body `batch_id` or `Idempotency-Key`); a body
+/// that carries no valid submission is counted like any refusal.
+async fn submit(
+    state: &AppState,
+    headers: &HeaderMap,
+    batch_id: Option<String>,
+    s: Result<Submission, Rejection>,
+) -> Result<Json<Accepted>, ApiError> {
+    let r = s.and_then(|s| {
+        let header = match headers.get(IDEMPOTENCY_KEY).map(|v| v.to_str()) {
+            None => None,
+            Some(Ok(v)) => Some(v.to_owned()),
+            Some(Err(_)) => {
+                return Err(Rejection::invalid(
+                    None,
+                    "Idempotency-Key",
+                    "must be 1 to 128 printable ASCII characters",
+                    "invalid_batch_id",
+                ));
+            }
+        };
+        Ok((s, BatchId::from_parts(batch_id, header)?))
+    });
+    let (s, id) = r.inspect_err(|e| state.ingest.count_rejection(e, 1))?;
+    Ok(Json(state.ingest.submit_with_id(s, id).await?))
 }
 
 pub async fn post_reports(
     State(state): State<AppState>,
-    AppJson(b): AppJson<ReportsBody>,
+    headers: HeaderMap,
+    AppJson(mut b): AppJson<ReportsBody>,
 ) -> Result<Json<Accepted>, ApiError> {
-    submit(&state, b.submission()).await
+    let id = b.batch_id.take();
+    submit(&state, &headers, id, b.submission()).await
 }
 
-pub async fn post_imu(State(state): State<AppState>, AppJson(b): AppJson<ImuBody>) -> Result<Json<Accepted>, ApiError> {
-    submit(&state, b.submission()).await
+pub async fn post_imu(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    AppJson(mut b): AppJson<ImuBody>,
+) -> Result<Json<Accepted>, ApiError> {
+    let id = b.batch_id.take();
+    submit(&state, &headers, id, b.submission()).await
 }
 
-pub async fn post_gps(State(state): State<AppState>, AppJson(b): AppJson<GpsBody>) -> Result<Json<Accepted>, ApiError> {
-    submit(&state, b.submission()).await
+pub async fn post_gps(
+    State(state): State<AppState>,
+    headers: HeaderMap,
+    AppJson(mut b): AppJson<GpsBody>,
+) -> Result<Json<Accepted>, ApiError> {
+    let id = b.batch_id.take();
+    submit(&state, &headers, id, b.submission()).await
 }
 
 pub async fn post_positions(
     State(state): State<AppState>,
     Path(node): Path<String>,
-    AppJson(b): AppJson<PositionsBody>,
+    headers: HeaderMap,
+    AppJson(mut b): AppJson<PositionsBody>,
 ) -> Result<Json<Accepted>, ApiError> {
-    submit(&state, b.submission(node)).await
+    let id = b.batch_id.take();
+    submit(&state, &headers, id, b.submission(node)).await
 }
 
 /// `PUT /api/v1/nodes/{node}`: declare or replace a node; answers the stored node.

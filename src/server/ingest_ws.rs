@@ -3,6 +3,10 @@
 //! `{"seq": 9, "node": "relay", "positions": [...]}`), answered by `{"ack": 7, "accepted": N}`
 //! once committed, or `{"ack": 7, "error": {"status": 422, "error": .., "details": [..]}}`.
 //!
+//! Retries (docs/API.md "Retries and batch ids"): a connection opened with `?client_id=ID` makes
+//! each frame's `seq` (with that client id) the frame's batch id; a frame may also carry its own
+//! `batch_id`. A frame sent again under the same id is acked as the first time, storing nothing.
+//!
 //! Frames are pipelined: up to [`IN_FLIGHT`] frames of one connection wait for their commit at
 //! once (all in the same group commits), acks go out in frame order. A frame over the size limit
 //! closes the connection with code 1009 (message too big), a text frame that is not UTF-8 with 1007;
@@ -10,11 +14,11 @@
 //! client that does not read its acks is dropped after `--ws-write-timeout-s` with close 1008.
 
 use axum::Extension;
-use axum::extract::State;
+use axum::extract::{Query, State};
 use std::time::Duration;
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::response::Response;
+use axum::response::{IntoResponse, Response};
 use futures_util::future::{BoxFuture, FutureExt};
 use futures_util::stream::FuturesOrdered;
 use futures_util::{SinkExt, StreamExt};
@@ -26,7 +30,7 @@ use super::auth::BearerSubprotocol;
 use super::error::status_of;
 use super::ws::{self, Sent};
 use crate::ingest::rejection::{objects_opt, parse_json_object};
-use crate::ingest::{PositionIn, Rejection, Submission, Until};
+use crate::ingest::{BatchId, PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, RssiReport};
 
 /// Frames of one connection waiting for their commit at once.
@@ -47,6 +51,14 @@ struct Frame {
     positions: Option<Vec<PositionIn>>,
     until: Option<f64>,
     quiet: Option<Vec<String>>,
+    batch_id: Option<String>,
+}
+
+/// The upgrade's query string: `client_id` (other parameters, such as `token`, are the auth
+/// layer's).
+#[derive(Debug, Deserialize)]
+pub struct IngestParams {
+    client_id: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -60,8 +72,20 @@ pub async fn handler(
     State(state): State<AppState>,
     proto: Option<Extension<BearerSubprotocol>>,
     slot: Option<Extension<super::http::ConnSlot>>,
+    params: Result<Query<IngestParams>, axum::extract::rejection::QueryRejection>,
     mut ws: WebSocketUpgrade,
 ) -> Response {
+    let client = match params.map(|Query(p)| p.client_id) {
+        Ok(None) => None,
+        Ok(Some(c)) => match BatchId::check(&c, "client_id") {
+            Ok(()) => Some(c),
+            Err(e) => return super::error::ApiError::Rejected(e).into_response(),
+        },
+        Err(e) => {
+            let e = Rejection::invalid(None, "client_id", e.body_text(), "invalid_value");
+            return super::error::ApiError::Rejected(e).into_response();
+        }
+    };
     if let Some(Extension(p)) = proto {
         ws.set_selected_protocol(p.0);
     }
@@ -71,7 +95,7 @@ pub async fn handler(
         tracker.track_future(async move {
             // The connection keeps its place under --max-connections while the socket is open.
             let _slot = slot;
-            ingest_loop(state, socket).await
+            ingest_loop(state, socket, client).await
         })
     })
 }
@@ -87,7 +111,7 @@ fn error_ack(seq: Value, e: &Rejection) -> String {
     json!({"ack": seq, "error": body}).to_string()
 }
 
-async fn handle_frame(state: AppState, text: String) -> String {
+async fn handle_frame(state: AppState, text: String, client: Option<std::sync::Arc<str>>) -> String {
     let frame: Frame = match parse_json_object(text.as_bytes()) {
         Ok(f) => f,
         Err(e) => {
@@ -97,6 +121,21 @@ async fn handle_frame(state: AppState, text: String) -> String {
         }
     };
     let seq = frame.seq;
+    // The frame's batch id: its own `batch_id`, else its `seq` under the connection's client id.
+    let id = match (frame.batch_id, &client, &seq) {
+        (Some(b), ..) => BatchId::from_parts(Some(b), None),
+        (None, Some(c), Value::Number(_) | Value::String(_)) => {
+            Ok(Some(BatchId::Seq { client: c.to_string(), seq: seq.to_string() }))
+        }
+        _ => Ok(None),
+    };
+    let id = match id {
+        Ok(id) => id,
+        Err(e) => {
+            state.ingest.count_rejection(&e, 1);
+            return error_ack(seq, &e);
+        }
+    };
     let until = match Until::from_fields(frame.until, frame.quiet) {
         Ok(u) => u,
         Err(e) => {
@@ -120,19 +159,23 @@ async fn handle_frame(state: AppState, text: String) -> String {
         )),
     };
     let r = match submission {
-        Ok(s) => state.ingest.submit(s).await,
+        Ok(s) => state.ingest.submit_with_id(s, id).await,
         Err(e) => {
             state.ingest.count_rejection(&e, 1);
             Err(e)
         }
     };
     match r {
+        Ok(a) if a.duplicates > 0 => {
+            json!({"ack": seq, "accepted": a.accepted, "duplicates": a.duplicates}).to_string()
+        }
         Ok(a) => json!({"ack": seq, "accepted": a.accepted}).to_string(),
         Err(e) => error_ack(seq, &e),
     }
 }
 
-async fn ingest_loop(state: AppState, socket: WebSocket) {
+async fn ingest_loop(state: AppState, socket: WebSocket, client: Option<String>) {
+    let client: Option<std::sync::Arc<str>> = client.map(Into::into);
     let (mut sink, mut stream) = socket.split();
     let mut pending: FuturesOrdered<BoxFuture<'static, String>> = FuturesOrdered::new();
     let cancel = state.cancel.clone();
@@ -156,7 +199,7 @@ async fn ingest_loop(state: AppState, socket: WebSocket) {
             msg = stream.next(), if pending.len() < IN_FLIGHT => match msg {
                 Some(Ok(Message::Text(t))) => {
                     let st = state.clone();
-                    pending.push_back(handle_frame(st, t.to_string()).boxed());
+                    pending.push_back(handle_frame(st, t.to_string(), client.clone()).boxed());
                 }
                 Some(Ok(Message::Binary(_))) => {
                     let e = Rejection::Malformed("binary frames are not accepted; send JSON text frames".into());

@@ -32,6 +32,34 @@ pub(super) async fn insert_chunked<R>(
     Ok(())
 }
 
+/// Like [`insert_chunked`] for the reports (`sql::RSSI`, `INSERT OR IGNORE ... RETURNING`):
+/// returns (t, uav_id, node_id) of the rows actually inserted, not of those ignored as
+/// already stored.
+pub(super) async fn insert_chunked_returning<R>(
+    conn: &mut SqliteConnection,
+    stmts: &'static sql::Chunks,
+    rows: &[R],
+    bind: impl Fn(Q, &R) -> Q,
+) -> Result<Vec<(f64, i64, i64)>, StorageError> {
+    use sqlx::Row;
+    let mut out = Vec::with_capacity(rows.len());
+    let mut rest = rows;
+    for (n, text) in stmts.iter() {
+        while rest.len() >= *n {
+            let (chunk, tail) = rest.split_at(*n);
+            let mut q: Q = sqlx::query(text.as_str());
+            for r in chunk {
+                q = bind(q, r);
+            }
+            for row in q.fetch_all(&mut *conn).await? {
+                out.push((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?));
+            }
+            rest = tail;
+        }
+    }
+    Ok(out)
+}
+
 /// The multi-row INSERT statements.
 pub(super) mod sql {
     use std::sync::LazyLock;
@@ -40,16 +68,24 @@ pub(super) mod sql {
     pub type Chunks = LazyLock<Vec<(usize, String)>>;
 
     fn build(head: &str, cols: usize) -> Vec<(usize, String)> {
+        build_with(head, cols, "")
+    }
+
+    fn build_with(head: &str, cols: usize, tail: &str) -> Vec<(usize, String)> {
         let one = format!("({})", vec!["?"; cols].join(","));
         // SQLite allows 32766 parameters per statement.
         // 1024 rows × 14 columns (fixes, the widest) = 14 336 parameters.
         [1024usize, 256, 64, 16, 4, 1]
             .into_iter()
-            .map(|n| (n, format!("{head} VALUES {}", vec![one.as_str(); n].join(","))))
+            .map(|n| (n, format!("{head} VALUES {}{tail}", vec![one.as_str(); n].join(","))))
             .collect()
     }
 
-    pub static RSSI: Chunks = LazyLock::new(|| build("INSERT INTO rssi (t, uav_id, node_id, rssi_dbm)", 4));
+    /// An exact duplicate (same UAV, node and t: the unique index `rssi_once`) is ignored;
+    /// RETURNING names the rows inserted.
+    pub static RSSI: Chunks = LazyLock::new(|| {
+        build_with("INSERT OR IGNORE INTO rssi (t, uav_id, node_id, rssi_dbm)", 4, " RETURNING t, uav_id, node_id")
+    });
     pub static IMU: Chunks = LazyLock::new(|| build("INSERT INTO imu (t, uav_id, vx, vy, vz, alt)", 6));
     pub static GPS: Chunks = LazyLock::new(|| build("INSERT INTO gps (t, uav_id, x, y, z)", 5));
     pub static NODE_POS: Chunks = LazyLock::new(|| build("INSERT INTO node_positions (t, node_id, x, y, z)", 5));

@@ -11,7 +11,7 @@
 //! Fixes produced by the engine arrive on a separate unbounded channel ([`FixSink`]): the engine
 //! must never block on the writer while the writer blocks on the engine.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
@@ -20,7 +20,7 @@ use sqlx::sqlite::SqliteConnection;
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
-use super::insert::{insert_chunked, sql};
+use super::insert::{insert_chunked, insert_chunked_returning, sql};
 use super::{FixRecord, NodeRecord, StorageError, Store};
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
@@ -28,6 +28,37 @@ use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 pub const MAX_GROUP_ROWS: usize = 200_000;
 /// Most raw rows one retention step deletes per table (keeps each transaction short).
 pub const RETAIN_STEP_ROWS: i64 = 50_000;
+/// How long the answer of a batch with a batch id is kept (`batch_ids`, migration 0003): a
+/// retry within this time gets the first answer and stores nothing again.
+pub const BATCH_ID_RETENTION_S: f64 = 86_400.0;
+/// How often (at most) the writer deletes expired batch ids.
+const BATCH_ID_PRUNE_EVERY: Duration = Duration::from_secs(60);
+
+/// The id of a batch sent under a batch id (`crate::ingest::BatchId`): its key in `batch_ids`
+/// and a fingerprint of its content, to tell a retry from another batch under the same id.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct BatchKey {
+    pub key: String,
+    pub fingerprint: String,
+}
+
+/// The answer stored for a batch id.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct StoredAnswer {
+    pub fingerprint: String,
+    pub accepted: usize,
+    pub duplicates: usize,
+}
+
+/// What became of one written batch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Outcome {
+    /// Committed now; `duplicates` of its reports were already stored (same UAV, node and t)
+    /// and were neither stored nor handed to the engine again.
+    Stored { duplicates: usize },
+    /// Its batch id was already committed: nothing was written, this is the first answer.
+    Replay(StoredAnswer),
+}
 
 /// One validated ingestion batch.
 #[derive(Debug, Clone, PartialEq)]
@@ -68,9 +99,12 @@ pub struct Committed {
     pub seconds: f64,
 }
 
+type Ack = oneshot::Sender<Result<Outcome, StorageError>>;
+
 enum Job {
-    Write(Batch, oneshot::Sender<Result<(), StorageError>>),
+    Write(Batch, Option<BatchKey>, Ack),
     Retain(f64, oneshot::Sender<Result<u64, StorageError>>),
+    Lookup(String, oneshot::Sender<Result<Option<StoredAnswer>, StorageError>>),
 }
 
 /// The request side of the writer (cheap to clone).
@@ -159,21 +193,31 @@ impl std::fmt::Debug for Job {
 
 impl WriterHandle {
     /// Write `batch` and wait until it is committed.
-    pub async fn commit(&self, batch: Batch) -> Result<(), StorageError> {
+    pub async fn commit(&self, batch: Batch) -> Result<Outcome, StorageError> {
+        self.commit_then(batch, None, None).await
+    }
+
+    /// Write `batch` (under `key`, if it has a batch id), queue `then` (a [`Batch::Until`])
+    /// right behind it, and wait until `batch` is committed (not `then`: it writes nothing).
+    pub async fn commit_then(
+        &self,
+        batch: Batch,
+        key: Option<BatchKey>,
+        then: Option<Batch>,
+    ) -> Result<Outcome, StorageError> {
         let (tx, rx) = oneshot::channel();
-        self.jobs.send(Job::Write(batch, tx)).await.map_err(|_| StorageError::WriterGone)?;
+        self.jobs.send(Job::Write(batch, key, tx)).await.map_err(|_| StorageError::WriterGone)?;
+        if let Some(b) = then {
+            let (tx2, _) = oneshot::channel();
+            self.jobs.send(Job::Write(b, None, tx2)).await.map_err(|_| StorageError::WriterGone)?;
+        }
         rx.await.map_err(|_| StorageError::WriterGone)?
     }
 
-    /// Write `batch`, queue `then` (a [`Batch::Until`]) right behind it, and wait until `batch`
-    /// is committed (not `then`: it writes nothing).
-    pub async fn commit_then(&self, batch: Batch, then: Option<Batch>) -> Result<(), StorageError> {
+    /// The answer stored for batch id `key`, if it was committed within [`BATCH_ID_RETENTION_S`].
+    pub async fn lookup(&self, key: &str) -> Result<Option<StoredAnswer>, StorageError> {
         let (tx, rx) = oneshot::channel();
-        self.jobs.send(Job::Write(batch, tx)).await.map_err(|_| StorageError::WriterGone)?;
-        if let Some(b) = then {
-            let (tx2, _) = oneshot::channel();
-            self.jobs.send(Job::Write(b, tx2)).await.map_err(|_| StorageError::WriterGone)?;
-        }
+        self.jobs.send(Job::Lookup(key.to_owned(), tx)).await.map_err(|_| StorageError::WriterGone)?;
         rx.await.map_err(|_| StorageError::WriterGone)?
     }
 
@@ -219,6 +263,8 @@ pub struct Writer {
     health: Arc<WriterHealth>,
     /// To check before each commit that the database file is still there.
     store: Store,
+    /// When expired batch ids were last deleted.
+    pruned: Option<Instant>,
 }
 
 impl Writer {
@@ -248,7 +294,17 @@ impl Writer {
         let (jobs_tx, jobs) = mpsc::channel(queue.max(1));
         let (fix_tx, fixes) = mpsc::unbounded_channel();
         let health = Arc::new(WriterHealth::default());
-        let w = Self { conn, jobs, fixes, committed, uav_ids, node_ids, health: health.clone(), store: store.clone() };
+        let w = Self {
+            conn,
+            jobs,
+            fixes,
+            committed,
+            uav_ids,
+            node_ids,
+            health: health.clone(),
+            store: store.clone(),
+            pruned: None,
+        };
         Ok((w, WriterHandle { jobs: jobs_tx, health }, FixSink(fix_tx)))
     }
 
@@ -310,11 +366,14 @@ impl Writer {
         let mut writes = Vec::with_capacity(jobs.len());
         for j in jobs {
             match j {
-                Job::Write(b, ack) => writes.push((b, ack)),
+                Job::Write(b, key, ack) => writes.push((b, key, ack)),
                 Job::Retain(cutoff, ack) => {
                     let r = self.retain(cutoff).await;
                     self.health.record(r.as_ref().map(|_| ()));
                     let _ = ack.send(r);
+                }
+                Job::Lookup(key, ack) => {
+                    let _ = ack.send(lookup(&mut self.conn, &key).await);
                 }
             }
         }
@@ -322,37 +381,41 @@ impl Writer {
             return;
         }
         let start = Instant::now();
-        let batches: Vec<&Batch> = writes.iter().map(|(b, _)| b).collect();
-        let nothing_to_write = batches.iter().all(|b| matches!(b, Batch::Until { .. }));
+        let batches: Vec<(&Batch, Option<&BatchKey>)> = writes.iter().map(|(b, k, _)| (b, k.as_ref())).collect();
+        let nothing_to_write = batches.iter().all(|(b, _)| matches!(b, Batch::Until { .. }));
         let written = if nothing_to_write {
-            Ok(())
+            Ok(batches.iter().map(|_| Written::default()).collect())
         } else {
             let w = self.write_group(&batches).await;
             self.health.record(w.as_ref().map(|_| ()));
             w
         };
         match written {
-            Ok(()) => {
+            Ok(results) => {
                 let seconds = start.elapsed().as_secs_f64();
-                let rows = batches.iter().map(|b| b.rows() as u64).sum();
                 let mut done = Vec::with_capacity(writes.len());
-                for (b, ack) in writes {
-                    let _ = ack.send(Ok(()));
-                    done.push(b);
+                for ((b, _, ack), w) in writes.into_iter().zip(results) {
+                    let (outcome, fwd) = w.apply(b);
+                    let _ = ack.send(Ok(outcome));
+                    done.extend(fwd);
                 }
+                let rows = done.iter().map(|b| b.rows() as u64).sum();
                 let _ = self.committed.send(Committed { batches: done, rows, seconds }).await;
             }
             Err(e) => {
                 // One bad batch must not fail the others: retry each on its own.
                 tracing::warn!(error = %e, "group commit failed; retrying batch by batch");
-                for (b, ack) in writes {
+                for (b, key, ack) in writes {
                     let start = Instant::now();
-                    let w = self.write_group(&[&b]).await;
+                    let w = self.write_group(&[(&b, key.as_ref())]).await;
                     self.health.record(w.as_ref().map(|_| ()));
                     match w {
-                        Ok(()) => {
-                            let _ = ack.send(Ok(()));
-                            let c = Committed { rows: b.rows() as u64, batches: vec![b], seconds: elapsed(start) };
+                        Ok(mut w) => {
+                            let (outcome, fwd) = w.pop().unwrap_or_default().apply(b);
+                            let _ = ack.send(Ok(outcome));
+                            let batches: Vec<Batch> = fwd.into_iter().collect();
+                            let rows = batches.iter().map(|b| b.rows() as u64).sum();
+                            let c = Committed { rows, batches, seconds: elapsed(start) };
                             let _ = self.committed.send(c).await;
                         }
                         Err(e) => {
@@ -365,7 +428,10 @@ impl Writer {
         }
     }
 
-    async fn write_group(&mut self, batches: &[&Batch]) -> Result<(), StorageError> {
+    /// Write `batches` in one transaction: a batch whose batch id is already stored (or appears
+    /// earlier in the group) writes nothing; reports already stored are ignored (the unique index
+    /// `rssi_once`); each batch with a batch id has its answer stored in the same transaction.
+    async fn write_group(&mut self, batches: &[(&Batch, Option<&BatchKey>)]) -> Result<Vec<Written>, StorageError> {
         // SQLite would commit into a deleted file (its descriptor stays open) and acknowledge
         // data that is lost at the next start: refuse instead (one `stat` per group commit).
         if let Some(problem) = self.store.file_problem() {
@@ -374,14 +440,30 @@ impl Writer {
         let mut tx = self.conn.begin().await?;
         let mut new_uavs: HashMap<String, i64> = HashMap::new();
         let mut new_nodes: HashMap<String, i64> = HashMap::new();
+        let mut results: Vec<Written> = vec![Written::default(); batches.len()];
+        // Batch ids of this group: key → index of the batch that writes it.
+        let mut group_keys: HashMap<&str, usize> = HashMap::new();
         // The rows of every batch of the group, per table, in batch order: each table then takes
         // a few large multi-row INSERTs for the whole group instead of a tail of small ones per
         // batch (a 500-report batch alone needed 1 × 256 + 3 × 64 + 3 × 16 + 1 × 4 statements).
         let mut rssi = Vec::new();
+        // (batch index, report index) of each row of `rssi`.
+        let mut rssi_of = Vec::new();
         let mut imu = Vec::new();
         let mut pos = Vec::new();
         let mut gps = Vec::new();
-        for b in batches {
+        for (i, (b, key)) in batches.iter().enumerate() {
+            if let Some(k) = key {
+                if let Some(&j) = group_keys.get(k.key.as_str()) {
+                    results[i].replay_of = Some(ReplayOf::Group(j));
+                    continue;
+                }
+                if let Some(a) = lookup(&mut tx, &k.key).await? {
+                    results[i].replay_of = Some(ReplayOf::Stored(a));
+                    continue;
+                }
+                group_keys.insert(k.key.as_str(), i);
+            }
             match b {
                 Batch::Node(spec) => {
                     let r = NodeRecord::from_spec(spec);
@@ -407,10 +489,11 @@ impl Writer {
                 Batch::Until { .. } => {}
                 Batch::Reports(v) => {
                     rssi.reserve(v.len());
-                    for r in v {
+                    for (k, r) in v.iter().enumerate() {
                         let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, &r.uav).await?;
                         let n = node_id(&self.node_ids, &new_nodes, &r.node)?;
                         rssi.push((r.t, u, n, r.rssi_dbm));
+                        rssi_of.push((i, k));
                     }
                 }
                 Batch::Imu(v) => {
@@ -433,16 +516,66 @@ impl Writer {
                 }
             }
         }
-        insert_chunked(&mut tx, &sql::RSSI, &rssi, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3)).await?;
+        // Reports: INSERT OR IGNORE ... RETURNING gives the rows actually inserted; every other
+        // row was already stored (before, or earlier in this group) and is a duplicate.
+        let inserted =
+            insert_chunked_returning(&mut tx, &sql::RSSI, &rssi, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3))
+                .await?;
+        if inserted.len() < rssi.len() {
+            let mut fresh: HashSet<(u64, i64, i64)> =
+                inserted.into_iter().map(|(t, u, n)| (t.to_bits(), u, n)).collect();
+            for (r, &(i, k)) in rssi.iter().zip(&rssi_of) {
+                if !fresh.remove(&(r.0.to_bits(), r.1, r.2)) {
+                    results[i].duplicate.push(k);
+                }
+            }
+        }
         insert_chunked(&mut tx, &sql::IMU, &imu, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4).bind(r.5))
             .await?;
         insert_chunked(&mut tx, &sql::NODE_POS, &pos, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4))
             .await?;
         insert_chunked(&mut tx, &sql::GPS, &gps, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4)).await?;
+        // The answers of the batch ids written now, in the same transaction as their rows.
+        for (key, &i) in &group_keys {
+            let (b, k) = batches[i];
+            let fingerprint = k.map_or("", |k| k.fingerprint.as_str());
+            sqlx::query(
+                "INSERT INTO batch_ids (key, fingerprint, accepted, duplicates, created_at)
+                 VALUES (?, ?, ?, ?, unixepoch('subsec'))",
+            )
+            .bind(*key)
+            .bind(fingerprint)
+            .bind(b.rows() as i64)
+            .bind(results[i].duplicate.len() as i64)
+            .execute(&mut *tx)
+            .await?;
+        }
+        // Replays of a batch id first written in this group answer as that batch.
+        for i in 0..results.len() {
+            if let Some(ReplayOf::Group(j)) = results[i].replay_of {
+                let (b, k) = batches[j];
+                let a = StoredAnswer {
+                    fingerprint: k.map_or(String::new(), |k| k.fingerprint.clone()),
+                    accepted: b.rows(),
+                    duplicates: results[j].duplicate.len(),
+                };
+                results[i].replay_of = Some(ReplayOf::Stored(a));
+            }
+        }
+        let prune = !group_keys.is_empty() && self.pruned.is_none_or(|p| p.elapsed() >= BATCH_ID_PRUNE_EVERY);
+        if prune {
+            sqlx::query("DELETE FROM batch_ids WHERE created_at < unixepoch('subsec') - ?")
+                .bind(BATCH_ID_RETENTION_S)
+                .execute(&mut *tx)
+                .await?;
+        }
         tx.commit().await?;
+        if prune {
+            self.pruned = Some(Instant::now());
+        }
         self.uav_ids.extend(new_uavs);
         self.node_ids.extend(new_nodes);
-        Ok(())
+        Ok(results)
     }
 
     async fn write_fixes(&mut self, mut fixes: Vec<FixRecord>) {
@@ -498,9 +631,67 @@ fn elapsed(start: Instant) -> f64 {
 
 fn job_rows(j: &Job) -> usize {
     match j {
-        Job::Write(b, _) => b.rows(),
-        Job::Retain(..) => 1,
+        Job::Write(b, ..) => b.rows(),
+        Job::Retain(..) | Job::Lookup(..) => 1,
     }
+}
+
+/// A batch whose batch id was already written.
+#[derive(Debug, Clone)]
+enum ReplayOf {
+    /// By the batch of this index in the same group.
+    Group(usize),
+    Stored(StoredAnswer),
+}
+
+/// What `write_group` did with one batch.
+#[derive(Debug, Clone, Default)]
+struct Written {
+    replay_of: Option<ReplayOf>,
+    /// Indices of its reports that were already stored.
+    duplicate: Vec<usize>,
+}
+
+impl Written {
+    /// The answer for `b`, and what of it goes on to the engine: nothing of a replay, only the
+    /// newly stored reports of a batch with duplicates.
+    fn apply(self, b: Batch) -> (Outcome, Option<Batch>) {
+        match self.replay_of {
+            Some(ReplayOf::Stored(a)) => (Outcome::Replay(a), None),
+            // Resolved by `write_group`; not reached.
+            Some(ReplayOf::Group(_)) => (Outcome::Stored { duplicates: 0 }, None),
+            None if self.duplicate.is_empty() => (Outcome::Stored { duplicates: 0 }, Some(b)),
+            None => {
+                let duplicates = self.duplicate.len();
+                let fwd = match b {
+                    Batch::Reports(v) => {
+                        let dup: HashSet<usize> = self.duplicate.into_iter().collect();
+                        let fresh: Vec<RssiReport> =
+                            v.into_iter().enumerate().filter(|(k, _)| !dup.contains(k)).map(|(_, r)| r).collect();
+                        (!fresh.is_empty()).then_some(Batch::Reports(fresh))
+                    }
+                    b => Some(b),
+                };
+                (Outcome::Stored { duplicates }, fwd)
+            }
+        }
+    }
+}
+
+/// The answer stored for batch id `key` (expired ones excluded).
+async fn lookup(conn: &mut SqliteConnection, key: &str) -> Result<Option<StoredAnswer>, StorageError> {
+    let row: Option<(String, i64, i64)> = sqlx::query_as(
+        "SELECT fingerprint, accepted, duplicates FROM batch_ids WHERE key = ? AND created_at >= unixepoch('subsec') - ?",
+    )
+    .bind(key)
+    .bind(BATCH_ID_RETENTION_S)
+    .fetch_optional(conn)
+    .await?;
+    Ok(row.map(|(fingerprint, a, d)| StoredAnswer {
+        fingerprint,
+        accepted: usize::try_from(a).unwrap_or(0),
+        duplicates: usize::try_from(d).unwrap_or(0),
+    }))
 }
 
 async fn uav_id(
@@ -520,4 +711,58 @@ async fn uav_id(
 
 fn node_id(known: &HashMap<String, i64>, new: &HashMap<String, i64>, name: &str) -> Result<i64, StorageError> {
     known.get(name).or_else(|| new.get(name)).copied().ok_or_else(|| StorageError::UnknownNode(name.to_owned()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::storage::SyncMode;
+
+    fn report(t: f64, node: &str) -> RssiReport {
+        RssiReport { t, uav: "u1".into(), node: node.into(), rssi_dbm: -60.0 }
+    }
+
+    /// What reaches the engine: a report already stored is not handed over again, a replay of a
+    /// batch id hands over nothing (issue 9 item 12: duplicates were applied twice).
+    #[tokio::test]
+    async fn only_newly_stored_reports_reach_the_engine() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("w.db"), SyncMode::Normal).await.unwrap();
+        let (tx, mut rx) = mpsc::channel(16);
+        let (w, h, _fixes) = Writer::connect(&store, 16, tx).await.unwrap();
+        let stop = CancellationToken::new();
+        let task = tokio::spawn(w.run(stop.clone()));
+        let mut forwarded = async || -> Vec<Batch> { rx.recv().await.unwrap().batches };
+        for n in ["a", "b"] {
+            h.commit(Batch::Node(NodeSpec { node: n.into(), pos: Some([0.0, 0.0, 1.0]), p0_dbm: None, gamma: None }))
+                .await
+                .unwrap();
+            forwarded().await;
+        }
+        let first = vec![report(1.0, "a"), report(1.0, "b")];
+        assert_eq!(h.commit(Batch::Reports(first.clone())).await.unwrap(), Outcome::Stored { duplicates: 0 });
+        assert_eq!(forwarded().await, vec![Batch::Reports(first.clone())]);
+        // One old, one new, and the new one twice in the same batch.
+        let second = vec![report(1.0, "a"), report(2.0, "a"), report(2.0, "a")];
+        assert_eq!(h.commit(Batch::Reports(second)).await.unwrap(), Outcome::Stored { duplicates: 2 });
+        assert_eq!(forwarded().await, vec![Batch::Reports(vec![report(2.0, "a")])]);
+        // A batch id: stored once; the retry is answered with the first answer, forwards nothing.
+        let key = BatchKey { key: "b:x".into(), fingerprint: "f".into() };
+        let third = Batch::Reports(vec![report(3.0, "b")]);
+        let o = h.commit_then(third.clone(), Some(key.clone()), None).await.unwrap();
+        assert_eq!(o, Outcome::Stored { duplicates: 0 });
+        assert_eq!(forwarded().await, vec![third.clone()]);
+        let o = h.commit_then(third, Some(key), None).await.unwrap();
+        let answer = StoredAnswer { fingerprint: "f".into(), accepted: 1, duplicates: 0 };
+        assert_eq!(o, Outcome::Replay(answer.clone()));
+        assert_eq!(forwarded().await, Vec::<Batch>::new());
+        assert_eq!(h.lookup("b:x").await.unwrap(), Some(answer));
+        assert_eq!(h.lookup("b:y").await.unwrap(), None);
+        stop.cancel();
+        drop(h);
+        drop(_fixes);
+        task.await.unwrap();
+        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rssi").fetch_one(store.pool()).await.unwrap();
+        assert_eq!(n, 4);
+    }
 }

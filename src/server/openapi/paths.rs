@@ -102,15 +102,23 @@ pub(super) fn paths() -> Value {
         "Comma-separated UAV ids; without it, every UAV.",
         json!({ "type": "string" }),
     ));
-    let ingest_params = websocket_headers();
+    let mut ingest_params = websocket_headers();
+    ingest_params.push(query_param(
+        "client_id",
+        "The client's id: each frame's seq, with it, is the frame's batch id (a frame sent again within 24 h is acked as the first time, storing nothing).",
+        json!({ "type": "string", "minLength": 1, "maxLength": 128 }),
+    ));
+    let idem = json!({ "name": "Idempotency-Key", "in": "header", "required": false,
+        "description": "The batch's id for retries, instead of the body's batch_id (the same if both are given).",
+        "schema": { "type": "string", "minLength": 1, "maxLength": 128 } });
     json!({
         "/api/v1/reports": { "post": op("POST", "/api/v1/reports", "postReports", "Ingest a batch of RSSI reports",
             accepted(), &batch_errors,
-            json!({ "description": "Ingest RSSI reports; all or nothing; answered after the commit.", "requestBody": json_body("ReportBatch") })) },
+            json!({ "description": "Ingest RSSI reports; all or nothing; answered after the commit. An exact duplicate of a stored report (same uav, node and t) is not stored again (counted in duplicates).", "parameters": [idem.clone()], "requestBody": json_body("ReportBatch") })) },
         "/api/v1/imu": { "post": op("POST", "/api/v1/imu", "postImu", "Ingest a batch of IMU samples",
-            accepted(), &batch_errors, json!({ "requestBody": json_body("ImuBatch") })) },
+            accepted(), &batch_errors, json!({ "parameters": [idem.clone()], "requestBody": json_body("ImuBatch") })) },
         "/api/v1/gps": { "post": op("POST", "/api/v1/gps", "postGps", "Ingest a batch of GPS positions of UAVs",
-            accepted(), &batch_errors, json!({ "description": "Trusted positions while a UAV's GPS works: position measurements for the default filter, and the reference against which it calibrates each node's P0 and γ.", "requestBody": json_body("GpsBatch") })) },
+            accepted(), &batch_errors, json!({ "description": "Trusted positions while a UAV's GPS works: position measurements for the default filter, and the reference against which it calibrates each node's P0 and γ.", "parameters": [idem.clone()], "requestBody": json_body("GpsBatch") })) },
         "/api/v1/nodes": { "get": op("GET", "/api/v1/nodes", "getNodes", "List the reference nodes with their status",
             ("200", ok_json("Every node.", json!({ "type": "array", "items": schema_ref("Node") }))), &[], json!({})) },
         "/api/v1/nodes/{node}": { "put": op("PUT", "/api/v1/nodes/{node}", "putNode", "Declare or change a reference node",
@@ -118,7 +126,7 @@ pub(super) fn paths() -> Value {
             json!({ "parameters": [node_param.clone()], "requestBody": json_body("NodeDeclaration") })) },
         "/api/v1/nodes/{node}/positions": { "post": op("POST", "/api/v1/nodes/{node}/positions", "postNodePositions",
             "Ingest positions of a moving reference node", accepted(), &batch_errors,
-            json!({ "parameters": [node_param], "requestBody": json_body("PositionBatch") })) },
+            json!({ "parameters": [node_param, idem], "requestBody": json_body("PositionBatch") })) },
         "/api/v1/uavs": { "get": op("GET", "/api/v1/uavs", "getUavs", "The latest fix of every UAV",
             ("200", ok_json("Latest fix per UAV.", json!({ "type": "array", "items": schema_ref("Fix") }))), &[], json!({})) },
         "/api/v1/uavs/{uav}/track": { "get": op("GET", "/api/v1/uavs/{uav}/track", "getTrack", "The stored fixes of one UAV in a time window",

@@ -46,7 +46,10 @@ pub(super) fn schemas() -> Value {
         "Accepted": {
             "type": "object", "required": ["accepted"],
             "description": "The whole batch is committed to the database: a crash after this answer loses none of it.",
-            "properties": { "accepted": { "type": "integer", "minimum": 0 } },
+            "properties": {
+                "accepted": { "type": "integer", "minimum": 0 },
+                "duplicates": { "type": "integer", "minimum": 1, "description": "Reports of the batch already stored (same uav, node and t): not stored or applied again. Absent when none." },
+            },
         },
         "RssiReport": {
             "type": "object", "required": ["t", "uav", "node", "rssi_dbm"],
@@ -59,7 +62,7 @@ pub(super) fn schemas() -> Value {
         },
         "ReportBatch": {
             "type": "object", "required": ["reports"],
-            "properties": { "reports": { "type": "array", "items": { "$ref": "#/components/schemas/RssiReport" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
+            "properties": { "reports": { "type": "array", "items": { "$ref": "#/components/schemas/RssiReport" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." }, "batch_id": { "type": "string", "minLength": 1, "maxLength": 128, "description": "The batch's id for retries (or the Idempotency-Key header): a batch sent again under the same id within 24 h gets the first answer and is not stored again." } },
         },
         "ImuSample": {
             "type": "object", "required": ["t", "uav", "vx", "vy", "vz"],
@@ -80,11 +83,11 @@ pub(super) fn schemas() -> Value {
         },
         "GpsBatch": {
             "type": "object", "required": ["gps"],
-            "properties": { "gps": { "type": "array", "items": { "$ref": "#/components/schemas/GpsFix" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
+            "properties": { "gps": { "type": "array", "items": { "$ref": "#/components/schemas/GpsFix" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." }, "batch_id": { "type": "string", "minLength": 1, "maxLength": 128, "description": "The batch's id for retries (or the Idempotency-Key header): a batch sent again under the same id within 24 h gets the first answer and is not stored again." } },
         },
         "ImuBatch": {
             "type": "object", "required": ["imu"],
-            "properties": { "imu": { "type": "array", "items": { "$ref": "#/components/schemas/ImuSample" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
+            "properties": { "imu": { "type": "array", "items": { "$ref": "#/components/schemas/ImuSample" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." }, "batch_id": { "type": "string", "minLength": 1, "maxLength": 128, "description": "The batch's id for retries (or the Idempotency-Key header): a batch sent again under the same id within 24 h gets the first answer and is not stored again." } },
         },
         "NodeDeclaration": {
             "type": "object", "required": ["x", "y", "z"],
@@ -127,7 +130,7 @@ pub(super) fn schemas() -> Value {
         },
         "PositionBatch": {
             "type": "object", "required": ["positions"],
-            "properties": { "positions": { "type": "array", "items": { "$ref": "#/components/schemas/NodePosition" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." } },
+            "properties": { "positions": { "type": "array", "items": { "$ref": "#/components/schemas/NodePosition" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." }, "batch_id": { "type": "string", "minLength": 1, "maxLength": 128, "description": "The batch's id for retries (or the Idempotency-Key header): a batch sent again under the same id within 24 h gets the first answer and is not stored again." } },
         },
         "Fix": {
             "type": "object", "required": ["uav", "t", "x", "y", "z", "cov", "method"],
@@ -168,7 +171,7 @@ pub(super) fn schemas() -> Value {
             "description": "A client text frame of /api/v1/ingest: one batch with a sequence number, all or nothing like the REST batches.",
             "oneOf": [
                 { "type": "object", "required": ["seq", "reports"], "properties": {
-                    "seq": { "type": "integer", "minimum": 0 },
+                    "seq": { "type": "integer", "minimum": 0 }, "batch_id": { "type": "string", "minLength": 1, "maxLength": 128 },
                     "reports": { "type": "array", "items": { "$ref": "#/components/schemas/RssiReport" } } } },
                 { "type": "object", "required": ["seq", "imu"], "properties": {
                     "seq": { "type": "integer", "minimum": 0 },
@@ -182,7 +185,8 @@ pub(super) fn schemas() -> Value {
             "description": "The server's answer to one ingest frame, sent after the batch is committed (or refused).",
             "oneOf": [
                 { "type": "object", "required": ["ack", "accepted"], "properties": {
-                    "ack": { "type": "integer" }, "accepted": { "type": "integer", "minimum": 0 } } },
+                    "ack": { "type": "integer" }, "accepted": { "type": "integer", "minimum": 0 },
+                    "duplicates": { "type": "integer", "minimum": 1 } } },
                 { "type": "object", "required": ["ack", "error"], "properties": {
                     "ack": { "type": "integer" }, "error": { "$ref": "#/components/schemas/Error" } } },
             ],
