@@ -251,13 +251,18 @@ async fn every_route_answers_every_role_as_the_role_table_says() {
         ("ingest", Some(INGEST), Some(Role::Ingest)),
         ("admin", Some(ADMIN), Some(Role::Admin)),
     ];
-    for &(method, path, need) in ROUTE_ROLES {
+    for (i, &(method, path, need)) in ROUTE_ROLES.iter().enumerate() {
         let url = s.url(&path.replace("{node}", "gs-x").replace("{uav}", "u-x"));
+        // Each route from its own loopback address: 20 failed authentications from one address
+        // in a minute are throttled with 429 (tests/server_rate_limits.rs), and this walk makes
+        // two per route.
+        let ip = std::net::Ipv4Addr::new(127, 0, 1, 1 + i as u8);
+        let client = reqwest::Client::builder().local_address(std::net::IpAddr::V4(ip)).build().unwrap();
         for (name, token, role) in creds {
             let mut req = match method {
-                "GET" => s.client.get(&url),
-                "POST" => s.client.post(&url),
-                "PUT" => s.client.put(&url),
+                "GET" => client.get(&url),
+                "POST" => client.post(&url),
+                "PUT" => client.put(&url),
                 m => panic!("unexpected method {m}"),
             };
             if method != "GET" {

@@ -115,6 +115,7 @@ struct Inner {
     entries: Vec<Entry>,
     rate: RateLimit,
     per_ip: rate::IpBuckets,
+    auth_failures: rate::AuthFailures,
 }
 
 /// The configured tokens and rate limits, shared by every request (cheap to clone).
@@ -192,7 +193,7 @@ impl Auth {
             }
             entries.push(Entry { role, source, secret, len, bucket: Mutex::new(rate::Bucket::default()) });
         }
-        Ok(Auth { inner: Arc::new(Inner { entries, rate, per_ip: rate::IpBuckets::default() }) })
+        Ok(Auth { inner: Arc::new(Inner { entries, rate, ..Inner::default() }) })
     }
 
     /// The rate limit applied per token (or per client IP when disabled).

@@ -26,7 +26,7 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::AppState;
-use super::auth::BearerSubprotocol;
+use super::auth::{BearerSubprotocol, Caller};
 use super::error::status_of;
 use super::ws::{self, Sent};
 use crate::ingest::rejection::{objects_opt, parse_json_object};
@@ -35,6 +35,11 @@ use crate::model::{GpsFix, ImuSample, RssiReport};
 
 /// Frames of one connection waiting for their commit at once.
 pub const IN_FLIGHT: usize = 64;
+/// Frames refused by the rate limit within [`ABUSE_WINDOW`] after which the connection is
+/// closed with 1008 (policy violation).
+pub const ABUSE_REFUSED_FRAMES: u32 = 100;
+/// The window of [`ABUSE_REFUSED_FRAMES`].
+pub const ABUSE_WINDOW: Duration = Duration::from_secs(10);
 
 #[derive(Debug, Deserialize)]
 struct Frame {
@@ -71,6 +76,7 @@ struct SeqOnly {
 pub async fn handler(
     State(state): State<AppState>,
     proto: Option<Extension<BearerSubprotocol>>,
+    caller: Option<Extension<Caller>>,
     slot: Option<Extension<super::http::ConnSlot>>,
     params: Result<Query<IngestParams>, axum::extract::rejection::QueryRejection>,
     mut ws: WebSocketUpgrade,
@@ -95,7 +101,7 @@ pub async fn handler(
         tracker.track_future(async move {
             // The connection keeps its place under --max-connections while the socket is open.
             let _slot = slot;
-            ingest_loop(state, socket, client).await
+            ingest_loop(state, socket, client, caller.map(|Extension(c)| c)).await
         })
     })
 }
@@ -174,7 +180,37 @@ async fn handle_frame(state: AppState, text: String, client: Option<std::sync::A
     }
 }
 
-async fn ingest_loop(state: AppState, socket: WebSocket, client: Option<String>) {
+/// The error ack of a frame refused by the rate limit (the frame is not looked at beyond its `seq`).
+fn limited_ack(text: &str, retry_after_s: u64) -> String {
+    let seq = serde_json::from_str::<SeqOnly>(text).map(|s| s.seq).unwrap_or(Value::Null);
+    let error = json!({
+        "status": 429,
+        "error": format!("too many frames for this client (--rate-limit-per-s); nothing of this frame was stored; retry in {retry_after_s} s"),
+        "details": [],
+        "retry_after_s": retry_after_s,
+    });
+    json!({"ack": seq, "error": error}).to_string()
+}
+
+/// Frames refused by the rate limit in the current window of one connection.
+struct Abuse {
+    since: std::time::Instant,
+    refused: u32,
+}
+
+impl Abuse {
+    /// One more refused frame; true once the connection is to be closed.
+    fn refused(&mut self) -> bool {
+        if self.since.elapsed() >= ABUSE_WINDOW {
+            *self = Abuse { since: std::time::Instant::now(), refused: 0 };
+        }
+        self.refused += 1;
+        self.refused >= ABUSE_REFUSED_FRAMES
+    }
+}
+
+async fn ingest_loop(state: AppState, socket: WebSocket, client: Option<String>, caller: Option<Caller>) {
+    let mut abuse = Abuse { since: std::time::Instant::now(), refused: 0 };
     let client: Option<std::sync::Arc<str>> = client.map(Into::into);
     let (mut sink, mut stream) = socket.split();
     let mut pending: FuturesOrdered<BoxFuture<'static, String>> = FuturesOrdered::new();
@@ -197,13 +233,28 @@ async fn ingest_loop(state: AppState, socket: WebSocket, client: Option<String>)
                 break;
             }
             msg = stream.next(), if pending.len() < IN_FLIGHT => match msg {
-                Some(Ok(Message::Text(t))) => {
-                    let st = state.clone();
-                    pending.push_back(handle_frame(st, t.to_string(), client.clone()).boxed());
-                }
-                Some(Ok(Message::Binary(_))) => {
-                    let e = Rejection::Malformed("binary frames are not accepted; send JSON text frames".into());
-                    pending.push_back(async move { error_ack(Value::Null, &e) }.boxed());
+                // Every data frame is charged to the caller's rate-limit bucket, like a request.
+                Some(Ok(m @ (Message::Text(_) | Message::Binary(_)))) => {
+                    if let Some(Err(retry_after_s)) = caller.as_ref().map(|c| state.auth.charge(c)) {
+                        state.metrics.reports_rejected("rate_limited", 1);
+                        let ack = match &m {
+                            Message::Text(t) => limited_ack(t.as_str(), retry_after_s),
+                            _ => limited_ack("", retry_after_s),
+                        };
+                        pending.push_back(async move { ack }.boxed());
+                        if abuse.refused() {
+                            closing = Some((1008, "rate limit exceeded: too many frames refused"));
+                            break;
+                        }
+                        continue;
+                    }
+                    if let Message::Text(t) = m {
+                        let st = state.clone();
+                        pending.push_back(handle_frame(st, t.to_string(), client.clone()).boxed());
+                    } else {
+                        let e = Rejection::Malformed("binary frames are not accepted; send JSON text frames".into());
+                        pending.push_back(async move { error_ack(Value::Null, &e) }.boxed());
+                    }
                 }
                 Some(Ok(Message::Close(_))) | None => break,
                 Some(Ok(_)) => {}

@@ -77,6 +77,10 @@ pub(super) enum Rejection {
     Limited {
         retry_after_s: u64,
     },
+    /// Too many failed authentications from this address (`rate::AUTH_FAILURES_PER_WINDOW`).
+    Throttled {
+        retry_after_s: u64,
+    },
 }
 
 /// Where the token came from.
@@ -134,9 +138,24 @@ impl Auth {
             req.extensions_mut().insert(Role::Admin);
             return Ok(());
         }
+        // An address that failed too often is refused before its token is even looked at.
+        if let Some(ip) = ip {
+            self.inner.auth_failures.check(ip, now).map_err(|retry_after_s| Rejection::Throttled { retry_after_s })?;
+        }
         let websocket = is_websocket_upgrade(req);
-        let (candidate, carrier) = find_token(req.headers(), req.uri(), websocket)?;
-        let index = self.lookup(candidate.as_bytes()).ok_or(Rejection::Invalid)?;
+        let found = find_token(req.headers(), req.uri(), websocket).and_then(|(candidate, carrier)| {
+            Ok((self.lookup(candidate.as_bytes()).ok_or(Rejection::Invalid)?, carrier))
+        });
+        let (index, carrier) = match found {
+            Ok(f) => f,
+            Err(e) => {
+                // Every 401 counts towards the address's failures.
+                if let Some(ip) = ip {
+                    self.inner.auth_failures.record(ip, now);
+                }
+                return Err(e);
+            }
+        };
         let role = self.inner.entries[index].role;
         if role < needed {
             return Err(Rejection::Forbidden { have: role, needed });
@@ -313,6 +332,18 @@ impl IntoResponse for Rejection {
             Rejection::Limited { retry_after_s } => {
                 let body = Json(serde_json::json!({
                     "error": format!("too many requests for this client; retry in {retry_after_s} s"),
+                    "details": [],
+                }));
+                return (StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, retry_after_s.to_string())], body)
+                    .into_response();
+            }
+            Rejection::Throttled { retry_after_s } => {
+                let body = Json(serde_json::json!({
+                    "error": format!(
+                        "too many failed authentications from this address (more than {} in {} s); retry in {retry_after_s} s",
+                        super::rate::AUTH_FAILURES_PER_WINDOW - 1,
+                        super::rate::AUTH_FAILURE_WINDOW_S
+                    ),
                     "details": [],
                 }));
                 return (StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, retry_after_s.to_string())], body)

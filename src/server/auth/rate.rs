@@ -133,6 +133,65 @@ impl IpBuckets {
     }
 }
 
+/// Failed authentications (401) from one address within [`AUTH_FAILURE_WINDOW_S`] after which
+/// every further attempt from it is answered 429 until the window ends.
+pub const AUTH_FAILURES_PER_WINDOW: u32 = 20;
+/// The window of [`AUTH_FAILURES_PER_WINDOW`], seconds.
+pub const AUTH_FAILURE_WINDOW_S: u64 = 60;
+
+/// Failed authentications per client IP: a fixed window per address, opened by its first
+/// failure (bounded memory like [`IpBuckets`]).
+#[derive(Debug, Default)]
+pub(super) struct AuthFailures {
+    state: Mutex<FailState>,
+}
+
+#[derive(Debug, Default)]
+struct FailState {
+    by_ip: HashMap<IpAddr, (Instant, u32)>,
+    /// Shared by new addresses while [`MAX_TRACKED_IPS`] windows are open.
+    overflow: Option<(Instant, u32)>,
+}
+
+fn window_open(w: &(Instant, u32), now: Instant) -> bool {
+    now.saturating_duration_since(w.0).as_secs() < AUTH_FAILURE_WINDOW_S
+}
+
+/// Seconds (≥ 1) until the window `w` ends, if its address is throttled now.
+fn throttled(w: &(Instant, u32), now: Instant) -> Option<u64> {
+    (window_open(w, now) && w.1 >= AUTH_FAILURES_PER_WINDOW)
+        .then(|| (AUTH_FAILURE_WINDOW_S - now.saturating_duration_since(w.0).as_secs()).max(1))
+}
+
+impl AuthFailures {
+    /// Whether `ip` has failed too often: the seconds until it may try again.
+    pub(super) fn check(&self, ip: IpAddr, now: Instant) -> Result<(), u64> {
+        let st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        match st.by_ip.get(&ip).or(st.overflow.as_ref()).and_then(|w| throttled(w, now)) {
+            Some(s) => Err(s),
+            None => Ok(()),
+        }
+    }
+
+    /// One more failed authentication from `ip`.
+    pub(super) fn record(&self, ip: IpAddr, now: Instant) {
+        let mut state = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        let st = &mut *state;
+        if !st.by_ip.contains_key(&ip) && st.by_ip.len() >= MAX_TRACKED_IPS {
+            st.by_ip.retain(|_, w| window_open(w, now));
+        }
+        let w = if st.by_ip.contains_key(&ip) || st.by_ip.len() < MAX_TRACKED_IPS {
+            st.by_ip.entry(ip).or_insert((now, 0))
+        } else {
+            st.overflow.get_or_insert((now, 0))
+        };
+        if !window_open(w, now) {
+            *w = (now, 0);
+        }
+        w.1 = w.1.saturating_add(1);
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -166,6 +225,23 @@ mod tests {
         assert_eq!(b.take(&lim, t0), Ok(()));
         assert_eq!(b.take(&lim, t0), Err(4));
         assert_eq!(b.take(&lim, t0 + Duration::from_millis(1500)), Err(3), "2.5 s left → 3");
+    }
+
+    #[test]
+    fn auth_failures_throttle_an_address_for_the_rest_of_its_window() {
+        let f = AuthFailures::default();
+        let t0 = Instant::now();
+        let a = IpAddr::V4(Ipv4Addr::new(10, 0, 0, 1));
+        let b = IpAddr::V4(Ipv4Addr::new(10, 0, 0, 2));
+        for _ in 0..AUTH_FAILURES_PER_WINDOW {
+            assert_eq!(f.check(a, t0), Ok(()));
+            f.record(a, t0);
+        }
+        assert_eq!(f.check(a, t0 + Duration::from_secs(15)), Err(45), "until the window ends");
+        assert_eq!(f.check(b, t0), Ok(()), "another address is not throttled");
+        assert_eq!(f.check(a, t0 + Duration::from_secs(AUTH_FAILURE_WINDOW_S)), Ok(()), "a new window");
+        f.record(a, t0 + Duration::from_secs(AUTH_FAILURE_WINDOW_S));
+        assert_eq!(f.check(a, t0 + Duration::from_secs(AUTH_FAILURE_WINDOW_S)), Ok(()));
     }
 
     #[test]
