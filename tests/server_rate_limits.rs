@@ -13,6 +13,7 @@ use futures_util::{SinkExt, StreamExt};
 use serde_json::{Value, json};
 use server_support::*;
 use swarmloc::server::auth::{Auth, RateLimit, Role};
+use swarmloc::server::ingest_ws::ABUSE_REFUSED_FRAMES;
 use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::protocol::frame::coding::CloseCode;
 
@@ -54,19 +55,34 @@ async fn websocket_frames_are_charged_like_requests() {
     assert_eq!(r.status(), 429);
     assert!(r.headers().contains_key("retry-after"));
 
-    // Frames that keep coming while refused: the connection is closed with 1008.
-    for i in 20..200 {
-        if ws.send(Message::Text(frame(i, t0 + i as f64 * 0.01).into())).await.is_err() {
-            break;
-        }
-    }
+    // Frames that keep coming while refused: the 100th refused frame within 10 s closes the
+    // connection with 1008. Exactly as many as needed are sent (one more at a time should the
+    // bucket have refilled meanwhile), so that no unread frame turns the close into a reset.
+    let mut sent = 20;
+    let mut answered = 20;
+    let mut refused = limited.len();
     let close = loop {
-        match tokio::time::timeout(Duration::from_secs(10), ws.next()).await.expect("a close") {
+        if answered == sent {
+            let more = (ABUSE_REFUSED_FRAMES as usize).saturating_sub(refused).max(1);
+            for _ in 0..more {
+                ws.send(Message::Text(frame(sent, t0 + sent as f64 * 0.01).into())).await.unwrap();
+                sent += 1;
+            }
+        }
+        match tokio::time::timeout(Duration::from_secs(10), ws.next()).await.expect("an ack or a close") {
             Some(Ok(Message::Close(c))) => break c,
+            Some(Ok(Message::Text(t))) => {
+                let a: Value = serde_json::from_str(&t).unwrap();
+                answered += 1;
+                if a["error"]["status"] == 429 {
+                    refused += 1;
+                }
+            }
             Some(Ok(_)) => {}
             other => panic!("expected a close frame, got {other:?}"),
         }
     };
+    assert_eq!(refused, ABUSE_REFUSED_FRAMES as usize, "closed at the 100th refused frame, all acked before");
     let close = close.expect("a close code");
     assert_eq!(close.code, CloseCode::Policy, "{close:?}");
     assert!(close.reason.contains("rate limit"), "{close:?}");
