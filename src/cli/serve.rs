@@ -86,6 +86,16 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_IDLE_TIMEOUT_S", default_value_t = 60.0)]
     pub idle_timeout_s: f64,
 
+    /// Without tokens: further names the server answers to in `Host` besides localhost and its
+    /// IP addresses (against DNS rebinding; others get 421), comma-separated; `*` = any.
+    #[arg(long, env = "SWARMLOC_ALLOWED_HOSTS", value_delimiter = ',')]
+    pub allowed_hosts: Vec<String>,
+
+    /// Without tokens: web origins (`https://dash.example.com`) besides the server's own whose
+    /// pages may post and open WebSockets (others get 403), comma-separated; `*` = any.
+    #[arg(long, env = "SWARMLOC_ALLOWED_ORIGINS", value_delimiter = ',')]
+    pub allowed_origins: Vec<String>,
+
     /// HTTP connections open at once; one more is answered 503 (Retry-After: 1) and closed.
     #[arg(long, env = "SWARMLOC_MAX_CONNECTIONS", default_value_t = 512)]
     pub max_connections: usize,
@@ -310,6 +320,8 @@ impl ServeArgs {
             commit_overdue_s: self.commit_overdue_s,
             max_db_bytes: self.max_db_bytes,
             live_buffer: self.live_buffer,
+            allowed_hosts: self.allowed_hosts.clone(),
+            allowed_origins: self.allowed_origins.clone(),
             mqtt: match &self.mqtt {
                 Some(url) => Some(
                     crate::server::mqtt::MqttConfig::parse(url, self.mqtt_publish_fixes).map_err(anyhow::Error::msg)?,

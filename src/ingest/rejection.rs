@@ -46,6 +46,9 @@ pub enum Rejection {
     Invalid { message: String, details: Vec<Problem> },
     #[error("request body larger than the server's limit (--max-body-bytes)")]
     TooLarge,
+    /// The body is not declared as JSON (HTTP 415).
+    #[error("{0}")]
+    UnsupportedMediaType(String),
     #[error("the server is shutting down")]
     Unavailable,
     #[error(
@@ -96,6 +99,7 @@ impl Rejection {
             Rejection::Malformed(_) => "malformed_json",
             Rejection::Invalid { details, .. } => details.first().map_or("invalid_value", |p| p.reason),
             Rejection::TooLarge => "too_large",
+            Rejection::UnsupportedMediaType(_) => "unsupported_media_type",
             Rejection::Unavailable => "unavailable",
             Rejection::StorageFull => "storage_full",
             Rejection::StorageGone(_) => "storage_gone",

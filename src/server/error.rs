@@ -73,6 +73,7 @@ pub fn status_of(r: &Rejection) -> StatusCode {
         Rejection::Malformed(_) => StatusCode::BAD_REQUEST,
         Rejection::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
         Rejection::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
+        Rejection::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
         Rejection::Unavailable | Rejection::StorageFull | Rejection::StorageGone(_) => StatusCode::SERVICE_UNAVAILABLE,
         Rejection::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
@@ -115,8 +116,9 @@ impl<S: Send + Sync, T: DeserializeOwned> axum::extract::FromRequestParts<S> for
     }
 }
 
-/// JSON body extractor with the server's error body (any content type is accepted). The body
-/// must be a JSON object: every body of the API is one.
+/// JSON body extractor with the server's error body. The request must say
+/// `Content-Type: application/json` (`415` otherwise: a cross-site form or `text/plain` post
+/// cannot), and the body must be a JSON object: every body of the API is one.
 #[derive(Debug, Clone, Copy, Default)]
 pub struct AppJson<T>(pub T);
 
@@ -124,6 +126,17 @@ impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for AppJson<T> {
     type Rejection = ApiError;
 
     async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        let ct = req.headers().get(axum::http::header::CONTENT_TYPE).map(|v| v.to_str().unwrap_or("(not text)"));
+        let essence = ct.map(|c| c.split(';').next().unwrap_or("").trim().to_ascii_lowercase());
+        if essence.as_deref() != Some("application/json") {
+            let got = match ct {
+                Some(c) => format!("is {}", crate::ingest::rejection::cap_echo(&format!("{c:?}"))),
+                None => "is missing".to_owned(),
+            };
+            return Err(ApiError::Rejected(Rejection::UnsupportedMediaType(format!(
+                "Content-Type {got}; this route takes application/json"
+            ))));
+        }
         let bytes = match Bytes::from_request(req, state).await {
             Ok(b) => b,
             Err(rejection) => {

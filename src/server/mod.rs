@@ -17,6 +17,7 @@
 pub mod auth;
 pub mod error;
 pub mod geo;
+pub mod guard;
 pub mod http;
 pub mod ingest;
 pub mod ingest_ws;
@@ -108,6 +109,12 @@ pub struct ServerConfig {
     pub live_buffer: usize,
     /// MQTT ingestion (`--mqtt`), off when `None`.
     pub mqtt: Option<mqtt::MqttConfig>,
+    /// Without tokens, further `Host` names served besides localhost and this server's
+    /// addresses (`guard.rs`; `*` = any).
+    pub allowed_hosts: Vec<String>,
+    /// Without tokens, web origins besides the server's own that may post and open WebSockets
+    /// (`guard.rs`; `*` = any).
+    pub allowed_origins: Vec<String>,
 }
 
 impl Default for ServerConfig {
@@ -138,6 +145,8 @@ impl Default for ServerConfig {
             max_db_bytes: 0,
             live_buffer: 1024,
             mqtt: None,
+            allowed_hosts: Vec::new(),
+            allowed_origins: Vec::new(),
         }
     }
 }
@@ -181,6 +190,12 @@ pub fn app(state: AppState) -> Router {
         .route("/api/v1/nodes/{node}", put(ingest::put_node))
         .route_layer(from_fn_with_state(a.clone(), auth::require_admin));
     let a_metrics = a;
+    let site_guard = Arc::new(guard::SiteGuard {
+        enabled: !state.auth.enabled(),
+        bound: Some(state.config.bind),
+        allowed_hosts: guard::normalise_hosts(&state.config.allowed_hosts),
+        allowed_origins: guard::normalise_origins(&state.config.allowed_origins),
+    });
     let timeout = Duration::from_secs_f64(state.config.request_timeout_s);
     let api = Router::new()
         .merge(ingest)
@@ -192,12 +207,14 @@ pub fn app(state: AppState) -> Router {
         .with_state(state.clone());
     // `/metrics` names nodes and rates: role `read`, like every read route (openapi::ROUTE_ROLES).
     let metrics = metrics_router(state.metrics.clone()).route_layer(from_fn_with_state(a_metrics, auth::require_read));
-    api.merge(web::router()).merge(openapi::router()).merge(metrics).layer(TraceLayer::new_for_http().make_span_with(
-        |req: &Request| {
+    api.merge(web::router())
+        .merge(openapi::router())
+        .merge(metrics)
+        .layer(from_fn_with_state(site_guard, guard::guard))
+        .layer(TraceLayer::new_for_http().make_span_with(|req: &Request| {
             let route = req.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str());
             tracing::info_span!("http", method = %req.method(), route)
-        },
-    ))
+        }))
 }
 
 async fn serve_metrics(axum::extract::State(m): axum::extract::State<Metrics>) -> impl axum::response::IntoResponse {
@@ -269,6 +286,9 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let addr = listener.local_addr().context("reading the listener's address")?;
+    let mut config = config;
+    // The address actually bound (the `Host` guard accepts it).
+    config.bind = addr;
     check_bind(&config, addr)?;
     check_config(&config)?;
     let store = Store::open(&config.db, config.sync)

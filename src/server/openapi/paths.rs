@@ -57,6 +57,7 @@ fn op(
             "403" => "Forbidden",
             "404" => "NotFound",
             "413" => "PayloadTooLarge",
+            "415" => "UnsupportedMediaType",
             "422" => "Unprocessable",
             "429" => "TooManyRequests",
             _ => "Unavailable",
@@ -94,7 +95,7 @@ fn websocket_headers() -> Vec<Value> {
 /// `paths`.
 pub(super) fn paths() -> Value {
     let accepted = || ("200", ok_json("The batch is committed.", schema_ref("Accepted")));
-    let batch_errors = ["400", "413", "422", "503"];
+    let batch_errors = ["400", "413", "415", "422", "503"];
     let node_param = path_param("node", "Reference node id.");
     let mut live_params = websocket_headers();
     live_params.push(query_param(
@@ -122,7 +123,7 @@ pub(super) fn paths() -> Value {
         "/api/v1/nodes": { "get": op("GET", "/api/v1/nodes", "getNodes", "List the reference nodes with their status",
             ("200", ok_json("Every node.", json!({ "type": "array", "items": schema_ref("Node") }))), &[], json!({})) },
         "/api/v1/nodes/{node}": { "put": op("PUT", "/api/v1/nodes/{node}", "putNode", "Declare or change a reference node",
-            ("200", ok_json("The stored node.", schema_ref("Node"))), &["400", "413", "422", "503"],
+            ("200", ok_json("The stored node.", schema_ref("Node"))), &["400", "413", "415", "422", "503"],
             json!({ "parameters": [node_param.clone()], "requestBody": json_body("NodeDeclaration") })) },
         "/api/v1/nodes/{node}/positions": { "post": op("POST", "/api/v1/nodes/{node}/positions", "postNodePositions",
             "Ingest positions of a moving reference node", accepted(), &batch_errors,

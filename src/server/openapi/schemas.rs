@@ -211,6 +211,7 @@ pub(super) fn responses() -> Value {
         "Forbidden": error_response("The token's role may not do this."),
         "NotFound": error_response("No such UAV or node."),
         "PayloadTooLarge": error_response("The body is larger than the limit (default 4 MiB)."),
+        "UnsupportedMediaType": error_response("The body is not declared as JSON: send `Content-Type: application/json`."),
         "Unprocessable": error_response("Valid JSON with invalid values; `details` names index and field of each. Nothing of the batch is stored."),
         "TooManyRequests": limited,
         "Unavailable": error_response("The server is shutting down or its database is unavailable."),
