@@ -132,7 +132,8 @@ async fn every_rule_has_its_status_and_body_and_stores_nothing() {
     assert!(b["error"].as_str().unwrap().contains("limit"), "{b}");
 
     // After all that, a good batch is accepted.
-    let (st, b) = s.post(path, &json!({"reports": [good(t), good(t)]})).await;
+    // (Two distinct reports: an exact duplicate would be stored once, tests/server_idempotency.rs.)
+    let (st, b) = s.post(path, &json!({"reports": [good(t), good(t - 0.5)]})).await;
     assert_eq!((st, b["accepted"].as_u64()), (200, Some(2)), "{b}");
     assert_eq!(s.db_scalar("SELECT COUNT(*) FROM rssi").await, 2);
     s.stop().await;
@@ -250,13 +251,18 @@ async fn every_route_answers_every_role_as_the_role_table_says() {
         ("ingest", Some(INGEST), Some(Role::Ingest)),
         ("admin", Some(ADMIN), Some(Role::Admin)),
     ];
-    for &(method, path, need) in ROUTE_ROLES {
+    for (i, &(method, path, need)) in ROUTE_ROLES.iter().enumerate() {
         let url = s.url(&path.replace("{node}", "gs-x").replace("{uav}", "u-x"));
+        // Each route from its own loopback address: 20 failed authentications from one address
+        // in a minute are throttled with 429 (tests/server_rate_limits.rs), and this walk makes
+        // two per route.
+        let ip = std::net::Ipv4Addr::new(127, 0, 1, 1 + i as u8);
+        let client = reqwest::Client::builder().local_address(std::net::IpAddr::V4(ip)).build().unwrap();
         for (name, token, role) in creds {
             let mut req = match method {
-                "GET" => s.client.get(&url),
-                "POST" => s.client.post(&url),
-                "PUT" => s.client.put(&url),
+                "GET" => client.get(&url),
+                "POST" => client.post(&url),
+                "PUT" => client.put(&url),
                 m => panic!("unexpected method {m}"),
             };
             if method != "GET" {

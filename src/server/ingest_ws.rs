@@ -3,6 +3,10 @@
 //! `{"seq": 9, "node": "relay", "positions": [...]}`), answered by `{"ack": 7, "accepted": N}`
 //! once committed, or `{"ack": 7, "error": {"status": 422, "error": .., "details": [..]}}`.
 //!
+//! Retries (docs/API.md "Retries and batch ids"): a connection opened with `?client_id=ID` makes
+//! each frame's `seq` (with that client id) the frame's batch id; a frame may also carry its own
+//! `batch_id`. A frame sent again under the same id is acked as the first time, storing nothing.
+//!
 //! Frames are pipelined: up to [`IN_FLIGHT`] frames of one connection wait for their commit at
 //! once (all in the same group commits), acks go out in frame order. A frame over the size limit
 //! closes the connection with code 1009 (message too big), a text frame that is not UTF-8 with 1007;
@@ -10,11 +14,11 @@
 //! client that does not read its acks is dropped after `--ws-write-timeout-s` with close 1008.
 
 use axum::Extension;
-use axum::extract::State;
+use axum::extract::{Query, State};
 use std::time::Duration;
 
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
-use axum::response::Response;
+use axum::response::{IntoResponse, Response};
 use futures_util::future::{BoxFuture, FutureExt};
 use futures_util::stream::FuturesOrdered;
 use futures_util::{SinkExt, StreamExt};
@@ -22,15 +26,20 @@ use serde::Deserialize;
 use serde_json::{Value, json};
 
 use super::AppState;
-use super::auth::BearerSubprotocol;
+use super::auth::{BearerSubprotocol, Caller};
 use super::error::status_of;
 use super::ws::{self, Sent};
 use crate::ingest::rejection::{objects_opt, parse_json_object};
-use crate::ingest::{PositionIn, Rejection, Submission, Until};
+use crate::ingest::{BatchId, PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, RssiReport};
 
 /// Frames of one connection waiting for their commit at once.
 pub const IN_FLIGHT: usize = 64;
+/// Frames refused by the rate limit within [`ABUSE_WINDOW`] after which the connection is
+/// closed with 1008 (policy violation).
+pub const ABUSE_REFUSED_FRAMES: u32 = 100;
+/// The window of [`ABUSE_REFUSED_FRAMES`].
+pub const ABUSE_WINDOW: Duration = Duration::from_secs(10);
 
 #[derive(Debug, Deserialize)]
 struct Frame {
@@ -47,6 +56,14 @@ struct Frame {
     positions: Option<Vec<PositionIn>>,
     until: Option<f64>,
     quiet: Option<Vec<String>>,
+    batch_id: Option<String>,
+}
+
+/// The upgrade's query string: `client_id` (other parameters, such as `token`, are the auth
+/// layer's).
+#[derive(Debug, Deserialize)]
+pub struct IngestParams {
+    client_id: Option<String>,
 }
 
 #[derive(Debug, Deserialize)]
@@ -59,9 +76,22 @@ struct SeqOnly {
 pub async fn handler(
     State(state): State<AppState>,
     proto: Option<Extension<BearerSubprotocol>>,
+    caller: Option<Extension<Caller>>,
     slot: Option<Extension<super::http::ConnSlot>>,
+    params: Result<Query<IngestParams>, axum::extract::rejection::QueryRejection>,
     mut ws: WebSocketUpgrade,
 ) -> Response {
+    let client = match params.map(|Query(p)| p.client_id) {
+        Ok(None) => None,
+        Ok(Some(c)) => match BatchId::check(&c, "client_id") {
+            Ok(()) => Some(c),
+            Err(e) => return super::error::ApiError::Rejected(e).into_response(),
+        },
+        Err(e) => {
+            let e = Rejection::invalid(None, "client_id", e.body_text(), "invalid_value");
+            return super::error::ApiError::Rejected(e).into_response();
+        }
+    };
     if let Some(Extension(p)) = proto {
         ws.set_selected_protocol(p.0);
     }
@@ -71,7 +101,7 @@ pub async fn handler(
         tracker.track_future(async move {
             // The connection keeps its place under --max-connections while the socket is open.
             let _slot = slot;
-            ingest_loop(state, socket).await
+            ingest_loop(state, socket, client, caller.map(|Extension(c)| c)).await
         })
     })
 }
@@ -87,7 +117,7 @@ fn error_ack(seq: Value, e: &Rejection) -> String {
     json!({"ack": seq, "error": body}).to_string()
 }
 
-async fn handle_frame(state: AppState, text: String) -> String {
+async fn handle_frame(state: AppState, text: String, client: Option<std::sync::Arc<str>>) -> String {
     let frame: Frame = match parse_json_object(text.as_bytes()) {
         Ok(f) => f,
         Err(e) => {
@@ -97,6 +127,21 @@ async fn handle_frame(state: AppState, text: String) -> String {
         }
     };
     let seq = frame.seq;
+    // The frame's batch id: its own `batch_id`, else its `seq` under the connection's client id.
+    let id = match (frame.batch_id, &client, &seq) {
+        (Some(b), ..) => BatchId::from_parts(Some(b), None),
+        (None, Some(c), Value::Number(_) | Value::String(_)) => {
+            Ok(Some(BatchId::Seq { client: c.to_string(), seq: seq.to_string() }))
+        }
+        _ => Ok(None),
+    };
+    let id = match id {
+        Ok(id) => id,
+        Err(e) => {
+            state.ingest.count_rejection(&e, 1);
+            return error_ack(seq, &e);
+        }
+    };
     let until = match Until::from_fields(frame.until, frame.quiet) {
         Ok(u) => u,
         Err(e) => {
@@ -120,19 +165,53 @@ async fn handle_frame(state: AppState, text: String) -> String {
         )),
     };
     let r = match submission {
-        Ok(s) => state.ingest.submit(s).await,
+        Ok(s) => state.ingest.submit_with_id(s, id).await,
         Err(e) => {
             state.ingest.count_rejection(&e, 1);
             Err(e)
         }
     };
     match r {
+        Ok(a) if a.duplicates > 0 => {
+            json!({"ack": seq, "accepted": a.accepted, "duplicates": a.duplicates}).to_string()
+        }
         Ok(a) => json!({"ack": seq, "accepted": a.accepted}).to_string(),
         Err(e) => error_ack(seq, &e),
     }
 }
 
-async fn ingest_loop(state: AppState, socket: WebSocket) {
+/// The error ack of a frame refused by the rate limit (the frame is not looked at beyond its `seq`).
+fn limited_ack(text: &str, retry_after_s: u64) -> String {
+    let seq = serde_json::from_str::<SeqOnly>(text).map(|s| s.seq).unwrap_or(Value::Null);
+    let error = json!({
+        "status": 429,
+        "error": format!("too many frames for this client (--rate-limit-per-s); nothing of this frame was stored; retry in {retry_after_s} s"),
+        "details": [],
+        "retry_after_s": retry_after_s,
+    });
+    json!({"ack": seq, "error": error}).to_string()
+}
+
+/// Frames refused by the rate limit in the current window of one connection.
+struct Abuse {
+    since: std::time::Instant,
+    refused: u32,
+}
+
+impl Abuse {
+    /// One more refused frame; true once the connection is to be closed.
+    fn refused(&mut self) -> bool {
+        if self.since.elapsed() >= ABUSE_WINDOW {
+            *self = Abuse { since: std::time::Instant::now(), refused: 0 };
+        }
+        self.refused += 1;
+        self.refused >= ABUSE_REFUSED_FRAMES
+    }
+}
+
+async fn ingest_loop(state: AppState, socket: WebSocket, client: Option<String>, caller: Option<Caller>) {
+    let mut abuse = Abuse { since: std::time::Instant::now(), refused: 0 };
+    let client: Option<std::sync::Arc<str>> = client.map(Into::into);
     let (mut sink, mut stream) = socket.split();
     let mut pending: FuturesOrdered<BoxFuture<'static, String>> = FuturesOrdered::new();
     let cancel = state.cancel.clone();
@@ -154,13 +233,28 @@ async fn ingest_loop(state: AppState, socket: WebSocket) {
                 break;
             }
             msg = stream.next(), if pending.len() < IN_FLIGHT => match msg {
-                Some(Ok(Message::Text(t))) => {
-                    let st = state.clone();
-                    pending.push_back(handle_frame(st, t.to_string()).boxed());
-                }
-                Some(Ok(Message::Binary(_))) => {
-                    let e = Rejection::Malformed("binary frames are not accepted; send JSON text frames".into());
-                    pending.push_back(async move { error_ack(Value::Null, &e) }.boxed());
+                // Every data frame is charged to the caller's rate-limit bucket, like a request.
+                Some(Ok(m @ (Message::Text(_) | Message::Binary(_)))) => {
+                    if let Some(Err(retry_after_s)) = caller.as_ref().map(|c| state.auth.charge(c)) {
+                        state.metrics.reports_rejected("rate_limited", 1);
+                        let ack = match &m {
+                            Message::Text(t) => limited_ack(t.as_str(), retry_after_s),
+                            _ => limited_ack("", retry_after_s),
+                        };
+                        pending.push_back(async move { ack }.boxed());
+                        if abuse.refused() {
+                            closing = Some((1008, "rate limit exceeded: too many frames refused"));
+                            break;
+                        }
+                        continue;
+                    }
+                    if let Message::Text(t) = m {
+                        let st = state.clone();
+                        pending.push_back(handle_frame(st, t.to_string(), client.clone()).boxed());
+                    } else {
+                        let e = Rejection::Malformed("binary frames are not accepted; send JSON text frames".into());
+                        pending.push_back(async move { error_ack(Value::Null, &e) }.boxed());
+                    }
                 }
                 Some(Ok(Message::Close(_))) | None => break,
                 Some(Ok(_)) => {}
