@@ -220,7 +220,9 @@ function renderUavs() {
     tr.children[1].title = noFix ? `no fix now: ${noFix}` : '';
     tr.children[2].textContent = e ? `${fmt(e.a, 1)} × ${fmt(e.b, 1)}` : '—';
     const rho = st && Number.isFinite(st.innovation_rho1) ? st.innovation_rho1 : NaN;
-    const understated = rho > RHO1_WARN;
+    // Beyond the warning level and beyond what a white sequence of that many pairs gives.
+    const pairs = st && Number.isFinite(st.innovation_pairs) ? st.innovation_pairs : 0;
+    const understated = pairs > 0 && rho > Math.max(RHO1_WARN, 1.96 / Math.sqrt(pairs));
     tr.children[2].className = understated ? 'stale' : '';
     tr.children[2].dataset.understated = String(understated);
     tr.children[2].title = understated
