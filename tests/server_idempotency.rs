@@ -171,3 +171,36 @@ async fn websocket_seq_with_client_id_is_the_batch_id() {
     assert!(tokio_tungstenite::connect_async(s.ws_url("/api/v1/ingest?client_id=")).await.is_err());
     s.stop().await;
 }
+
+/// A 408 does not say "not stored": the batch may already be with the writer. The answer says so
+/// and names the way out, and a retry under the same batch id stores the batch exactly once
+/// whether or not the timed-out attempt was committed (issue 9 item 3).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_timed_out_batch_says_it_may_be_stored_and_its_retry_stores_it_once() {
+    let s = TestServer::start(|_| {}).await;
+    nodes(&s).await;
+    let dir = s.db.clone();
+    let tmp = s.stop().await;
+    // 1 ms: parsing and committing 5 000 reports takes longer.
+    let s = TestServer::start_in(tmp, dir.clone(), |c| c.request_timeout_s = 0.001).await;
+    let t0 = now() - 60.0;
+    let batch: Vec<Value> = (0..5000)
+        .map(|i| {
+            let node = ["gs-a", "gs-b", "gs-c"][i % 3];
+            json!({"t": t0 + i as f64 * 0.01, "uav": "u9", "node": node, "rssi_dbm": -70.0})
+        })
+        .collect();
+    let body = json!({"batch_id": "slow-1", "reports": batch});
+    let (status, answer) = s.post("/api/v1/reports", &body).await;
+    assert_eq!(status, 408, "{answer}");
+    let problem = answer["details"][0]["problem"].as_str().unwrap_or_default();
+    assert!(answer["error"].as_str().unwrap().contains("--request-timeout-s"), "{answer}");
+    assert!(problem.contains("may have been stored") && problem.contains("same batch_id"), "{answer}");
+    let tmp = s.stop().await;
+    // Whatever the first attempt left behind, the retry under its id stores the batch once.
+    let s = TestServer::start_in(tmp, dir, |_| {}).await;
+    let (status, answer) = s.post("/api/v1/reports", &body).await;
+    assert_eq!((status, answer), (200, json!({"accepted": 5000})));
+    assert_eq!(rows(&s).await, 5000);
+    s.stop().await;
+}

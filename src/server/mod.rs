@@ -44,7 +44,6 @@ use axum::routing::{get, post, put};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
-use tower_http::timeout::TimeoutLayer;
 use tower_http::trace::TraceLayer;
 
 use self::live::LiveHub;
@@ -203,7 +202,7 @@ pub fn app(state: AppState) -> Router {
         .merge(admin)
         .route("/healthz", get(read::healthz))
         .layer(DefaultBodyLimit::max(state.config.max_body_bytes))
-        .layer(TimeoutLayer::with_status_code(StatusCode::REQUEST_TIMEOUT, timeout))
+        .layer(from_fn_with_state(timeout, request_timeout))
         .with_state(state.clone());
     // `/metrics` names nodes and rates: role `read`, like every read route (openapi::ROUTE_ROLES).
     let metrics = metrics_router(state.metrics.clone()).route_layer(from_fn_with_state(a_metrics, auth::require_read));
@@ -215,6 +214,32 @@ pub fn app(state: AppState) -> Router {
             let route = req.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str());
             tracing::info_span!("http", method = %req.method(), route)
         }))
+}
+
+/// `--request-timeout-s`: a request still running after it is answered `408`. A batch already
+/// handed to the writer is not cut off by that (it commits all the same), so the answer says it
+/// may have been stored and how to find out without storing it twice: retry with the same
+/// batch id, which answers as the first time.
+async fn request_timeout(
+    axum::extract::State(limit): axum::extract::State<Duration>,
+    req: Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    match tokio::time::timeout(limit, next.run(req)).await {
+        Ok(r) => r,
+        Err(_) => {
+            let body = serde_json::json!({
+                "error": format!("the request took longer than --request-timeout-s ({} s)", limit.as_secs_f64()),
+                "details": [{
+                    "field": "batch_id",
+                    "problem": "a batch may have been stored all the same: retry it with the same batch_id \
+                                (or Idempotency-Key header) to get its answer without storing it twice",
+                }],
+            });
+            (StatusCode::REQUEST_TIMEOUT, axum::Json(body)).into_response()
+        }
+    }
 }
 
 async fn serve_metrics(axum::extract::State(m): axum::extract::State<Metrics>) -> impl axum::response::IntoResponse {
