@@ -42,10 +42,6 @@ function uavRecord(id) {
   return u;
 }
 
-// Whiteness check of the filter (GET /api/v1/uavs status.innovation_rho1): above this the
-// covariance — the ellipse — is likely too small (docs/METHOD.md, "Checking the noise model").
-const RHO1_WARN = 0.1;
-
 // Every UAV's status (fix given or why not), every NODE_REFRESH_MS, also for UAVs never fixed.
 async function refreshStatus() {
   try {
@@ -219,14 +215,14 @@ function renderUavs() {
     tr.children[1].className = noFix ? 'stale' : '';
     tr.children[1].title = noFix ? `no fix now: ${noFix}` : '';
     tr.children[2].textContent = e ? `${fmt(e.a, 1)} × ${fmt(e.b, 1)}` : '—';
+    // The server's whiteness check (status.innovations_correlated, docs/METHOD.md "Checking the
+    // noise model"): the noise model misses shadowing; the ellipse is already widened for it.
     const rho = st && Number.isFinite(st.innovation_rho1) ? st.innovation_rho1 : NaN;
-    // Beyond the warning level and beyond what a white sequence of that many pairs gives.
-    const pairs = st && Number.isFinite(st.innovation_pairs) ? st.innovation_pairs : 0;
-    const understated = pairs > 0 && rho > Math.max(RHO1_WARN, 1.96 / Math.sqrt(pairs));
+    const understated = Boolean(st && st.innovations_correlated);
     tr.children[2].className = understated ? 'stale' : '';
     tr.children[2].dataset.understated = String(understated);
     tr.children[2].title = understated
-      ? `likely too small: the filter's innovations are correlated (ρ1 = ${rho.toFixed(2)}), shadowing it does not model`
+      ? `the filter's innovations are correlated (ρ1 = ${rho.toFixed(2)}): shadowing its noise model misses; widened for it, treat with care`
       : '';
     if (understated) tr.children[2].textContent += ' ⚠';
     tr.children[3].textContent = String(f.method ?? '—');

@@ -105,7 +105,19 @@ impl InnovationStats {
     pub fn rho1_white_ci95(&self) -> Option<f64> {
         (self.pairs > 0).then(|| 1.96 / (self.pairs as f64).sqrt())
     }
+
+    /// `rho1` when it says the innovations are not white: beyond [`RHO1_WARN`] in size and
+    /// beyond the white interval of this many pairs (positive: shadowing not modelled; negative:
+    /// the link biases absorb too much).
+    pub fn rho1_significant(&self) -> Option<f64> {
+        let (rho, ci) = (self.rho1()?, self.rho1_white_ci95()?);
+        (rho.abs() > RHO1_WARN.max(ci)).then_some(rho)
+    }
 }
+
+/// `|rho1|` above which the innovations are called correlated: the simulated flights, whose
+/// noise model is right, give 0.00–0.04; a model that misses the shadowing gives 0.1 and more.
+pub const RHO1_WARN: f64 = 0.1;
 
 /// What the gate did with a report.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

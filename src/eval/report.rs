@@ -129,17 +129,10 @@ pub fn table(ev: &Evaluation) -> String {
     s
 }
 
-/// `|rho1|` above which the innovations are called correlated: the simulated flights, whose
-/// noise model is right, give 0.00–0.04; a model that misses the shadowing gives 0.1 and more.
-pub const RHO1_WARN: f64 = 0.1;
-
 /// A sentence for the user when the whiteness check fails (see [`InnovationStats`]).
 pub fn whiteness_warning(i: &InnovationStats) -> Option<String> {
-    let rho = i.rho1()?;
+    let rho = i.rho1_significant()?;
     let ci = i.rho1_white_ci95().unwrap_or(0.0);
-    if rho.abs() <= RHO1_WARN.max(ci) {
-        return None;
-    }
     Some(if rho > 0.0 {
         format!(
             "consecutive RSS innovations of a link are correlated (rho1 = {rho:.2}, white: within ±{ci:.2}): \

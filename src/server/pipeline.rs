@@ -119,18 +119,35 @@ pub struct UavStatus {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub last_fix_t: Option<f64>,
     /// Lag-one correlation of the filter's consecutive normalised RSS innovations and how many
-    /// pairs it rests on (`tight`; docs/METHOD.md "Checking the noise model"): above
-    /// [`crate::eval::report::RHO1_WARN`] the covariance is likely understated.
+    /// pairs it rests on (`tight`; docs/METHOD.md "Checking the noise model"), and whether it
+    /// says they are not white (`InnovationStats::rho1_significant`): the noise model misses
+    /// shadowing, and the fix's covariance has been widened for it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub innovation_rho1: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub innovation_pairs: Option<u64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub innovations_correlated: Option<bool>,
 }
 
 impl UavStatus {
-    fn set_innovations(&mut self, i: Option<InnovationStats>) {
-        self.innovation_rho1 = i.and_then(|i| i.rho1());
-        self.innovation_pairs = i.map(|i| i.pairs);
+    fn blank(t: f64) -> Self {
+        Self {
+            t,
+            fix: false,
+            reason: None,
+            detail: None,
+            last_fix_t: None,
+            innovation_rho1: None,
+            innovation_pairs: None,
+            innovations_correlated: None,
+        }
+    }
+
+    fn set_innovations(&mut self, i: &InnovationStats) {
+        self.innovation_rho1 = i.rho1();
+        self.innovation_pairs = Some(i.pairs);
+        self.innovations_correlated = Some(i.rho1_significant().is_some_and(|r| r > 0.0));
     }
 }
 
@@ -179,17 +196,9 @@ fn status_entry<'a>(
     name: &str,
     t: f64,
 ) -> &'a mut UavStatus {
+    // The name is allocated only for a UAV not seen before.
     if !map.contains_key(name) {
-        let blank = UavStatus {
-            t,
-            fix: false,
-            reason: None,
-            detail: None,
-            last_fix_t: None,
-            innovation_rho1: None,
-            innovation_pairs: None,
-        };
-        map.insert(name.to_owned(), blank);
+        map.insert(name.to_owned(), UavStatus::blank(t));
     }
     map.get_mut(name).expect("inserted above")
 }
@@ -506,7 +515,7 @@ impl Shard {
             if let (Some(name), Some(i)) = (engine.uav_name(ix), engine.uav_innovations(ix))
                 && let Some(s) = map.get_mut(name)
             {
-                s.set_innovations(Some(i));
+                s.set_innovations(&i);
             }
         }
     }

@@ -9,25 +9,34 @@ use super::StorageError;
 
 type Q = sqlx::query::Query<'static, Sqlite, SqliteArguments>;
 
-/// Insert `rows` with multi-row `INSERT`s of the fixed sizes of `stmts` (largest first), so at
-/// most a handful of distinct statements exist per table and all stay in the statement cache.
+/// The statements of `stmts` (largest first) that cover `rows`, each with its rows bound: at
+/// most a handful of distinct statements exist per table, and all stay in the statement cache.
+fn chunked<'a, R>(
+    stmts: &'static sql::Chunks,
+    rows: &'a [R],
+    bind: &'a impl Fn(Q, &R) -> Q,
+) -> impl Iterator<Item = Q> + 'a {
+    let mut rest = rows;
+    stmts.iter().flat_map(move |(n, text)| {
+        let mut out = Vec::new();
+        while rest.len() >= *n {
+            let (chunk, tail) = rest.split_at(*n);
+            out.push(chunk.iter().fold(sqlx::query(text.as_str()), bind));
+            rest = tail;
+        }
+        out
+    })
+}
+
+/// Insert `rows` with multi-row `INSERT`s of the fixed sizes of `stmts`.
 pub(super) async fn insert_chunked<R>(
     conn: &mut SqliteConnection,
     stmts: &'static sql::Chunks,
     rows: &[R],
     bind: impl Fn(Q, &R) -> Q,
 ) -> Result<(), StorageError> {
-    let mut rest = rows;
-    for (n, text) in stmts.iter() {
-        while rest.len() >= *n {
-            let (chunk, tail) = rest.split_at(*n);
-            let mut q: Q = sqlx::query(text.as_str());
-            for r in chunk {
-                q = bind(q, r);
-            }
-            q.execute(&mut *conn).await?;
-            rest = tail;
-        }
+    for q in chunked(stmts, rows, &bind) {
+        q.execute(&mut *conn).await?;
     }
     Ok(())
 }
@@ -43,18 +52,9 @@ pub(super) async fn insert_chunked_returning<R>(
 ) -> Result<Vec<(f64, i64, i64)>, StorageError> {
     use sqlx::Row;
     let mut out = Vec::with_capacity(rows.len());
-    let mut rest = rows;
-    for (n, text) in stmts.iter() {
-        while rest.len() >= *n {
-            let (chunk, tail) = rest.split_at(*n);
-            let mut q: Q = sqlx::query(text.as_str());
-            for r in chunk {
-                q = bind(q, r);
-            }
-            for row in q.fetch_all(&mut *conn).await? {
-                out.push((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?));
-            }
-            rest = tail;
+    for q in chunked(stmts, rows, &bind) {
+        for row in q.fetch_all(&mut *conn).await? {
+            out.push((row.try_get(0)?, row.try_get(1)?, row.try_get(2)?));
         }
     }
     Ok(out)

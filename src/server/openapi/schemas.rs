@@ -143,6 +143,7 @@ pub(super) fn schemas() -> Value {
                 "last_fix_t": num("Time of the last fix given, Unix s."),
                 "innovation_rho1": num("Lag-one correlation of the filter's consecutive normalised RSS innovations of a link; above 0.1 the covariance is likely understated (shadowing not modelled)."),
                 "innovation_pairs": { "type": "integer", "minimum": 0, "description": "Pairs of innovations behind `innovation_rho1`." },
+                "innovations_correlated": { "type": "boolean", "description": "`innovation_rho1` is above 0.1 and beyond what a white sequence of that many pairs gives: shadowing is not modelled (the fix's covariance is widened for it)." },
             }
         },
         "UavWithoutFix": {
