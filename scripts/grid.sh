@@ -3,6 +3,7 @@
 #
 # Usage: scripts/grid.sh [--seeds "1 2 3"] [--baseline PATH/researcher_baseline.py]
 #                        [--python PATH] [--out DIR] [--bin PATH] [--quick]
+#                        [--reuse-baseline DIR]
 #
 #   --seeds "A B .."  seeds of the simulated scenarios (default "1 2 3")
 #   --quick           seeds "1" only
@@ -10,6 +11,10 @@
 #   --python PATH     Python that runs the baseline (needs numpy, scipy, filterpy; default python3)
 #   --out DIR         output folder (default target/grid)
 #   --bin PATH        swarmloc binary (default target/release/swarmloc)
+#   --reuse-baseline DIR  take a baseline result from an earlier run's OUT folder DIR instead of
+#                     running the baseline again, when its key matches: the SHA-256 of the baseline
+#                     script, its arguments and every file of the trace (and calibration trace)
+#                     it ran on (SCEN-sS.baseline.key). The baseline is most of the run's time.
 #
 # Paths given as options are relative to the current directory; the defaults are relative to the
 # repository root (the script runs from there). Build the binary first: cargo build --release.
@@ -39,7 +44,7 @@
 # seed-averaged p80s.
 set -euo pipefail
 
-usage() { sed -n '2,15p' "$0" | sed 's/^# \{0,1\}//'; }
+usage() { sed -n '2,20p' "$0" | sed 's/^# \{0,1\}//'; }
 die() { echo "grid.sh: error: $*" >&2; exit 1; }
 log() { echo "grid.sh: $*" >&2; }
 abspath() { case "$1" in /*) printf '%s\n' "$1" ;; *) printf '%s\n' "$PWD/$1" ;; esac; }
@@ -49,6 +54,7 @@ BASELINE=""
 PY="python3"
 OUT=""
 BIN=""
+REUSE=""
 while [ $# -gt 0 ]; do
     case "$1" in
         --seeds) [ $# -ge 2 ] || die "--seeds needs a value"; SEEDS="$2"; shift 2 ;;
@@ -60,6 +66,7 @@ while [ $# -gt 0 ]; do
         --out) [ $# -ge 2 ] || die "--out needs a value"; OUT="$(abspath "$2")"; shift 2 ;;
         --bin) [ $# -ge 2 ] || die "--bin needs a value"; BIN="$(abspath "$2")"; shift 2 ;;
         --quick) SEEDS="1"; shift ;;
+        --reuse-baseline) [ $# -ge 2 ] || die "--reuse-baseline needs a value"; REUSE="$(abspath "$2")"; shift 2 ;;
         -h|--help) usage; exit 0 ;;
         *) usage >&2; die "unknown argument: $1" ;;
     esac
@@ -78,6 +85,7 @@ if [ -n "$BASELINE" ]; then
     [ -f "$BASELINE" ] || die "baseline script not found: $BASELINE"
     command -v "$PY" >/dev/null || die "python for the baseline not found: $PY"
 fi
+[ -z "$REUSE" ] || [ -d "$REUSE" ] || die "--reuse-baseline: no folder $REUSE"
 for t in danis-static danis-straight-01 kolakowski-robot-calibration kolakowski-robot-test; do
     [ -d "data/$t" ] || die "data/$t missing (run from a full clone of the repository)"
 done
@@ -98,14 +106,37 @@ run_baseline() {
     local trace="$1" json="$2"; shift 2
     BJ="-"
     [ -n "$BASELINE" ] || return 0
-    local logf="${json%.json}.log"
+    local logf="${json%.json}.log" keyf="${json%.json}.key" key old
+    key="$(baseline_key "$trace" "$@")"
+    old="$REUSE/$(basename "$json")"
+    if [ -n "$REUSE" ] && [ -f "$old" ] && [ "$(cat "${old%.json}.key" 2>/dev/null)" = "$key" ]; then
+        cp "$old" "$json"
+        echo "$key" > "$keyf"
+        log "baseline on $trace: reused $old (same key)"
+        BJ="$json"
+        return 0
+    fi
     if "$PY" "$BASELINE" "$trace" filterpy centroid "$@" > "$json" 2> "$logf"; then
+        echo "$key" > "$keyf"
         BJ="$json"
     else
         log "warning: baseline failed on $trace (see $logf); its columns are '-'"
         rm -f "$json"
         BASELINE_FAILED=$((BASELINE_FAILED + 1))
     fi
+}
+
+# baseline_key TRACE [ARGS..]: what a baseline result depends on — the script, its arguments (the
+# trace by name), the content of every file of the trace folder and of a --calib trace folder.
+baseline_key() {
+    local trace="$1"; shift
+    {
+        sha256sum < "$BASELINE"
+        printf '%s\n' "$(basename "$trace")" "$@"
+        local dirs=("$trace") prev=""
+        for a in "$@"; do [ "$prev" = "--calib" ] && dirs+=("$a"); prev="$a"; done
+        for d in "${dirs[@]}"; do (cd "$d" && find . -type f | LC_ALL=C sort | xargs sha256sum); done
+    } | sha256sum | cut -d' ' -f1
 }
 
 # evaluate TRACE JSON [ARGS..]
@@ -122,6 +153,7 @@ SCENARIOS=(
     "gamma-drift|--gamma-drift 0.15|0"
     "unknown-channel-gps60|--uncalibrated --p0-spread-db 1.5 --path-loss-exponent 2.5 --gamma-spread 0.25|60"
     "no-relay|--no-moving-node|0"
+    "no-imu|--no-imu|0"
     "three-nodes-baro|--nodes 3 --no-moving-node|0"
     "deep-fades-5pct|--fade-prob 0.05|0"
     "clock-jitter-30ms|--clock-jitter-s 0.03|0"

@@ -28,6 +28,8 @@ pub mod config;
 pub mod engine;
 pub mod estimation;
 pub mod eval;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod ingest;
 pub mod metrics;
 pub mod model;

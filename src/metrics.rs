@@ -18,6 +18,7 @@
 //! | `swarmloc_node_reports_total{node}`, `swarmloc_node_last_heard_timestamp_seconds{node}`, `swarmloc_node_last_heard_age_seconds{node}`, `swarmloc_node_report_rate{node}` | counter, gauges | [`Metrics::node_heard`] |
 //! | `swarmloc_node_clock_lead_seconds{node}`, `swarmloc_node_clock_ahead{node}` | gauges | [`Metrics::node_batch`]: the node's clock against the server's, flagged above 0.5 s |
 //! | `swarmloc_node_reports_untracked_total` | counter | reports of nodes beyond the 10 000 tracked |
+//! | `swarmloc_uavs_evicted_total` | counter | [`Metrics::uavs_evicted`]: idle UAVs whose filter was evicted (`--uav-idle-s`) |
 //! | `swarmloc_database_bytes` | gauge (set) | [`Metrics::database_bytes`] |
 //! | `process_resident_memory_bytes` | gauge | `VmRSS` of `/proc/self/status`, read at render |
 //!
@@ -56,10 +57,13 @@ struct Inner {
     dropped: AtomicU64,
     ws_dropped: LabelCounts,
     http_refused: AtomicU64,
+    uavs_evicted: AtomicU64,
     nodes: nodes::Nodes,
     database_bytes: AtomicU64,
     mqtt_connected: AtomicI64,
     mqtt_messages: LabelCounts,
+    mavlink_out: LabelCounts,
+    mavlink_in: LabelCounts,
 }
 
 impl Default for Inner {
@@ -78,10 +82,13 @@ impl Default for Inner {
             dropped: AtomicU64::new(0),
             ws_dropped: LabelCounts::default(),
             http_refused: AtomicU64::new(0),
+            uavs_evicted: AtomicU64::new(0),
             nodes: nodes::Nodes::default(),
             database_bytes: AtomicU64::new(0),
             mqtt_connected: AtomicI64::new(0),
             mqtt_messages: LabelCounts::default(),
+            mavlink_out: LabelCounts::default(),
+            mavlink_in: LabelCounts::default(),
         }
     }
 }
@@ -143,6 +150,11 @@ impl Metrics {
     }
     /// One WebSocket client of `endpoint` (`live`, `ingest`) dropped: it did not read within the
     /// write timeout.
+    /// `n` idle UAVs' filters evicted.
+    pub fn uavs_evicted(&self, n: u64) {
+        self.inner.uavs_evicted.fetch_add(n, Relaxed);
+    }
+
     pub fn ws_client_dropped(&self, endpoint: &'static str) {
         self.inner.ws_dropped.add(endpoint, 1);
     }
@@ -167,6 +179,15 @@ impl Metrics {
     /// `retried` (not acknowledged: the broker delivers it again).
     pub fn mqtt_message(&self, outcome: &'static str) {
         self.inner.mqtt_messages.add(outcome, 1);
+    }
+    /// `n` MAVLink frames handed to the endpoints (`message`: `heartbeat`, `gps_input`,
+    /// `odometry`), or lost because an endpoint's queue was full (`dropped`).
+    pub fn mavlink_out(&self, message: &'static str, n: u64) {
+        self.inner.mavlink_out.add(message, n);
+    }
+    /// MAVLink in: `n` samples `accepted` or `rejected`, or messages of an `unmapped` system id.
+    pub fn mavlink_in(&self, outcome: &'static str, n: u64) {
+        self.inner.mavlink_in.add(outcome, n);
     }
     /// Sets the size of the database files in bytes.
     pub fn database_bytes(&self, bytes: u64) {
@@ -244,6 +265,13 @@ impl Metrics {
             "counter",
             m.http_refused.load(Relaxed),
         );
+        single(
+            &mut out,
+            "swarmloc_uavs_evicted_total",
+            "Idle UAVs whose filter state was evicted (--uav-idle-s).",
+            "counter",
+            m.uavs_evicted.load(Relaxed),
+        );
         m.ws_dropped.render(
             &mut out,
             "swarmloc_ws_clients_dropped_total",
@@ -318,6 +346,18 @@ impl Metrics {
             &mut out,
             "swarmloc_mqtt_messages_total",
             "MQTT messages handled, by outcome.",
+            "outcome",
+        );
+        m.mavlink_out.render(
+            &mut out,
+            "swarmloc_mavlink_out_total",
+            "MAVLink frames sent to the --mavlink-out endpoints by message (dropped: an endpoint's queue was full).",
+            "message",
+        );
+        m.mavlink_in.render(
+            &mut out,
+            "swarmloc_mavlink_in_total",
+            "MAVLink in: IMU samples accepted or rejected, and messages of unmapped system ids.",
             "outcome",
         );
         single(

@@ -23,8 +23,13 @@ pub const RSSI_MAX_DBM: f64 = 20.0;
 /// Largest accepted path-loss exponent (free space is 2, dense indoor rarely above 6).
 pub const GAMMA_MAX: f64 = 10.0;
 
-/// Why `id` is not a valid node or UAV id, if it is not: non-empty, at most [`MAX_ID_BYTES`]
-/// bytes, no comma (the trace format is CSV), no control characters.
+/// Why `id` is not a valid node or UAV id, if it is not. This is the one id rule: every ingest
+/// route (REST, WebSocket, MQTT), live subscriptions, the trace reader and writer, the nodes file
+/// and `export` apply it, so that whatever the server accepts can be exported and read back as the
+/// same text. A valid id is non-empty, at most [`MAX_ID_BYTES`] bytes, has no comma and no double
+/// quote (the trace format is CSV without quoting, and other CSV readers take `"` as quoting), no
+/// control characters (line breaks, tabs), and no white space at either end (the trace reader
+/// trims values, so `" u1"` would come back as `"u1"`, another UAV).
 pub fn check_id(id: &str) -> Result<(), String> {
     if id.is_empty() {
         return Err("must not be empty".into());
@@ -35,8 +40,14 @@ pub fn check_id(id: &str) -> Result<(), String> {
     if id.contains(',') {
         return Err("must not contain a comma".into());
     }
+    if id.contains('"') {
+        return Err("must not contain a double quote".into());
+    }
     if id.chars().any(char::is_control) {
         return Err("must not contain control characters".into());
+    }
+    if id.starts_with(char::is_whitespace) || id.ends_with(char::is_whitespace) {
+        return Err("must not begin or end with white space".into());
     }
     Ok(())
 }

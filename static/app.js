@@ -3,7 +3,7 @@
 // (`data-uav`, `data-node`, positions) so the canvas content can be checked from outside.
 
 import { getJson, LiveStream } from './api.js';
-import { ellipse95, MapView } from './map.js';
+import { ellipse95, MapView, velocityArrow } from './map.js';
 import { originFromFix } from './geo.js';
 import { drawAltitude } from './plot.js';
 
@@ -95,7 +95,7 @@ async function refreshNodes() {
       if (!n || typeof n.node !== 'string') continue;
       seen.add(n.node);
       if (!state.nodes.has(n.node)) added = true;
-      state.nodes.set(n.node, { ...n, moving: n.moving === true || !Number.isFinite(n.x) });
+      state.nodes.set(n.node, { ...n, moving: n.moving === true || !Number.isFinite(n.x), polled_at: Date.now() / 1000 });
       if (!state.origin) {
         const o = originFromFix(n);
         if (o) setOrigin(o);
@@ -142,7 +142,12 @@ function renderNodes() {
     tr.dataset.x = String(n.x ?? '');
     tr.dataset.y = String(n.y ?? '');
     tr.dataset.z = String(n.z ?? '');
-    const age = Number.isFinite(n.last_heard_t) ? now - n.last_heard_t : NaN;
+    // As of the last poll while that is recent (a node heard 38 times a second is not 2 s old
+    // just because the list is polled every 3 s); counting on from it once polls stop.
+    const polledAge = (n.polled_at ?? now) - n.last_heard_t;
+    const sincePoll = now - (n.polled_at ?? now);
+    const age = !Number.isFinite(n.last_heard_t) ? NaN
+      : sincePoll <= 2 * NODE_REFRESH_MS / 1000 ? polledAge : polledAge + sincePoll;
     const pos = Number.isFinite(n.x) ? `${fmt(n.x, 1)}, ${fmt(n.y, 1)}, ${fmt(n.z, 1)}` : 'moving';
     const cells = [
       n.moving ? `${n.node} (moving)` : n.node, pos,
@@ -211,7 +216,11 @@ function renderUavs() {
     sw.className = 'swatch';
     sw.style.background = u.color;
     tr.children[0].append(sw, id);
-    tr.children[1].textContent = `${fmt(f.x, 1)}, ${fmt(f.y, 1)}, ${fmt(f.z, 1)}`;
+    // The velocity of the methods that estimate it (tight): its horizontal speed, drawn as the arrow.
+    const arrow = velocityArrow(f.vel);
+    tr.dataset.speed = arrow ? String(Math.hypot(f.vel[0], f.vel[1])) : '';
+    tr.children[1].textContent = `${fmt(f.x, 1)}, ${fmt(f.y, 1)}, ${fmt(f.z, 1)}`
+      + (arrow ? ` · ${fmt(Math.hypot(f.vel[0], f.vel[1]), 1)} m/s` : '');
     tr.children[1].className = noFix ? 'stale' : '';
     tr.children[1].title = noFix ? `no fix now: ${noFix}` : '';
     tr.children[2].textContent = e ? `${fmt(e.a, 1)} × ${fmt(e.b, 1)}` : '—';
@@ -377,6 +386,7 @@ async function start() {
     $('clock').textContent = new Date().toISOString().slice(11, 19) + ' UTC';
   }, 500);
   window.swarmlocLive = new LiveStream(applyFix, setConn);
+  window.swarmlocMap = map; // for the browser test (label placement)
   map.dirty = true;
   requestAnimationFrame(frame);
 }

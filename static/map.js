@@ -4,6 +4,19 @@
 
 import { enuToLatLon, latLonToEnu, tileCorner, tileUrl, tileXY, zoomFor } from './geo.js';
 
+/** Seconds of travel a velocity arrow shows: it ends where the UAV is in that time at its speed. */
+export const ARROW_SECONDS = 5;
+
+/**
+ * The horizontal displacement {dx, dy} (m, east and north) of the velocity arrow of `vel` =
+ * [vx, vy, vz] (ENU m/s, the fix's `vel`), or null when the fix carries no velocity (the range
+ * methods) or it is not finite.
+ */
+export function velocityArrow(vel) {
+  if (!Array.isArray(vel) || vel.length !== 3 || !vel.every(Number.isFinite)) return null;
+  return { dx: vel[0] * ARROW_SECONDS, dy: vel[1] * ARROW_SECONDS };
+}
+
 /** χ² quantile with 2 degrees of freedom at 95 %: the ellipse {d : dᵀ Σ⁻¹ d ≤ 5.991}. */
 export const CHI2_2DOF_95 = 5.991;
 
@@ -167,10 +180,50 @@ export class MapView {
     for (const u of uavs) this.drawTrail(u.trail, u.color, 1.5, 0.55);
     if (s.selected && s.track.length > 1) {
       const u = s.uavs.get(s.selected);
-      this.drawTrail(s.track, u ? u.color : '#fff', 2.5, 0.9);
+      this.drawFadingTrack(s.track, u ? u.color : '#fff');
     }
-    for (const u of uavs) this.drawUav(u, u.uav === s.selected);
+    // The selected UAV last, so that it is on top and its label is placed first.
+    const order = [...uavs].sort((a, b) => (a.uav === s.selected) - (b.uav === s.selected));
+    for (const u of order) this.drawUav(u, u.uav === s.selected);
+    this.drawLabels(order.reverse(), s.selected);
     this.drawScaleBar();
+  }
+
+  // The stored track of the selected UAV, fading from transparent (oldest) to the live trail's
+  // strength (newest), so that ten minutes of it do not hide the other UAVs.
+  drawFadingTrack(points, color) {
+    const chunks = 12;
+    const n = points.length;
+    for (let c = 0; c < chunks; c++) {
+      const a = Math.floor((c * (n - 1)) / chunks);
+      const b = Math.floor(((c + 1) * (n - 1)) / chunks);
+      if (b <= a) continue;
+      this.drawTrail(points.slice(a, b + 1), color, 2, 0.08 + (0.62 * (c + 1)) / chunks);
+    }
+  }
+
+  // UAV names beside their markers, each at the first of four places that does not overlap a
+  // name already placed (the selected UAV's first); a name with no free place is left out
+  // (the list still names it).
+  drawLabels(uavs, selected) {
+    const g = this.ctx;
+    const placed = [];
+    this.labelBoxes = [];
+    for (const u of uavs) {
+      const [sx, sy] = this.toScreen(u.fix.x, u.fix.y);
+      const sel = u.uav === selected;
+      g.font = sel ? 'bold 12px system-ui, sans-serif' : '11px system-ui, sans-serif';
+      const w = g.measureText(u.uav).width;
+      const h = 12;
+      const spots = [[sx + 9, sy - 7], [sx + 9, sy + 16], [sx - 9 - w, sy - 7], [sx - 9 - w, sy + 16]];
+      const free = spots.find(([x, y]) => !placed.some((p) => x < p.x + p.w && x + w > p.x && y - h < p.y && y > p.y - p.h));
+      const spot = free || (sel ? spots[0] : null);
+      if (!spot) continue;
+      placed.push({ x: spot[0], y: spot[1], w, h });
+      this.labelBoxes.push({ uav: u.uav, x: spot[0], y: spot[1] - h, w, h });
+      g.fillStyle = '#e8eef5';
+      g.fillText(u.uav, spot[0], spot[1]);
+    }
   }
 
   drawGrid() {
@@ -266,15 +319,32 @@ export class MapView {
       g.stroke();
       g.restore();
     }
+    const arrow = velocityArrow(f.vel);
+    if (arrow) {
+      const [ex, ey] = this.toScreen(f.x + arrow.dx, f.y + arrow.dy);
+      const len = Math.hypot(ex - sx, ey - sy);
+      if (len >= 2) {
+        const ux = (ex - sx) / len, uy = (ey - sy) / len;
+        const h = Math.min(8, len / 2);
+        g.save();
+        g.strokeStyle = u.color;
+        g.fillStyle = u.color;
+        g.lineWidth = 2;
+        g.beginPath(); g.moveTo(sx, sy); g.lineTo(ex, ey); g.stroke();
+        g.beginPath();
+        g.moveTo(ex, ey);
+        g.lineTo(ex - h * ux + 0.5 * h * uy, ey - h * uy - 0.5 * h * ux);
+        g.lineTo(ex - h * ux - 0.5 * h * uy, ey - h * uy + 0.5 * h * ux);
+        g.closePath(); g.fill();
+        g.restore();
+      }
+    }
     g.fillStyle = u.color;
     g.strokeStyle = selected ? '#ffffff' : '#0c1117';
     g.lineWidth = selected ? 2.5 : 1.5;
     g.beginPath();
     g.arc(sx, sy, selected ? 7 : 5.5, 0, 2 * Math.PI);
     g.fill(); g.stroke();
-    g.font = selected ? 'bold 12px system-ui, sans-serif' : '11px system-ui, sans-serif';
-    g.fillStyle = '#e8eef5';
-    g.fillText(u.uav, sx + 9, sy - 7);
   }
 
   drawTiles(s) {

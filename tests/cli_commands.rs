@@ -61,26 +61,69 @@ fn calibrate_then_evaluate_then_allan() {
     let reports = std::fs::read_to_string(track.join("rssi.csv")).unwrap().lines().count() - 1;
     assert_eq!(a["methods"]["ekf-colored"]["reports"], reports);
 
-    // --out writes the CSVs and the figures.
+    // --out writes the CSVs (each estimate with its truth and error) and the figures; the scored
+    // rows of positions.csv give back the JSON's p80 and mean NEES.
     let dir = tmp.path().join("out");
-    swarmloc(&[
-        os("evaluate"),
-        os(&track),
-        os("--nodes"),
-        os(&nodes),
-        os("--methods"),
-        os("ls,tight"),
-        os("--out"),
-        os(&dir),
-    ]);
+    let evaluate_out = |extra: &[&std::ffi::OsStr]| {
+        let mut args = vec![os("evaluate"), os(&track), os("--nodes"), os(&nodes), os("--methods"), os("ls,tight")];
+        args.extend_from_slice(extra);
+        swarmloc(&args)
+    };
+    let out = evaluate_out(&[os("--json"), os("--out"), os(&dir)]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     let ranges = std::fs::read_to_string(dir.join("ranges.csv")).unwrap();
-    assert!(ranges.starts_with("t,uav,node,method,d_m,sigma_m\n"));
+    assert!(ranges.starts_with("t,uav,node,method,d_m,sigma_m,true_d_m,err_m,scored\n"), "{}", &ranges[..80]);
     let positions = std::fs::read_to_string(dir.join("positions.csv")).unwrap();
-    assert!(positions.starts_with("t,uav,method,x,y,z,sxx,syy,szz,sxy,sxz,syz\n"));
+    assert!(
+        positions.starts_with("t,uav,method,x,y,z,sxx,syy,szz,sxy,sxz,syz,true_x,true_y,true_z,err_m,nees,scored\n"),
+        "{}",
+        &positions[..120]
+    );
+    for method in ["ls", "tight"] {
+        let (mut err, mut nees) = (Vec::new(), Vec::new());
+        for line in positions.lines().skip(1) {
+            let c: Vec<&str> = line.split(',').collect();
+            assert_eq!(c.len(), 18, "{line}");
+            if c[2] == method && c[17] == "1" {
+                let (x, y, z): (f64, f64, f64) = (c[3].parse().unwrap(), c[4].parse().unwrap(), c[5].parse().unwrap());
+                let (tx, ty, tz): (f64, f64, f64) =
+                    (c[12].parse().unwrap(), c[13].parse().unwrap(), c[14].parse().unwrap());
+                let e: f64 = c[15].parse().unwrap();
+                assert!((e - ((x - tx).powi(2) + (y - ty).powi(2) + (z - tz).powi(2)).sqrt()).abs() < 1e-9, "{line}");
+                err.push(e);
+                nees.push(c[16].parse::<f64>().unwrap());
+            }
+        }
+        let scores = &v["methods"][method]["position"];
+        assert_eq!(err.len() as u64, scores["n"].as_u64().unwrap(), "{method}");
+        let s = swarmloc::eval::score::ErrorStats::from_errors(&mut err);
+        assert!((s.p80_m.unwrap() - scores["p80_m"].as_f64().unwrap()).abs() < 1e-9, "{method}: {scores}");
+        let mean = nees.iter().sum::<f64>() / nees.len() as f64;
+        assert!((mean - scores["nees_mean"].as_f64().unwrap()).abs() < 1e-9 * mean, "{method}: {scores}");
+    }
+    let scored_ranges = ranges.lines().skip(1).filter(|l| l.ends_with(",1")).count();
+    assert_eq!(
+        scored_ranges as u64,
+        v["methods"]["ls"]["range"]["n"].as_u64().unwrap() + v["methods"]["tight"]["range"]["n"].as_u64().unwrap()
+    );
     for svg in ["cdf.svg", "tracks.svg"] {
         let s = std::fs::read_to_string(dir.join(svg)).unwrap();
         assert!(s.starts_with("<svg") && s.trim_end().ends_with("</svg>"), "{svg}");
     }
+    // --out-files and --out-every: only positions.csv, every 5th fix of each UAV.
+    let dir5 = tmp.path().join("out5");
+    evaluate_out(&[os("--out"), os(&dir5), os("--out-files"), os("positions"), os("--out-every"), os("5")]);
+    assert!(!dir5.join("ranges.csv").exists() && !dir5.join("cdf.svg").exists());
+    let every5 = std::fs::read_to_string(dir5.join("positions.csv")).unwrap();
+    let all: Vec<&str> = positions.lines().skip(1).collect();
+    let kept: Vec<&str> = every5.lines().skip(1).collect();
+    let ls_all: Vec<&str> = all.iter().copied().filter(|l| l.split(',').nth(2) == Some("ls")).collect();
+    let ls_kept: Vec<&str> = kept.iter().copied().filter(|l| l.split(',').nth(2) == Some("ls")).collect();
+    assert_eq!(
+        ls_kept,
+        ls_all.iter().copied().step_by(5).collect::<Vec<_>>(),
+        "one UAV: every 5th row, the first kept"
+    );
 
     // allan on the static subset with the calibration.
     let adir = tmp.path().join("allan");
@@ -308,4 +351,33 @@ fn config_file_typos_are_errors_naming_the_key() {
         .unwrap();
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("/nonexistent/dir/x.db"), "{err}");
+}
+
+/// MAVLink options are checked before anything starts, each error naming what is wrong.
+#[test]
+fn mavlink_options_are_checked_with_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("m.db");
+    let run = |extra: &[&str]| {
+        let out = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+            .args(["serve", "--bind", "127.0.0.1:0", "--db"])
+            .arg(&db)
+            .args(extra)
+            .output()
+            .unwrap();
+        assert!(!out.status.success(), "{extra:?} must fail");
+        String::from_utf8_lossy(&out.stderr).into_owned()
+    };
+    let e = run(&["--mavlink-out", "udp:127.0.0.1:14550"]);
+    assert!(e.contains("--mavlink-out needs --origin"), "{e}");
+    let e = run(&["--mavlink-out", "serial:/dev/ttyS0:57600", "--origin", "52,21,100"]);
+    assert!(e.contains("unknown transport") && e.contains("serial"), "{e}");
+    let e = run(&["--mavlink-out", "udp:h:1?sysid=300", "--origin", "52,21,100"]);
+    assert!(e.contains("sysid") && e.contains("1…254"), "{e}");
+    let e = run(&["--mavlink-out", "udp:127.0.0.1:1", "--mavlink-messages", "gps", "--origin", "52,21,100"]);
+    assert!(e.contains("unknown MAVLink message \"gps\""), "{e}");
+    let e = run(&["--mavlink-in", "udp:127.0.0.1:14560", "--origin", "52,21,100"]);
+    assert!(e.contains("udpin:ADDR:PORT"), "{e}");
+    let e = run(&["--mavlink-in", "udpin:127.0.0.1:14560"]);
+    assert!(e.contains("--mavlink-in needs --origin"), "{e}");
 }

@@ -87,8 +87,16 @@ fn scoring_of_a_perfect_range_sink_is_zero() {
     while k as f64 / 10.0 <= 9.8 {
         let t = k as f64 / 10.0;
         let pos = truth.uav_at(0, t).unwrap();
-        let fix =
-            Fix { t, uav: 0, pos, cov: nalgebra::Matrix3::identity(), links: 3, gdop: 1.0, method: MethodKind::Ls };
+        let fix = Fix {
+            t,
+            uav: 0,
+            pos,
+            cov: nalgebra::Matrix3::identity(),
+            links: 3,
+            gdop: 1.0,
+            method: MethodKind::Ls,
+            velocity: None,
+        };
         sc.fix(t, 0, &Ok(fix));
         k += 1;
     }

@@ -127,11 +127,18 @@ async fn websockets_keep_their_place_under_the_cap_until_they_close() {
         c.idle_timeout_s = 0.5;
     })
     .await;
-    // The start-up health checks' keep-alive connection is closed by the server when idle.
-    tokio::time::sleep(Duration::from_millis(1500)).await;
+    // The start-up health checks' keep-alive connection holds a place until the server closes
+    // it for idleness (0.5 s): a connection refused meanwhile is retried, so that three open.
     let mut open = Vec::new();
-    for _ in 0..3 {
-        open.push(tokio_tungstenite::connect_async(s.ws_url("/api/v1/live")).await.unwrap().0);
+    let deadline = Instant::now() + Duration::from_secs(15);
+    while open.len() < 3 {
+        match tokio_tungstenite::connect_async(s.ws_url("/api/v1/live")).await {
+            Ok((ws, _)) => open.push(ws),
+            Err(e) => {
+                assert!(Instant::now() < deadline, "three WebSockets never opened under a cap of three: {e}");
+                tokio::time::sleep(Duration::from_millis(50)).await;
+            }
+        }
     }
     let client = reqwest::Client::builder().pool_max_idle_per_host(0).build().unwrap();
     let r = client.get(s.url("/healthz")).send().await.unwrap();

@@ -94,9 +94,11 @@ async fn sigkill_loses_no_acknowledged_report_and_tracks_resume() {
     // Kill it hard half-way through.
     let half = all.len() / 2;
     let a2 = acked.clone();
-    wait_for("half the batches acknowledged", Duration::from_secs(60), || {
+    // ... and a fix stored (fixes reach the database behind ingestion, so the first may lag).
+    wait_for("half the batches acknowledged and a fix stored", Duration::from_secs(60), || {
         let n = a2.lock().unwrap().len();
-        async move { (n >= half).then_some(()) }
+        let db = db.clone();
+        async move { (n >= half && db_scalar(&db, "SELECT COUNT(*) FROM fixes").await > 0).then_some(()) }
     })
     .await;
     child.kill().unwrap(); // SIGKILL

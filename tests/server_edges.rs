@@ -1,7 +1,7 @@
 //! The smaller edges of issue 9 ("also seen"): query-string errors in the JSON error shape, a
 //! huge wrong-type value not echoed back, positional arrays refused as report objects, URL and
 //! subprotocol tokens on WebSocket upgrades only, and invalid UTF-8 in a WebSocket text frame
-//! closing with 1007.
+//! closing with 1007; unknown routes and wrong methods in the JSON error shape.
 
 mod server_support;
 
@@ -43,6 +43,27 @@ async fn a_bad_query_string_answers_the_json_error_shape_naming_the_parameter() 
     let r = s.client.get(s.url("/api/v1/uavs/u1/track?from=1&limit=5")).send().await.unwrap();
     assert_eq!(r.status(), 404);
     s.stop().await;
+}
+
+/// Unknown routes and wrong methods answer the JSON error shape (they were empty bodies), and a
+/// refused query value says it is a query parameter (it said "invalid batch").
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn unknown_routes_wrong_methods_and_refused_query_values_answer_json() {
+    let s = TestServer::start(|_| {}).await;
+    let r = s.client.get(s.url("/api/v1/nope")).send().await.unwrap();
+    assert_eq!(r.status(), 404);
+    let b: Value = r.json().await.unwrap();
+    assert!(b["error"].as_str().unwrap().contains("no route GET /api/v1/nope"), "{b}");
+    let r = s.client.delete(s.url("/api/v1/nodes")).send().await.unwrap();
+    assert_eq!(r.status(), 405);
+    assert_eq!(r.headers()["allow"], "GET,HEAD");
+    let b: Value = r.json().await.unwrap();
+    assert!(b["error"].as_str().unwrap().contains("does not take DELETE"), "{b}");
+    let r = s.client.get(s.url("/api/v1/uavs/u1/track?format=xml")).send().await.unwrap();
+    assert_eq!(r.status(), 422);
+    let b: Value = r.json().await.unwrap();
+    assert!(b["error"].as_str().unwrap().starts_with("invalid query parameter format: must be json"), "{b}");
+    assert_eq!(b["details"][0]["field"], "format", "{b}");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -69,3 +69,54 @@ async fn export_replays_to_the_live_fixes() {
         assert_eq!([l.2, l.3, l.4], r.2, "same position at {} for {}", l.1, l.0);
     }
 }
+
+/// `export` of a database the user may only read (issue 9): the file read-only, in a folder
+/// that may or may not be writable. As root (where modes do not bind) the export runs as user
+/// nobody through `setpriv`.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn export_reads_a_read_only_database() {
+    use std::os::unix::fs::PermissionsExt;
+    let s = TestServer::start(|_| {}).await;
+    let (st, b) = s.put_node("gs-a", &serde_json::json!({"x": 0, "y": 0, "z": 0})).await;
+    assert_eq!(st, 200, "{b}");
+    let t = now() - 1.0;
+    let reports: Vec<_> = (0..5)
+        .map(|k| serde_json::json!({"t": t + 0.1 * f64::from(k), "uav": "u1", "node": "gs-a", "rssi_dbm": -60}))
+        .collect();
+    let (st, b) = s.post("/api/v1/reports", &serde_json::json!({"reports": reports})).await;
+    assert_eq!(st, 200, "{b}");
+    let dir = s.stop().await;
+    let root = std::fs::read_to_string("/proc/self/status")
+        .unwrap()
+        .lines()
+        .any(|l| l.starts_with("Uid:") && l.split_whitespace().nth(1) == Some("0"));
+    for writable_folder in [true, false] {
+        let folder = dir.path().join(format!("ro-{writable_folder}"));
+        std::fs::create_dir(&folder).unwrap();
+        let db = folder.join("copy.db");
+        std::fs::copy(dir.path().join("test.db"), &db).unwrap();
+        std::fs::set_permissions(&db, std::fs::Permissions::from_mode(0o444)).unwrap();
+        let mode = if writable_folder { 0o777 } else { 0o555 };
+        std::fs::set_permissions(&folder, std::fs::Permissions::from_mode(mode)).unwrap();
+        std::fs::set_permissions(dir.path(), std::fs::Permissions::from_mode(0o755)).unwrap();
+        let out = std::env::temp_dir().join(format!("swarmloc-ro-export-{}-{writable_folder}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir(&out).unwrap();
+        std::fs::set_permissions(&out, std::fs::Permissions::from_mode(0o777)).unwrap();
+        let mut cmd = if root {
+            let mut c = std::process::Command::new("setpriv");
+            c.args(["--reuid", "65534", "--regid", "65534", "--clear-groups", env!("CARGO_BIN_EXE_swarmloc")]);
+            c
+        } else {
+            std::process::Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+        };
+        let o = cmd.arg("export").arg("--db").arg(&db).arg(&out).output().unwrap();
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(o.status.success(), "export of a read-only database (folder writable: {writable_folder}): {err}");
+        let back = swarmloc::trace::load(&out).unwrap();
+        assert_eq!(back.rssi.len(), 5);
+        assert_eq!(std::fs::metadata(&db).unwrap().permissions().mode() & 0o777, 0o444);
+        std::fs::set_permissions(&folder, std::fs::Permissions::from_mode(0o755)).unwrap();
+        std::fs::remove_dir_all(&out).unwrap();
+    }
+}

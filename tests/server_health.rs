@@ -96,7 +96,11 @@ async fn a_stalled_commit_makes_healthz_503_while_it_lasts() {
     assert!(b["reason"].as_str().unwrap().contains("in progress"), "{b}");
     c.execute("COMMIT").await.unwrap();
     assert_eq!(post.await.unwrap(), 200, "the stalled batch commits once the disk answers");
-    assert_eq!(health(&s).await.0, 200);
+    // The writer answers before it forwards the batch to the engine and counts itself idle.
+    wait_for("healthz 200 once the commit is through", Duration::from_secs(8), || async {
+        (health(&s).await.0 == 200).then_some(())
+    })
+    .await;
     drop(c);
     s.stop().await;
 }
@@ -130,5 +134,64 @@ async fn a_full_database_is_503_with_retry_after_and_stores_nothing_of_the_batch
     assert_eq!(st, 503, "{b}");
     assert!(b["reason"].as_str().unwrap().contains("full"), "{b}");
     assert_eq!(retry.as_deref(), Some("30"));
+    s.stop().await;
+}
+
+/// A restart listens at once (before: not until the last `--resume-s` of stored inputs had been
+/// replayed, 4.8–12 s with 0.3–0.6 M rows): while the engine resumes, `/healthz` is 503
+/// "starting" with `Retry-After: 1`, reads are served, and ingestion is refused with 503 over
+/// HTTP and WebSocket, storing nothing; once resumed, the same batch is taken.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_restart_listens_at_once_says_starting_and_takes_no_batch_until_resumed() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let s = TestServer::start(|_| {}).await;
+    assert_eq!(s.put_node("gs-a", &json!({"x": 0, "y": 0, "z": 1})).await.0, 200);
+    assert_eq!(s.post("/api/v1/reports", &reports(10, 0)).await.0, 200);
+    let db = s.db.clone();
+    let dir = s.stop().await;
+
+    let gate = std::sync::Arc::new(tokio::sync::Notify::new());
+    let g = gate.clone();
+    let s = TestServer::spawn_in(dir, db, move |c| c.resume_gate = Some(g)).await;
+    let s2 = &s;
+    let (st, b, retry) = wait_for("the restarted server to answer", Duration::from_secs(10), || async move {
+        let r = s2.client.get(s2.url("/healthz")).send().await.ok()?;
+        let st = r.status().as_u16();
+        let retry = r.headers().get("retry-after").map(|v| v.to_str().unwrap().to_owned());
+        Some((st, r.json::<Value>().await.ok()?, retry))
+    })
+    .await;
+    assert_eq!((st, b["status"].as_str(), retry.as_deref()), (503, Some("starting"), Some("1")), "{b}");
+    assert!(b["reason"].as_str().unwrap().contains("resuming"), "{b}");
+    // Reads are served while it starts.
+    let nodes = s.get("/api/v1/nodes").await;
+    assert_eq!(nodes[0]["node"], "gs-a", "{nodes}");
+    // Ingestion is refused, and nothing of it stored.
+    let body = reports(5, 1);
+    let r = s.client.post(s.url("/api/v1/reports")).json(&body).send().await.unwrap();
+    assert_eq!(r.status(), 503);
+    assert_eq!(r.headers()["retry-after"], "1");
+    let e: Value = r.json().await.unwrap();
+    assert!(e["error"].as_str().unwrap().contains("starting"), "{e}");
+    let (mut ws, _) = tokio_tungstenite::connect_async(s.ws_url("/api/v1/ingest")).await.unwrap();
+    let mut frame = body.clone();
+    frame["seq"] = json!(1);
+    ws.send(Message::Text(frame.to_string().into())).await.unwrap();
+    let Message::Text(a) = ws.next().await.unwrap().unwrap() else { panic!("text ack") };
+    let a: Value = serde_json::from_str(&a).unwrap();
+    assert_eq!((a["error"]["status"].as_u64(), a["error"]["retry_after_s"].as_u64()), (Some(503), Some(1)), "{a}");
+    assert_eq!(s.db_scalar("SELECT COUNT(*) FROM rssi").await, 10);
+    // Resumed: healthy, and the same batch is taken.
+    gate.notify_one();
+    s.wait_healthy().await;
+    let (st, b) = s.post("/api/v1/reports", &body).await;
+    assert_eq!((st, b["accepted"].as_u64()), (200, Some(5)), "{b}");
+    ws.send(Message::Text(json!({"seq": 2, "reports": reports(3, 2)["reports"]}).to_string().into())).await.unwrap();
+    let Message::Text(a) = ws.next().await.unwrap().unwrap() else { panic!("text ack") };
+    let a: Value = serde_json::from_str(&a).unwrap();
+    assert_eq!(a["accepted"], 3, "{a}");
+    ws.close(None).await.unwrap();
+    assert_eq!(s.db_scalar("SELECT COUNT(*) FROM rssi").await, 18);
     s.stop().await;
 }

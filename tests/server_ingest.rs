@@ -112,6 +112,7 @@ async fn rest_flight_is_stored_and_live_fixes_converge() {
     assert!(p < CEILING_M, "live p95 {p:.2} m");
 
     // The latest fix of each UAV, and the stored track in three formats.
+    s.wait_fixes_stored().await;
     let uavs = s.get("/api/v1/uavs").await;
     assert_eq!(uavs.as_array().unwrap().len(), 2, "{uavs}");
     let u = &tr.uavs[0];
@@ -121,9 +122,10 @@ async fn rest_flight_is_stored_and_live_fixes_converge() {
     assert!(track.windows(2).all(|w| w[0]["t"].as_f64() < w[1]["t"].as_f64()));
     let csv =
         s.client.get(s.url(&format!("/api/v1/uavs/{u}/track?format=csv"))).send().await.unwrap().text().await.unwrap();
-    assert!(csv.starts_with("t,uav,x,y,z,sxx,syy,szz,sxy,sxz,syz,method,links,gdop\n"), "{csv:.80}");
+    assert!(csv.starts_with("t,uav,x,y,z,sxx,syy,szz,sxy,sxz,syz,method,links,gdop,vx,"), "{csv:.80}");
     assert!(csv.lines().count() > 250);
-    let geo = s.get(&format!("/api/v1/uavs/{u}/track?format=geojson")).await;
+    // No origin: RFC 7946 GeoJSON cannot be served (tests/server_geo.rs), its local variant can.
+    let geo = s.get(&format!("/api/v1/uavs/{u}/track?format=geojson-local")).await;
     assert_eq!(geo["features"][0]["geometry"]["type"], "LineString");
     let r = s.client.get(s.url("/api/v1/uavs/nobody/track")).send().await.unwrap();
     assert_eq!(r.status(), 404);

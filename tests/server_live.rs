@@ -97,10 +97,11 @@ async fn retention_deletes_old_raw_rows_and_keeps_fixes() {
     let reports: Vec<Value> =
         (0..50).map(|i| json!({"t": t + i as f64 * 1e-3, "uav": "u", "node": "gs-a", "rssi_dbm": -60})).collect();
     let (st, b) = s.post("/api/v1/reports", &json!({"reports": reports})).await;
-    assert_eq!(st, 200, "{b}");
+    // Committed (the 200 comes after the commit); not counted in the table here, which the
+    // retention under test may already have emptied on a slow machine.
+    assert_eq!((st, b["accepted"].as_u64()), (200, Some(50)), "{b}");
     let imu = json!({"imu": [{"t": t, "uav": "u", "vx": 0, "vy": 0, "vz": 0, "alt": null}]});
     assert_eq!(s.post("/api/v1/imu", &imu).await.0, 200);
-    assert!(s.db_scalar("SELECT COUNT(*) FROM rssi").await > 0);
     let s2 = &s;
     wait_for("retention to delete reports older than 2 s", Duration::from_secs(20), || async {
         (s2.db_scalar("SELECT COUNT(*) FROM rssi").await == 0 && s2.db_scalar("SELECT COUNT(*) FROM imu").await == 0)

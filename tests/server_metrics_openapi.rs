@@ -60,7 +60,15 @@ async fn metrics_counters_move_as_reports_arrive() {
     let (st, _) = s.post("/api/v1/reports", &bad).await;
     assert_eq!(st, 422);
 
-    let after = metrics(&s).await;
+    // The per-node counts and the commit histogram are updated by the dispatcher that forwards a
+    // committed batch to the engine, after the writer has answered: wait for them.
+    let after = wait_for("the committed batch counted per node", Duration::from_secs(10), || async {
+        let m = metrics(&s).await;
+        (sample(&m, "swarmloc_node_reports_total{node=\"gs-a\"}") >= 7.0
+            && sample(&m, "swarmloc_batch_commit_seconds_count") > commits0)
+            .then_some(m)
+    })
+    .await;
     assert_eq!(sample(&after, "swarmloc_reports_accepted_total") - accepted0, 7.0);
     assert!(family_sum(&after, "swarmloc_reports_rejected_total") - rejected0 >= 1.0, "{after}");
     assert!(sample(&after, "swarmloc_batch_commit_seconds_count") > commits0);

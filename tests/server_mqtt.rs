@@ -165,11 +165,6 @@ fn topic_of(path: &str) -> String {
     format!("swarmloc/v1/{}", path.trim_start_matches("/api/v1/"))
 }
 
-async fn metric(s: &TestServer, name_and_labels: &str) -> f64 {
-    let text = s.client.get(s.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    text.lines().find_map(|l| l.strip_prefix(name_and_labels).and_then(|v| v.trim().parse().ok())).unwrap_or(0.0)
-}
-
 fn mqtt_config(port: u16, client_id: &str) -> MqttConfig {
     MqttConfig { host: "127.0.0.1".into(), port, client_id: client_id.into(), publish_fixes: true }
 }
@@ -185,7 +180,7 @@ async fn a_flight_over_mqtt_gives_live_fixes_and_bad_messages_are_refused_and_co
     let tr = flight(2, 20.0, 3);
     declare_nodes(&s, &tr).await;
     wait_for("the server's MQTT connection", Duration::from_secs(10), || async {
-        (metric(&s, "swarmloc_mqtt_connected").await == 1.0).then_some(())
+        (s.metric("swarmloc_mqtt_connected").await == 1.0).then_some(())
     })
     .await;
     let mut errors = client("test-errors", port);
@@ -227,8 +222,9 @@ async fn a_flight_over_mqtt_gives_live_fixes_and_bad_messages_are_refused_and_co
     .await;
 
     // Refused: not JSON, a wrong type (with its item and field), an unknown node.
-    let rejected_before = metric(&s, "swarmloc_mqtt_messages_total{outcome=\"rejected\"}").await;
+    let rejected_before = s.metric("swarmloc_mqtt_messages_total{outcome=\"rejected\"}").await;
     let now = now();
+    let spaced_device = format!("espresense/devices/ d1/{room}");
     let bad = [
         ("swarmloc/v1/reports", "{not json".to_string()),
         (
@@ -236,6 +232,8 @@ async fn a_flight_over_mqtt_gives_live_fixes_and_bad_messages_are_refused_and_co
             json!({"reports": [{"t": now, "uav": "u", "node": room, "rssi_dbm": "loud"}]}).to_string(),
         ),
         ("espresense/devices/d1/no-such-room", json!({"rssi": -60}).to_string()),
+        // The one id rule (issue 9 item 6): a device id with a leading space is not a UAV id.
+        (spaced_device.as_str(), json!({"rssi": -60}).to_string()),
     ];
     for (topic, payload) in &bad {
         assert!(publisher.publish_acked(topic, payload.clone()).await);
@@ -252,9 +250,11 @@ async fn a_flight_over_mqtt_gives_live_fixes_and_bad_messages_are_refused_and_co
     assert_eq!(seen[1]["error"]["details"][0]["index"], 0);
     assert!(seen[2]["error"]["error"].as_str().unwrap().contains("unknown node"), "{}", seen[2]);
     assert_eq!(seen[2]["topic"], "espresense/devices/d1/no-such-room");
-    let rejected = metric(&s, "swarmloc_mqtt_messages_total{outcome=\"rejected\"}").await;
-    assert_eq!(rejected - rejected_before, 3.0);
-    assert!(metric(&s, "swarmloc_reports_rejected_total{reason=\"unknown_node\"}").await >= 1.0);
+    assert_eq!(seen[3]["error"]["details"][0]["field"], "uav", "{}", seen[3]);
+    assert!(seen[3]["error"]["error"].as_str().unwrap().contains("white space"), "{}", seen[3]);
+    let rejected = s.metric("swarmloc_mqtt_messages_total{outcome=\"rejected\"}").await;
+    assert_eq!(rejected - rejected_before, 4.0);
+    assert!(s.metric("swarmloc_reports_rejected_total{reason=\"unknown_node\"}").await >= 1.0);
     assert_eq!(s.db_scalar("SELECT COUNT(*) FROM rssi").await, n + 1, "nothing of a refused message is stored");
     s.stop().await;
     drop(broker);
@@ -270,7 +270,7 @@ async fn a_broker_restart_loses_no_acknowledged_message() {
     let (st, b) = s.put_node("a", &json!({"x": 0.0, "y": 0.0, "z": 0.0})).await;
     assert_eq!(st, 200, "{b}");
     wait_for("the server's MQTT connection", Duration::from_secs(10), || async {
-        (metric(&s, "swarmloc_mqtt_connected").await == 1.0).then_some(())
+        (s.metric("swarmloc_mqtt_connected").await == 1.0).then_some(())
     })
     .await;
     let mut publisher = client("test-publisher-restart", port);
@@ -298,6 +298,6 @@ async fn a_broker_restart_loses_no_acknowledged_message() {
         (s.db_scalar("SELECT COUNT(DISTINCT t) FROM rssi").await == i64::from(total)).then_some(())
     })
     .await;
-    assert!(metric(&s, "swarmloc_mqtt_connected").await == 1.0, "reconnected after the restart");
+    assert!(s.metric("swarmloc_mqtt_connected").await == 1.0, "reconnected after the restart");
     s.stop().await;
 }

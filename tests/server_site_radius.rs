@@ -128,6 +128,7 @@ async fn a_node_reported_far_away_does_not_stop_the_fixes_of_the_uavs_that_hear_
             v.as_array()?.iter().find(|f| f["uav"] == u2.as_str())?["t"].as_f64().filter(|t| *t >= t_end - 2.0)
         })
         .await;
+        s.wait_fixes_stored().await;
         let r = fixes_and_median_error(&s, &tr, t0 + 10.0).await;
         eprintln!("relay {run:?}: {} fixes after 10 s, median error {:.1} m", r.0, r.1);
         results.push(r);
@@ -192,6 +193,7 @@ async fn absurd_positions_stored_before_the_rule_do_not_stop_fixes_after_a_resta
         v.as_array()?.iter().find(|f| f["uav"] == u2.as_str())?["t"].as_f64().filter(|t| *t >= t_end - 2.0)
     })
     .await;
+    s.wait_fixes_stored().await;
     let (n, median) = fixes_and_median_error(&s, &tr, t_half).await;
     eprintln!("after the restart: {n} fixes, median error {median:.1} m");
     let expected = ((t_end - t_half) * 10.0) as usize;

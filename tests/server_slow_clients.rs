@@ -49,16 +49,6 @@ fn many_fixes(c: &mut swarmloc::server::ServerConfig) {
     c.schedule.fix_rate_hz = 100.0;
 }
 
-/// The value of one sample of `/metrics` (`name` with its labels as printed), 0 when absent.
-async fn metric(s: &TestServer, sample: &str) -> f64 {
-    let text = s.client.get(s.url("/metrics")).send().await.unwrap().text().await.unwrap();
-    text.lines()
-        .filter_map(|l| l.strip_prefix(sample))
-        .filter_map(|rest| rest.strip_prefix(' '))
-        .find_map(|v| v.trim().parse().ok())
-        .unwrap_or(0.0)
-}
-
 /// Post every body of a flight, returning how many items were acknowledged.
 async fn post_flight(s: &TestServer, bodies: &[(String, Value)]) -> i64 {
     let mut acked = 0;
@@ -103,18 +93,15 @@ async fn clients_that_do_not_read_are_dropped_counted_and_never_block_shutdown()
     // Fixes flow to the live subscriber while a legitimate client posts the flight.
     let bodies = bodies(&tr, 0.5);
     let acked = post_flight(&s, &bodies).await;
-    eprintln!("fixes emitted: {}", metric(&s, "swarmloc_fixes_emitted_total").await);
+    eprintln!("fixes emitted: {}", s.metric("swarmloc_fixes_emitted_total").await);
     let s2 = &s;
     wait_for("the stalled live client to be dropped and counted", Duration::from_secs(90), || async move {
-        (metric(s2, "swarmloc_ws_clients_dropped_total{endpoint=\"live\"}").await >= 1.0).then_some(())
+        (s2.metric("swarmloc_ws_clients_dropped_total{endpoint=\"live\"}").await >= 1.0).then_some(())
     })
     .await;
-    assert!(
-        metric(&s, "swarmloc_live_dropped_total").await >= 1.0,
-        "the stalled client's fixes are counted as dropped"
-    );
+    assert!(s.metric("swarmloc_live_dropped_total").await >= 1.0, "the stalled client's fixes are counted as dropped");
     wait_for("the stalled ingest client to be dropped and counted", Duration::from_secs(30), || async move {
-        (metric(s2, "swarmloc_ws_clients_dropped_total{endpoint=\"ingest\"}").await >= 1.0).then_some(())
+        (s2.metric("swarmloc_ws_clients_dropped_total{endpoint=\"ingest\"}").await >= 1.0).then_some(())
     })
     .await;
     // The server still serves, and stops promptly.
@@ -143,7 +130,7 @@ async fn shutdown_completes_while_clients_are_blocked_on_a_long_write_timeout() 
     // Let the live subscriber's connection fill up with the flight's fixes.
     let s2 = &s;
     wait_for("fixes of the whole flight", Duration::from_secs(60), || async move {
-        (metric(s2, "swarmloc_fixes_emitted_total").await >= 10_000.0).then_some(())
+        (s2.metric("swarmloc_fixes_emitted_total").await >= 10_000.0).then_some(())
     })
     .await;
     let db = s.db.clone();

@@ -3,7 +3,7 @@
 mod tight_support;
 
 use nalgebra::Vector3;
-use swarmloc::engine::{Engine, Input, NoFix};
+use swarmloc::engine::{Engine, Fix, Input, NoFix};
 use swarmloc::model::NodeSpec;
 use tight_support::*;
 
@@ -164,4 +164,59 @@ fn degenerate_input_never_gives_nan() {
     let rep: Vec<(f64, u32, f64)> =
         (0..400).map(|k| (k as f64 * 0.05, (k % 4) as u32, if k % 4 == 0 { -40.0 } else { -69.5 })).collect();
     assert!(no_nan(&four, &rep) > 0);
+}
+
+/// A target at `target` among five nodes around it at the heights `node_z(j)`, hearing them in
+/// turn every 50 ms for 80 s with reports `offset_db` off the declared channel (P0 −40 dBm,
+/// γ 2), its GPS position given for the first 5 s: its fix at the end.
+fn fix_after_a_gps_period(target: Vector3<f64>, node_z: impl Fn(usize) -> f64, offset_db: f64) -> Fix {
+    let plane: Vec<NodeSpec> = [[0.0, 0.0], [30.0, 0.0], [0.0, 30.0], [30.0, 30.0], [15.0, -10.0]]
+        .iter()
+        .enumerate()
+        .map(|(j, p)| node(&format!("p{j}"), [p[0], p[1], node_z(j)]))
+        .collect();
+    let sim = simulate(SimCfg { duration_s: 1.0, ..SimCfg::default() });
+    let mut e = Engine::new(config(&sim.cfg), &plane).unwrap();
+    e.uav_ix("u0");
+    let rssi = |j: usize| {
+        let n = plane[j].pos.unwrap();
+        let d = (target - Vector3::from(n)).norm();
+        -40.0 - 20.0 * d.log10() + offset_db
+    };
+    let mut t = 0.0;
+    while t < 80.0 {
+        t += 0.05;
+        if t <= 5.0 {
+            e.push(&Input::Gps { t, uav: 0, pos: target }).unwrap();
+        }
+        let j = ((t / 0.05).round() as usize) % plane.len();
+        e.push(&Input::Rssi { t, uav: 0, node: j as u32, rssi_dbm: rssi(j) }).unwrap();
+    }
+    e.fix(0, t).unwrap()
+}
+
+/// A target in the plane of its nodes has no height information from RSS: after a GPS period,
+/// the height anchor holds the GPS height, so the height variance stays bounded instead of
+/// growing with the vertical process noise (before, a filter started from GPS had no anchor).
+#[test]
+fn height_anchor_holds_the_gps_height_in_the_nodes_plane() {
+    let f = fix_after_a_gps_period(Vector3::new(12.0, 14.0, 1.5), |_| 1.5, 0.0);
+    assert!((f.pos.z - 1.5).abs() < 1.0, "height {}", f.pos.z);
+    // 75 s of the vertical random walk alone (q_v = 0.25 m²/s³) gives σz ≈ 100 m; the anchor
+    // (σ 3 m, once a second) keeps it to metres.
+    assert!(f.cov[(2, 2)].sqrt() < 10.0, "σz {}", f.cov[(2, 2)].sqrt());
+}
+
+/// A target between nodes at 1.2 and 2.3 m with every report 4 dB weaker than the declared
+/// channel says (ranges 1.6 × too long, as in a shadowed room): the radio alone pushes the
+/// estimate out of the nodes' layer, where the nodes are seen at steep angles and the filter
+/// would take its height for observed. The GPS-given anchor judges the geometry at the GPS
+/// height, so it stays on and holds the height (before, the drift itself turned the anchor off:
+/// 25 m up here; online danis-straight-01 went 4–6 m up with σz 1.5 m).
+#[test]
+fn height_anchor_stays_on_when_the_radio_pushes_the_estimate_out_of_the_plane() {
+    let f = fix_after_a_gps_period(Vector3::new(12.0, 14.0, 1.8), |j| if j % 2 == 0 { 1.2 } else { 2.3 }, -4.0);
+    let (dz, sz) = (f.pos.z - 1.8, f.cov[(2, 2)].sqrt());
+    assert!(dz.abs() < 3.0, "height off by {dz:.2} m (σz {sz:.2})");
+    assert!(dz.abs() < 2.0 * sz.max(1.0), "height off by {dz:.2} m, outside 2σz = {:.2}", 2.0 * sz);
 }

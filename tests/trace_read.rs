@@ -224,3 +224,54 @@ fn many_ids_with_a_shared_prefix_are_interned_correctly() {
     let msg = trace::load(dir.path()).unwrap_err().to_string();
     assert!(msg.contains("unknown node \"shared-prefix-7x\""), "{msg}");
 }
+
+/// `nodes.csv` may give a fixed node by `lat,lon,alt` (WGS84) when `trace.json` has an origin:
+/// the reader converts it with the crate's geodesy; without an origin, or with both kinds on one
+/// row, the error names the file, line and column.
+#[test]
+fn nodes_by_latitude_and_longitude_with_an_origin() {
+    use swarmloc::estimation::geodesy::enu_to_wgs84;
+    use swarmloc::model::Origin;
+    let o = Origin { lat: 52.0, lon: 21.0, alt: 100.0 };
+    let (lat, lon, alt) = enu_to_wgs84(&o, [1000.0, -250.0, 12.0]);
+    let nodes = format!(
+        "node,x,y,z,lat,lon,alt,p0_dbm,gamma\nn1,0,0,1,,,,-40,2.0\nn2,,,,{lat},{lon},{alt},,\nrelay,,,,,,,-41,2.1\n"
+    );
+    let meta = r#"{"origin": {"lat": 52.0, "lon": 21.0, "alt": 100.0}}"#;
+    let dir = tempfile::tempdir().unwrap();
+    valid(dir.path());
+    write_trace(dir.path(), &[("nodes.csv", &nodes), ("trace.json", meta)]);
+    let t = trace::load(dir.path()).unwrap();
+    let p = t.nodes[1].pos.unwrap();
+    for (got, want) in p.iter().zip([1000.0, -250.0, 12.0]) {
+        assert!((got - want).abs() < 1e-6, "{p:?}");
+    }
+    assert_eq!(t.nodes[0].pos, Some([0.0, 0.0, 1.0]));
+    assert_eq!(t.nodes[2].pos, None);
+
+    // Only lat,lon,alt columns: fine too.
+    let only = format!("node,lat,lon,alt\nn1,{lat},{lon},{alt}\nn2,{lat},{lon},{alt}\nrelay,,,\n");
+    write_trace(dir.path(), &[("nodes.csv", &only)]);
+    assert!(trace::load(dir.path()).is_ok());
+
+    // Both on one row; a missing altitude; an impossible latitude.
+    let both = format!("node,x,y,z,lat,lon,alt\nn1,0,0,1,{lat},{lon},{alt}\nn2,1,1,1,,,\nrelay,,,,,,\n");
+    write_trace(dir.path(), &[("nodes.csv", &both)]);
+    assert_at(&trace::load(dir.path()).unwrap_err().to_string(), "nodes.csv", 2, 5, "lat");
+    let partial = format!("node,lat,lon,alt\nn1,{lat},{lon},\nn2,{lat},{lon},{alt}\nrelay,,,\n");
+    write_trace(dir.path(), &[("nodes.csv", &partial)]);
+    assert_at(&trace::load(dir.path()).unwrap_err().to_string(), "nodes.csv", 2, 4, "alt");
+    write_trace(dir.path(), &[("nodes.csv", "node,lat,lon,alt\nn1,91,21,0\nn2,52,21,0\nrelay,,,\n")]);
+    assert_at(&trace::load(dir.path()).unwrap_err().to_string(), "nodes.csv", 2, 2, "lat");
+
+    // Without an origin a latitude cannot be placed.
+    fs::remove_file(dir.path().join("trace.json")).unwrap();
+    write_trace(dir.path(), &[("nodes.csv", &only)]);
+    let e = trace::load(dir.path()).unwrap_err().to_string();
+    assert_at(&e, "nodes.csv", 2, 2, "lat");
+    assert!(e.contains("origin"), "{e}");
+    // A malformed origin is an error on trace.json.
+    write_trace(dir.path(), &[("trace.json", r#"{"origin": {"lat": 52}}"#)]);
+    let e = trace::load(dir.path()).unwrap_err().to_string();
+    assert!(e.contains("trace.json") && e.contains("origin"), "{e}");
+}

@@ -83,6 +83,53 @@ async fn demo_serves_a_moving_swarm_and_stops_on_ctrl_c() {
     assert!(db.exists(), "--db keeps the database");
 }
 
+/// The demo passes its server's own error up (here the bind policy), and with --tokens-file the
+/// server requires a token while the demo's swarm still gets its fixes in.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn demo_says_why_its_server_failed_and_runs_with_tokens() {
+    let out = Command::new(env!("CARGO_BIN_EXE_swarmloc")).args(["demo", "--bind", "0.0.0.0:0"]).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("refusing to listen on 0.0.0.0") && err.contains("--insecure"), "{err}");
+
+    let dir = tempfile::tempdir().unwrap();
+    let tokens = dir.path().join("tokens");
+    std::fs::write(&tokens, "read:demo-read-token-0123456789\n").unwrap();
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt as _;
+        std::fs::set_permissions(&tokens, std::fs::Permissions::from_mode(0o600)).unwrap();
+    }
+    let mut child = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+        .args(["demo", "--bind", "127.0.0.1:0", "--uavs", "3", "--tokens-file"])
+        .arg(&tokens)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let line = tokio::task::spawn_blocking(move || {
+        BufReader::new(stdout).lines().map_while(Result::ok).find_map(|l| l.strip_prefix("open ").map(str::to_string))
+    })
+    .await
+    .unwrap()
+    .expect("the demo prints `open URL`");
+    let url = line.split('?').next().unwrap().to_string();
+    assert!(line.contains("?token=READ_TOKEN"), "{line}");
+    let client = reqwest::Client::new();
+    let refused = client.get(format!("{url}api/v1/uavs")).send().await.unwrap();
+    assert_eq!(refused.status(), 401, "tokens are required");
+    let read = |client: reqwest::Client, url: String| async move {
+        let r = client.get(format!("{url}api/v1/uavs")).bearer_auth("demo-read-token-0123456789").send().await.ok()?;
+        let v: serde_json::Value = r.json().await.ok()?;
+        (v.as_array()?.len() == 3).then_some(v)
+    };
+    wait_for(30, "fixes of all 3 UAVs with a read token", || read(client.clone(), url.clone())).await;
+    Command::new("kill").args(["-INT", &child.id().to_string()]).status().unwrap();
+    let exit = tokio::task::spawn_blocking(move || child.wait()).await.unwrap().unwrap();
+    assert!(exit.success(), "{exit:?}");
+}
+
 #[derive(Parser)]
 struct Wrap {
     #[command(flatten)]

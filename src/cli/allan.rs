@@ -188,16 +188,12 @@ pub fn run(args: AllanArgs) -> anyhow::Result<()> {
         let (c, s) = (dir.join("allan.csv"), dir.join("allan.svg"));
         std::fs::write(&c, csv(&analysis)).map_err(|e| anyhow::anyhow!("{}: {e}", c.display()))?;
         std::fs::write(&s, figures::allan_svg(&analysis)).map_err(|e| anyhow::anyhow!("{}: {e}", s.display()))?;
-        if !args.json {
-            println!("wrote {} and {}", c.display(), s.display());
-        }
+        eprintln!("allan: wrote {} and {}", c.display(), s.display());
         if let Ok(fit) = &analysis.pooled.fit {
             let n = dir.join("noise.toml");
             std::fs::write(&n, noise_toml(&args.trace, fit, places.as_ref()))
                 .map_err(|e| anyhow::anyhow!("{}: {e}", n.display()))?;
-            if !args.json {
-                println!("wrote {} (use it with --config for evaluate and serve)", n.display());
-            }
+            eprintln!("allan: wrote {} (use it with --config for evaluate and serve)", n.display());
         }
     }
     Ok(())

@@ -63,9 +63,7 @@ pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     if let Some(path) = &args.out {
         let nodes = calibration::calibrated_nodes(&trace, &cal);
         nodes_file::write_nodes_file(path, &nodes)?;
-        if !args.json {
-            println!("wrote {}", path.display());
-        }
+        eprintln!("calibrate: wrote {}", path.display());
     }
     if !args.json {
         println!(

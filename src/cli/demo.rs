@@ -15,6 +15,7 @@ use super::load::drive::{self, SendStats, Shared, Target, Transport};
 use super::load::live::Departures;
 use super::load::sim::{self, SwarmSpec};
 use super::load::swarm::{Swarm, unix_now};
+use crate::server::auth::{Auth, RateLimit};
 use crate::server::{self, ServerConfig};
 
 /// Options of `swarmloc demo`.
@@ -38,10 +39,29 @@ pub struct DemoArgs {
     /// Seed of the simulated swarm.
     #[arg(long, env = "SWARMLOC_DEMO_SEED", default_value_t = 1)]
     pub seed: u64,
-    /// Seconds of flight to simulate; the demo loops over it.
+    /// Seconds of flight to simulate; the demo plays it forward, then backward, and loops (no jump).
     #[arg(long, env = "SWARMLOC_DEMO_SIM_SECONDS", default_value_t = 120.0)]
     pub sim_seconds: f64,
+    /// File of access tokens, one `role:token` per line (as `serve --tokens-file`): the server
+    /// then requires them, and the page wants `?token=READ_TOKEN` in its URL. The demo's own swarm
+    /// uses an admin token it draws at random and never writes anywhere.
+    #[arg(long, env = "SWARMLOC_DEMO_TOKENS_FILE", value_name = "FILE")]
+    pub tokens_file: Option<PathBuf>,
+    /// Serve on a non-loopback --bind without tokens (anyone on the network may write), as
+    /// `serve --insecure`.
+    #[arg(long, env = "SWARMLOC_DEMO_INSECURE")]
+    pub insecure: bool,
+    /// WGS84 origin `lat,lon,alt` of the simulated site (fixes then carry lat/lon/alt). With
+    /// --mavlink-out and no origin, [`DEFAULT_ORIGIN`] is used (and printed).
+    #[arg(long, env = "SWARMLOC_DEMO_ORIGIN", value_parser = super::serve::parse_origin)]
+    pub origin: Option<crate::model::Origin>,
+    /// MAVLink out as for `serve`; the demo's UAVs get system ids 1…N.
+    #[command(flatten)]
+    pub mavlink: super::serve::MavlinkArgs,
 }
+
+/// The demo's site when MAVLink needs one and none is given: 52.2297° N, 21.0122° E, 110 m.
+pub const DEFAULT_ORIGIN: crate::model::Origin = crate::model::Origin { lat: 52.2297, lon: 21.0122, alt: 110.0 };
 
 /// A database file that is removed (with its WAL and shared-memory files) when dropped.
 struct TempDb(PathBuf);
@@ -83,25 +103,78 @@ async fn run_async(args: DemoArgs) -> anyhow::Result<()> {
         duration_s: args.sim_seconds,
         seed: args.seed,
     };
-    let trace = tokio::task::spawn_blocking(move || sim::simulated_trace(&spec)).await??;
+    // Forward then backward: the demo loops over it without a jump back to the start.
+    let trace = tokio::task::spawn_blocking(move || sim::simulated_trace(&spec).map(|t| sim::palindrome(&t))).await??;
     let listener =
         tokio::net::TcpListener::bind(&args.bind).await.with_context(|| format!("binding --bind {}", args.bind))?;
     let addr = listener.local_addr()?;
     let temp = args.db.is_none().then(TempDb::new);
     let db = args.db.clone().or_else(|| temp.as_ref().map(|t| t.0.clone())).context("no database path")?;
+    let mavlink = args.mavlink.config()?;
+    let origin = match (args.origin, &mavlink) {
+        (Some(o), _) => Some(o),
+        (None, Some(_)) => {
+            let o = DEFAULT_ORIGIN;
+            println!(
+                "swarmloc demo: origin {},{},{} (the default; --origin lat,lon,alt to set it)",
+                o.lat, o.lon, o.alt
+            );
+            Some(o)
+        }
+        (None, None) => None,
+    };
+    // With a tokens file, the demo's own swarm gets a random admin token of its own.
+    let own_token = args.tokens_file.as_ref().map(|_| random_token());
+    let auth = match &args.tokens_file {
+        Some(path) => {
+            let own = own_token.as_deref().map(|t| format!("admin:{t}"));
+            Auth::load(Some(path), own.as_deref(), RateLimit::default())?
+        }
+        None => Auth::disabled(),
+    };
     let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(start_server(addr, db.clone(), listener, async move {
+    let config = ServerConfig {
+        bind: addr,
+        db: db.clone(),
+        origin,
+        mavlink,
+        auth,
+        insecure: args.insecure,
+        ..ServerConfig::default()
+    };
+    let mut server = tokio::spawn(server::run(config, listener, async move {
         let _ = server_stopped.await;
     }));
     let base = format!("http://127.0.0.1:{}", addr.port());
     let base = if addr.ip().is_loopback() || addr.ip().is_unspecified() { base } else { format!("http://{addr}") };
     let client = reqwest::Client::new();
-    wait_healthy(&client, &base, &server).await?;
-    super::load::register_nodes(&client, &base, None, &trace).await?;
+    wait_healthy(&client, &base, &mut server).await?;
+    let token = own_token.as_deref();
+    super::load::register_nodes(&client, &base, token, &trace).await?;
+    if !args.mavlink.mavlink_out.is_empty() {
+        for (i, uav) in trace.uavs.iter().enumerate().take(254) {
+            let sysid = i + 1;
+            let mut req = client.put(format!("{base}/api/v1/uavs/{uav}"));
+            if let Some(t) = token {
+                req = req.bearer_auth(t);
+            }
+            let r = req.json(&serde_json::json!({ "mavlink_sysid": sysid })).send().await?;
+            anyhow::ensure!(r.status().is_success(), "mapping {uav} to MAVLink system id {sysid}: {}", r.status());
+            println!("swarmloc demo: {uav} is MAVLink system id {sysid}");
+        }
+    }
     println!("swarmloc demo: {} UAVs, {} nodes at {} Hz; database {}", args.uavs, args.nodes, args.rate, db.display());
-    println!("open {}", page_url(addr));
+    if args.tokens_file.is_some() {
+        println!(
+            "open {}?token=READ_TOKEN (a read token of {})",
+            page_url(addr),
+            args.tokens_file.as_ref().map_or(String::new(), |p| p.display().to_string())
+        );
+    } else {
+        println!("open {}", page_url(addr));
+    }
 
-    let target = Target { base, token: None, transport: Transport::Http, concurrency: 2 };
+    let target = Target { base, token: own_token, transport: Transport::Http, concurrency: 2 };
     let shared = Shared {
         stats: Arc::new(Mutex::new(SendStats::default())),
         departures: Arc::new(Mutex::new(Departures::new(trace.uavs.len()))),
@@ -138,29 +211,30 @@ async fn sigterm() -> anyhow::Result<()> {
     std::future::pending().await
 }
 
-/// Start the server of `crate::server` on `listener` with the database at `db` (every other
-/// setting at its default: loopback without tokens, durable commits, the default engine).
-async fn start_server(
-    addr: SocketAddr,
-    db: PathBuf,
-    listener: tokio::net::TcpListener,
-    shutdown: impl std::future::Future<Output = ()> + Send + 'static,
-) -> anyhow::Result<()> {
-    let config = ServerConfig { bind: addr, db, ..ServerConfig::default() };
-    server::run(config, listener, shutdown).await
+/// A random admin token for the demo's own swarm (32 characters of the token alphabet).
+fn random_token() -> String {
+    use rand::Rng as _;
+    const ALPHABET: &[u8] = b"ABCDEFGHIJKLMNOPQRSTUVWXYZabcdefghijklmnopqrstuvwxyz0123456789";
+    let mut rng = rand::rng();
+    (0..32).map(|_| ALPHABET[rng.random_range(0..ALPHABET.len())] as char).collect()
 }
 
-/// Wait until `GET /healthz` answers 200 (at most 30 s), or the server task ends with an error.
+/// Wait until `GET /healthz` answers 200 (at most 30 s), or the server task ends — then with
+/// the server's own error (a refused bind policy, a database that cannot be opened).
 async fn wait_healthy(
     client: &reqwest::Client,
     base: &str,
-    server: &tokio::task::JoinHandle<anyhow::Result<()>>,
+    server: &mut tokio::task::JoinHandle<anyhow::Result<()>>,
 ) -> anyhow::Result<()> {
     let url = format!("{base}/healthz");
     let deadline = tokio::time::Instant::now() + Duration::from_secs(30);
     loop {
         if server.is_finished() {
-            anyhow::bail!("the server stopped before it became healthy");
+            return Err(match server.await {
+                Ok(Err(e)) => e.context("the demo's server stopped before it became healthy"),
+                Ok(Ok(())) => anyhow::anyhow!("the demo's server stopped before it became healthy"),
+                Err(e) => anyhow::anyhow!("the demo's server task failed: {e}"),
+            });
         }
         if let Ok(r) = client.get(&url).send().await
             && r.status().is_success()

@@ -40,9 +40,26 @@ pub struct EvaluateArgs {
     #[arg(long, env = "SWARMLOC_EVALUATE_JSON")]
     pub json: bool,
 
-    /// Write ranges.csv, positions.csv, cdf.svg and tracks.svg into this folder.
+    /// Write ranges.csv, positions.csv (each estimate with the truth, its error and whether it is
+    /// scored), cdf.svg and tracks.svg into this folder.
     #[arg(long, env = "SWARMLOC_EVALUATE_OUT", value_name = "DIR")]
     pub out: Option<PathBuf>,
+
+    /// Which of the --out files to write, comma-separated (default: all).
+    #[arg(
+        long,
+        env = "SWARMLOC_EVALUATE_OUT_FILES",
+        value_enum,
+        value_delimiter = ',',
+        value_name = "A,B,..",
+        requires = "out"
+    )]
+    pub out_files: Vec<report::OutFile>,
+
+    /// Write every N-th row of each link (ranges.csv) and of each UAV (positions.csv): a long
+    /// swarm flight at 10 Hz writes hundreds of MB otherwise. Scores use every row regardless.
+    #[arg(long, env = "SWARMLOC_EVALUATE_OUT_EVERY", default_value_t = 1, value_name = "N", value_parser = clap::value_parser!(u32).range(1..), requires = "out")]
+    pub out_every: u32,
 
     /// Worker threads (default: the available cores, at most one per method).
     #[arg(long, env = "SWARMLOC_EVALUATE_THREADS", value_name = "N")]
@@ -79,20 +96,27 @@ pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
         b
     };
     let ev = eval::evaluate_stream(&trace, &stream, &opts, &|n| bar.inc(n))?;
+    if let Some(dir) = &args.out {
+        let out = report::OutOptions {
+            files: if args.out_files.is_empty() { report::OutFile::ALL.to_vec() } else { args.out_files.clone() },
+            every: args.out_every as usize,
+        };
+        // The bar goes on through the writing, which takes seconds on a long swarm flight.
+        bar.set_length(total + out.rows(&ev));
+        bar.set_message(format!("writing to {}", dir.display()));
+        report::write_out(dir, &trace, &ev, &out, &|n| bar.inc(n))
+            .with_context(|| format!("writing results to {}", dir.display()))?;
+        bar.finish_and_clear();
+        eprintln!("evaluate: wrote {} to {}", out.file_names().join(", "), dir.display());
+    }
     bar.finish_and_clear();
     for w in warnings(&ev, stream.t_end) {
         eprintln!("evaluate: warning: {w}");
-    }
-    if let Some(dir) = &args.out {
-        report::write_out(dir, &trace, &ev).with_context(|| format!("writing results to {}", dir.display()))?;
     }
     if args.json {
         println!("{}", serde_json::to_string_pretty(&report::to_json(&ev))?);
     } else {
         print!("{}", report::table(&ev));
-        if let Some(dir) = &args.out {
-            println!("wrote ranges.csv, positions.csv, cdf.svg, tracks.svg to {}", dir.display());
-        }
     }
     Ok(())
 }

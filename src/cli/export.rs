@@ -10,7 +10,7 @@ use std::path::PathBuf;
 use anyhow::{Context, bail};
 use clap::Args;
 
-use crate::storage::{Store, SyncMode};
+use crate::storage::Store;
 use crate::trace::{ImuRow, PosRow, RssiRow, Trace};
 
 /// Options of `swarmloc export`.
@@ -55,9 +55,9 @@ pub async fn load(args: &ExportArgs) -> anyhow::Result<Trace> {
     if from.is_nan() || to.is_nan() || from > to {
         bail!("--from must be a time before --to");
     }
-    let store = Store::open(&args.db, SyncMode::Normal)
-        .await
-        .with_context(|| format!("opening database {}", args.db.display()))?;
+    // Read-only: nothing is written, so a file the user may only read is exported too.
+    let store =
+        Store::open_read_only(&args.db).await.with_context(|| format!("opening database {}", args.db.display()))?;
     let nodes: Vec<_> = store.nodes().await?.iter().map(|n| n.spec()).collect();
     let raw = store.raw_rows(from, to).await?;
     store.close().await;

@@ -199,7 +199,7 @@ pub async fn measure(
         let url = target.ws_url("/api/v1/live");
         Some(live::subscribe(&url, ix, shared.departures.clone(), live_stats.clone(), stop_rx.clone()).await?)
     };
-    // Resident memory: sampled every 2 s for the peak.
+    // Resident memory: sampled every 2 s, for the peak and the trend.
     let metrics_url = format!("{base}/metrics");
     let sampler = {
         let client = client.clone();
@@ -208,14 +208,17 @@ pub async fn measure(
         let url = metrics_url.clone();
         tokio::spawn(async move {
             let mut peak: Option<u64> = None;
+            let mut samples = Vec::new();
+            let start = Instant::now();
             loop {
                 let now = sample_memory(&client, &url, token.as_deref(), pid).await;
                 if let Some((rss, p, _)) = &now {
                     peak = Some(peak.unwrap_or(0).max(*rss).max(*p));
+                    samples.push((start.elapsed().as_secs_f64(), *rss));
                 }
                 tokio::select! {
                     _ = tokio::time::sleep(Duration::from_secs(2)) => {}
-                    _ = stop.changed() => return peak,
+                    _ = stop.changed() => return (peak, samples),
                 }
             }
         })
@@ -241,7 +244,16 @@ pub async fn measure(
         }
     };
     let until = Instant::now() + duration;
-    drive::drive(swarm, &target, &shared, Some(until), stop_rx.clone(), &progress).await?;
+    // Ctrl-C ends the run early, with its report (of the time actually run).
+    let (interrupt_tx, interrupt_rx) = tokio::sync::watch::channel(false);
+    let interrupt = tokio::spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            eprintln!("load: interrupted; reporting what was measured so far");
+            let _ = interrupt_tx.send(true);
+        }
+    });
+    drive::drive(swarm, &target, &shared, Some(until), interrupt_rx, &progress).await?;
+    interrupt.abort();
     // Trailing fixes: wait until none arrived for 300 ms (at most 3 s).
     let waited = Instant::now();
     while waited.elapsed() < Duration::from_secs(3) {
@@ -257,7 +269,7 @@ pub async fn measure(
     if let Some(t) = live_task {
         let _ = t.await;
     }
-    let peak = sampler.await.ok().flatten();
+    let (peak, mem_samples) = sampler.await.unwrap_or_default();
     let s = shared.stats.lock().map_err(|_| anyhow::anyhow!("stats lock poisoned"))?;
     let l = live_stats.lock().map_err(|_| anyhow::anyhow!("live stats lock poisoned"))?;
     let elapsed = match (s.first_due, s.last_done) {
@@ -296,6 +308,7 @@ pub async fn measure(
             rss_bytes: rss,
             peak_rss_bytes: p.max(peak.unwrap_or(0)).max(rss),
             source,
+            slope: report::memory_slope(&mem_samples),
         }),
     })
 }

@@ -51,6 +51,17 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_RESUME_S", default_value_t = 30.0)]
     pub resume_s: f64,
 
+    /// A UAV without data for this long (s) stops counting against --max-uavs and its filter is
+    /// evicted (freeing its memory); when it sends again it starts afresh, as after a restart.
+    /// At least --resume-s.
+    #[arg(long, env = "SWARMLOC_UAV_IDLE_S", default_value_t = crate::server::DEFAULT_UAV_IDLE_S)]
+    pub uav_idle_s: f64,
+
+    /// UAVs live at once (data within --uav-idle-s); a batch naming one more is refused with 429
+    /// `too_many_uavs` and Retry-After. 0 = no cap.
+    #[arg(long, env = "SWARMLOC_MAX_UAVS", default_value_t = crate::server::DEFAULT_MAX_UAVS)]
+    pub max_uavs: usize,
+
     /// Largest request body (bytes); larger ones get 413.
     #[arg(long, env = "SWARMLOC_MAX_BODY_BYTES", default_value_t = 4 << 20)]
     pub max_body_bytes: usize,
@@ -131,6 +142,15 @@ pub struct ServeArgs {
     /// With --mqtt: publish every live fix on `swarmloc/v1/fixes/{uav}`.
     #[arg(long, env = "SWARMLOC_MQTT_PUBLISH_FIXES")]
     pub mqtt_publish_fixes: bool,
+
+    #[command(flatten)]
+    pub mavlink: MavlinkArgs,
+
+    /// Listen for the vehicles' MAVLink telemetry at `udpin:ADDR:PORT` and ingest each mapped
+    /// vehicle's LOCAL_POSITION_NED velocity and ALTITUDE as IMU samples (README "MAVLink in").
+    /// Needs --origin.
+    #[arg(long, env = "SWARMLOC_MAVLINK_IN", value_name = "udpin:ADDR:PORT", value_parser = parse_mavlink_in)]
+    pub mavlink_in: Option<SocketAddr>,
 
     /// Serve on a non-loopback address without tokens (anyone on the network may write).
     #[arg(long, env = "SWARMLOC_INSECURE")]
@@ -278,7 +298,65 @@ impl EngineArgs {
     }
 }
 
-fn parse_origin(s: &str) -> Result<Origin, String> {
+/// MAVLink out (README "MAVLink"), shared by `serve` and `demo`.
+#[derive(Debug, Clone, Args)]
+pub struct MavlinkArgs {
+    /// Send GPS_INPUT (and, with --mavlink-messages, ODOMETRY) for every fix of a UAV that has a
+    /// MAVLink system id (`PUT /api/v1/uavs/{uav}` `{"mavlink_sysid": N}`), and a HEARTBEAT each
+    /// second, to this peer: `udp:HOST:PORT` (= `udpout:`), `udpin:ADDR:PORT` (listen; send to
+    /// every peer heard) or `tcp:HOST:PORT`; `?sysid=N` sends only that vehicle's fixes there.
+    /// Repeatable. Needs --origin.
+    #[arg(long = "mavlink-out", value_name = "ENDPOINT", value_parser = clap::value_parser!(crate::server::mavlink::Endpoint))]
+    pub mavlink_out: Vec<crate::server::mavlink::Endpoint>,
+
+    /// The ground station's MAVLink system id (its HEARTBEAT; GPS_INPUT is sent in each vehicle's name).
+    #[arg(long, default_value_t = 255)]
+    pub mavlink_sysid: u8,
+
+    /// The ground station's MAVLink component id (190 = MAV_COMP_ID_MISSIONPLANNER).
+    #[arg(long, default_value_t = 190)]
+    pub mavlink_compid: u8,
+
+    /// Fix messages per UAV and second at most (the fixes between are skipped); 0: every fix.
+    #[arg(long, default_value_t = 5.0)]
+    pub mavlink_rate_hz: f64,
+
+    /// Messages per fix, comma-separated: gps_input, odometry.
+    #[arg(long, default_value = "gps_input",
+          value_parser = clap::value_parser!(crate::server::mavlink::Messages))]
+    pub mavlink_messages: crate::server::mavlink::Messages,
+}
+
+impl MavlinkArgs {
+    pub fn config(&self) -> anyhow::Result<Option<crate::server::mavlink::MavlinkConfig>> {
+        if self.mavlink_out.is_empty() {
+            return Ok(None);
+        }
+        if !(self.mavlink_rate_hz.is_finite() && self.mavlink_rate_hz >= 0.0) {
+            anyhow::bail!("--mavlink-rate-hz must be a rate ≥ 0 (0: every fix), got {}", self.mavlink_rate_hz);
+        }
+        if !(1..=255).contains(&self.mavlink_sysid) {
+            anyhow::bail!("--mavlink-sysid must be 1…255");
+        }
+        Ok(Some(crate::server::mavlink::MavlinkConfig {
+            endpoints: self.mavlink_out.clone(),
+            sysid: self.mavlink_sysid,
+            compid: self.mavlink_compid,
+            rate_hz: self.mavlink_rate_hz,
+            messages: self.mavlink_messages,
+        }))
+    }
+}
+
+fn parse_mavlink_in(s: &str) -> Result<SocketAddr, String> {
+    let e: crate::server::mavlink::Endpoint = s.parse()?;
+    match (e.transport, e.only_sysid) {
+        (crate::server::mavlink::Transport::UdpIn(a), None) => Ok(a),
+        _ => Err(format!("{s:?}: MAVLink in listens on udpin:ADDR:PORT (e.g. udpin:0.0.0.0:14560)")),
+    }
+}
+
+pub(crate) fn parse_origin(s: &str) -> Result<Origin, String> {
     let parts: Vec<&str> = s.split(',').map(str::trim).collect();
     let nums: Result<Vec<f64>, _> = parts.iter().map(|p| p.parse::<f64>()).collect();
     match nums.as_deref() {
@@ -307,6 +385,8 @@ impl ServeArgs {
             shards: if self.shards == 0 { d.shards } else { self.shards },
             retention_s: self.retention_s,
             resume_s: self.resume_s,
+            uav_idle_s: self.uav_idle_s,
+            max_uavs: self.max_uavs,
             max_body_bytes: self.max_body_bytes,
             max_ws_message_bytes: self.max_ws_message_bytes,
             future_margin_s: self.future_margin_s,
@@ -329,6 +409,9 @@ impl ServeArgs {
                 None if self.mqtt_publish_fixes => anyhow::bail!("--mqtt-publish-fixes needs --mqtt URL"),
                 None => None,
             },
+            mavlink: self.mavlink.config()?,
+            mavlink_in: self.mavlink_in,
+            resume_gate: None,
         })
     }
 }
@@ -360,6 +443,8 @@ fn log_effective(c: &crate::server::ServerConfig) {
         tokens = c.auth.enabled(),
         insecure = c.insecure,
         shards = c.shards,
+        max_uavs = c.max_uavs,
+        uav_idle_s = c.uav_idle_s,
         mqtt = c.mqtt.as_ref().map(|m| format!("{}:{}", m.host, m.port)),
         "effective configuration"
     );

@@ -21,7 +21,7 @@ pub enum Preset {
 #[derive(Debug, Args)]
 pub struct SimulateArgs {
     /// Folder to write the trace into (created if missing; files of the format are replaced).
-    #[arg(value_name = "OUT")]
+    #[arg(value_name = "OUT_DIR")]
     pub out: PathBuf,
     /// Preset to start from; the flags below override its values, and the written trace.json
     /// records every value used.

@@ -119,14 +119,21 @@ pub struct Fix {
     /// Geometric dilution of precision of those links (NaN-free; `f64::INFINITY` never stored).
     pub gdop: f64,
     pub method: MethodKind,
+    /// ENU velocity (m/s) and its covariance ((m/s)²), for the methods that estimate it
+    /// (`tight`); `None` for the range methods.
+    pub velocity: Option<(Vector3<f64>, Matrix3<f64>)>,
 }
 
 impl Fix {
     /// Covariance as docs/API.md's `[sxx, syy, szz, sxy, sxz, syz]`.
     pub fn cov6(&self) -> [f64; 6] {
-        let c = &self.cov;
-        [c[(0, 0)], c[(1, 1)], c[(2, 2)], c[(0, 1)], c[(0, 2)], c[(1, 2)]]
+        cov6(&self.cov)
     }
+}
+
+/// A symmetric 3×3 matrix as docs/API.md's `[sxx, syy, szz, sxy, sxz, syz]`.
+pub fn cov6(c: &Matrix3<f64>) -> [f64; 6] {
+    [c[(0, 0)], c[(1, 1)], c[(2, 2)], c[(0, 1)], c[(0, 2)], c[(1, 2)]]
 }
 
 /// Why a UAV has no fix at a given time: a reason, never a made-up position.
@@ -218,6 +225,9 @@ pub struct Engine {
     shared_obs: Option<Vec<ChannelObs>>,
     /// Per UAV index: the node of that name, when the "UAV" is a reference node heard by others.
     link_tx: Vec<Option<NodeIx>>,
+    /// Indices of evicted UAVs ([`Engine::evict_uav`]), given to the next new UAVs: the
+    /// engine holds as many filters as UAVs were ever live at once, not as names ever seen.
+    free: Vec<UavIx>,
     node_links: node_links::NodeLinks,
 }
 
@@ -233,6 +243,7 @@ impl Engine {
             uavs: Vec::new(),
             shared_obs: None,
             link_tx: Vec::new(),
+            free: Vec::new(),
             node_links: node_links::NodeLinks::default(),
         })
     }
@@ -311,6 +322,14 @@ impl Engine {
         if let Some(&ix) = self.uav_index.get(name) {
             return ix;
         }
+        if let Some(ix) = self.free.pop() {
+            let i = ix as usize;
+            self.uav_names[i] = name.to_owned();
+            self.uav_index.insert(name.to_owned(), ix);
+            self.uavs[i] = method::new_filter(&self.config, ix);
+            self.link_tx[i] = self.nodes.index(name);
+            return ix;
+        }
         let ix = self.uavs.len() as UavIx;
         self.uav_names.push(name.to_owned());
         self.uav_index.insert(name.to_owned(), ix);
@@ -319,8 +338,30 @@ impl Engine {
         ix
     }
 
+    /// Forget UAV `ix` (its name, its filter's state); its index goes to the next new UAV, and
+    /// the name, when it comes back, starts a fresh filter. The caller (the scheduler) must hold
+    /// no input of it. Returns the name, `None` when `ix` is not a UAV in use.
+    pub fn evict_uav(&mut self, ix: UavIx) -> Option<String> {
+        let i = ix as usize;
+        let name = std::mem::take(self.uav_names.get_mut(i)?);
+        if self.uav_index.remove(&name).is_none() {
+            self.uav_names[i] = name;
+            return None;
+        }
+        // The smallest filter there is until the index is given again.
+        self.uavs[i] = method::new_filter(&self.config, ix);
+        self.link_tx[i] = None;
+        self.free.push(ix);
+        Some(name)
+    }
+
+    /// UAVs in use (seen and not evicted).
+    pub fn uavs_live(&self) -> usize {
+        self.uav_index.len()
+    }
+
     pub fn uav_name(&self, ix: UavIx) -> Option<&str> {
-        self.uav_names.get(ix as usize).map(String::as_str)
+        self.uav_names.get(ix as usize).map(String::as_str).filter(|n| !n.is_empty())
     }
 
     /// Push one input (in time order). Returns the range estimate an RSSI report produced.

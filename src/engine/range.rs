@@ -260,6 +260,7 @@ impl RangeUav {
             links: n as u32,
             gdop: sol.gdop,
             method: self.method.kind(),
+            velocity: None,
         };
         Ok((fix, n + usize::from(alt.is_some())))
     }

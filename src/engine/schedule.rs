@@ -266,6 +266,8 @@ pub struct Scheduler {
     /// Latest applied input time per UAV index (NaN: none yet), and the pinned UAVs.
     last_t: Vec<f64>,
     pinned: Vec<bool>,
+    /// Newest input time offered per UAV index (NaN: none), applied or still buffered.
+    offered_t: Vec<f64>,
     pub stats: ScheduleStats,
 }
 
@@ -288,6 +290,7 @@ impl Scheduler {
             next_k: None,
             last_t: Vec::new(),
             pinned: Vec::new(),
+            offered_t: Vec::new(),
             stats: ScheduleStats::default(),
         }
     }
@@ -332,7 +335,40 @@ impl Scheduler {
         if self.last_t.len() < n {
             self.last_t.resize(n, f64::NAN);
             self.pinned.resize(n, false);
+            self.offered_t.resize(n, f64::NAN);
         }
+    }
+
+    /// Evict every UAV (not pinned) whose newest input, applied or buffered, is more than
+    /// `idle_s` before the release point: the engine forgets it ([`Engine::evict_uav`]) and
+    /// this scheduler its telemetry source and fix requests. Nothing of it is buffered (its
+    /// inputs are all behind the release point), so nothing is lost; when it sends again it
+    /// starts a fresh filter. Returns the names evicted.
+    pub fn evict_idle(&mut self, idle_s: f64) -> Vec<String> {
+        let mut out = Vec::new();
+        let before = self.release - idle_s;
+        if !before.is_finite() {
+            return out;
+        }
+        for u in 0..self.last_t.len() {
+            let slot = Source::Uav(u as UavIx).slot();
+            let mark = self.sources.get(slot).copied().flatten().map_or(f64::NAN, |s| s.watermark);
+            // `f64::max` skips NaN (nothing of that kind); all NaN: never fed, nothing to free.
+            let newest = self.last_t[u].max(self.offered_t[u]).max(mark);
+            if self.pinned[u] || newest.is_nan() || newest >= before {
+                continue;
+            }
+            let Some(name) = self.engine.evict_uav(u as UavIx) else { continue };
+            self.last_t[u] = f64::NAN;
+            self.offered_t[u] = f64::NAN;
+            if let Some(s) = self.sources.get_mut(slot)
+                && s.take().is_some()
+            {
+                self.known.retain(|&k| k != slot);
+            }
+            out.push(name);
+        }
+        out
     }
 
     /// Record that `source` has delivered up to time `t` at arrival clock `arrival`, without an
@@ -371,6 +407,11 @@ impl Scheduler {
             return false;
         }
         self.mark(source, t, arrival);
+        if let Input::Rssi { uav, .. } | Input::Imu { uav, .. } | Input::Gps { uav, .. } = input {
+            self.grow_uavs(uav);
+            let o = &mut self.offered_t[uav as usize];
+            *o = if o.is_nan() { t } else { o.max(t) };
+        }
         if t < self.release || (self.inclusive && t == self.release) {
             self.stats.late += 1;
             return false;
@@ -623,6 +664,33 @@ mod tests {
             }
             s.advance(now, &mut log);
         }
+    }
+
+    #[test]
+    fn an_idle_uav_is_evicted_its_index_reused_and_a_busy_one_kept() {
+        let mut s = sched(cfg());
+        let mut log = Log::default();
+        let v = s.engine_mut().uav_ix("v");
+        // u (index 0) reports at 100 s only; v reports until 200 s (and has IMU: a UAV source).
+        s.offer(rep(100.0, 0), Source::Node(0), 0.0);
+        for i in 0..=100 {
+            let t = 100.0 + f64::from(i);
+            let now = 1.0 + 0.01 * f64::from(i);
+            s.offer(Input::Rssi { t, uav: v, node: 1, rssi_dbm: -60.0 }, Source::Node(1), now);
+            let imu = Input::Imu { t, uav: v, vel: nalgebra::Vector3::zeros(), alt: None };
+            s.offer(imu, Source::Uav(v), now);
+            s.advance(now, &mut log);
+        }
+        assert!(s.release_point() > 190.0, "{}", s.release_point());
+        // Idle for 150 s: u only, not before.
+        assert!(s.evict_idle(150.0).is_empty(), "u's input (100 s) is not 150 s before {}", s.release_point());
+        assert_eq!(s.evict_idle(50.0), vec!["u".to_string()]);
+        assert_eq!((s.engine().uav_name(0), s.engine().uavs_live()), (None, 1));
+        assert!(s.evict_idle(50.0).is_empty(), "evicted once");
+        // A new UAV takes the freed index; u coming back gets another, fresh.
+        assert_eq!(s.engine_mut().uav_ix("w"), 0);
+        assert_eq!(s.engine_mut().uav_ix("u"), 2);
+        assert_eq!(s.engine().uavs_seen(), 3);
     }
 
     #[test]

@@ -65,9 +65,12 @@ pub struct TightUav {
     /// Time of the last consistency check, and how many of them widened the covariance.
     last_check_t: f64,
     inflations: u64,
-    /// Height of the last initialisation and time of the last height anchor.
+    /// Height the anchor holds (the last GPS fix's, else the last initialisation's) and time of
+    /// the last height anchor.
     anchor_z: Option<f64>,
     last_anchor_t: f64,
+    /// Whether `anchor_z` is a GPS fix's (trusted) rather than the initialisation's.
+    anchor_from_gps: bool,
     /// Time of the last GPS position.
     last_gps_t: f64,
     /// Evidence about a node's channel from the last report, for the engine to apply.
@@ -95,6 +98,7 @@ impl TightUav {
             inflations: 0,
             anchor_z: None,
             last_anchor_t: f64::NEG_INFINITY,
+            anchor_from_gps: false,
             last_gps_t: f64::NEG_INFINITY,
             pending: None,
             innovations_done: InnovationStats::default(),
@@ -244,6 +248,7 @@ impl TightUav {
                 self.clear_window();
                 self.last_check_t = t;
                 self.anchor_z = Some(sol.pos.z);
+                self.anchor_from_gps = false;
                 self.last_anchor_t = t;
             }
             Err(e) => self.drop_filter(Some(format!("initialisation: {e}"))),
@@ -253,17 +258,29 @@ impl TightUav {
     /// Mean squared vertical component of the unit lines of sight of the fresh links (1 when
     /// every node is straight below or above, 0 when all are in the target's horizontal plane):
     /// how much the RSS reports say about the height, to first order.
-    fn vertical_share(&self, nodes: &NodeTable, t: f64) -> f64 {
-        let pos = match self.filter.as_ref() {
-            Some(f) => f.position(),
-            None => return 1.0,
-        };
+    fn vertical_share(&self, nodes: &NodeTable, t: f64, pos: Vector3<f64>) -> f64 {
         let (mut sum, mut n) = (0.0, 0u32);
         for u in self.fresh_lines_of_sight(nodes, t, pos) {
             sum += u.z * u.z;
             n += 1;
         }
         if n == 0 { 1.0 } else { sum / f64::from(n) }
+    }
+
+    /// Whether the height anchor applies now: the reports say almost nothing about the height
+    /// ([`VERTICAL_SHARE_WEAK`]). Judged at the filter's position; for a GPS-given anchor height
+    /// `z_ref`, at that height instead. A filter whose height has drifted out of the nodes' layer
+    /// sees the nodes at steep angles and would take itself for well observed — the very drift
+    /// the anchor is there to stop (measured, README "Honest uncertainty": online danis-straight-01
+    /// drifted 4–6 m up with σz 1.5 m and the anchor off). A trusted height well above the nodes
+    /// still turns the anchor off.
+    fn anchor_geometry_weak(&self, nodes: &NodeTable, t: f64, z_ref: f64) -> bool {
+        let Some(f) = self.filter.as_ref() else { return false };
+        let mut pos = f.position();
+        if self.anchor_from_gps {
+            pos.z = z_ref;
+        }
+        self.vertical_share(nodes, t, pos) < VERTICAL_SHARE_WEAK
     }
 
     /// Whether slot `s`'s last report is at most `link_timeout_s` old at `t` (and not after `t`).
@@ -399,7 +416,7 @@ impl UavFilter for TightUav {
         let every = if self.params.consistency_check_s > 0.0 { self.params.consistency_check_s } else { 1.0 };
         if let (Some(sig), Some(z), None) = (self.params.height_anchor_sigma_m, self.anchor_z, self.baro)
             && t - self.last_anchor_t >= every
-            && self.vertical_share(nodes, t) < VERTICAL_SHARE_WEAK
+            && self.anchor_geometry_weak(nodes, t, z)
         {
             self.last_anchor_t = t;
             let f = self.filter.as_mut()?;
@@ -444,6 +461,9 @@ impl UavFilter for TightUav {
         }
         self.last_obs_t = self.last_obs_t.max(t);
         self.last_gps_t = self.last_gps_t.max(t);
+        // The height anchor holds the last trusted height: a GPS fix's, else the initialisation's.
+        self.anchor_z = Some(pos.z);
+        self.anchor_from_gps = true;
         match self.filter.as_mut() {
             None => {
                 let cov = Matrix3::identity() * self.params.gps_sigma_m.powi(2);
@@ -487,8 +507,11 @@ impl UavFilter for TightUav {
             return Err(NoFix::TooFewLinks { have: fresh, need: self.min_links });
         }
         let (mut pos, mut cov) = f.position_at(t);
+        let (vel, mut vel_cov) = f.velocity_at(t);
         if self.params.correlation_correction {
-            cov *= f.correlation_factor();
+            let k = f.correlation_factor();
+            cov *= k;
+            vel_cov *= k;
         }
         if let Some(g) = self.params.ground_z_m {
             pos.z = pos.z.max(g);
@@ -496,7 +519,9 @@ impl UavFilter for TightUav {
         if !(pos.iter().all(|v| v.is_finite()) && cov.iter().all(|v| v.is_finite())) {
             return Err(NoFix::Numerical("non-finite position".into()));
         }
+        let finite_vel = vel.iter().chain(vel_cov.iter()).all(|v| v.is_finite());
+        let velocity = finite_vel.then_some((vel, vel_cov));
         let gdop = self.gdop(nodes, t, &pos);
-        Ok(Fix { t, uav: self.uav, pos, cov, links: fresh as u32, gdop, method: MethodKind::Tight })
+        Ok(Fix { t, uav: self.uav, pos, cov, links: fresh as u32, gdop, method: MethodKind::Tight, velocity })
     }
 }

@@ -7,6 +7,7 @@ pub mod calibrate;
 pub mod channel;
 pub mod channel_est;
 pub mod gamma;
+pub mod geodesy;
 pub mod ls;
 pub mod multilat;
 pub mod params;

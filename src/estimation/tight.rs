@@ -70,7 +70,17 @@ pub struct InnovationStats {
     sum_lag: f64,
     sum_cur2: f64,
     sum_prev2: f64,
+    /// Products `e_k·e_{k−L}` of one link's normalised innovations at the lags [`LONG_LAGS`],
+    /// with their counts (the sums of squares are those of lag one).
+    long_sum: [f64; N_LONG_LAGS],
+    long_pairs: [u64; N_LONG_LAGS],
 }
+
+/// Lags (in reports of one link) beyond the first at which the innovations' correlation is kept.
+pub const LONG_LAGS: [usize; N_LONG_LAGS] = [2, 4, 8, 16];
+pub const N_LONG_LAGS: usize = 4;
+/// Length of the per-link history of normalised innovations (the longest lag).
+pub const LAG_HISTORY: usize = 16;
 
 impl InnovationStats {
     pub fn add_pair(&mut self, prev: f64, cur: f64) {
@@ -87,6 +97,33 @@ impl InnovationStats {
         self.sum_lag += o.sum_lag;
         self.sum_cur2 += o.sum_cur2;
         self.sum_prev2 += o.sum_prev2;
+        for i in 0..N_LONG_LAGS {
+            self.long_sum[i] += o.long_sum[i];
+            self.long_pairs[i] += o.long_pairs[i];
+        }
+    }
+
+    /// Add the product of `cur` and the innovation `LONG_LAGS[i]` reports before it.
+    pub fn add_long(&mut self, i: usize, before: f64, cur: f64) {
+        if i < N_LONG_LAGS && before.is_finite() && cur.is_finite() {
+            self.long_pairs[i] += 1;
+            self.long_sum[i] += before * cur;
+        }
+    }
+
+    /// Correlation at each of [`LONG_LAGS`] (normalised by the lag-one sums of squares).
+    pub fn rho_long(&self) -> [Option<f64>; N_LONG_LAGS] {
+        let mut out = [None; N_LONG_LAGS];
+        if self.pairs == 0 || self.sum_cur2 <= 0.0 {
+            return out;
+        }
+        let var = self.sum_cur2 / self.pairs as f64;
+        for ((o, &sum), &n) in out.iter_mut().zip(&self.long_sum).zip(&self.long_pairs) {
+            if n > 0 {
+                *o = Some(sum / n as f64 / var);
+            }
+        }
+        out
     }
 
     /// Lag-one correlation of consecutive normalised innovations of a link, or `None` without
@@ -148,12 +185,17 @@ pub struct TightFilter {
     /// open (`ChannelEstimate::rssi_variance`): added to the link bias's stationary variance, so
     /// an uncertain P0/γ is carried as a slowly varying bias of that size, not taken as known.
     link_extra: [f64; MAX_LINKS],
-    /// Last normalised innovation per link slot (`NaN`: none yet), and the whiteness check.
-    last_innovation: [f64; MAX_LINKS],
+    /// The last [`LAG_HISTORY`] normalised innovations per link slot (ring, `NaN`: none; the
+    /// newest is the one before the write position), the next write position of each ring, and
+    /// the whiteness check.
+    history: [[f64; LAG_HISTORY]; MAX_LINKS],
+    history_at: [usize; MAX_LINKS],
     innovations: InnovationStats,
     /// Exponentially weighted (memory [`RECENT_PAIRS`]) sums of `e_k·e_{k−1}`, `e_k²`, `e_{k−1}²`
     /// and the weight: the recent whiteness check, for [`TightFilter::correlation_factor`].
     recent: [f64; 4],
+    /// The same for `e_k·e_{k−L}` at [`LONG_LAGS`], with their weights.
+    recent_long: [[f64; 2]; N_LONG_LAGS],
 }
 
 /// Memory of the recent whiteness check, in innovation pairs.
@@ -189,9 +231,11 @@ impl TightFilter {
             rejects: [0; MAX_LINKS],
             r_adapt: f64::NAN,
             link_extra: [0.0; MAX_LINKS],
-            last_innovation: [f64::NAN; MAX_LINKS],
+            history: [[f64::NAN; LAG_HISTORY]; MAX_LINKS],
+            history_at: [0; MAX_LINKS],
             innovations: InnovationStats::default(),
             recent: [0.0; 4],
+            recent_long: [[0.0; 2]; N_LONG_LAGS],
         }
     }
 
@@ -221,23 +265,25 @@ impl TightFilter {
     }
 
     /// The factor by which the information of the reports is overstated when their innovations
-    /// are positively correlated: a filter that takes AR(1) samples of lag-one correlation ρ as
-    /// independent credits them with `(1+ρ)/(1−ρ)` times the information they carry (the
-    /// effective sample size of a correlated series), so the covariance it reports is that much
-    /// too small. From the recent whiteness check (memory [`RECENT_PAIRS`]); 1 while it rests
-    /// on fewer than [`RECENT_MIN_PAIRS`] pairs, when ρ ≤ 0, or when ρ is within what a white
-    /// sequence gives (1.96/√pairs). ρ is capped at 0.8 (factor ≤ 9).
+    /// are positively correlated: a filter that takes a correlated series as independent credits
+    /// it with `1 + 2·Σ_L ρ_L` times the information it carries (the inverse of the effective
+    /// sample size; `(1+ρ)/(1−ρ)` for AR(1)), so the covariance it reports is that much too
+    /// small. The sum runs over lags 1–[`LAG_HISTORY`] of one link's reports with Bartlett
+    /// weights ([`integrated_correlation_factor`]), from the recent whiteness check (memory
+    /// [`RECENT_PAIRS`]); 1 while it rests on fewer than [`RECENT_MIN_PAIRS`] pairs or when the
+    /// sum is within what a white sequence gives.
     pub fn correlation_factor(&self) -> f64 {
         let [lag, cur2, prev2, w] = self.recent;
         if w < RECENT_MIN_PAIRS || cur2 <= 0.0 || prev2 <= 0.0 {
             return 1.0;
         }
-        let rho = lag / (cur2 * prev2).sqrt();
-        if !(rho.is_finite() && rho > 1.96 / w.sqrt()) {
-            return 1.0;
+        let var = cur2 / w;
+        let mut rho = [0.0; N_LONG_LAGS + 1];
+        rho[0] = lag / (cur2 * prev2).sqrt();
+        for (r, [sum, wl]) in rho[1..].iter_mut().zip(self.recent_long) {
+            *r = if wl > 0.0 { sum / wl / var } else { 0.0 };
         }
-        let rho = rho.min(0.8);
-        (1.0 + rho) / (1.0 - rho)
+        integrated_correlation_factor(&rho, w)
     }
 
     /// The position block of the covariance.
@@ -339,6 +385,17 @@ impl TightFilter {
         (p, 0.5 * (c + c.transpose()))
     }
 
+    /// The velocity at `t` (not before the state's time) and its covariance: constant under the
+    /// model (white acceleration), its covariance grown by the acceleration PSD × Δ.
+    pub fn velocity_at(&self, t: f64) -> (Vector3<f64>, Matrix3<f64>) {
+        let dt = if t.is_finite() { (t - self.t).max(0.0) } else { 0.0 };
+        let mut c: Matrix3<f64> = self.P.fixed_view::<3, 3>(IV, IV).into_owned();
+        for (i, q) in [(0, self.params.accel_psd_h), (1, self.params.accel_psd_h), (2, self.params.accel_psd_v)] {
+            c[(i, i)] += q * dt;
+        }
+        (self.velocity(), 0.5 * (c + c.transpose()))
+    }
+
     /// Expected RSS of link `slot` to a node at `node`, and the gradient of the mean RSS with
     /// respect to p. `d` is floored at `min_distance_m`.
     fn rssi_model(&self, slot: usize, node: &Vector3<f64>, ch: &Channel) -> (f64, Vector3<f64>) {
@@ -358,8 +415,9 @@ impl TightFilter {
     /// `ch`) with configured white variance `r_db2`. The filter must already be predicted to the
     /// report. With `adaptive_r`, the white variance used is a running covariance-matching
     /// estimate `mean(ν² − H P Hᵀ)` over about `adaptive_r_reports` reports (rejected fades left
-    /// out, the others clipped to the Huber corners), kept within `[r_db2/4, 25·r_db2]`: the filter's own check that σv is
-    /// right, which keeps it honest when the configured σv is too small.
+    /// out, the others clipped to the Huber corners), kept within `[r_db2, 25·r_db2]`: the filter's own check that σv is
+    /// right, which keeps it honest when the configured σv is too small. It never goes below the
+    /// configured variance (see `TightParams::adaptive_r`).
     pub fn update_rssi(
         &mut self,
         slot: usize,
@@ -399,10 +457,11 @@ impl TightFilter {
             let sample = nu_c * nu_c - (s - r_white);
             let prev = if self.r_adapt.is_finite() { self.r_adapt } else { r_cfg };
             let w = 1.0 / self.params.adaptive_r_reports.max(1.0);
-            self.r_adapt = ((1.0 - w) * prev + w * sample).clamp(0.25 * r_cfg, 25.0 * r_cfg);
+            self.r_adapt = ((1.0 - w) * prev + w * sample).clamp(r_cfg, 25.0 * r_cfg);
         }
         if e >= -self.params.fade_gate_sigma {
-            let prev = self.last_innovation[slot];
+            let at = self.history_at[slot];
+            let prev = self.history[slot][(at + LAG_HISTORY - 1) % LAG_HISTORY];
             self.innovations.add_pair(prev, e);
             if prev.is_finite() {
                 let k = 1.0 - 1.0 / RECENT_PAIRS;
@@ -410,7 +469,18 @@ impl TightFilter {
                     *acc = k * *acc + v;
                 }
             }
-            self.last_innovation[slot] = e;
+            for (i, lag) in LONG_LAGS.into_iter().enumerate() {
+                let before = self.history[slot][(at + LAG_HISTORY - lag) % LAG_HISTORY];
+                self.innovations.add_long(i, before, e);
+                if before.is_finite() {
+                    let k = 1.0 - 1.0 / RECENT_PAIRS;
+                    let r = &mut self.recent_long[i];
+                    r[0] = k * r[0] + before * e;
+                    r[1] = k * r[1] + 1.0;
+                }
+            }
+            self.history[slot][at] = e;
+            self.history_at[slot] = (at + 1) % LAG_HISTORY;
         }
         let mut gate = Gate::Accepted;
         let mut r = r_db2;
@@ -523,7 +593,7 @@ impl TightFilter {
         self.P.column_mut(b).fill(0.0);
         self.P[(b, b)] = self.noise.sigma_phi_db.powi(2) + self.link_extra[slot];
         self.rejects[slot] = 0;
-        self.last_innovation[slot] = f64::NAN;
+        self.history[slot] = [f64::NAN; LAG_HISTORY];
     }
 
     /// The range implied by the state to a node at `node` and its σ (the position covariance
@@ -575,6 +645,29 @@ impl TightFilter {
 }
 
 /// Gauss–Markov step of correlation time `tau` and stationary σ `sigma`: (a, σ²(1 − a²)).
+/// Largest [`TightFilter::correlation_factor`].
+pub const MAX_CORRELATION_FACTOR: f64 = 9.0;
+
+/// `1 + 2·Σ_{L=1}^{16} (1 − L/17)·ρ_L` from the correlations `rho` at lags 1, 2, 4, 8 and 16
+/// (a lag between two kept ones takes the next kept one's ρ), when that sum is beyond 1.96 σ of
+/// what a white sequence of `pairs` pairs gives; else 1. Capped at [`MAX_CORRELATION_FACTOR`].
+/// Bartlett's weights keep the noisy long lags from dominating; lags beyond 16 reports are not
+/// counted, so a very slow error is still under-counted.
+pub fn integrated_correlation_factor(rho: &[f64; N_LONG_LAGS + 1], pairs: f64) -> f64 {
+    let lags = [1usize, 2, 4, 8, 16];
+    let (mut s, mut var_s, mut prev) = (0.0, 0.0, 0usize);
+    for (&l, &r) in lags.iter().zip(rho) {
+        let weight: f64 = ((prev + 1)..=l).map(|m| 1.0 - m as f64 / (LAG_HISTORY as f64 + 1.0)).sum();
+        s += weight * r;
+        var_s += weight * weight;
+        prev = l;
+    }
+    if !(s.is_finite() && pairs > 0.0 && s > 1.96 * (var_s / pairs).sqrt()) {
+        return 1.0;
+    }
+    (1.0 + 2.0 * s).min(MAX_CORRELATION_FACTOR)
+}
+
 fn gm_step(dt: f64, tau: f64, sigma: f64) -> (f64, f64) {
     let a = (-dt.max(0.0) / tau.max(1e-9)).exp();
     (a, sigma * sigma * (1.0 - a * a))
@@ -621,5 +714,58 @@ mod tests {
             assert_eq!(s.pairs, 49_999, "the first value has no predecessor");
         }
         assert_eq!(InnovationStats::default().rho1(), None);
+    }
+
+    /// The integrated correlation factor: 1 for white innovations; about (1+a)/(1−a) for an AR(1)
+    /// of coefficient a (Bartlett-weighted and truncated at 16 lags, a little below); several
+    /// times the lag-one AR(1) figure for a slow error whose lag-one correlation is small.
+    #[test]
+    fn integrated_correlation_factor_counts_slow_errors() {
+        use super::integrated_correlation_factor as f;
+        let at = |g: &dyn Fn(f64) -> f64| [1.0, 2.0, 4.0, 8.0, 16.0].map(g);
+        assert_eq!(f(&[0.0; 5], 2000.0), 1.0);
+        // Within a white sequence's spread of 2000 pairs: no correction.
+        assert_eq!(f(&at(&|_| 0.01), 2000.0), 1.0);
+        let a: f64 = 0.5;
+        let ar1 = f(&at(&|l| a.powf(l)), 2000.0);
+        assert!(ar1 > 2.0 && ar1 < (1.0 + a) / (1.0 - a), "{ar1}");
+        // A slow error: lag one 0.15, decaying by 5 % a report.
+        let slow = f(&at(&|l| 0.15 * 0.95f64.powf(l - 1.0)), 2000.0);
+        let lag_one_ar1 = (1.0 + 0.15) / (1.0 - 0.15);
+        assert!(slow > 2.0 * lag_one_ar1, "{slow} vs {lag_one_ar1}");
+        assert_eq!(f(&at(&|_| 0.9), 2000.0), super::MAX_CORRELATION_FACTOR);
+    }
+
+    /// The adaptive white variance raises a configured σv that is too small, and never lowers one
+    /// that is too large: the configured σv is a calibrated floor (`TightParams::adaptive_r`).
+    #[test]
+    fn adaptive_r_raises_but_never_lowers_the_configured_variance() {
+        use super::{TightFilter, TightParams};
+        use crate::estimation::channel::Channel;
+        use crate::estimation::params::NoiseParams;
+        use nalgebra::{Matrix3, Vector3};
+        let node = Vector3::new(10.0, 0.0, 0.0);
+        let ch = Channel::new(-40.0, 2.0);
+        let pos = Vector3::new(0.0, 0.0, 0.0);
+        let mean = ch.p0_dbm - 10.0 * ch.gamma * 10f64.log10();
+        let params = TightParams { second_order: false, ..TightParams::default() };
+        let noise = NoiseParams::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        for (true_sigma, configured, expect_raised) in [(0.5, 9.0, false), (6.0, 1.0, true)] {
+            let n = Normal::new(0.0, true_sigma).unwrap();
+            let mut f = TightFilter::new(0.0, pos, Matrix3::identity() * 0.01, params, noise);
+            for k in 1..=2000 {
+                f.predict(f64::from(k) * 0.1).unwrap();
+                // Keep the position known, so that the innovations are the report noise.
+                f.update_position(&pos).unwrap();
+                f.update_rssi(0, &node, &ch, mean + n.sample(&mut rng), configured).unwrap();
+            }
+            let r = f.rssi_variance(configured);
+            if expect_raised {
+                assert!(r > 10.0 * configured, "σ {true_sigma} dB configured as {configured} dB²: R = {r}");
+            } else {
+                assert!(r >= configured, "σ {true_sigma} dB configured as {configured} dB²: R = {r} fell below it");
+            }
+        }
     }
 }

@@ -41,15 +41,17 @@ fn cdf_panel(title: &str, ev: &Evaluation, pick: impl Fn(&super::MethodResult) -
         .fold(0.0_f64, f64::max)
         .max(1e-3)
         * 1.5;
-    let series = ev
-        .methods
-        .iter()
-        .enumerate()
-        .filter(|(_, m)| !pick(m).is_empty())
-        .map(|(i, m)| Series::line(Some(m.method.name().into()), color(i), 1.8, cdf_points(pick(m))))
-        .collect();
+    // The 80 % line the p80 figures are read at, under the curves and out of the legend.
+    let mut series = vec![Series::line(None, "#bbbbbb", 1.0, vec![(0.0, 0.8), (xmax, 0.8)])];
+    series.extend(
+        ev.methods
+            .iter()
+            .enumerate()
+            .filter(|(_, m)| !pick(m).is_empty())
+            .map(|(i, m)| Series::line(Some(m.method.name().into()), color(i), 1.8, cdf_points(pick(m)))),
+    );
     Panel {
-        title: title.into(),
+        title: format!("{title} (grey: 80 %, where p80 is read)"),
         x: Axis { label: "error (m)".into(), min: 0.0, max: xmax, scale: Scale::Linear },
         y: Axis { label: "cumulative probability".into(), min: 0.0, max: 1.0, scale: Scale::Linear },
         series,

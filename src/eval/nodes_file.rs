@@ -1,8 +1,10 @@
 //! A `nodes.csv` on its own (`docs/TRACE_FORMAT.md`: `node,x,y,z,p0_dbm,gamma`): read for
 //! `evaluate --nodes FILE` / `allan --nodes FILE`, written by `calibrate --out`.
 //!
-//! Errors name the file, the line and the column (1-based index and header name). `x,y,z` all
-//! empty = a moving node; `p0_dbm`, `gamma` empty or absent = unknown.
+//! Only `node` is required: the positions (`x,y,z`, or `lat,lon,alt` as a trace's nodes.csv may
+//! give them) are not what `--nodes` takes, P0 and γ are. Errors name the file, the line and the
+//! column (1-based index and header name). `x,y,z` all empty = a moving node; `p0_dbm`, `gamma`
+//! empty or absent = unknown.
 
 use std::fmt::Write as _;
 use std::path::Path;
@@ -31,10 +33,17 @@ pub fn parse_nodes(file: &str, text: &str) -> Result<Vec<NodeSpec>, EvalError> {
     };
     let cols: Vec<&str> = header.split(',').map(str::trim).collect();
     let find = |name: &str| cols.iter().position(|c| *c == name);
-    let mut req = [0usize; 4];
-    for (k, name) in ["node", "x", "y", "z"].iter().enumerate() {
-        req[k] = find(name).ok_or_else(|| err(1, 0, name, format!("missing required column {name:?}")))?;
-    }
+    let node_col = find("node").ok_or_else(|| err(1, 0, "node", "missing required column \"node\"".into()))?;
+    // Positions are optional: `apply_calibration` takes only P0 and γ (the trace has the
+    // positions), so a nodes.csv that gives lat, lon, alt instead of x, y, z serves too.
+    let xyz_cols = match [find("x"), find("y"), find("z")] {
+        [Some(x), Some(y), Some(z)] => Some([x, y, z]),
+        [None, None, None] => None,
+        cols3 => {
+            let missing = ["x", "y", "z"][cols3.iter().position(Option::is_none).unwrap_or(0)];
+            return Err(err(1, 0, missing, format!("missing column {missing:?} (give x, y and z, or none of them)")));
+        }
+    };
     let (p0_col, gamma_col) = (find("p0_dbm"), find("gamma"));
     let mut out: Vec<NodeSpec> = Vec::new();
     for (line, l) in lines {
@@ -54,25 +63,30 @@ pub fn parse_nodes(file: &str, text: &str) -> Result<Vec<NodeSpec>, EvalError> {
                 Err(_) => Err(err(line, c + 1, cols[c], format!("{s:?} is not a number"))),
             }
         };
-        let name = cell(req[0]);
+        let name = cell(node_col);
         if name.is_empty() {
-            return Err(err(line, req[0] + 1, "node", "empty node id".into()));
+            return Err(err(line, node_col + 1, "node", "empty node id".into()));
         }
         if out.iter().any(|n| n.node == name) {
-            return Err(err(line, req[0] + 1, "node", format!("node {name:?} is declared twice")));
+            return Err(err(line, node_col + 1, "node", format!("node {name:?} is declared twice")));
         }
-        let xyz = [num(req[1])?, num(req[2])?, num(req[3])?];
-        let pos = match xyz {
-            [Some(x), Some(y), Some(z)] => Some([x, y, z]),
-            [None, None, None] => None,
-            _ => {
-                let k = xyz.iter().position(Option::is_none).unwrap_or(0);
-                return Err(err(
-                    line,
-                    req[1 + k] + 1,
-                    cols[req[1 + k]],
-                    "x, y, z must all be given or all be empty".into(),
-                ));
+        let pos = match xyz_cols {
+            None => None,
+            Some(c3) => {
+                let xyz = [num(c3[0])?, num(c3[1])?, num(c3[2])?];
+                match xyz {
+                    [Some(x), Some(y), Some(z)] => Some([x, y, z]),
+                    [None, None, None] => None,
+                    _ => {
+                        let k = xyz.iter().position(Option::is_none).unwrap_or(0);
+                        return Err(err(
+                            line,
+                            c3[k] + 1,
+                            cols[c3[k]],
+                            "x, y, z must all be given or all be empty".into(),
+                        ));
+                    }
+                }
             }
         };
         let p0_dbm = match p0_col {
@@ -88,12 +102,12 @@ pub fn parse_nodes(file: &str, text: &str) -> Result<Vec<NodeSpec>, EvalError> {
             let c = match p.field {
                 "p0_dbm" => p0_col,
                 "gamma" => gamma_col,
-                "x" => Some(req[1]),
-                "y" => Some(req[2]),
-                "z" => Some(req[3]),
-                _ => Some(req[0]),
+                "x" => xyz_cols.map(|c3| c3[0]),
+                "y" => xyz_cols.map(|c3| c3[1]),
+                "z" => xyz_cols.map(|c3| c3[2]),
+                _ => Some(node_col),
             };
-            let c = c.unwrap_or(req[0]);
+            let c = c.unwrap_or(node_col);
             return Err(err(line, c + 1, cols[c], format!("{} {}", p.field, p.problem)));
         }
         out.push(spec);
@@ -152,7 +166,12 @@ mod tests {
         let e = parse_nodes("n.csv", "node,x,y,z,p0_dbm,gamma\na,1,2,3,,\nb,1,zz,3,,\n").unwrap_err();
         assert_eq!(e.to_string(), "n.csv:3:3 (y): \"zz\" is not a number");
         let e = parse_nodes("n.csv", "node,x,y\n").unwrap_err();
-        assert!(e.to_string().contains("missing required column \"z\""), "{e}");
+        assert!(e.to_string().contains("missing column \"z\""), "{e}");
+        let e = parse_nodes("n.csv", "x,y,z\n").unwrap_err();
+        assert!(e.to_string().contains("missing required column \"node\""), "{e}");
+        // A nodes.csv by latitude and longitude: its P0 and γ are what --nodes takes.
+        let geo = parse_nodes("n.csv", "node,lat,lon,alt,p0_dbm,gamma\na,52.1,21.0,110,-45,2.2\n").unwrap();
+        assert_eq!(geo, vec![NodeSpec { node: "a".into(), pos: None, p0_dbm: Some(-45.0), gamma: Some(2.2) }]);
         let e = parse_nodes("n.csv", "node,x,y,z,gamma\na,1,2,3,NaN\n").unwrap_err();
         assert!(e.to_string().starts_with("n.csv:2:5 (gamma)"), "{e}");
         assert!(parse_nodes("n.csv", "").is_err());

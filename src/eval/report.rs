@@ -8,7 +8,10 @@ use std::path::Path;
 use crate::estimation::tight::InnovationStats;
 use serde_json::{Map, Value, json};
 
-use super::score::ErrorStats;
+use std::collections::HashMap;
+
+use super::score::{self, ErrorStats};
+use super::truth::TruthTable;
 use super::{EvalError, Evaluation, figures};
 use crate::trace::Trace;
 
@@ -49,6 +52,8 @@ pub fn to_json(ev: &Evaluation) -> Value {
                     "rho1": i.rho1(),
                     "rho1_white_ci95": i.rho1_white_ci95(),
                     "nis_mean": i.nis_mean(),
+                    "rho_lags": crate::estimation::tight::LONG_LAGS.iter().zip(i.rho_long())
+                        .map(|(l, r)| (l.to_string(), json!(r))).collect::<Map<String, Value>>(),
                 })),
                 "channels": if m.method == crate::engine::MethodKind::Tight {
                     Value::Object(m.scores.channels.iter().map(|(node, c)| (node.clone(), json!(c))).collect())
@@ -152,9 +157,123 @@ fn create(dir: &Path, name: &str) -> Result<std::io::BufWriter<std::fs::File>, E
     Ok(std::io::BufWriter::new(std::fs::File::create(&p).map_err(|e| EvalError::io(&p, e))?))
 }
 
-/// Write `ranges.csv`, `positions.csv`, `cdf.svg` and `tracks.svg` into `dir` (created). Needs an
-/// evaluation run with `record`.
-pub fn write_out(dir: &Path, trace: &Trace, ev: &Evaluation) -> Result<(), EvalError> {
+/// One output file (or pair of figures) of `evaluate --out`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
+pub enum OutFile {
+    /// ranges.csv: every range estimate, with the true distance and its error.
+    Ranges,
+    /// positions.csv: every fix with its covariance, the true position, the error and the NEES.
+    Positions,
+    /// cdf.svg and tracks.svg.
+    Figures,
+}
+
+impl OutFile {
+    pub const ALL: [OutFile; 3] = [OutFile::Ranges, OutFile::Positions, OutFile::Figures];
+}
+
+/// What `write_out` writes.
+#[derive(Debug, Clone)]
+pub struct OutOptions {
+    pub files: Vec<OutFile>,
+    /// Write every `every`-th row of each link (ranges) and of each UAV (positions); ≥ 1.
+    pub every: usize,
+}
+
+impl Default for OutOptions {
+    fn default() -> Self {
+        Self { files: OutFile::ALL.to_vec(), every: 1 }
+    }
+}
+
+impl OutOptions {
+    /// The names of the files it writes.
+    pub fn file_names(&self) -> Vec<&'static str> {
+        let mut v = Vec::new();
+        for f in OutFile::ALL.into_iter().filter(|f| self.files.contains(f)) {
+            match f {
+                OutFile::Ranges => v.push("ranges.csv"),
+                OutFile::Positions => v.push("positions.csv"),
+                OutFile::Figures => v.extend(["cdf.svg", "tracks.svg"]),
+            }
+        }
+        v
+    }
+
+    /// How many CSV rows `write_out` will write for `ev` (for a progress bar).
+    pub fn rows(&self, ev: &Evaluation) -> u64 {
+        let every = self.every.max(1) as u64;
+        let mut n = 0;
+        for m in &ev.methods {
+            if self.files.contains(&OutFile::Ranges) {
+                n += m.ranges.len() as u64 / every;
+            }
+            if self.files.contains(&OutFile::Positions) {
+                n += m.fixes.len() as u64 / every;
+            }
+        }
+        n
+    }
+}
+
+/// Header of ranges.csv: the estimate, then the truth (blank where the truth does not cover the
+/// time), and whether the row is among the scored ones (after `--calibrate-seconds`).
+pub const RANGES_HEADER: &str = "t,uav,node,method,d_m,sigma_m,true_d_m,err_m,scored";
+/// Header of positions.csv (as for ranges.csv; `nees` blank when the covariance is singular).
+pub const POSITIONS_HEADER: &str = "t,uav,method,x,y,z,sxx,syy,szz,sxy,sxz,syz,true_x,true_y,true_z,err_m,nees,scored";
+
+/// A float for a CSV cell: blank when absent or not finite.
+fn csv_cell(v: Option<f64>) -> String {
+    v.filter(|v| v.is_finite()).map_or_else(String::new, |v| v.to_string())
+}
+
+/// Every `every`-th row of each key (a link, or a UAV), and the progress of the rows written
+/// (reported in steps of [`Thinning::TICK`], the rest when dropped).
+struct Thinning<'a> {
+    every: usize,
+    seen: HashMap<(u32, u32), usize>,
+    unreported: u64,
+    progress: &'a dyn Fn(u64),
+}
+
+impl<'a> Thinning<'a> {
+    const TICK: u64 = 4096;
+
+    fn new(every: usize, progress: &'a dyn Fn(u64)) -> Self {
+        Self { every: every.max(1), seen: HashMap::new(), unreported: 0, progress }
+    }
+
+    /// Whether this row of `key` is kept (the first, then every `every`-th).
+    fn keep(&mut self, key: (u32, u32)) -> bool {
+        let k = self.seen.entry(key).or_insert(0);
+        *k += 1;
+        (*k - 1).is_multiple_of(self.every)
+    }
+
+    fn written(&mut self) {
+        self.unreported += 1;
+        if self.unreported == Self::TICK {
+            (self.progress)(Self::TICK);
+            self.unreported = 0;
+        }
+    }
+}
+
+impl Drop for Thinning<'_> {
+    fn drop(&mut self) {
+        (self.progress)(self.unreported);
+    }
+}
+
+/// Write the files of `opts` (`ranges.csv`, `positions.csv`, `cdf.svg`, `tracks.svg`) into `dir`
+/// (created). Needs an evaluation run with `record`. `progress(n)` receives CSV rows written.
+pub fn write_out(
+    dir: &Path,
+    trace: &Trace,
+    ev: &Evaluation,
+    opts: &OutOptions,
+    progress: &dyn Fn(u64),
+) -> Result<(), EvalError> {
     std::fs::create_dir_all(dir).map_err(|e| EvalError::io(dir, e))?;
     let io = |name: &str| {
         let p = dir.join(name);
@@ -162,46 +281,90 @@ pub fn write_out(dir: &Path, trace: &Trace, ev: &Evaluation) -> Result<(), EvalE
     };
     let uav = |i: u32| trace.uavs.get(i as usize).map_or("?", String::as_str);
     let node = |i: u32| trace.nodes.get(i as usize).map_or("?", |n| n.node.as_str());
+    let truth = TruthTable::new(trace);
+    let every = opts.every.max(1);
 
-    let mut w = create(dir, "ranges.csv")?;
-    writeln!(w, "t,uav,node,method,d_m,sigma_m").map_err(io("ranges.csv"))?;
-    for m in &ev.methods {
-        for r in &m.ranges {
-            writeln!(w, "{},{},{},{},{},{}", r.t, uav(r.uav), node(r.node), m.method.name(), r.d_m, r.sigma_m)
+    if opts.files.contains(&OutFile::Ranges) {
+        let mut w = create(dir, "ranges.csv")?;
+        writeln!(w, "{RANGES_HEADER}").map_err(io("ranges.csv"))?;
+        for m in &ev.methods {
+            let mut cursor = truth.cursor();
+            let mut rows = Thinning::new(every, progress);
+            for r in &m.ranges {
+                if !rows.keep((r.uav, r.node)) {
+                    continue;
+                }
+                let d = truth.distance_cursor(r.uav, r.node, r.t, &mut cursor);
+                let err = d.map(|d| r.d_m - d);
+                let scored = u8::from(r.t >= ev.calibrate_until && err.is_some_and(f64::is_finite));
+                writeln!(
+                    w,
+                    "{},{},{},{},{},{},{},{},{scored}",
+                    r.t,
+                    uav(r.uav),
+                    node(r.node),
+                    m.method.name(),
+                    r.d_m,
+                    r.sigma_m,
+                    csv_cell(d),
+                    csv_cell(err)
+                )
                 .map_err(io("ranges.csv"))?;
+                rows.written();
+            }
         }
+        w.flush().map_err(io("ranges.csv"))?;
     }
-    w.flush().map_err(io("ranges.csv"))?;
 
-    let mut w = create(dir, "positions.csv")?;
-    writeln!(w, "t,uav,method,x,y,z,sxx,syy,szz,sxy,sxz,syz").map_err(io("positions.csv"))?;
-    for m in &ev.methods {
-        for f in &m.fixes {
-            let c = f.cov6();
-            writeln!(
-                w,
-                "{},{},{},{},{},{},{},{},{},{},{},{}",
-                f.t,
-                uav(f.uav),
-                m.method.name(),
-                f.pos.x,
-                f.pos.y,
-                f.pos.z,
-                c[0],
-                c[1],
-                c[2],
-                c[3],
-                c[4],
-                c[5]
-            )
-            .map_err(io("positions.csv"))?;
+    if opts.files.contains(&OutFile::Positions) {
+        let mut w = create(dir, "positions.csv")?;
+        writeln!(w, "{POSITIONS_HEADER}").map_err(io("positions.csv"))?;
+        for m in &ev.methods {
+            let mut cursor = truth.cursor();
+            let mut rows = Thinning::new(every, progress);
+            for f in &m.fixes {
+                if !rows.keep((f.uav, u32::MAX)) {
+                    continue;
+                }
+                let c = f.cov6();
+                let tp = truth.uav_at_cursor(f.uav, f.t, &mut cursor);
+                let e = tp.map(|p| f.pos - p);
+                let nees = e.and_then(|e| score::nees(&e, &f.cov));
+                let err = e.map(|e| e.norm());
+                let scored = u8::from(f.t >= ev.calibrate_until && err.is_some_and(f64::is_finite));
+                writeln!(
+                    w,
+                    "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{},{scored}",
+                    f.t,
+                    uav(f.uav),
+                    m.method.name(),
+                    f.pos.x,
+                    f.pos.y,
+                    f.pos.z,
+                    c[0],
+                    c[1],
+                    c[2],
+                    c[3],
+                    c[4],
+                    c[5],
+                    csv_cell(tp.map(|p| p.x)),
+                    csv_cell(tp.map(|p| p.y)),
+                    csv_cell(tp.map(|p| p.z)),
+                    csv_cell(err),
+                    csv_cell(nees)
+                )
+                .map_err(io("positions.csv"))?;
+                rows.written();
+            }
         }
+        w.flush().map_err(io("positions.csv"))?;
     }
-    w.flush().map_err(io("positions.csv"))?;
 
-    let cdf = dir.join("cdf.svg");
-    std::fs::write(&cdf, figures::cdf_svg(ev)).map_err(|e| EvalError::io(&cdf, e))?;
-    let tracks = dir.join("tracks.svg");
-    std::fs::write(&tracks, figures::tracks_svg(trace, ev, 4)).map_err(|e| EvalError::io(&tracks, e))?;
+    if opts.files.contains(&OutFile::Figures) {
+        let cdf = dir.join("cdf.svg");
+        std::fs::write(&cdf, figures::cdf_svg(ev)).map_err(|e| EvalError::io(&cdf, e))?;
+        let tracks = dir.join("tracks.svg");
+        std::fs::write(&tracks, figures::tracks_svg(trace, ev, 4)).map_err(|e| EvalError::io(&tracks, e))?;
+    }
     Ok(())
 }

@@ -236,23 +236,39 @@ fn panel(s: &mut String, p: &Panel, ox: f64, oy: f64) {
         }
     }
     s.push_str("</g>\n");
-    // Legend, top right of the plot area.
+    // Legend in the corner of the plot area that covers the fewest data points.
     let named: Vec<&Series> = p.series.iter().filter(|x| x.name.is_some()).collect();
     if !named.is_empty() {
         // Width from the longest entry (about 6.6 px per character at font-size 12).
         let chars = named.iter().map(|x| x.name.as_deref().map_or(0, |n| n.chars().count())).max().unwrap_or(0);
         let lw = (6.6 * chars as f64 + 40.0).clamp(80.0, pw - 8.0);
-        let (lx, mut ly) = (ox + ML + pw - lw, oy + MT + 10.0);
-        writeln!(s, r##"<rect x="{:.1}" y="{:.1}" width="{lw:.1}" height="{:.1}" fill="white" fill-opacity="0.85" stroke="#999"/>"##, lx - 6.0, ly - 6.0, 16.0 * named.len() as f64 + 6.0).ok();
+        let lh = 16.0 * named.len() as f64 + 6.0;
+        let corners = [
+            (ox + ML + pw - lw, oy + MT + 10.0),
+            (ox + ML + 12.0, oy + MT + 10.0),
+            (ox + ML + pw - lw, oy + MT + ph - lh - 4.0),
+            (ox + ML + 12.0, oy + MT + ph - lh - 4.0),
+        ];
+        let covered = |&(cx, cy): &(f64, f64)| {
+            let inside = |x: f64, y: f64| x >= cx - 6.0 && x <= cx - 6.0 + lw && y >= cy - 6.0 && y <= cy - 6.0 + lh;
+            let points = p.series.iter().flat_map(|se| se.runs.iter().flatten());
+            points.filter(|&&(x, y)| x.is_finite() && y.is_finite() && inside(sx(x), sy(y))).count()
+        };
+        let (lx, mut ly) = corners.iter().copied().min_by_key(covered).unwrap_or(corners[0]);
+        writeln!(s, r##"<rect x="{:.1}" y="{:.1}" width="{lw:.1}" height="{lh:.1}" fill="white" fill-opacity="0.85" stroke="#999"/>"##, lx - 6.0, ly - 6.0).ok();
         for se in named {
-            writeln!(
-                s,
-                r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="3"/>"#,
-                ly + 4.0,
-                lx + 20.0,
-                ly + 4.0,
-                se.color
-            )
+            // The symbol is the series' own: a line, or a dot for markers.
+            match se.style {
+                Style::Line { .. } => writeln!(
+                    s,
+                    r#"<line x1="{lx:.1}" y1="{:.1}" x2="{:.1}" y2="{:.1}" stroke="{}" stroke-width="3"/>"#,
+                    ly + 4.0,
+                    lx + 20.0,
+                    ly + 4.0,
+                    se.color
+                ),
+                _ => writeln!(s, r#"<circle cx="{:.1}" cy="{:.1}" r="3" fill="{}"/>"#, lx + 10.0, ly + 4.0, se.color),
+            }
             .ok();
             writeln!(
                 s,

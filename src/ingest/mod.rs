@@ -11,16 +11,22 @@
 //! coming (`crate::engine::schedule`): fixes leave as soon as the data that can change them has
 //! arrived.
 
+pub(crate) mod live_uavs;
 pub mod registry;
 pub mod rejection;
 pub mod validate;
 
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
 use serde::Serialize;
 
+pub use self::live_uavs::{DEFAULT_MAX_UAVS, DEFAULT_UAV_IDLE_S};
+use self::live_uavs::{LiveUavs, Named};
 pub use self::registry::Registry;
 use self::registry::newest_position;
 pub use self::rejection::Rejection;
-use self::validate::TimeRule;
+pub use self::validate::TimeRule;
 use crate::metrics::Metrics;
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 use crate::storage::writer::{BatchKey, Outcome, StoredAnswer};
@@ -175,6 +181,10 @@ pub struct Ingest {
     max_age_s: f64,
     site_radius_m: f64,
     site_from_origin: bool,
+    live_uavs: LiveUavs,
+    /// False while the server resumes its engine from stored inputs: a batch stored then would
+    /// reach the engine twice (in the replay and from the writer), so it is refused.
+    ready: Arc<AtomicBool>,
 }
 
 /// Server clock, Unix seconds.
@@ -192,7 +202,36 @@ impl Ingest {
         max_age_s: f64,
     ) -> Self {
         let site_radius_m = validate::DEFAULT_SITE_RADIUS_M;
-        Self { writer, registry, metrics, future_margin_s, max_age_s, site_radius_m, site_from_origin: false }
+        let live_uavs = LiveUavs::new(0, DEFAULT_UAV_IDLE_S);
+        Self {
+            writer,
+            registry,
+            metrics,
+            future_margin_s,
+            max_age_s,
+            site_radius_m,
+            site_from_origin: false,
+            live_uavs,
+            ready: Arc::new(AtomicBool::new(true)),
+        }
+    }
+
+    /// Refuse every submission ([`Rejection::Starting`]) until `ready` is set.
+    pub fn with_ready(mut self, ready: Arc<AtomicBool>) -> Self {
+        self.ready = ready;
+        self
+    }
+
+    /// Whether submissions are taken (false while the server starts).
+    pub fn is_ready(&self) -> bool {
+        self.ready.load(Ordering::Acquire)
+    }
+
+    /// At most `max_uavs` UAVs live at once (0: no cap), a UAV being live until `idle_s`
+    /// without data (`--max-uavs`, `--uav-idle-s`; [`live_uavs`]).
+    pub fn with_uav_cap(mut self, max_uavs: usize, idle_s: f64) -> Self {
+        self.live_uavs = LiveUavs::new(max_uavs, idle_s);
+        self
     }
 
     /// Positions farther than `radius_m` from the site's centre are refused (`--site-radius-m`);
@@ -243,6 +282,9 @@ impl Ingest {
             Submission::Positions { items, .. } => items.len(),
         };
         let r = async {
+            if !self.is_ready() {
+                return Err(Rejection::Starting);
+            }
             let key = match &id {
                 None => None,
                 Some(id) => {
@@ -290,50 +332,31 @@ impl Ingest {
         key: Option<BatchKey>,
     ) -> Result<(Accepted, Option<StoredAnswer>), Rejection> {
         let rule = self.rule();
+        check(&s, &rule, &self.registry, &self.site(None))?;
         match s {
             Submission::Reports { items, until } => {
-                {
-                    let quiet = until.as_ref().map_or(&[][..], |u| &u.quiet[..]);
-                    let names = items.iter().map(|r| r.node.as_str()).chain(quiet.iter().map(String::as_str));
-                    let known = self.registry.known_all(names);
-                    validate::reports(&items, &rule, &known)?;
-                    validate::until(until.as_ref(), items.iter().map(|r| r.t), &rule, Some(&known))?;
-                }
                 let mark = until.map(|u| Batch::Until {
                     nodes: distinct(items.iter().map(|r| &r.node).chain(&u.quiet)),
                     uavs: Vec::new(),
                     t: u.t,
                 });
-                self.commit(Batch::Reports(items), key, mark).await
+                let added = self.admit_uavs(items.iter().map(|r| r.uav.as_str()), &[], rule.now)?;
+                self.commit_admitted(Batch::Reports(items), key, mark, added).await
             }
             Submission::Imu { items, until } => {
-                validate::imu(&items, &rule)?;
+                let quiet = until.as_ref().map(|u| u.quiet.clone()).unwrap_or_default();
                 let mark = uav_mark(until, items.iter().map(|r| (r.t, &r.uav)), &rule)?;
-                self.commit(Batch::Imu(items), key, mark).await
+                let added = self.admit_uavs(items.iter().map(|r| r.uav.as_str()), &quiet, rule.now)?;
+                self.commit_admitted(Batch::Imu(items), key, mark, added).await
             }
             Submission::Gps { items, until } => {
-                validate::gps(&items, &rule, &self.site(None))?;
+                let quiet = until.as_ref().map(|u| u.quiet.clone()).unwrap_or_default();
                 let mark = uav_mark(until, items.iter().map(|r| (r.t, &r.uav)), &rule)?;
-                self.commit(Batch::Gps(items), key, mark).await
+                let added = self.admit_uavs(items.iter().map(|r| r.uav.as_str()), &quiet, rule.now)?;
+                self.commit_admitted(Batch::Gps(items), key, mark, added).await
             }
             Submission::Positions { node, items, until } => {
-                if let Err(p) = validate::check_id(&node) {
-                    return Err(Rejection::invalid(None, "node", p, "invalid_id"));
-                }
-                let items: Vec<NodePosition> = items
-                    .into_iter()
-                    .map(|p| NodePosition { t: p.t, node: node.clone(), x: p.x, y: p.y, z: p.z })
-                    .collect();
-                validate::positions(&items, &rule, self.registry.lookup(&node), &self.site(None))?;
-                if until.as_ref().is_some_and(|u| !u.quiet.is_empty()) {
-                    return Err(Rejection::invalid(
-                        None,
-                        "quiet",
-                        "a positions batch is for its node only",
-                        "invalid_value",
-                    ));
-                }
-                validate::until(until.as_ref(), items.iter().map(|p| p.t), &rule, None)?;
+                let items = node_positions(&node, &items);
                 let newest = newest_position(items.iter().map(|p| (p.t, [p.x, p.y, p.z])));
                 let mark = until.map(|u| Batch::Until { nodes: vec![node.clone()], uavs: Vec::new(), t: u.t });
                 let a = self.commit(Batch::NodePositions(items), key, mark).await?;
@@ -357,6 +380,36 @@ impl Ingest {
         .await;
         if let Err(e) = &r {
             self.count_rejection(e, 1);
+        }
+        r
+    }
+
+    /// The UAVs of a batch (its items', then `quiet`) under the cap on live UAVs; the ones it
+    /// made live are returned for [`Ingest::commit_admitted`].
+    fn admit_uavs<'a>(
+        &self,
+        items: impl Iterator<Item = &'a str>,
+        quiet: &'a [String],
+        now: f64,
+    ) -> Result<Vec<String>, Rejection> {
+        let named = items
+            .enumerate()
+            .map(|(i, uav)| Named { index: Some(i), field: "uav", uav })
+            .chain(quiet.iter().enumerate().map(|(i, q)| Named { index: Some(i), field: "quiet", uav: q.as_str() }));
+        self.live_uavs.admit(named, now)
+    }
+
+    /// [`Ingest::commit`], taking back the UAVs `added` made live when the commit fails.
+    async fn commit_admitted(
+        &self,
+        batch: Batch,
+        key: Option<BatchKey>,
+        mark: Option<Batch>,
+        added: Vec<String>,
+    ) -> Result<(Accepted, Option<StoredAnswer>), Rejection> {
+        let r = self.commit(batch, key, mark).await;
+        if r.is_err() {
+            self.live_uavs.forget(&added);
         }
         r
     }
@@ -386,6 +439,49 @@ impl Ingest {
         }
         Ok((Accepted { accepted: n, duplicates }, None))
     }
+}
+
+/// Every rule a submission must pass before it is committed (`validate`), against the
+/// registered nodes of `registry` and the `site`: what [`Ingest::submit`] checks, whatever the
+/// transport. Pure (no I/O): the fuzz targets call it too (`fuzz/`).
+pub fn check(s: &Submission, rule: &TimeRule, registry: &Registry, site: &validate::Site) -> Result<(), Rejection> {
+    match s {
+        Submission::Reports { items, until } => {
+            let quiet = until.as_ref().map_or(&[][..], |u| &u.quiet[..]);
+            let names = items.iter().map(|r| r.node.as_str()).chain(quiet.iter().map(String::as_str));
+            let known = registry.known_all(names);
+            validate::reports(items, rule, &known)?;
+            validate::until(until.as_ref(), items.iter().map(|r| r.t), rule, Some(&known))
+        }
+        Submission::Imu { items, until } => {
+            validate::imu(items, rule)?;
+            validate::until(until.as_ref(), items.iter().map(|r| r.t), rule, None)
+        }
+        Submission::Gps { items, until } => {
+            validate::gps(items, rule, site)?;
+            validate::until(until.as_ref(), items.iter().map(|r| r.t), rule, None)
+        }
+        Submission::Positions { node, items, until } => {
+            if let Err(p) = validate::check_id(node) {
+                return Err(Rejection::invalid(None, "node", p, "invalid_id"));
+            }
+            let items = node_positions(node, items);
+            validate::positions(&items, rule, registry.lookup(node), site)?;
+            if until.as_ref().is_some_and(|u| !u.quiet.is_empty()) {
+                return Err(Rejection::invalid(
+                    None,
+                    "quiet",
+                    "a positions batch is for its node only",
+                    "invalid_value",
+                ));
+            }
+            validate::until(until.as_ref(), items.iter().map(|p| p.t), rule, None)
+        }
+    }
+}
+
+fn node_positions(node: &str, items: &[PositionIn]) -> Vec<NodePosition> {
+    items.iter().map(|p| NodePosition { t: p.t, node: node.to_owned(), x: p.x, y: p.y, z: p.z }).collect()
 }
 
 /// The watermark of an IMU or GPS batch (`items`: time and UAV of each), validated: for its

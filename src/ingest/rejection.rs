@@ -44,6 +44,9 @@ pub enum Rejection {
     Malformed(String),
     #[error("{message}")]
     Invalid { message: String, details: Vec<Problem> },
+    /// The batch names UAVs beyond `--max-uavs` live at once (HTTP 429, `Retry-After`).
+    #[error("{message}")]
+    TooManyUavs { message: String, details: Vec<Problem>, retry_after_s: u64 },
     #[error("request body larger than the server's limit (--max-body-bytes)")]
     TooLarge,
     /// The body is not declared as JSON (HTTP 415).
@@ -51,6 +54,12 @@ pub enum Rejection {
     UnsupportedMediaType(String),
     #[error("the server is shutting down")]
     Unavailable,
+    /// The server is resuming its engine from stored inputs after a start (HTTP 503,
+    /// `Retry-After: 1`); nothing of the batch was stored.
+    #[error(
+        "the server is starting (resuming the engine from stored inputs): nothing of this batch was stored; retry in 1 s"
+    )]
+    Starting,
     #[error(
         "the database is full (disk or --max-db-bytes): nothing of this batch was stored; retry in {STORAGE_FULL_RETRY_AFTER_S} s or after space is freed"
     )]
@@ -85,10 +94,19 @@ impl Rejection {
         Rejection::Invalid { message: sentence(std::slice::from_ref(&p)), details: vec![p] }
     }
 
+    /// A 422 for a query parameter whose value is refused (it parsed, but the server does not
+    /// take it): "invalid query parameter format: must be …".
+    pub fn invalid_param(field: &str, problem: impl Into<String>, reason: &'static str) -> Self {
+        let p = Problem { index: None, field: field.into(), problem: problem.into(), reason };
+        Rejection::Invalid { message: format!("invalid query parameter {}: {}", p.field, p.problem), details: vec![p] }
+    }
+
     /// Seconds after which a retry may succeed, for the rejections that say so (`Retry-After`).
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
             Rejection::StorageFull => Some(STORAGE_FULL_RETRY_AFTER_S),
+            Rejection::Starting => Some(1),
+            Rejection::TooManyUavs { retry_after_s, .. } => Some(*retry_after_s),
             _ => None,
         }
     }
@@ -98,9 +116,11 @@ impl Rejection {
         match self {
             Rejection::Malformed(_) => "malformed_json",
             Rejection::Invalid { details, .. } => details.first().map_or("invalid_value", |p| p.reason),
+            Rejection::TooManyUavs { .. } => "too_many_uavs",
             Rejection::TooLarge => "too_large",
             Rejection::UnsupportedMediaType(_) => "unsupported_media_type",
             Rejection::Unavailable => "unavailable",
+            Rejection::Starting => "starting",
             Rejection::StorageFull => "storage_full",
             Rejection::StorageGone(_) => "storage_gone",
             Rejection::Internal(_) => "internal",
@@ -113,7 +133,9 @@ impl Rejection {
             tracing::error!(error = %e, "internal error");
         }
         let (error, details): (String, &[Problem]) = match self {
-            Rejection::Invalid { message, details } => (message.clone(), details),
+            Rejection::Invalid { message, details } | Rejection::TooManyUavs { message, details, .. } => {
+                (message.clone(), details)
+            }
             Rejection::Internal(_) => ("internal server error; see the server log".into(), &[]),
             e => (e.to_string(), &[]),
         };
@@ -128,9 +150,11 @@ pub fn sentence(details: &[Problem]) -> String {
         Some(i) => format!("item {i}, field {}", p.field),
         None => format!("field {}", p.field),
     };
+    // A batch's problems name their item; a single object (a node, a UAV's settings) has none.
+    let what = if p.index.is_some() { "batch" } else { "request" };
     match details.len() {
-        1 => format!("invalid batch: {at}: {}", p.problem),
-        n => format!("invalid batch: {at}: {} (and {} more problems)", p.problem, n - 1),
+        1 => format!("invalid {what}: {at}: {}", p.problem),
+        n => format!("invalid {what}: {at}: {} (and {} more problems)", p.problem, n - 1),
     }
 }
 

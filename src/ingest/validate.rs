@@ -2,8 +2,7 @@
 //! problem of the batch is collected (up to [`MAX_DETAILS`]) and the batch is rejected whole.
 //!
 //! Rules:
-//! - ids (`uav`, `node`): non-empty, at most [`MAX_ID_BYTES`] bytes, no comma (the trace format is
-//!   CSV), no control characters;
+//! - ids (`uav`, `node`): the one id rule, [`check_id`] (also the trace reader's and writer's);
 //! - numbers finite; `rssi_dbm` within [`RSSI_MIN_DBM`]…[`RSSI_MAX_DBM`];
 //! - positions (a fixed node's declaration, a moving node's positions, GPS) inside the [`Site`]:
 //!   within `--site-radius-m` ([`DEFAULT_SITE_RADIUS_M`]) of its centre and [`MAX_COORD_M`] of
@@ -379,5 +378,9 @@ mod tests {
         assert!(check_id(&"x".repeat(65)).is_err());
         assert!(check_id(&"x".repeat(64)).is_ok());
         assert!(check_id("a\nb").is_err());
+        for bad in [" u1", "u1 ", "u\"1", "u1\u{a0}"] {
+            assert!(check_id(bad).is_err(), "{bad:?}");
+        }
+        assert!(check_id("u 1").is_ok());
     }
 }

@@ -45,6 +45,11 @@ impl ApiError {
         ApiError::Rejected(Rejection::invalid(index, field, problem, reason))
     }
 
+    /// A 422 for a refused query parameter value ([`Rejection::invalid_param`]).
+    pub fn invalid_param(field: &str, problem: impl Into<String>, reason: &'static str) -> Self {
+        ApiError::Rejected(Rejection::invalid_param(field, problem, reason))
+    }
+
     /// The metric label of this error.
     pub fn reason(&self) -> &'static str {
         match self {
@@ -72,9 +77,12 @@ pub fn status_of(r: &Rejection) -> StatusCode {
     match r {
         Rejection::Malformed(_) => StatusCode::BAD_REQUEST,
         Rejection::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+        Rejection::TooManyUavs { .. } => StatusCode::TOO_MANY_REQUESTS,
         Rejection::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
         Rejection::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        Rejection::Unavailable | Rejection::StorageFull | Rejection::StorageGone(_) => StatusCode::SERVICE_UNAVAILABLE,
+        Rejection::Unavailable | Rejection::Starting | Rejection::StorageFull | Rejection::StorageGone(_) => {
+            StatusCode::SERVICE_UNAVAILABLE
+        }
         Rejection::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }

@@ -56,12 +56,16 @@ pub struct PositionsBody {
     pub batch_id: Option<String>,
 }
 
-/// `PUT /api/v1/nodes/{node}`: x, y, z all null (or absent) for a moving node.
+/// `PUT /api/v1/nodes/{node}`: x, y, z all null (or absent) for a moving node; or, on a server
+/// with a WGS84 origin, `lat`, `lon`, `alt` (degrees, ellipsoidal metres) instead of x, y, z.
 #[derive(Debug, Deserialize)]
 pub struct NodeBody {
     pub x: Option<f64>,
     pub y: Option<f64>,
     pub z: Option<f64>,
+    pub lat: Option<f64>,
+    pub lon: Option<f64>,
+    pub alt: Option<f64>,
     pub p0_dbm: Option<f64>,
     pub gamma: Option<f64>,
 }
@@ -165,9 +169,15 @@ pub async fn put_node(
     Path(node): Path<String>,
     AppJson(b): AppJson<NodeBody>,
 ) -> Result<Json<NodeOut>, ApiError> {
-    let (pos, partial) = match (b.x, b.y, b.z) {
-        (Some(x), Some(y), Some(z)) => (Some([x, y, z]), false),
-        (None, None, None) => (None, false),
+    let geo = node_geo(&b, state.config.origin.as_ref()).inspect_err(|e| {
+        if let ApiError::Rejected(r) = e {
+            state.ingest.count_rejection(r, 1);
+        }
+    })?;
+    let (pos, partial) = match (b.x, b.y, b.z, geo) {
+        (_, _, _, Some(enu)) => (Some(enu), false),
+        (Some(x), Some(y), Some(z), None) => (Some([x, y, z]), false),
+        (None, None, None, None) => (None, false),
         _ => (None, true),
     };
     let spec = NodeSpec { node, pos, p0_dbm: b.p0_dbm, gamma: b.gamma };
@@ -180,4 +190,73 @@ pub async fn put_node(
         .find(|n| n.node == spec.node)
         .map(Json)
         .ok_or_else(|| ApiError::Rejected(Rejection::Internal("node vanished from the registry".into())))
+}
+
+/// The ENU position of a node declared by `lat`, `lon`, `alt`, if it is: all three given, no
+/// x, y, z beside them, valid WGS84 values and a server with an origin to convert them from.
+fn node_geo(b: &NodeBody, origin: Option<&crate::model::Origin>) -> Result<Option<[f64; 3]>, ApiError> {
+    use crate::estimation::geodesy::{check_wgs84, wgs84_to_enu};
+    let given = [("lat", b.lat), ("lon", b.lon), ("alt", b.alt)];
+    if given.iter().all(|(_, v)| v.is_none()) {
+        return Ok(None);
+    }
+    let invalid = |field: &str, problem: String| ApiError::invalid(None, field, problem, "invalid_value");
+    let first = given.iter().find(|(_, v)| v.is_some()).map_or("lat", |(f, _)| *f);
+    if b.x.is_some() || b.y.is_some() || b.z.is_some() {
+        return Err(invalid(first, "give either x, y, z (ENU metres) or lat, lon, alt (WGS84), not both".into()));
+    }
+    if let Some((missing, _)) = given.iter().find(|(_, v)| v.is_none()) {
+        return Err(invalid(missing, "lat, lon and alt must all be given (alt: ellipsoidal metres)".into()));
+    }
+    let Some(origin) = origin else {
+        return Err(invalid(
+            first,
+            "this server has no WGS84 origin (serve --origin lat,lon,alt), so a position in latitude and \
+             longitude cannot be placed: declare x, y, z in ENU metres or start the server with an origin"
+                .into(),
+        ));
+    };
+    let (lat, lon, alt) = (b.lat.unwrap_or_default(), b.lon.unwrap_or_default(), b.alt.unwrap_or_default());
+    check_wgs84(lat, lon, alt).map_err(|(field, problem)| invalid(field, problem))?;
+    Ok(Some(wgs84_to_enu(origin, lat, lon, alt)))
+}
+
+/// `PUT /api/v1/uavs/{uav}`: `{"mavlink_sysid": N}` (1…254) sends the UAV's fixes to its
+/// autopilot over MAVLink (`--mavlink-out`); `null` stops that. One UAV per system id.
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UavBody {
+    pub mavlink_sysid: Option<serde_json::Value>,
+}
+
+pub async fn put_uav(
+    State(state): State<AppState>,
+    Path(uav): Path<String>,
+    AppJson(b): AppJson<UavBody>,
+) -> Result<Json<serde_json::Value>, ApiError> {
+    let invalid = |field: &str, problem: String| ApiError::invalid(None, field, problem, "invalid_value");
+    let r = async {
+        crate::model::check_id(&uav).map_err(|p| invalid("uav", format!("the UAV id in the path {p}")))?;
+        let sysid = match b.mavlink_sysid {
+            None => return Err(invalid("mavlink_sysid", "is required (a MAVLink system id 1…254, or null)".into())),
+            Some(serde_json::Value::Null) => None,
+            Some(v) => Some(v.as_u64().filter(|n| (1..=254).contains(n)).map(|n| n as u8).ok_or_else(|| {
+                invalid("mavlink_sysid", format!("{v} must be a MAVLink system id, an integer 1…254 (or null)"))
+            })?),
+        };
+        let _change = state.sysids.lock().await;
+        if let Some(s) = sysid
+            && let Some(other) = state.sysids.holder(s, &uav)
+        {
+            return Err(invalid("mavlink_sysid", format!("system id {s} is already UAV {other:?}'s")));
+        }
+        state.writer.commit(crate::storage::writer::Batch::UavMavlink { uav: uav.clone(), sysid }).await?;
+        state.sysids.apply(&uav, sysid);
+        Ok(Json(serde_json::json!({ "uav": uav, "mavlink_sysid": sysid })))
+    }
+    .await;
+    if let Err(ApiError::Rejected(e)) = &r {
+        state.ingest.count_rejection(e, 1);
+    }
+    r
 }

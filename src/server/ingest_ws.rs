@@ -106,7 +106,7 @@ pub async fn handler(
     })
 }
 
-fn error_ack(seq: Value, e: &Rejection) -> String {
+pub(crate) fn error_ack(seq: Value, e: &Rejection) -> String {
     let mut body = e.body();
     if let Value::Object(m) = &mut body {
         m.insert("status".into(), json!(status_of(e).as_u16()));
@@ -117,18 +117,22 @@ fn error_ack(seq: Value, e: &Rejection) -> String {
     json!({"ack": seq, "error": body}).to_string()
 }
 
-async fn handle_frame(state: AppState, text: String, client: Option<std::sync::Arc<str>>) -> String {
+/// What an ingest frame carries: its `seq`, its submission and batch id (`client`: the
+/// connection's client id), or its `seq` and why it is refused. Pure: the fuzz targets call it.
+pub(crate) fn frame_submission(
+    text: &str,
+    client: Option<&str>,
+) -> Result<(Value, Submission, Option<BatchId>), (Value, Rejection)> {
     let frame: Frame = match parse_json_object(text.as_bytes()) {
         Ok(f) => f,
         Err(e) => {
-            state.ingest.count_rejection(&e, 1);
-            let seq = serde_json::from_str::<SeqOnly>(&text).map(|s| s.seq).unwrap_or(Value::Null);
-            return error_ack(seq, &e);
+            let seq = serde_json::from_str::<SeqOnly>(text).map(|s| s.seq).unwrap_or(Value::Null);
+            return Err((seq, e));
         }
     };
     let seq = frame.seq;
     // The frame's batch id: its own `batch_id`, else its `seq` under the connection's client id.
-    let id = match (frame.batch_id, &client, &seq) {
+    let id = match (frame.batch_id, client, &seq) {
         (Some(b), ..) => BatchId::from_parts(Some(b), None),
         (None, Some(c), Value::Number(_) | Value::String(_)) => {
             Ok(Some(BatchId::Seq { client: c.to_string(), seq: seq.to_string() }))
@@ -137,40 +141,45 @@ async fn handle_frame(state: AppState, text: String, client: Option<std::sync::A
     };
     let id = match id {
         Ok(id) => id,
-        Err(e) => {
-            state.ingest.count_rejection(&e, 1);
-            return error_ack(seq, &e);
-        }
+        Err(e) => return Err((seq, e)),
     };
     let until = match Until::from_fields(frame.until, frame.quiet) {
         Ok(u) => u,
-        Err(e) => {
+        Err(e) => return Err((seq, e)),
+    };
+    let submission = match (frame.reports, frame.imu, frame.gps, frame.positions) {
+        (Some(items), None, None, None) => Submission::Reports { items, until },
+        (None, Some(items), None, None) => Submission::Imu { items, until },
+        (None, None, Some(items), None) => Submission::Gps { items, until },
+        (None, None, None, Some(items)) => match frame.node {
+            Some(node) => Submission::Positions { node, items, until },
+            None => {
+                let e = Rejection::invalid(None, "node", "a positions frame must name its node", "invalid_value");
+                return Err((seq, e));
+            }
+        },
+        _ => {
+            let e = Rejection::invalid(
+                None,
+                "reports",
+                "a frame must carry exactly one of reports, imu, gps or positions",
+                "invalid_value",
+            );
+            return Err((seq, e));
+        }
+    };
+    Ok((seq, submission, id))
+}
+
+async fn handle_frame(state: AppState, text: String, client: Option<std::sync::Arc<str>>) -> String {
+    let (seq, submission, id) = match frame_submission(&text, client.as_deref()) {
+        Ok(f) => f,
+        Err((seq, e)) => {
             state.ingest.count_rejection(&e, 1);
             return error_ack(seq, &e);
         }
     };
-    let submission = match (frame.reports, frame.imu, frame.gps, frame.positions) {
-        (Some(items), None, None, None) => Ok(Submission::Reports { items, until }),
-        (None, Some(items), None, None) => Ok(Submission::Imu { items, until }),
-        (None, None, Some(items), None) => Ok(Submission::Gps { items, until }),
-        (None, None, None, Some(items)) => match frame.node {
-            Some(node) => Ok(Submission::Positions { node, items, until }),
-            None => Err(Rejection::invalid(None, "node", "a positions frame must name its node", "invalid_value")),
-        },
-        _ => Err(Rejection::invalid(
-            None,
-            "reports",
-            "a frame must carry exactly one of reports, imu, gps or positions",
-            "invalid_value",
-        )),
-    };
-    let r = match submission {
-        Ok(s) => state.ingest.submit_with_id(s, id).await,
-        Err(e) => {
-            state.ingest.count_rejection(&e, 1);
-            Err(e)
-        }
-    };
+    let r = state.ingest.submit_with_id(submission, id).await;
     match r {
         Ok(a) if a.duplicates > 0 => {
             json!({"ack": seq, "accepted": a.accepted, "duplicates": a.duplicates}).to_string()

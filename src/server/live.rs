@@ -25,8 +25,8 @@ use tokio::sync::mpsc;
 use super::AppState;
 use super::auth::BearerSubprotocol;
 use super::error::{ApiError, AppQuery};
-use super::geo::enu_to_wgs84;
 use super::ws::{self, Sent};
+use crate::estimation::geodesy::enu_to_wgs84;
 use crate::model::Origin;
 use crate::storage::FixRecord;
 
@@ -48,6 +48,10 @@ pub struct FixOut {
     pub lon: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub alt: Option<f64>,
+    /// ENU velocity `[vx, vy, vz]` (m/s) and its covariance `[sxx, syy, szz, sxy, sxz, syz]`
+    /// ((m/s)²): `null` for the methods that do not estimate it (the range methods).
+    pub vel: Option<[f64; 3]>,
+    pub vel_cov: Option<[f64; 6]>,
 }
 
 impl FixOut {
@@ -66,6 +70,8 @@ impl FixOut {
             lat: geo.map(|g| g.0),
             lon: geo.map(|g| g.1),
             alt: geo.map(|g| g.2),
+            vel: f.vel,
+            vel_cov: f.vel_cov,
         }
     }
 }
@@ -219,7 +225,7 @@ pub async fn handler(
             let set: HashSet<String> = s.split(',').map(str::to_owned).collect();
             for u in &set {
                 if let Err(p) = crate::ingest::validate::check_id(u) {
-                    return Err(ApiError::invalid(None, "uav", format!("{u:?} {p}"), "invalid_id"));
+                    return Err(ApiError::invalid_param("uav", format!("{u:?} {p}"), "invalid_id"));
                 }
             }
             Some(set)

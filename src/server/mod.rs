@@ -16,17 +16,19 @@
 
 pub mod auth;
 pub mod error;
-pub mod geo;
 pub mod guard;
 pub mod http;
 pub mod ingest;
 pub mod ingest_ws;
 pub mod live;
+pub mod mavlink;
+pub(crate) mod mavlink_in;
 pub mod mqtt;
 pub mod openapi;
 pub mod pipeline;
 pub mod read;
 mod tasks;
+mod utc;
 pub mod web;
 pub mod ws;
 
@@ -44,7 +46,7 @@ use axum::routing::{get, post, put};
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 use tokio_util::task::TaskTracker;
-use tower_http::trace::TraceLayer;
+use tower_http::trace::{DefaultOnFailure, TraceLayer};
 
 use self::live::LiveHub;
 use self::pipeline::{Pipeline, PipelineConfig, PipelineStats};
@@ -79,6 +81,12 @@ pub struct ServerConfig {
     pub retention_s: f64,
     /// Seconds of stored inputs replayed into fresh filters at start-up.
     pub resume_s: f64,
+    /// A UAV without data for this long (s) stops counting against `max_uavs` and its filter is
+    /// evicted (it starts afresh when it returns). At least `resume_s`.
+    pub uav_idle_s: f64,
+    /// UAVs live at once (data within `uav_idle_s`); a batch naming one more is refused with
+    /// 429 `too_many_uavs`. 0: no cap.
+    pub max_uavs: usize,
     pub max_body_bytes: usize,
     pub max_ws_message_bytes: usize,
     /// Reject data more than this far (s) ahead of the server clock.
@@ -108,12 +116,20 @@ pub struct ServerConfig {
     pub live_buffer: usize,
     /// MQTT ingestion (`--mqtt`), off when `None`.
     pub mqtt: Option<mqtt::MqttConfig>,
+    /// MAVLink out (`--mavlink-out`), off when `None`; needs `origin`.
+    pub mavlink: Option<mavlink::MavlinkConfig>,
+    /// MAVLink in (`--mavlink-in udpin:ADDR:PORT`), off when `None`; needs `origin`.
+    pub mavlink_in: Option<SocketAddr>,
     /// Without tokens, further `Host` names served besides localhost and this server's
     /// addresses (`guard.rs`; `*` = any).
     pub allowed_hosts: Vec<String>,
     /// Without tokens, web origins besides the server's own that may post and open WebSockets
     /// (`guard.rs`; `*` = any).
     pub allowed_origins: Vec<String>,
+    /// Tests only: the resume of the engine waits for this before it starts, so that a test
+    /// can see the server while it is starting. `None` in every real configuration.
+    #[doc(hidden)]
+    pub resume_gate: Option<Arc<tokio::sync::Notify>>,
 }
 
 impl Default for ServerConfig {
@@ -130,6 +146,8 @@ impl Default for ServerConfig {
             schedule: ScheduleConfig::default(),
             retention_s: 7.0 * 86_400.0,
             resume_s: 30.0,
+            uav_idle_s: DEFAULT_UAV_IDLE_S,
+            max_uavs: DEFAULT_MAX_UAVS,
             max_body_bytes: 4 << 20,
             max_ws_message_bytes: 4 << 20,
             future_margin_s: 5.0,
@@ -144,8 +162,11 @@ impl Default for ServerConfig {
             max_db_bytes: 0,
             live_buffer: 1024,
             mqtt: None,
+            mavlink: None,
+            mavlink_in: None,
             allowed_hosts: Vec::new(),
             allowed_origins: Vec::new(),
+            resume_gate: None,
         }
     }
 }
@@ -163,6 +184,8 @@ pub struct AppState {
     pub metrics: Metrics,
     pub auth: auth::Auth,
     pub engine_stats: Arc<PipelineStats>,
+    /// UAV → MAVLink system id (`PUT /api/v1/uavs/{uav}`).
+    pub sysids: mavlink::SysidMap,
     /// Cancelled when the server shuts down (closes WebSockets).
     pub cancel: CancellationToken,
     /// WebSocket tasks, awaited at shutdown.
@@ -187,6 +210,7 @@ pub fn app(state: AppState) -> Router {
         .route_layer(from_fn_with_state(a.clone(), auth::require_read));
     let admin = Router::new()
         .route("/api/v1/nodes/{node}", put(ingest::put_node))
+        .route("/api/v1/uavs/{uav}", put(ingest::put_uav))
         .route_layer(from_fn_with_state(a.clone(), auth::require_admin));
     let a_metrics = a;
     let site_guard = Arc::new(guard::SiteGuard {
@@ -209,11 +233,19 @@ pub fn app(state: AppState) -> Router {
     api.merge(web::router())
         .merge(openapi::router())
         .merge(metrics)
+        .fallback(no_route)
+        .method_not_allowed_fallback(wrong_method)
         .layer(from_fn_with_state(site_guard, guard::guard))
-        .layer(TraceLayer::new_for_http().make_span_with(|req: &Request| {
-            let route = req.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str());
-            tracing::info_span!("http", method = %req.method(), route)
-        }))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(|req: &Request| {
+                    let route = req.extensions().get::<MatchedPath>().map_or("unmatched", |m| m.as_str());
+                    tracing::info_span!("http", method = %req.method(), route)
+                })
+                // A 5xx here is an answer the server chose (starting, shutting down, database
+                // full, timeout), each logged where it is decided: a warning, not an error.
+                .on_failure(DefaultOnFailure::new().level(tracing::Level::WARN)),
+        )
 }
 
 /// `--request-timeout-s`: a request still running after it is answered `408`. A batch already
@@ -240,6 +272,30 @@ async fn request_timeout(
             (StatusCode::REQUEST_TIMEOUT, axum::Json(body)).into_response()
         }
     }
+}
+
+/// An unknown path: `404` with the JSON error shape, saying where the API is.
+async fn no_route(method: axum::http::Method, uri: axum::http::Uri) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let body = serde_json::json!({
+        "error": format!(
+            "no route {method} {}: the API is under /api/v1 (GET /api/v1/openapi.json lists every route; docs/API.md)",
+            uri.path()
+        ),
+        "details": [],
+    });
+    (StatusCode::NOT_FOUND, axum::Json(body)).into_response()
+}
+
+/// A known path with a method it does not take: `405` with the JSON error shape (axum keeps the
+/// `Allow` header).
+async fn wrong_method(method: axum::http::Method, uri: axum::http::Uri) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let body = serde_json::json!({
+        "error": format!("{} does not take {method} (GET /api/v1/openapi.json lists its methods)", uri.path()),
+        "details": [],
+    });
+    (StatusCode::METHOD_NOT_ALLOWED, axum::Json(body)).into_response()
 }
 
 async fn serve_metrics(axum::extract::State(m): axum::extract::State<Metrics>) -> impl axum::response::IntoResponse {
@@ -277,6 +333,13 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
             bail!("{name} must be a finite number ≥ 0 (got {v})");
         }
     }
+    if !(c.uav_idle_s.is_finite() && c.uav_idle_s >= c.resume_s && c.uav_idle_s > 0.0) {
+        bail!(
+            "--uav-idle-s must be a positive number of seconds, at least --resume-s ({} s): a UAV evicted sooner would lose the inputs a restart replays (got {})",
+            c.resume_s,
+            c.uav_idle_s
+        );
+    }
     if !pos(c.request_timeout_s) {
         bail!("--request-timeout-s must be positive (got {})", c.request_timeout_s);
     }
@@ -300,6 +363,8 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
     Ok(())
 }
 
+pub use crate::ingest::{DEFAULT_MAX_UAVS, DEFAULT_UAV_IDLE_S};
+
 /// Time in-flight HTTP requests get to finish once shutdown has begun.
 pub const HTTP_DRAIN: Duration = Duration::from_secs(3);
 
@@ -311,6 +376,16 @@ pub async fn run(
     shutdown: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let addr = listener.local_addr().context("reading the listener's address")?;
+    if config.mavlink.is_some() && config.origin.is_none() {
+        anyhow::bail!(
+            "--mavlink-out needs --origin lat,lon,alt: GPS_INPUT carries latitude and longitude, and the fixes are in local metres"
+        );
+    }
+    if config.mavlink_in.is_some() && config.origin.is_none() {
+        anyhow::bail!(
+            "--mavlink-in needs --origin lat,lon,alt: a vehicle's altitude above mean sea level is taken relative to it"
+        );
+    }
     let mut config = config;
     // The address actually bound (the `Host` guard accepts it).
     config.bind = addr;
@@ -363,15 +438,53 @@ pub async fn run(
         shards: config.shards.max(1),
         schedule: config.schedule,
         site: engine_site,
+        uav_idle_s: config.uav_idle_s,
     };
     let pipeline =
         Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
     let engine_stats = pipeline.stats.clone();
-    tasks::resume(&store, &config, &metrics, &pipeline).await?;
+    let sysids = mavlink::SysidMap::new(store.uav_mavlink().await?);
 
     let cancel = CancellationToken::new();
     let tracker = TaskTracker::new();
-    let dispatcher = tokio::spawn(tasks::dispatch(committed_rx, pipeline, metrics.clone()));
+    // The server listens at once; until the engine has replayed the last `resume_s` of stored
+    // inputs, `/healthz` says "starting" and ingestion is refused with 503 (a batch stored then
+    // would reach the engine twice: in the replay and from the writer). MQTT and MAVLink in
+    // start once it is done. Then committed batches flow to the engine.
+    let ready = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let (ready_tx, ready_rx) = tokio::sync::watch::channel(false);
+    let dispatcher = {
+        let (store, metrics, ready, cancel) = (store.clone(), metrics.clone(), ready.clone(), cancel.clone());
+        let (resume_s, gate) = (config.resume_s, config.resume_gate.clone());
+        tokio::spawn(async move {
+            let started = std::time::Instant::now();
+            let resumed = tokio::select! {
+                r = async {
+                    if let Some(g) = gate {
+                        g.notified().await;
+                    }
+                    tasks::resume(&store, resume_s, &metrics, &pipeline).await
+                } => Some(r),
+                _ = cancel.cancelled() => None,
+            };
+            let result = match resumed {
+                Some(Err(e)) => {
+                    tracing::error!(error = %format!("{e:#}"), "resuming the engine failed; stopping");
+                    cancel.cancel();
+                    Err(e)
+                }
+                Some(Ok(())) => {
+                    ready.store(true, std::sync::atomic::Ordering::Release);
+                    let _ = ready_tx.send(true);
+                    tracing::info!(seconds = started.elapsed().as_secs_f64(), "engine resumed; ingestion open");
+                    Ok(())
+                }
+                None => Ok(()),
+            };
+            tasks::dispatch(committed_rx, pipeline, metrics).await;
+            result
+        })
+    };
     let maint = tokio::spawn(tasks::maintenance(
         writer_handle.clone(),
         store.clone(),
@@ -382,7 +495,9 @@ pub async fn run(
     let auth = config.auth.clone();
     let ingest =
         Ingest::new(writer_handle.clone(), registry.clone(), metrics.clone(), config.future_margin_s, config.max_age_s)
-            .with_site(config.site_radius_m, config.origin.is_some());
+            .with_site(config.site_radius_m, config.origin.is_some())
+            .with_uav_cap(config.max_uavs, config.uav_idle_s)
+            .with_ready(ready);
     let state = AppState {
         config: Arc::new(config),
         store: store.clone(),
@@ -393,14 +508,35 @@ pub async fn run(
         metrics,
         auth,
         engine_stats,
+        sysids,
         cancel: cancel.clone(),
         tracker: tracker.clone(),
     };
-    let mqtt_task = state
-        .config
-        .mqtt
-        .clone()
-        .map(|m| tokio::spawn(mqtt::run(m, state.ingest.clone(), state.live.clone(), cancel.clone())));
+    let mqtt_task = state.config.mqtt.clone().map(|m| {
+        let (ingest, live, cancel, ready) =
+            (state.ingest.clone(), state.live.clone(), cancel.clone(), ready_rx.clone());
+        tokio::spawn(async move {
+            if once_ready(ready, &cancel).await {
+                mqtt::run(m, ingest, live, cancel).await;
+            }
+        })
+    });
+    let mavlink_task = state.config.mavlink.clone().map(|m| {
+        tokio::spawn(mavlink::run(m, state.live.clone(), state.sysids.clone(), state.metrics.clone(), cancel.clone()))
+    });
+    let mavlink_in_task = match (state.config.mavlink_in, state.config.origin) {
+        (Some(a), Some(o)) => {
+            let (ingest, sysids, metrics, cancel) =
+                (state.ingest.clone(), state.sysids.clone(), state.metrics.clone(), cancel.clone());
+            let ready = ready_rx.clone();
+            Some(tokio::spawn(async move {
+                if once_ready(ready, &cancel).await {
+                    mavlink_in::run(a, ingest, sysids, o, metrics, cancel).await;
+                }
+            }))
+        }
+        _ => None,
+    };
     tracing::info!(%addr, db = %state.config.db.display(), "swarmloc server listening");
     let c = cancel.clone();
     tokio::spawn(async move {
@@ -420,14 +556,31 @@ pub async fn run(
     if let Some(t) = mqtt_task {
         let _ = t.await;
     }
+    if let Some(t) = mavlink_task {
+        let _ = t.await;
+    }
+    if let Some(t) = mavlink_in_task {
+        let _ = t.await;
+    }
     let _ = maint.await;
     drop(state);
     writer_stop.cancel();
     let _ = writer_task.await;
-    let _ = dispatcher.await;
+    let resumed = dispatcher.await;
     store.close().await;
     tracing::info!("swarmloc server stopped");
-    Ok(())
+    match resumed {
+        Ok(r) => r.context("resuming the engine from stored inputs"),
+        Err(e) => Err(anyhow::anyhow!("the engine's dispatcher failed: {e}")),
+    }
+}
+
+/// Wait until the server is ready (the engine resumed); false if it is cancelled first.
+async fn once_ready(mut ready: tokio::sync::watch::Receiver<bool>, cancel: &CancellationToken) -> bool {
+    tokio::select! {
+        r = ready.wait_for(|r| *r) => r.is_ok(),
+        _ = cancel.cancelled() => false,
+    }
 }
 
 /// Bind `config.bind` and [`run`] until Ctrl-C or SIGTERM.

@@ -23,7 +23,9 @@
 
 use std::time::Duration;
 
-use rumqttc::{AsyncClient, ConnectionError, Event, MqttOptions, Packet, Publish, QoS};
+use rumqttc::{
+    AsyncClient, ConnectionError, Event, MqttOptions, Packet, Publish, QoS, SubscribeFilter, SubscribeReasonCode,
+};
 use serde::Deserialize;
 use tokio_util::sync::CancellationToken;
 
@@ -131,17 +133,27 @@ pub async fn run(config: MqttConfig, ingest: Ingest, live: LiveHub, cancel: Canc
             ev = events.poll() => ev,
         };
         match ev {
+            // Connected means subscribed: with a session the broker kept, at once; otherwise
+            // once the broker has acknowledged the subscription (one SUBSCRIBE for every topic),
+            // so that a message published after `swarmloc_mqtt_connected` is 1 reaches us.
             Ok(Event::Incoming(Packet::ConnAck(ack))) => {
                 backoff = Duration::from_millis(100);
-                metrics.mqtt_connected(true);
                 tracing::info!(host = %config.host, port = config.port, session = ack.session_present, "MQTT connected");
-                if !ack.session_present {
-                    for t in TOPICS {
-                        if let Err(e) = client.try_subscribe(t, QoS::AtLeastOnce) {
-                            tracing::warn!(topic = t, error = %e, "MQTT subscribe failed");
-                        }
+                if ack.session_present {
+                    metrics.mqtt_connected(true);
+                } else {
+                    let filters = TOPICS.iter().map(|t| SubscribeFilter::new((*t).to_owned(), QoS::AtLeastOnce));
+                    if let Err(e) = client.try_subscribe_many(filters) {
+                        tracing::warn!(error = %e, "MQTT subscribe failed");
                     }
                 }
+            }
+            Ok(Event::Incoming(Packet::SubAck(ack))) => {
+                let refused = ack.return_codes.iter().filter(|c| matches!(c, SubscribeReasonCode::Failure)).count();
+                if refused > 0 {
+                    tracing::warn!(refused, "the MQTT broker refused {refused} of swarmloc's topic subscriptions");
+                }
+                metrics.mqtt_connected(true);
             }
             Ok(Event::Incoming(Packet::Publish(p))) => handle(&client, &ingest, p).await,
             Ok(_) => {}
@@ -177,7 +189,13 @@ async fn handle(client: &AsyncClient, ingest: &Ingest, p: Publish) {
     };
     match result {
         Ok(()) => metrics.mqtt_message("accepted"),
-        Err(Rejection::Unavailable | Rejection::StorageFull | Rejection::StorageGone(_) | Rejection::Internal(_)) => {
+        Err(
+            Rejection::Unavailable
+            | Rejection::Starting
+            | Rejection::StorageFull
+            | Rejection::StorageGone(_)
+            | Rejection::Internal(_),
+        ) => {
             metrics.mqtt_message("retried");
             return;
         }

@@ -83,7 +83,15 @@ pub struct PipelineConfig {
     /// Node and GPS positions outside this site never reach the engine (ingest refuses them;
     /// this guards rows stored before the rule, replayed on resume).
     pub site: crate::ingest::validate::Site,
+    /// A UAV whose newest input is this much (s of data time) behind its shard's release point
+    /// is evicted: its filter and scheduler state are dropped, and it starts afresh when it
+    /// sends again (`--uav-idle-s`; never below `--resume-s`, so that what a returning UAV
+    /// finds is what a restart would give it: no stored input of the last `--resume-s`).
+    pub uav_idle_s: f64,
 }
+
+/// How often a shard looks for idle UAVs to evict.
+const EVICT_EVERY: Duration = Duration::from_secs(1);
 
 /// Counters shared by the shards (read by `/healthz`).
 #[derive(Debug, Default)]
@@ -250,6 +258,8 @@ impl Pipeline {
                 unknown: 0,
                 peers,
                 obs_rx,
+                uav_idle_s: cfg.uav_idle_s,
+                last_evict: Instant::now(),
             };
             let handle = std::thread::Builder::new()
                 .name(format!("engine-{i}"))
@@ -380,6 +390,9 @@ struct Shard {
     /// Queues of the other shards for this shard's channel evidence, and this shard's own.
     peers: Vec<std::sync::mpsc::Sender<Vec<ChannelObs>>>,
     obs_rx: std::sync::mpsc::Receiver<Vec<ChannelObs>>,
+    /// [`PipelineConfig::uav_idle_s`], and when idle UAVs were last looked for.
+    uav_idle_s: f64,
+    last_evict: Instant,
 }
 
 impl Shard {
@@ -472,6 +485,10 @@ impl Shard {
             if !out.0.is_empty() {
                 self.publish(&mut out.0);
             }
+            if self.last_evict.elapsed() >= EVICT_EVERY {
+                self.last_evict = Instant::now();
+                self.evict_idle();
+            }
             if last_channels.is_none_or(|t| t.elapsed() >= CHANNEL_PUBLISH_EVERY) {
                 last_channels = Some(Instant::now());
                 self.publish_channels();
@@ -479,6 +496,20 @@ impl Shard {
             }
         }
         self.publish_channels();
+    }
+
+    /// Evict the UAVs idle for `uav_idle_s` ([`Scheduler::evict_idle`]): their status goes too.
+    fn evict_idle(&mut self) {
+        let gone = self.sched.evict_idle(self.uav_idle_s);
+        if gone.is_empty() {
+            return;
+        }
+        tracing::debug!(shard = self.i, evicted = gone.len(), "idle UAVs evicted");
+        self.metrics.uavs_evicted(gone.len() as u64);
+        let mut map = self.stats.uav_status.lock().unwrap_or_else(PoisonError::into_inner);
+        for name in &gone {
+            map.remove(name);
+        }
     }
 
     /// The status of every UAV a fix was due for in this step, and the no-fix counters.
@@ -547,6 +578,8 @@ impl Shard {
                     method: f.method.name().to_owned(),
                     links: f.links,
                     gdop: f.gdop,
+                    vel: f.velocity.map(|(v, _)| [v.x, v.y, v.z]),
+                    vel_cov: f.velocity.map(|(_, c)| crate::engine::cov6(&c)),
                 })
             })
             .collect();

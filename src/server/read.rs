@@ -1,5 +1,5 @@
-//! Reading: `GET /api/v1/nodes`, `GET /api/v1/uavs`, `GET /api/v1/uavs/{uav}/track` (JSON, CSV
-//! or GeoJSON) and `GET /healthz`.
+//! Reading: `GET /api/v1/nodes`, `GET /api/v1/uavs`, `GET /api/v1/uavs/{uav}/track` (JSON, CSV,
+//! GeoJSON or GPX) and `GET /healthz`.
 
 use std::fmt::Write as _;
 use std::time::Duration;
@@ -55,6 +55,11 @@ pub async fn uavs(State(state): State<AppState>, AppQuery(q): AppQuery<UavsQuery
             }
         }
     }
+    for (uav, v) in &mut out {
+        if let Some(s) = state.sysids.get(uav) {
+            v["mavlink_sysid"] = json!(s);
+        }
+    }
     out.sort_by(|a, b| a.0.cmp(&b.0));
     Json(out.into_iter().map(|(_, v)| v).collect::<Vec<_>>()).into_response()
 }
@@ -75,30 +80,51 @@ pub async fn track(
     let from = q.from.unwrap_or(f64::NEG_INFINITY);
     let to = q.to.unwrap_or(f64::INFINITY);
     if from.is_nan() || to.is_nan() {
-        return Err(ApiError::invalid(None, "from", "from and to must be numbers (Unix seconds)", "invalid_value"));
+        return Err(ApiError::invalid_param("from", "from and to must be numbers (Unix seconds)", "invalid_value"));
     }
     let limit = q.limit.unwrap_or(MAX_TRACK_FIXES).clamp(1, MAX_TRACK_FIXES);
     let format = q.format.as_deref().unwrap_or("json");
-    if !matches!(format, "json" | "csv" | "geojson") {
-        return Err(ApiError::invalid(None, "format", "must be json, csv or geojson", "invalid_value"));
+    if !matches!(format, "json" | "csv" | "geojson" | "geojson-local" | "gpx") {
+        return Err(ApiError::invalid_param(
+            "format",
+            "must be json, csv, geojson, geojson-local or gpx",
+            "invalid_value",
+        ));
+    }
+    let origin = state.config.origin;
+    if origin.is_none() && matches!(format, "geojson" | "gpx") {
+        return Err(ApiError::invalid_param(
+            "format",
+            format!(
+                "{format} coordinates are WGS84 latitude and longitude (RFC 7946, GPX 1.1), and this server has no \
+                 WGS84 origin to convert its ENU metres with: start it with --origin lat,lon,alt, or ask \
+                 format=geojson-local (ENU metres, documented in docs/API.md), json or csv"
+            ),
+            "no_origin",
+        ));
     }
     let Some(rows) = state.store.track(&uav, from, to, limit).await? else {
         return Err(ApiError::NotFound(format!("no UAV named {uav:?} has been seen")));
     };
-    let origin = state.config.origin;
     let fixes: Vec<FixOut> = rows.iter().map(|r| FixOut::new(r, origin.as_ref())).collect();
     Ok(match format {
         "csv" => {
             ([(header::CONTENT_TYPE, "text/csv; charset=utf-8")], to_csv(&fixes, origin.is_some())).into_response()
         }
-        "geojson" => ([(header::CONTENT_TYPE, "application/geo+json")], Json(to_geojson(&uav, &fixes))).into_response(),
+        "geojson" | "geojson-local" => {
+            let local = format == "geojson-local";
+            let ct = if local { "application/json" } else { "application/geo+json" };
+            ([(header::CONTENT_TYPE, ct)], Json(to_geojson(&uav, &fixes, local))).into_response()
+        }
+        "gpx" => ([(header::CONTENT_TYPE, "application/gpx+xml")], to_gpx(&uav, &fixes)).into_response(),
         _ => Json(fixes).into_response(),
     })
 }
 
 fn to_csv(fixes: &[FixOut], geo: bool) -> String {
     let mut s = String::from("t,uav,x,y,z,sxx,syy,szz,sxy,sxz,syz,method,links,gdop");
-    s.push_str(if geo { ",lat,lon,alt\n" } else { "\n" });
+    s.push_str(if geo { ",lat,lon,alt" } else { "" });
+    s.push_str(",vx,vy,vz,svxx,svyy,svzz,svxy,svxz,svyz\n");
     for f in fixes {
         let c = f.cov;
         let _ = write!(
@@ -106,34 +132,75 @@ fn to_csv(fixes: &[FixOut], geo: bool) -> String {
             "{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             f.t, f.uav, f.x, f.y, f.z, c[0], c[1], c[2], c[3], c[4], c[5], f.method, f.links, f.gdop
         );
-        if let (Some(lat), Some(lon), Some(alt)) = (f.lat, f.lon, f.alt) {
-            let _ = write!(s, ",{lat},{lon},{alt}");
+        if geo {
+            let o = |v: Option<f64>| v.map_or(String::new(), |v| v.to_string());
+            let _ = write!(s, ",{},{},{}", o(f.lat), o(f.lon), o(f.alt));
+        }
+        match (f.vel, f.vel_cov) {
+            (Some(v), Some(c)) => {
+                let _ = write!(s, ",{},{},{},{},{},{},{},{},{}", v[0], v[1], v[2], c[0], c[1], c[2], c[3], c[4], c[5]);
+            }
+            _ => s.push_str(",,,,,,,,,"),
         }
         s.push('\n');
     }
     s
 }
 
-/// One LineString feature. With an origin the coordinates are WGS84 `[lon, lat, alt]` as GeoJSON
-/// requires; without one they are local ENU `[x, y, z]` metres (property `"crs": "local-enu"`).
-fn to_geojson(uav: &str, fixes: &[FixOut]) -> serde_json::Value {
-    let geo = fixes.first().is_some_and(|f| f.lat.is_some());
+/// One LineString feature (RFC 7946): WGS84 `[lon, lat, alt]` coordinates, the fix times as
+/// ISO 8601 UTC in `coordTimes` (the convention of GPX converters), as Unix seconds in `times`
+/// (API version 1's name, kept). `local`: the documented variant for servers without an origin,
+/// coordinates ENU `[x, y, z]` metres with `"crs": "local-enu"` — not RFC 7946 GeoJSON.
+fn to_geojson(uav: &str, fixes: &[FixOut], local: bool) -> serde_json::Value {
     let coords: Vec<[f64; 3]> = fixes
         .iter()
-        .map(|f| match (f.lon, f.lat, f.alt) {
-            (Some(lon), Some(lat), Some(alt)) => [lon, lat, alt],
-            _ => [f.x, f.y, f.z],
+        .filter_map(|f| match (local, f.lon, f.lat, f.alt) {
+            (false, Some(lon), Some(lat), Some(alt)) => Some([lon, lat, alt]),
+            (false, ..) => None,
+            (true, ..) => Some([f.x, f.y, f.z]),
         })
         .collect();
-    let times: Vec<f64> = fixes.iter().map(|f| f.t).collect();
+    let used = |f: &&FixOut| local || f.lat.is_some();
+    let times: Vec<f64> = fixes.iter().filter(used).map(|f| f.t).collect();
+    let coord_times: Vec<String> = fixes.iter().filter(used).map(|f| super::utc::iso8601(f.t)).collect();
     json!({
         "type": "FeatureCollection",
         "features": [{
             "type": "Feature",
             "geometry": {"type": "LineString", "coordinates": coords},
-            "properties": {"uav": uav, "times": times, "crs": if geo { "wgs84" } else { "local-enu" }},
+            "properties": {
+                "uav": uav,
+                "coordTimes": coord_times,
+                "times": times,
+                "crs": if local { "local-enu" } else { "wgs84" },
+            },
         }],
     })
+}
+
+/// A GPX 1.1 track: one `<trk>` of one `<trkseg>`, a `<trkpt lat lon>` per fix with `<ele>`
+/// (ellipsoidal metres: GPX does not say which height, so docs/API.md does) and `<time>`.
+fn to_gpx(uav: &str, fixes: &[FixOut]) -> String {
+    let mut s = String::from(
+        "<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n<gpx version=\"1.1\" creator=\"swarmloc\" \
+         xmlns=\"http://www.topografix.com/GPX/1/1\">\n",
+    );
+    let _ = writeln!(s, "  <trk><name>{}</name><trkseg>", xml_escape(uav));
+    for f in fixes {
+        if let (Some(lat), Some(lon), Some(alt)) = (f.lat, f.lon, f.alt) {
+            let _ = writeln!(
+                s,
+                "    <trkpt lat=\"{lat:.9}\" lon=\"{lon:.9}\"><ele>{alt:.3}</ele><time>{}</time></trkpt>",
+                super::utc::iso8601(f.t)
+            );
+        }
+    }
+    s.push_str("  </trkseg></trk>\n</gpx>\n");
+    s
+}
+
+fn xml_escape(s: &str) -> String {
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;")
 }
 
 /// `GET /healthz`: `200` when the database answers, its file is still there, the last commit
@@ -146,7 +213,10 @@ pub async fn healthz(State(state): State<AppState>) -> Response {
     let writer = state.writer.health().problem(Duration::from_secs_f64(state.config.commit_overdue_s));
     let s = &state.engine_stats;
     let engine = s.healthy(Duration::from_secs(5));
-    let reason = if !db {
+    let starting = !state.ingest.is_ready();
+    let reason = if starting {
+        Some("starting: the engine is resuming from the stored inputs of the last --resume-s; ingestion opens when it is done".to_string())
+    } else if !db {
         Some("the database does not answer".to_string())
     } else if let Some(f) = &file {
         Some(f.clone())
@@ -158,7 +228,7 @@ pub async fn healthz(State(state): State<AppState>) -> Response {
         None
     };
     let mut body = json!({
-        "status": if reason.is_none() { "ok" } else { "unavailable" },
+        "status": if reason.is_none() { "ok" } else if starting { "starting" } else { "unavailable" },
         "database": db && file.is_none(),
         "writer": writer.is_none(),
         "engine": engine,
@@ -168,7 +238,9 @@ pub async fn healthz(State(state): State<AppState>) -> Response {
     let Some(reason) = reason else { return (StatusCode::OK, Json(body)).into_response() };
     body["reason"] = json!(reason);
     let mut r = (StatusCode::SERVICE_UNAVAILABLE, Json(body)).into_response();
-    if writer == Some(WriterProblem::Full) {
+    if starting {
+        r.headers_mut().insert(header::RETRY_AFTER, 1.into());
+    } else if writer == Some(WriterProblem::Full) {
         let s = crate::ingest::rejection::STORAGE_FULL_RETRY_AFTER_S;
         r.headers_mut().insert(header::RETRY_AFTER, s.into());
     }

@@ -8,25 +8,19 @@ use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio_util::sync::CancellationToken;
 
-use super::ServerConfig;
 use super::pipeline::{Item, Pipeline};
 use crate::metrics::Metrics;
 use crate::storage::writer::{Committed, RETAIN_STEP_ROWS};
 use crate::storage::{Batch, Store, WriterHandle};
 
 /// Replay the last `resume_s` seconds of stored inputs into the fresh engine.
-pub async fn resume(
-    store: &Store,
-    config: &ServerConfig,
-    metrics: &Metrics,
-    pipeline: &Pipeline,
-) -> anyhow::Result<()> {
+pub async fn resume(store: &Store, resume_s: f64, metrics: &Metrics, pipeline: &Pipeline) -> anyhow::Result<()> {
     let Some(tmax) = store.latest_report_t().await? else { return Ok(()) };
-    let from = tmax - config.resume_s;
+    let from = tmax - resume_s;
     for (node, t) in store.last_heard_since(from).await? {
         metrics.node_heard_n(&node, 0, t);
     }
-    if config.resume_s <= 0.0 {
+    if resume_s <= 0.0 {
         return Ok(());
     }
     let raw = store.raw_rows(from, f64::INFINITY).await?;
@@ -84,6 +78,8 @@ pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, met
                 Batch::Gps(v) => items.extend(v.into_iter().map(Item::Gps)),
                 Batch::NodePositions(v) => items.extend(v.into_iter().map(Item::NodePos)),
                 Batch::Until { nodes, uavs, t } => items.push(Item::Until { nodes, uavs, t }),
+                // Read by the MAVLink sender from `server::mavlink::SysidMap`, not the engine.
+                Batch::UavMavlink { .. } => {}
             }
         }
         pipeline.items(items).await;

@@ -74,7 +74,7 @@ pub(super) mod sql {
     fn build_with(head: &str, cols: usize, tail: &str) -> Vec<(usize, String)> {
         let one = format!("({})", vec!["?"; cols].join(","));
         // SQLite allows 32766 parameters per statement.
-        // 1024 rows × 14 columns (fixes, the widest) = 14 336 parameters.
+        // 1024 rows × 23 columns (fixes, the widest) = 23 552 parameters.
         [1024usize, 256, 64, 16, 4, 1]
             .into_iter()
             .map(|n| (n, format!("{head} VALUES {}{tail}", vec![one.as_str(); n].join(","))))
@@ -90,6 +90,10 @@ pub(super) mod sql {
     pub static GPS: Chunks = LazyLock::new(|| build("INSERT INTO gps (t, uav_id, x, y, z)", 5));
     pub static NODE_POS: Chunks = LazyLock::new(|| build("INSERT INTO node_positions (t, node_id, x, y, z)", 5));
     pub static FIX: Chunks = LazyLock::new(|| {
-        build("INSERT OR IGNORE INTO fixes (uav_id, t, x, y, z, sxx, syy, szz, sxy, sxz, syz, method, links, gdop)", 14)
+        build(
+            "INSERT OR IGNORE INTO fixes (uav_id, t, x, y, z, sxx, syy, szz, sxy, sxz, syz, method, links, gdop, \
+             vx, vy, vz, svxx, svyy, svzz, svxy, svxz, svyz)",
+            23,
+        )
     });
 }

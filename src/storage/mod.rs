@@ -34,6 +34,9 @@ pub enum StorageError {
     Db(#[from] sqlx::Error),
     #[error("migrating the database: {0}")]
     Migrate(#[from] sqlx::migrate::MigrateError),
+    /// A database opened read-only whose schema is not this version's.
+    #[error("{0}")]
+    Schema(String),
     #[error("the database writer has stopped")]
     WriterGone,
     #[error("unknown node {0:?} (not in the node table)")]
@@ -123,6 +126,10 @@ pub struct FixRecord {
     pub method: String,
     pub links: u32,
     pub gdop: f64,
+    /// ENU velocity (m/s) and its covariance `[sxx, syy, szz, sxy, sxz, syz]` ((m/s)²), when the
+    /// method estimates it (migration 0004).
+    pub vel: Option<[f64; 3]>,
+    pub vel_cov: Option<[f64; 6]>,
 }
 
 /// The database: a small read pool plus the options the writer connects with.
@@ -135,6 +142,20 @@ pub struct Store {
     max_pages: Option<u64>,
     /// Device and inode of the database file when it was opened (to notice its deletion).
     file_id: Option<(u64, u64)>,
+}
+
+/// The versions of the migrations applied to the database (none without the table).
+async fn applied_migrations(pool: &SqlitePool) -> Result<Vec<i64>, sqlx::Error> {
+    match sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success").fetch_all(pool).await {
+        Err(sqlx::Error::Database(e)) if e.message().contains("no such table") => Ok(Vec::new()),
+        r => r,
+    }
+}
+
+fn shm_path(db: &Path) -> PathBuf {
+    let mut p = db.as_os_str().to_owned();
+    p.push("-shm");
+    PathBuf::from(p)
 }
 
 fn file_id(path: &Path) -> Option<(u64, u64)> {
@@ -166,6 +187,39 @@ impl Store {
             .foreign_keys(true);
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options.clone()).await?;
         sqlx::migrate!().run(&pool).await?;
+        Ok(Self { pool, options, path: path.to_owned(), max_pages: None, file_id: file_id(path) })
+    }
+
+    /// Open an existing database for reading only (`export`): no migration, no journal-mode
+    /// change, nothing written, so a file the user may only read can be exported (and one a
+    /// running server writes, read beside it). Its schema must be this version's: an older
+    /// one is an error saying to open it once with `serve` (which migrates it).
+    pub async fn open_read_only(path: &Path) -> Result<Self, StorageError> {
+        let options = SqliteConnectOptions::new().filename(path).read_only(true).busy_timeout(Duration::from_secs(10));
+        let connect = |o: SqliteConnectOptions| SqlitePoolOptions::new().max_connections(2).connect_with(o);
+        let mut pool = connect(options.clone()).await?;
+        let applied = match applied_migrations(&pool).await {
+            Ok(v) => v,
+            // A WAL database in a folder we may not write: SQLite cannot create its `-shm`
+            // file. Without one no server has it open (a server's connection keeps it), so the
+            // file cannot change while it is read: read it as immutable.
+            Err(e) if !shm_path(path).exists() => {
+                pool.close().await;
+                pool = connect(options.clone().immutable(true)).await?;
+                applied_migrations(&pool).await.map_err(|_| e)?
+            }
+            Err(e) => return Err(e.into()),
+        };
+        let migrator = sqlx::migrate!();
+        if let Some(m) = migrator.iter().find(|m| !applied.contains(&m.version)) {
+            pool.close().await;
+            return Err(StorageError::Schema(format!(
+                "{} has not been migrated to this version's schema (migration {} {} is missing): run `swarmloc serve` on it once, or on a writable copy",
+                path.display(),
+                m.version,
+                m.description
+            )));
+        }
         Ok(Self { pool, options, path: path.to_owned(), max_pages: None, file_id: file_id(path) })
     }
 

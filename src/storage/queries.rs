@@ -25,7 +25,21 @@ fn fix_from_row(r: &SqliteRow) -> Result<FixRecord, sqlx::Error> {
         method: r.try_get(11)?,
         links: r.try_get::<i64, _>(12)?.clamp(0, u32::MAX as i64) as u32,
         gdop: r.try_get(13)?,
+        vel: opt_array::<3>(r, 14)?,
+        vel_cov: opt_array::<6>(r, 17)?,
     })
+}
+
+/// `N` nullable columns from `first` on: all given, or `None` (a NULL in any).
+fn opt_array<const N: usize>(r: &SqliteRow, first: usize) -> Result<Option<[f64; N]>, sqlx::Error> {
+    let mut out = [0.0; N];
+    for (k, v) in out.iter_mut().enumerate() {
+        match r.try_get::<Option<f64>, _>(first + k)? {
+            Some(x) => *v = x,
+            None => return Ok(None),
+        }
+    }
+    Ok(Some(out))
 }
 
 /// The rows of `sql` (its two `?` bound to `from` and `to`), each decoded by `decode`.
@@ -61,10 +75,23 @@ impl Store {
             .map_err(Into::into)
     }
 
+    /// Every UAV's MAVLink system id (`uav_mavlink`, migration 0005), by UAV name.
+    pub async fn uav_mavlink(&self) -> Result<Vec<(String, u8)>, StorageError> {
+        let rows =
+            sqlx::query("SELECT u.name, m.sysid FROM uav_mavlink m JOIN uavs u ON u.id = m.uav_id ORDER BY u.name")
+                .fetch_all(self.pool())
+                .await?;
+        rows.iter()
+            .map(|r| Ok((r.try_get::<String, _>(0)?, r.try_get::<i64, _>(1)?.clamp(1, 254) as u8)))
+            .collect::<Result<_, sqlx::Error>>()
+            .map_err(Into::into)
+    }
+
     /// The latest stored fix of every UAV.
     pub async fn latest_fixes(&self) -> Result<Vec<FixRecord>, StorageError> {
         let sql =
-            "SELECT u.name, f.t, f.x, f.y, f.z, f.sxx, f.syy, f.szz, f.sxy, f.sxz, f.syz, f.method, f.links, f.gdop
+            "SELECT u.name, f.t, f.x, f.y, f.z, f.sxx, f.syy, f.szz, f.sxy, f.sxz, f.syz, f.method, f.links, f.gdop,
+                   f.vx, f.vy, f.vz, f.svxx, f.svyy, f.svzz, f.svxy, f.svxz, f.svyz
                    FROM uavs u JOIN fixes f ON f.uav_id = u.id
                    AND f.t = (SELECT MAX(t) FROM fixes WHERE uav_id = u.id) ORDER BY u.name";
         let rows = sqlx::query(sql).fetch_all(self.pool()).await?;
@@ -84,7 +111,8 @@ impl Store {
             sqlx::query_scalar("SELECT id FROM uavs WHERE name = ?").bind(uav).fetch_optional(self.pool()).await?;
         let Some(id) = id else { return Ok(None) };
         let rows = sqlx::query(
-            "SELECT u.name, f.t, f.x, f.y, f.z, f.sxx, f.syy, f.szz, f.sxy, f.sxz, f.syz, f.method, f.links, f.gdop
+            "SELECT u.name, f.t, f.x, f.y, f.z, f.sxx, f.syy, f.szz, f.sxy, f.sxz, f.syz, f.method, f.links, f.gdop,
+                   f.vx, f.vy, f.vz, f.svxx, f.svyy, f.svzz, f.svxy, f.svxz, f.svyz
              FROM fixes f JOIN uavs u ON u.id = f.uav_id
              WHERE f.uav_id = ? AND f.t >= ? AND f.t <= ? ORDER BY f.t LIMIT ?",
         )

@@ -68,6 +68,12 @@ pub enum Batch {
     Gps(Vec<GpsFix>),
     NodePositions(Vec<NodePosition>),
     Node(NodeSpec),
+    /// A UAV's MAVLink system id (`None`: no longer sent over MAVLink); migration 0005. The
+    /// caller checks that no other UAV has the id (`server::mavlink::SysidMap`).
+    UavMavlink {
+        uav: String,
+        sysid: Option<u8>,
+    },
     /// No rows: the senders of `nodes` and `uavs` have sent everything up to `t` (a batch's
     /// `until`), forwarded in commit order right behind the batch it belongs to.
     Until {
@@ -85,7 +91,7 @@ impl Batch {
             Batch::Imu(v) => v.len(),
             Batch::Gps(v) => v.len(),
             Batch::NodePositions(v) => v.len(),
-            Batch::Node(_) => 1,
+            Batch::Node(_) | Batch::UavMavlink { .. } => 1,
             Batch::Until { .. } => 0,
         }
     }
@@ -487,6 +493,24 @@ impl Writer {
                     new_nodes.insert(r.node, id);
                 }
                 Batch::Until { .. } => {}
+                Batch::UavMavlink { uav, sysid } => {
+                    let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, uav).await?;
+                    match sysid {
+                        Some(s) => {
+                            sqlx::query(
+                                "INSERT INTO uav_mavlink (uav_id, sysid, updated_at) VALUES (?, ?, unixepoch('subsec'))
+                                 ON CONFLICT (uav_id) DO UPDATE SET sysid = excluded.sysid, updated_at = excluded.updated_at",
+                            )
+                            .bind(u)
+                            .bind(i64::from(*s))
+                            .execute(&mut *tx)
+                            .await?;
+                        }
+                        None => {
+                            sqlx::query("DELETE FROM uav_mavlink WHERE uav_id = ?").bind(u).execute(&mut *tx).await?;
+                        }
+                    }
+                }
                 Batch::Reports(v) => {
                     rssi.reserve(v.len());
                     for (k, r) in v.iter().enumerate() {
@@ -596,7 +620,14 @@ impl Writer {
                 for c in f.cov {
                     q = q.bind(c);
                 }
-                q.bind(f.method.clone()).bind(f.links as i64).bind(f.gdop)
+                q = q.bind(f.method.clone()).bind(f.links as i64).bind(f.gdop);
+                for k in 0..3 {
+                    q = q.bind(f.vel.map(|v| v[k]));
+                }
+                for k in 0..6 {
+                    q = q.bind(f.vel_cov.map(|c| c[k]));
+                }
+                q
             })
             .await?;
             tx.commit().await?;

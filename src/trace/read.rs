@@ -16,7 +16,7 @@ use thiserror::Error;
 
 use super::csv::{CsvFile, Row, Table};
 use super::{ImuRow, PosRow, RssiRow, Trace};
-use crate::model::NodeSpec;
+use crate::model::{NodeSpec, Origin};
 
 /// A trace that cannot be read or written: always names the file, and the line and column
 /// (1-based index and header name) where there is one.
@@ -186,7 +186,9 @@ pub fn load(dir: &Path) -> Result<Trace, TraceError> {
     let nodes_file = CsvFile::open(dir, "nodes.csv", true)?.ok_or_else(|| missing(dir, "nodes.csv"))?;
     let rssi_file = CsvFile::open(dir, "rssi.csv", true)?.ok_or_else(|| missing(dir, "rssi.csv"))?;
 
-    let (nodes, node_lines) = read_nodes(&nodes_file.table()?)?;
+    let meta = read_meta(dir)?;
+    let origin = meta_origin(dir, &meta)?;
+    let (nodes, node_lines) = read_nodes(&nodes_file.table()?, origin.as_ref())?;
     let mut node_ix: Interner<'_> = Interner::new();
     for n in &nodes {
         node_ix.insert(&n.node);
@@ -232,7 +234,6 @@ pub fn load(dir: &Path) -> Result<Trace, TraceError> {
         Some(f) => read_truth(&f.table()?, &mut uav_ix)?,
         None => Vec::new(),
     };
-    let meta = read_meta(dir)?;
 
     Ok(Trace { dir: dir.to_path_buf(), nodes, uavs, node_track, rssi, imu, truth, gps, meta })
 }
@@ -241,8 +242,39 @@ fn missing(dir: &Path, name: &str) -> TraceError {
     TraceError::File { file: dir.join(name).display().to_string(), problem: "required file is missing".into() }
 }
 
-fn read_nodes(t: &Table<'_>) -> Result<(Vec<NodeSpec>, Vec<u64>), TraceError> {
-    let (c_node, c_x, c_y, c_z) = (t.require("node")?, t.require("x")?, t.require("y")?, t.require("z")?);
+/// `trace.json`'s `origin` (`{"lat", "lon", "alt"}`), if it has one.
+fn meta_origin(dir: &Path, meta: &serde_json::Value) -> Result<Option<Origin>, TraceError> {
+    let Some(o) = meta.get("origin").filter(|o| !o.is_null()) else { return Ok(None) };
+    let file = dir.join("trace.json").display().to_string();
+    let origin: Origin = serde_json::from_value(o.clone()).map_err(|e| TraceError::File {
+        file: file.clone(),
+        problem: format!("origin must be {{\"lat\": .., \"lon\": .., \"alt\": ..}} (degrees, ellipsoidal metres): {e}"),
+    })?;
+    crate::estimation::geodesy::check_wgs84(origin.lat, origin.lon, origin.alt)
+        .map_err(|(field, problem)| TraceError::File { file, problem: format!("origin.{field}: {problem}") })?;
+    Ok(Some(origin))
+}
+
+/// `nodes.csv`: `node` and `x,y,z` (ENU metres) or, with an origin in `trace.json`, `lat,lon,alt`
+/// (WGS84 degrees and ellipsoidal metres); a row gives one of the two, or neither (moving node).
+fn read_nodes(t: &Table<'_>, origin: Option<&Origin>) -> Result<(Vec<NodeSpec>, Vec<u64>), TraceError> {
+    let c_node = t.require("node")?;
+    let geo_cols = [t.col("lat"), t.col("lon"), t.col("alt")];
+    let has_geo = geo_cols.iter().any(Option::is_some);
+    let xyz_cols = [t.col("x"), t.col("y"), t.col("z")];
+    let (c_x, c_y, c_z) = match xyz_cols {
+        [Some(x), Some(y), Some(z)] => (x, y, z),
+        _ if has_geo && xyz_cols.iter().all(Option::is_none) => (c_node, c_node, c_node),
+        _ => (t.require("x")?, t.require("y")?, t.require("z")?),
+    };
+    let has_xyz = xyz_cols.iter().all(Option::is_some);
+    if has_geo {
+        for (name, c) in ["lat", "lon", "alt"].into_iter().zip(geo_cols) {
+            if c.is_none() {
+                t.require(name)?;
+            }
+        }
+    }
     let (c_p0, c_gamma) = (t.col("p0_dbm"), t.col("gamma"));
     let mut nodes: Vec<NodeSpec> = Vec::new();
     let mut lines = Vec::new();
@@ -252,8 +284,8 @@ fn read_nodes(t: &Table<'_>) -> Result<(Vec<NodeSpec>, Vec<u64>), TraceError> {
         if let Some(first) = seen.get(node) {
             return Err(r.err(c_node, format!("duplicate node {node:?} (first declared on line {first})")));
         }
-        let xyz = [r.opt_num(c_x)?, r.opt_num(c_y)?, r.opt_num(c_z)?];
-        let pos = match xyz {
+        let xyz = if has_xyz { [r.opt_num(c_x)?, r.opt_num(c_y)?, r.opt_num(c_z)?] } else { [None; 3] };
+        let mut pos = match xyz {
             [Some(x), Some(y), Some(z)] => Some([x, y, z]),
             [None, None, None] => None,
             _ => {
@@ -261,6 +293,32 @@ fn read_nodes(t: &Table<'_>) -> Result<(Vec<NodeSpec>, Vec<u64>), TraceError> {
                 return Err(r.err(empty, "x, y and z must all be given (a fixed node) or all be empty (a moving node)"));
             }
         };
+        if let [Some(c_lat), Some(c_lon), Some(c_alt)] = geo_cols {
+            let geo = [r.opt_num(c_lat)?, r.opt_num(c_lon)?, r.opt_num(c_alt)?];
+            match geo {
+                [None, None, None] => {}
+                _ if pos.is_some() => {
+                    return Err(r.err(c_lat, "give either x, y, z (ENU metres) or lat, lon, alt (WGS84), not both"));
+                }
+                [Some(lat), Some(lon), Some(alt)] => {
+                    let Some(o) = origin else {
+                        return Err(r.err(
+                            c_lat,
+                            "a position in latitude and longitude needs the trace's WGS84 origin \
+                             (trace.json {\"origin\": {\"lat\", \"lon\", \"alt\"}}); give x, y, z in ENU metres otherwise",
+                        ));
+                    };
+                    crate::estimation::geodesy::check_wgs84(lat, lon, alt).map_err(|(field, problem)| {
+                        r.err(if field == "lat" { c_lat } else if field == "lon" { c_lon } else { c_alt }, problem)
+                    })?;
+                    pos = Some(crate::estimation::geodesy::wgs84_to_enu(o, lat, lon, alt));
+                }
+                _ => {
+                    let empty = [c_lat, c_lon, c_alt][geo.iter().position(Option::is_none).unwrap_or(0)];
+                    return Err(r.err(empty, "lat, lon and alt must all be given (a fixed node) or all be empty"));
+                }
+            }
+        }
         let p0_dbm = r.opt_col_num(c_p0)?;
         let gamma = r.opt_col_num(c_gamma)?;
         let spec = NodeSpec { node: node.to_string(), pos, p0_dbm, gamma };
@@ -297,7 +355,11 @@ fn read_rssi<'a>(
         let uav_id = r.id(c_uav)?;
         let uav = match uav_ix.get(uav_id) {
             Some(u) => u,
-            None => uav_ix.insert(uav_id),
+            None => {
+                // The one id rule, checked once per UAV (nodes are checked in nodes.csv).
+                crate::model::check_id(uav_id).map_err(|p| r.err(c_uav, format!("UAV id {uav_id:?} {p}")))?;
+                uav_ix.insert(uav_id)
+            }
         };
         let node_id = r.id(c_node)?;
         let node = node_ix

@@ -3,8 +3,8 @@
 //!
 //! Floats are written with `f64`'s `Display`, which prints the shortest text that parses back to
 //! the same value, so [`super::load`] of a written trace gives back the same numbers exactly.
-//! Ids containing a comma, a quote or a line break cannot be written (the format has no quoting)
-//! and are an error.
+//! Ids outside the one id rule ([`crate::model::check_id`]: which is also what ingest accepts)
+//! cannot be written and are an error.
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -117,34 +117,88 @@ fn bad_ix(dir: &Path, name: &str, row: usize, what: &str) -> TraceError {
     }
 }
 
+/// Every id under the one id rule ([`crate::model::check_id`]), and every node declaration under
+/// the node rules: whatever ingest accepted is written, and reads back as the same text.
 fn check_ids(dir: &Path, trace: &Trace) -> Result<(), TraceError> {
-    let bad = |id: &str| id.is_empty() || id.trim_ascii() != id || id.contains([',', '"', '\n', '\r']);
     for n in &trace.nodes {
-        if let Some(p) = n.problems().into_iter().find(|p| p.field != "node") {
+        if let Some(p) = n.problems().into_iter().next() {
+            let field = if p.field == "node" { "id" } else { p.field };
             return Err(TraceError::File {
                 file: dir.join("nodes.csv").display().to_string(),
-                problem: format!("node {:?} cannot be written: {} {}", n.node, p.field, p.problem),
-            });
-        }
-        if bad(&n.node) {
-            return Err(TraceError::File {
-                file: dir.join("nodes.csv").display().to_string(),
-                problem: format!(
-                    "node id {:?} cannot be written: ids must be non-empty, untrimmed text without commas, quotes or line breaks",
-                    n.node
-                ),
+                problem: format!("node {:?} cannot be written: {field} {}", n.node, p.problem),
             });
         }
     }
     for u in &trace.uavs {
-        if bad(u) {
+        if let Err(p) = crate::model::check_id(u) {
             return Err(TraceError::File {
                 file: dir.join("rssi.csv").display().to_string(),
-                problem: format!(
-                    "UAV id {u:?} cannot be written: ids must be non-empty, untrimmed text without commas, quotes or line breaks"
-                ),
+                problem: format!("UAV id {u:?} cannot be written: it {p}"),
             });
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::{NodeSpec, check_id};
+    use crate::trace::RssiRow;
+
+    /// Every id of a deterministic sample of strings over characters that trouble CSV (spaces of
+    /// several kinds, quotes, commas, line breaks, a byte-order mark, non-ASCII): under the one id
+    /// rule, the writer takes it and the reader gives back the same text; outside it, the writer
+    /// refuses it. (Before the rule, ingest took `" u1"` and `u"1`, which the writer refused.)
+    #[test]
+    fn an_id_under_the_rule_reads_back_unchanged_and_others_are_refused() {
+        let alphabet =
+            ['a', 'Z', '7', ' ', '\u{a0}', '\u{3000}', '"', '\'', ',', '\t', '\n', '\r', '\u{feff}', 'é', '#', '='];
+        let mut state = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            state ^= state << 13;
+            state ^= state >> 7;
+            state ^= state << 17;
+            state
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let (mut valid, mut refused) = (0, 0);
+        for _ in 0..400 {
+            let len = 1 + (next() % 5) as usize;
+            let id: String = (0..len).map(|_| alphabet[(next() % alphabet.len() as u64) as usize]).collect();
+            let trace = Trace {
+                nodes: vec![NodeSpec { node: "gs".into(), pos: Some([0.0; 3]), p0_dbm: None, gamma: None }],
+                uavs: vec![id.clone()],
+                rssi: vec![RssiRow { t: 1.0, uav: 0, node: 0, rssi_dbm: -60.0 }],
+                ..Trace::default()
+            };
+            match (check_id(&id), write(dir.path(), &trace)) {
+                (Ok(()), Ok(())) => {
+                    let back = crate::trace::load(dir.path()).unwrap_or_else(|e| panic!("{id:?}: {e}"));
+                    assert_eq!(back.uavs, vec![id.clone()], "{id:?} reads back unchanged");
+                    valid += 1;
+                }
+                (Err(_), Err(e)) => {
+                    assert!(e.to_string().contains("cannot be written"), "{id:?}: {e}");
+                    refused += 1;
+                }
+                (rule, written) => panic!("{id:?}: the rule says {rule:?}, the writer {written:?}"),
+            }
+        }
+        assert!(valid > 50 && refused > 50, "both kinds sampled: {valid} valid, {refused} refused");
+    }
+}
+
+#[cfg(test)]
+mod reader_tests {
+    /// The reader applies the same rule to a hand-written file, naming file, line and column.
+    #[test]
+    fn the_reader_refuses_an_id_outside_the_rule() {
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("nodes.csv"), "node,x,y,z\ngs,0,0,0\n").unwrap();
+        std::fs::write(dir.path().join("rssi.csv"), "t,uav,node,rssi_dbm\n1,u\"1,gs,-60\n").unwrap();
+        let e = crate::trace::load(dir.path()).unwrap_err().to_string();
+        assert!(e.contains("rssi.csv:2:2 (uav)"), "{e}");
+        assert!(e.contains("double quote"), "{e}");
+    }
 }

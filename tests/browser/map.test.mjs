@@ -83,6 +83,13 @@ try {
     }, null, { timeout: T, polling: 500 });
   });
 
+  await check('fixes of the default method carry a velocity (shown as speed and arrow)', async () => {
+    await page.waitForFunction(() => {
+      const rows = [...document.querySelectorAll('#uav-list tr[data-uav]:not([data-fixless])')];
+      return rows.length >= 2 && rows.every((r) => Number.isFinite(parseFloat(r.dataset.speed)));
+    }, null, { timeout: T, polling: 500 });
+  });
+
   let picked = null;
   await check('clicking a UAV marker on the map selects it', async () => {
     const box = await page.locator('#map').boundingBox();
@@ -119,9 +126,38 @@ try {
       .some((r) => r.children[2].textContent !== 'never'), null, { timeout: T });
   });
 
+  await check('UAV names on the map do not overlap', async () => {
+    await page.waitForFunction(() => (window.swarmlocMap?.labelBoxes || []).length >= 1, null, { timeout: T });
+    const boxes = await page.evaluate(() => window.swarmlocMap.labelBoxes);
+    for (let i = 0; i < boxes.length; i++) {
+      for (let j = i + 1; j < boxes.length; j++) {
+        const a = boxes[i], b = boxes[j];
+        if (a.x < b.x + b.w && a.x + a.w > b.x && a.y < b.y + b.h && a.y + a.h > b.y) {
+          throw new Error(`${a.uav} and ${b.uav} overlap: ${JSON.stringify([a, b])}`);
+        }
+      }
+    }
+  });
+
   fs.mkdirSync(path.dirname(shot), { recursive: true });
   await page.screenshot({ path: shot });
   console.log(`screenshot: ${shot}`);
+
+  await check('at 800 px wide the map keeps most of the width (the lists go under it)', async () => {
+    await page.setViewportSize({ width: 800, height: 860 });
+    await page.waitForTimeout(300);
+    const m = await page.$eval('#map', (e) => e.getBoundingClientRect().toJSON());
+    const a = await page.$eval('aside', (e) => e.getBoundingClientRect().toJSON());
+    if (m.width < 700) throw new Error(`map ${m.width} px wide of 800`);
+    if (a.top < m.bottom - 1) throw new Error(`the lists (top ${a.top}) are not under the map (bottom ${m.bottom})`);
+    const narrow = shot.replace(/\.png$/, '-800.png');
+    await page.screenshot({ path: narrow });
+    console.log(`screenshot: ${narrow}`);
+    await page.setViewportSize({ width: 1400, height: 860 });
+    await page.waitForTimeout(300);
+    const wide = await page.$eval('#map', (e) => e.getBoundingClientRect().width);
+    if (wide < 800) throw new Error(`at 1400 px the map is ${wide} px wide`);
+  });
 
   await check('no console errors', async () => {
     if (consoleErrors.length) throw new Error(consoleErrors.join(' | '));

@@ -52,6 +52,13 @@ impl TestServer {
     }
 
     pub async fn start_in(dir: tempfile::TempDir, db: PathBuf, tweak: impl FnOnce(&mut ServerConfig)) -> Self {
+        let s = Self::spawn_in(dir, db, tweak).await;
+        s.wait_healthy().await;
+        s
+    }
+
+    /// [`TestServer::start_in`] without waiting for `/healthz` to answer 200.
+    pub async fn spawn_in(dir: tempfile::TempDir, db: PathBuf, tweak: impl FnOnce(&mut ServerConfig)) -> Self {
         let mut config = test_config(db.clone());
         tweak(&mut config);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
@@ -60,7 +67,7 @@ impl TestServer {
         let task = tokio::spawn(run(config, listener, async move {
             let _ = rx.await;
         }));
-        let s = TestServer {
+        TestServer {
             addr,
             base: format!("http://{addr}"),
             db,
@@ -68,16 +75,19 @@ impl TestServer {
             client: reqwest::Client::new(),
             stop: Some(tx),
             task: Some(task),
-        };
-        let c = s.client.clone();
-        let url = s.url("/healthz");
+        }
+    }
+
+    /// Wait until `/healthz` answers 200 (20 s at most).
+    pub async fn wait_healthy(&self) {
+        let c = self.client.clone();
+        let url = self.url("/healthz");
         wait_for("server health", Duration::from_secs(20), || {
             let c = c.clone();
             let url = url.clone();
             async move { c.get(&url).send().await.ok().filter(|r| r.status() == 200).map(|_| ()) }
         })
         .await;
-        s
     }
 
     pub fn url(&self, path: &str) -> String {
@@ -133,6 +143,28 @@ impl TestServer {
     /// A scalar query on the server's database (read-only connection).
     pub async fn db_scalar(&self, sql: &str) -> i64 {
         db_scalar(&self.db, sql).await
+    }
+
+    /// The value of one sample of `/metrics` (`name` with its labels as printed), 0 when absent.
+    pub async fn metric(&self, sample: &str) -> f64 {
+        let text = self.client.get(self.url("/metrics")).send().await.unwrap().text().await.unwrap();
+        text.lines()
+            .filter_map(|l| l.strip_prefix(sample))
+            .filter_map(|rest| rest.strip_prefix(' '))
+            .find_map(|v| v.trim().parse().ok())
+            .unwrap_or(0.0)
+    }
+
+    /// Wait until every fix emitted so far is in the database. Fixes reach SQLite through the
+    /// writer's queue behind ingestion, so a fix seen live (or counted) may not be stored yet;
+    /// after this, every fix emitted before the call is (the count is read first, and the
+    /// writer stores fixes in the order they were emitted).
+    pub async fn wait_fixes_stored(&self) {
+        let emitted = self.metric("swarmloc_fixes_emitted_total").await;
+        wait_for("the fixes emitted so far stored", Duration::from_secs(30), || async {
+            (self.db_scalar("SELECT COUNT(*) FROM fixes").await as f64 >= emitted).then_some(())
+        })
+        .await;
     }
 }
 

@@ -127,7 +127,9 @@ pub async fn drive(
     'run: loop {
         let batch = swarm.next(&mut side);
         let due = at(batch.due_unix);
-        if until.is_some_and(|u| due > u) {
+        // The run lasts `--duration` of wall clock, also when the generator is behind its
+        // schedule (then it reports the rate it did offer).
+        if until.is_some_and(|u| due > u || Instant::now() >= u) {
             break;
         }
         tokio::select! {

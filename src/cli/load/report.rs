@@ -56,6 +56,54 @@ pub struct Memory {
     pub peak_rss_bytes: u64,
     /// `metrics` (`process_resident_memory_bytes`), `proc` (/proc/PID/status) or `self`.
     pub source: String,
+    /// The trend of the samples (every 2 s) after the warm-up: the soak figure.
+    pub slope: Option<MemorySlope>,
+}
+
+/// Least-squares trend of resident memory over a run, after its first fifth (the warm-up: caches,
+/// the engine's per-UAV state and the database pages fill then).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct MemorySlope {
+    /// Start of the fitted span (s after the run's start) and how many samples it holds.
+    pub from_s: f64,
+    pub samples: usize,
+    /// Slope (bytes per hour) and its standard error (white residuals assumed: the samples are
+    /// 2 s apart and their noise is allocator churn, so this is a lower bound).
+    pub bytes_per_hour: f64,
+    pub se_bytes_per_hour: f64,
+    /// Resident memory at the first and last fitted sample (bytes).
+    pub first_rss_bytes: u64,
+    pub last_rss_bytes: u64,
+}
+
+/// The trend of `(seconds since start, rss bytes)` samples after the first fifth of the run;
+/// `None` with fewer than 10 samples there.
+pub fn memory_slope(samples: &[(f64, u64)]) -> Option<MemorySlope> {
+    let end = samples.last()?.0;
+    let from = 0.2 * end;
+    let fit: Vec<(f64, f64)> = samples.iter().filter(|(t, _)| *t >= from).map(|&(t, r)| (t, r as f64)).collect();
+    let n = fit.len();
+    if n < 10 {
+        return None;
+    }
+    let nf = n as f64;
+    let (mt, mr) = (fit.iter().map(|p| p.0).sum::<f64>() / nf, fit.iter().map(|p| p.1).sum::<f64>() / nf);
+    let stt: f64 = fit.iter().map(|p| (p.0 - mt).powi(2)).sum();
+    if stt <= 0.0 {
+        return None;
+    }
+    let b = fit.iter().map(|p| (p.0 - mt) * (p.1 - mr)).sum::<f64>() / stt;
+    let resid: f64 = fit.iter().map(|p| (p.1 - mr - b * (p.0 - mt)).powi(2)).sum();
+    let se = (resid / (nf - 2.0) / stt).sqrt();
+    let first = samples.iter().find(|(t, _)| *t >= from)?.1;
+    Some(MemorySlope {
+        from_s: from,
+        samples: n,
+        bytes_per_hour: b * 3600.0,
+        se_bytes_per_hour: se * 3600.0,
+        first_rss_bytes: first,
+        last_rss_bytes: samples.last()?.1,
+    })
 }
 
 /// The report of one run against one target.
@@ -121,8 +169,10 @@ fn lat(l: &Option<Latency>) -> String {
     }
 }
 
+const MIB: f64 = 1024.0 * 1024.0;
+
 fn mib(b: u64) -> String {
-    format!("{:.1} MiB", b as f64 / (1024.0 * 1024.0))
+    format!("{:.1} MiB", b as f64 / MIB)
 }
 
 /// Rows (label, value) of one report.
@@ -158,6 +208,20 @@ fn rows(r: &Report) -> Vec<(&'static str, String)> {
             None => "unknown (no process_resident_memory_bytes in /metrics; pass --server-pid)".into(),
         },
     ));
+    if let Some(s) = r.memory.as_ref().and_then(|m| m.slope) {
+        v.push((
+            "memory trend after warm-up",
+            format!(
+                "{:+.2} ± {:.2} MiB/h ({} → {} over {} samples from {:.0} s)",
+                s.bytes_per_hour / MIB,
+                s.se_bytes_per_hour / MIB,
+                mib(s.first_rss_bytes),
+                mib(s.last_rss_bytes),
+                s.samples,
+                s.from_s
+            ),
+        ));
+    }
     v
 }
 
@@ -200,6 +264,29 @@ pub fn comparison_table(c: &Comparison) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn memory_slope_fits_after_the_warm_up() {
+        // A fast rise over the first 20 s (the warm-up), then 1 MiB per hour with ±64 KiB of
+        // alternating noise, sampled every 2 s for 100 s.
+        let mib = 1024.0 * 1024.0;
+        let s: Vec<(f64, u64)> = (0..=50)
+            .map(|k| {
+                let t = 2.0 * k as f64;
+                let base = if t < 20.0 { 10.0 * mib * t / 20.0 } else { 10.0 * mib + mib * (t - 20.0) / 3600.0 };
+                let noise = if k % 2 == 0 { 65536.0 } else { -65536.0 };
+                (t, (base + noise) as u64)
+            })
+            .collect();
+        let m = memory_slope(&s).unwrap();
+        assert_eq!((m.from_s, m.samples), (20.0, 41));
+        assert!((m.bytes_per_hour / mib - 1.0).abs() < 3.0 * m.se_bytes_per_hour / mib + 0.5, "{m:?}");
+        assert!(m.se_bytes_per_hour > 0.0);
+        // Flat memory: a slope of zero within its error; too few samples: none.
+        let flat: Vec<(f64, u64)> = (0..=50).map(|k| (2.0 * k as f64, 50 << 20)).collect();
+        assert_eq!(memory_slope(&flat).unwrap().bytes_per_hour, 0.0);
+        assert!(memory_slope(&flat[..8]).is_none());
+    }
 
     #[test]
     fn percentiles_are_nearest_rank() {

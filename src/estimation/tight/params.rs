@@ -75,7 +75,11 @@ pub struct TightParams {
     /// Estimate the white RSS variance online (covariance matching on the innovations) instead of
     /// trusting σv from the configuration; see `TightFilter::update_rssi`. Default on: σv is the
     /// noise parameter most often misconfigured, and an understated σv makes the filter
-    /// overconfident.
+    /// overconfident. The estimate only ever raises the configured variance, never lowers it:
+    /// σv comes from a calibration (`swarmloc allan`) or a documented default, and innovations
+    /// smaller than it say more often that the bias states or P absorbed part of them than that
+    /// the radio is quieter. Measured (README "Honest uncertainty"): allowed down to a quarter of
+    /// it, kolakowski-robot-test had coverage95 0.64 and NEES 7.3; floored, 0.85 and 4.6.
     pub adaptive_r: bool,
     /// Memory of that estimate, in reports. Default 200 (20 s of one link at 10 Hz, a few seconds
     /// of all links).
@@ -92,12 +96,16 @@ pub struct TightParams {
     /// (off: 4.76 / 6.97).
     pub second_order: bool,
     /// Without a barometer, the height is the weakly observed axis (nodes and target near one
-    /// plane, or a ground ring): a pseudo-measurement `z = z_init + n`, n ~ N(0, σ²), pulls the
-    /// height toward the initialised one once per `consistency_check_s` (every 1 s when that is
-    /// 0) so it cannot drift with the vertical process noise. `None` = off. Never applied once a
-    /// barometric altitude has been seen, and only while the target is in the nodes' layer
-    /// (`engine::tight::VERTICAL_SHARE_WEAK`): a UAV above the nodes is not pulled down. Default `Some(3.0)` m: a weak pull against metres of
-    /// vertical drift.
+    /// plane, or a ground ring): a pseudo-measurement `z = z_ref + n`, n ~ N(0, σ²), pulls the
+    /// height toward the last trusted one `z_ref` (a GPS fix's; without GPS, the
+    /// initialisation's) once per `consistency_check_s` (every 1 s when that is 0) so it cannot
+    /// drift with the vertical process noise. `None` = off. Never applied once a barometric
+    /// altitude has been seen, and only while the target is in the nodes' layer
+    /// (`engine::tight::VERTICAL_SHARE_WEAK`): a UAV above the nodes is not pulled down. Default
+    /// `Some(3.0)` m: a weak pull against metres of vertical drift. Measured (README
+    /// "Self-calibration"): other references did not hold up — the mean height of the heard
+    /// nodes helped the indoor traces but made UAVs flying without a barometer far overconfident
+    /// (NEES 10–27 → 47–99).
     pub height_anchor_sigma_m: Option<f64>,
     /// Self-calibration: every report while a GPS position is at most
     /// `engine::tight::GPS_CALIBRATION_AGE_S` old updates the shared estimate of its node's P0
@@ -123,13 +131,16 @@ pub struct TightParams {
     /// set it from knowledge of the site, not by default.
     pub gamma_drift_sigma: f64,
     /// Report each fix's covariance multiplied by `TightFilter::correlation_factor`: when the
-    /// recent RSS innovations of a link are positively correlated (lag-one ρ beyond what a white
-    /// sequence gives), the filter has credited the reports with `(1+ρ)/(1−ρ)` times the
-    /// information they carry, so its covariance is that much too small. Only the reported
-    /// covariance changes, never the state. Default on. Measured (`evaluate`, README "Honest
-    /// uncertainty"): coverage95 on the five danis tracks calibrated on danis-static 0.73–0.91 →
-    /// 0.86–0.98; the simulated grid, whose innovations are white, unchanged except γ drift
-    /// (0.62–0.83 → 0.65–0.84); position errors identical.
+    /// recent RSS innovations of a link are positively correlated (their Bartlett-weighted
+    /// correlation summed over lags 1–16 reports beyond what a white sequence gives), the filter
+    /// has credited the reports with `1 + 2·Σρ` times the information they carry, so its
+    /// covariance is that much too small. Only the reported covariance changes, never the state.
+    /// Default on. Measured (`scripts/grid.sh --seeds "1 2 3 4"`, README "Honest uncertainty"):
+    /// with the lag-one AR(1) factor `(1+ρ)/(1−ρ)` that came first, coverage95 on the five danis
+    /// tracks calibrated on danis-static went 0.73–0.91 → 0.85–0.98; summing the lags, 0.89–0.99,
+    /// kolakowski-robot-test 0.85 → 0.91, γ drift 0.79 → 0.87, a flight simulated with σv 5 dB,
+    /// σφ 4 dB, T 5 s but evaluated with the defaults 0.60–0.75 → 0.79–0.89; position errors
+    /// identical.
     pub correlation_correction: bool,
 }
 

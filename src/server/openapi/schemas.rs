@@ -90,10 +90,13 @@ pub(super) fn schemas() -> Value {
             "properties": { "imu": { "type": "array", "items": { "$ref": "#/components/schemas/ImuSample" } }, "until": { "type": "number", "description": "The sender has sent everything of this batch's sources before this time (Unix s): a watermark." }, "quiet": { "type": "array", "items": { "type": "string" }, "description": "With until: further sources (nodes for reports, UAVs for imu/gps) with nothing to send before it." }, "batch_id": { "type": "string", "minLength": 1, "maxLength": 128, "description": "The batch's id for retries (or the Idempotency-Key header): a batch sent again under the same id within 24 h gets the first answer and is not stored again." } },
         },
         "NodeDeclaration": {
-            "type": "object", "required": ["x", "y", "z"],
-            "description": "A reference node. x, y and z all numbers = fixed node; all null = moving node (positions via POST /api/v1/nodes/{node}/positions).",
+            "type": "object",
+            "description": "A reference node. x, y and z all numbers = fixed node; all null or absent = moving node (positions via POST /api/v1/nodes/{node}/positions). On a server with a WGS84 origin a fixed node may be given by lat, lon and alt instead of x, y and z (not both; without an origin: 422 naming `lat`).",
             "properties": {
                 "x": nullable_num("East, m."), "y": nullable_num("North, m."), "z": nullable_num("Up, m."),
+                "lat": { "type": "number", "minimum": -90, "maximum": 90, "description": "WGS84 latitude, degrees (instead of x, y, z; needs the server's origin)." },
+                "lon": { "type": "number", "minimum": -180, "maximum": 180, "description": "WGS84 longitude, degrees." },
+                "alt": { "type": "number", "description": "WGS84 ellipsoidal altitude, m." },
                 "p0_dbm": { "type": "number", "nullable": true, "minimum": -130, "maximum": 20, "description": "RSS at 1 m, dBm, as calibrated; null = to be estimated." },
                 "gamma": { "type": "number", "nullable": true, "minimum": 0, "exclusiveMinimum": true, "maximum": 10, "description": "Path-loss exponent; null = to be estimated." },
             },
@@ -163,12 +166,23 @@ pub(super) fn schemas() -> Value {
                 "links": { "type": "integer", "minimum": 0, "description": "Links (nodes) that contributed." },
                 "gdop": { "type": "number", "description": "Geometric dilution of precision of the contributing nodes." },
                 "lat": num("WGS84 latitude, degrees."), "lon": num("WGS84 longitude, degrees."), "alt": num("WGS84 altitude, m."),
+                "vel": { "type": "array", "nullable": true, "items": { "type": "number" }, "minItems": 3, "maxItems": 3,
+                         "description": "ENU velocity [vx, vy, vz], m/s, for the methods that estimate it (tight); null for the range methods." },
+                "vel_cov": { "type": "array", "nullable": true, "items": { "type": "number" }, "minItems": 6, "maxItems": 6,
+                             "description": "Velocity covariance, (m/s)²: [sxx, syy, szz, sxy, sxz, syz]; null with vel." },
                 "status": { "$ref": "#/components/schemas/UavStatus" },
+                "mavlink_sysid": { "type": "integer", "minimum": 1, "maximum": 254, "description": "GET /api/v1/uavs only, for a UAV that has one: its MAVLink system id (PUT /api/v1/uavs/{uav})." },
             },
+        },
+        "UavConfig": {
+            "type": "object", "required": ["mavlink_sysid"], "additionalProperties": false,
+            "description": "A UAV's MAVLink system id: GPS_INPUT / ODOMETRY go out for it (serve --mavlink-out); null: none.",
+            "properties": { "uav": id("UAV id (in answers)."),
+                "mavlink_sysid": { "type": "integer", "nullable": true, "minimum": 1, "maximum": 254, "description": "MAVLink system id of the UAV's autopilot." } },
         },
         "GeoJsonTrack": {
             "type": "object", "required": ["type"],
-            "description": "A GeoJSON FeatureCollection of the track (coordinates are ENU metres unless the server has a WGS84 origin).",
+            "description": "A FeatureCollection of one LineString feature. format=geojson: RFC 7946, WGS84 [lon, lat, alt] (needs the server's origin, else 422); format=geojson-local: ENU [x, y, z] metres with properties.crs = \"local-enu\" (not RFC 7946). Properties: uav, coordTimes (ISO 8601 UTC, one per coordinate), times (Unix s, API version 1), crs.",
             "properties": { "type": { "type": "string", "enum": ["FeatureCollection"] }, "features": { "type": "array", "items": { "type": "object" } } },
         },
         "LiveFrame": {
@@ -234,7 +248,7 @@ pub(super) fn responses() -> Value {
         "UnsupportedMediaType": error_response("The body is not declared as JSON: send `Content-Type: application/json`."),
         "Unprocessable": error_response("Valid JSON with invalid values; `details` names index and field of each. Nothing of the batch is stored."),
         "TooManyRequests": limited,
-        "Unavailable": error_response("The server is shutting down or its database is unavailable."),
+        "Unavailable": error_response("The server is starting (Retry-After: 1), shutting down, or its database is unavailable."),
     })
 }
 

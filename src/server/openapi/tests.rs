@@ -141,7 +141,8 @@ fn error_body_and_ingest_schemas_follow_api_md() {
     assert!(doc["components"]["responses"]["TooManyRequests"]["headers"]["Retry-After"].is_object());
     let track = &doc["paths"]["/api/v1/uavs/{uav}/track"]["get"];
     let formats = track["parameters"].as_array().unwrap().iter().find(|p| p["name"] == "format").unwrap();
-    assert_eq!(formats["schema"]["enum"], json!(["json", "csv", "geojson"]));
+    assert_eq!(formats["schema"]["enum"], json!(["json", "csv", "geojson", "geojson-local", "gpx"]));
+    assert_eq!(s["Fix"]["properties"]["vel_cov"]["minItems"], 6);
 }
 
 #[tokio::test]
