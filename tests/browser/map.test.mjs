@@ -93,17 +93,31 @@ try {
   let picked = null;
   await check('clicking a UAV marker on the map selects it', async () => {
     const box = await page.locator('#map').boundingBox();
-    // The marker of the first UAV whose mirrored screen position is inside the map.
-    const rows = await page.$$eval('#uav-list tr[data-uav]:not([data-fixless])', (rs) => rs.map((r) => ({
-      uav: r.dataset.uav, sx: Number(r.dataset.sx), sy: Number(r.dataset.sy),
-    })));
-    const target = rows.find((r) => r.sx > 20 && r.sy > 20 && r.sx < box.width - 20 && r.sy < box.height - 20);
-    if (!target) throw new Error(`no UAV marker inside the map: ${JSON.stringify(rows)}`);
-    // Read the position and click in one go, before the UAV moves on.
-    const pos = await page.$eval(`#uav-list tr[data-uav="${target.uav}"]`, (r) => [Number(r.dataset.sx), Number(r.dataset.sy)]);
-    await page.mouse.click(box.x + pos[0], box.y + pos[1]);
-    await page.waitForFunction((u) => document.querySelector('#selected').dataset.uav === u, target.uav, { timeout: 5000 });
-    picked = target.uav;
+    // The markers' screen positions as last drawn (the view re-fits itself while the UAVs move,
+    // so a position read from the list may be a frame old): a UAV inside the map with no other
+    // marker within 30 px, so that the click has one answer. The UAVs move on between the read
+    // and the click; a click that lands beside the marker is tried again with a fresh read.
+    const read = () => page.evaluate(([w, h]) => {
+      const m = window.swarmlocMap;
+      const pts = (m.lastUavs || []).map((u) => ({ uav: u.uav, p: m.toScreen(u.fix.x, u.fix.y) }));
+      return pts.filter(({ p }) => p[0] > 20 && p[1] > 20 && p[0] < w - 20 && p[1] < h - 20)
+        .filter(({ uav, p }) => pts.every((o) => o.uav === uav || Math.hypot(o.p[0] - p[0], o.p[1] - p[1]) > 30))
+        .map(({ uav, p }) => ({ uav, sx: p[0], sy: p[1] }));
+    }, [box.width, box.height]);
+    const misses = [];
+    for (let attempt = 0; attempt < 3 && !picked; attempt++) {
+      const candidates = await read();
+      if (candidates.length === 0) throw new Error('no isolated UAV marker inside the map');
+      const target = candidates[0];
+      await page.mouse.click(box.x + target.sx, box.y + target.sy);
+      try {
+        await page.waitForFunction((u) => document.querySelector('#selected').dataset.uav === u, target.uav, { timeout: 3000 });
+        picked = target.uav;
+      } catch (e) {
+        misses.push({ ...target, selected: await page.$eval('#selected', (el) => el.dataset.uav ?? null) });
+      }
+    }
+    if (!picked) throw new Error(`three clicks on a marker selected nothing: ${JSON.stringify(misses)}`);
   });
 
   await check('the selected UAV shows its stored track and altitude plot', async () => {
