@@ -1,4 +1,4 @@
-//! The `tight` method's adapter: owns one [`TightFilter`] per UAV, assigns link-bias slots to
+//! The `tight` method's adapter: owns one [`TightModes`] filter per UAV, assigns link-bias slots to
 //! nodes, initialises the filter from the first reports, applies the silence rule and answers
 //! fixes (propagated to the requested time without touching the state). The math is in
 //! `crate::estimation::tight` (docs/METHOD.md eq. 4–5, 8–11 in one position filter).
@@ -13,7 +13,7 @@ use super::{ChannelObs, EngineConfig, Fix, MethodKind, NoFix, NodeIx, NodeTable,
 use crate::estimation::channel::{Channel, LN10};
 use crate::estimation::channel_est::correlated_variance;
 use crate::estimation::params::NoiseParams;
-use crate::estimation::tight::{Gate, InitLink, InnovationStats, MAX_LINKS, TightFilter, TightParams, multilaterate};
+use crate::estimation::tight::{Gate, InitLink, InnovationStats, MAX_LINKS, TightModes, TightParams, multilaterate};
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
 pub const GDOP_CAP: f64 = 1e6;
@@ -52,7 +52,9 @@ pub struct TightUav {
     noise: NoiseParams,
     link_timeout_s: f64,
     min_links: usize,
-    filter: Option<Box<TightFilter>>,
+    filter: Option<Box<TightModes>>,
+    /// Whether an inertial velocity has been seen: from then on the filter has one motion model.
+    imu_seen: bool,
     slots: [Slot; MAX_LINKS],
     /// Start of the initialisation window.
     window_start: Option<f64>,
@@ -89,6 +91,7 @@ impl TightUav {
             link_timeout_s: config.link_timeout_s,
             min_links: config.min_links.max(1),
             filter: None,
+            imu_seen: false,
             slots: [EMPTY; MAX_LINKS],
             window_start: None,
             last_obs_t: f64::NEG_INFINITY,
@@ -236,7 +239,7 @@ impl TightUav {
                 for i in 0..3 {
                     cov[(i, i)] = cov[(i, i)].max(floor);
                 }
-                let mut f = TightFilter::new(t, sol.pos, cov, self.params, self.noise);
+                let mut f = TightModes::new(t, sol.pos, cov, self.params, self.noise, self.imu_seen);
                 if let Some(a) = baro
                     && let Err(e) = f.update_altitude(a)
                 {
@@ -439,6 +442,9 @@ impl UavFilter for TightUav {
         {
             self.baro = Some((t, a));
         }
+        if vel.iter().all(|v| v.is_finite()) {
+            self.imu_seen = true;
+        }
         let Some(f) = self.filter.as_mut() else { return };
         let mut res = f.predict(t);
         if res.is_ok() && vel.iter().all(|v| v.is_finite()) {
@@ -467,7 +473,7 @@ impl UavFilter for TightUav {
         match self.filter.as_mut() {
             None => {
                 let cov = Matrix3::identity() * self.params.gps_sigma_m.powi(2);
-                self.filter = Some(Box::new(TightFilter::new(t, pos, cov, self.params, self.noise)));
+                self.filter = Some(Box::new(TightModes::new(t, pos, cov, self.params, self.noise, self.imu_seen)));
                 self.window_start = None;
                 self.failure = None;
             }

@@ -27,9 +27,11 @@
 //! they are used down-weighted to the gate); high innovations are Huber down-weighted, never
 //! rejected.
 
+mod imm;
 mod init;
 mod params;
 
+pub use imm::TightModes;
 pub use init::{InitLink, InitSolution, multilaterate};
 pub use params::TightParams;
 
@@ -196,6 +198,10 @@ pub struct TightFilter {
     recent: [f64; 4],
     /// The same for `e_k·e_{k−L}` at [`LONG_LAGS`], with their weights.
     recent_long: [[f64; 2]; N_LONG_LAGS],
+    /// Log-likelihood of the measurements applied since the last [`TightFilter::take_loglik`]
+    /// (Gaussian, with each update's innovation and its variance; a rejected fade counts at the
+    /// gate): the evidence for this filter's motion model in a bank of them (`imm`).
+    loglik: f64,
 }
 
 /// Memory of the recent whiteness check, in innovation pairs.
@@ -236,7 +242,18 @@ impl TightFilter {
             innovations: InnovationStats::default(),
             recent: [0.0; 4],
             recent_long: [[0.0; 2]; N_LONG_LAGS],
+            loglik: 0.0,
         }
+    }
+
+    /// The log-likelihood of the measurements since the last call (see `loglik`), reset to 0.
+    pub fn take_loglik(&mut self) -> f64 {
+        std::mem::take(&mut self.loglik)
+    }
+
+    /// The log-likelihood of the measurements since the last [`TightFilter::take_loglik`].
+    pub fn loglik_so_far(&self) -> f64 {
+        self.loglik
     }
 
     /// Set the channel-uncertainty variance of link `slot` (see `link_extra`); with `reset`, also
@@ -489,6 +506,7 @@ impl TightFilter {
         if e < -low {
             if self.rejects[slot] < self.params.fade_max_consecutive {
                 self.rejects[slot] += 1;
+                self.loglik -= 0.5 * (low * low + (std::f64::consts::TAU * s).ln());
                 return Ok(Gate::Rejected);
             }
             r = nu * nu / (low * low) - hph;
@@ -626,6 +644,7 @@ impl TightFilter {
         }
         self.x.axpy(nu / s, &u, 1.0);
         self.P.ger(-1.0 / s, &u, &u, 1.0);
+        self.loglik -= 0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln());
         self.check("update")
     }
 

@@ -18,6 +18,16 @@ pub struct TightParams {
     /// gentler than horizontal manoeuvres (½ m/s per second RMS), and height is the weakly observed
     /// axis with nodes near the ground, so a smaller q_v keeps it from wandering.
     pub accel_psd_v: f64,
+    /// Motion modes without an IMU (`crate::estimation::tight::TightModes`, docs/METHOD.md
+    /// "Motion modes"): a second motion model with both acceleration PSDs multiplied by this,
+    /// mixed with the nominal one by the IMM estimator; `None` = the nominal model alone. Default
+    /// `Some(0.1)`: a steady walk or cruise changes its velocity by about 0.3 m/s per second
+    /// (q ≈ 0.1 m²/s³) against the nominal model's 1 m/s. Never used once an inertial velocity is
+    /// applied: the IMU is then the motion model.
+    pub steady_accel_scale: Option<f64>,
+    /// Mean time (s) the target stays in one motion mode, which sets the IMM's transition
+    /// probabilities. Default 10: a walk or a cruise leg lasts tens of seconds, a turn a few.
+    pub mode_sojourn_s: f64,
     /// One-sided deep-fade gate (in σ of the innovation): a report whose RSS is more than this
     /// many σ *below* the prediction is rejected (deep fades only ever lower the RSS). Default 3.
     pub fade_gate_sigma: f64,
@@ -149,6 +159,8 @@ impl Default for TightParams {
         Self {
             accel_psd_h: 1.0,
             accel_psd_v: 0.25,
+            steady_accel_scale: Some(0.1),
+            mode_sojourn_s: 10.0,
             fade_gate_sigma: 3.0,
             fade_huber_sigma: 2.0,
             fade_max_consecutive: 3,
