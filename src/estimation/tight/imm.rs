@@ -22,7 +22,7 @@
 //! to 0.1 m/s) and the bank collapses into one filter, the nominal one, started from the
 //! mixture: the filter with an IMU is the single-model filter it always was.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
 
 use super::{Gate, InnovationStats, StateCov, StateVec, TightFilter, TightParams};
 use crate::estimation::NumError;
@@ -111,24 +111,15 @@ impl TightModes {
     /// Propagate to `t`; at the end of a cycle, first update the mode probabilities and mix.
     pub fn predict(&mut self, t: f64) -> Result<(), NumError> {
         if self.steady.is_some() && t.is_finite() && t - self.mixed_t >= MIX_INTERVAL_S {
-            self.mix(t)?;
+            self.mix(t);
         }
         self.each(|f| f.predict(t))
     }
 
     /// End the cycle at `t`: mode probabilities from the cycle's likelihoods, then mixing.
-    fn mix(&mut self, t: f64) -> Result<(), NumError> {
-        let Some(steady) = self.steady.as_deref_mut() else { return Ok(()) };
-        let ll = [self.nominal.take_loglik(), steady.take_loglik()];
-        let top = ll[0].max(ll[1]);
-        if top.is_finite() {
-            let w = [(ll[0] - top).exp() * self.c_bar[0], (ll[1] - top).exp() * self.c_bar[1]];
-            let sum = w[0] + w[1];
-            if sum.is_finite() && sum > 0.0 {
-                let m1 = (w[1] / sum).clamp(MU_FLOOR, 1.0 - MU_FLOOR);
-                self.mu = [1.0 - m1, m1];
-            }
-        }
+    fn mix(&mut self, t: f64) {
+        let Some(steady) = self.steady.as_deref_mut() else { return };
+        self.mu = posterior([self.nominal.take_loglik(), steady.take_loglik()], self.c_bar, self.mu);
         // Transition over the cycle that starts now, then the mixing weights μ_{i|j}.
         let dt = (t - self.mixed_t).max(0.0);
         let stay = (-dt / self.nominal.params().mode_sojourn_s.max(1e-9)).exp();
@@ -139,51 +130,26 @@ impl TightModes {
             *c = p(0, j) * self.mu[0] + p(1, j) * self.mu[1];
         }
         let w = |i: usize, j: usize| p(i, j) * self.mu[i] / c_bar[j];
-        let (x0, p0) = (self.nominal.x, self.nominal.P);
-        let (x1, p1) = (steady.x, steady.P);
-        let mixed = |a: f64, b: f64| -> (StateVec, StateCov) {
-            let x = x0 * a + x1 * b;
-            let d0 = x0 - x;
-            let d1 = x1 - x;
-            let mut pm = (p0 + d0 * d0.transpose()) * a;
-            pm += (p1 + d1 * d1.transpose()) * b;
-            (x, 0.5 * (pm + pm.transpose()))
-        };
-        let (xa, pa) = mixed(w(0, 0), w(1, 0));
-        let (xb, pb) = mixed(w(0, 1), w(1, 1));
+        let (xa, pa) = mixture(&self.nominal.x, &self.nominal.P, &steady.x, &steady.P, [w(0, 0), w(1, 0)]);
+        let (xb, pb) = mixture(&self.nominal.x, &self.nominal.P, &steady.x, &steady.P, [w(0, 1), w(1, 1)]);
         self.nominal.x = xa;
         self.nominal.P = pa;
         steady.x = xb;
         steady.P = pb;
         self.c_bar = c_bar;
         self.mixed_t = t;
-        Ok(())
     }
 
     /// The mixture's full state and covariance (the nominal filter's alone with one model).
     fn moments(&self) -> (StateVec, StateCov) {
         let Some(s) = self.steady.as_deref() else { return (self.nominal.x, self.nominal.P) };
         // Between mixings, weigh by the probabilities the cycle's likelihoods give so far.
-        let mu = self.current_mu(s);
-        let x = self.nominal.x * mu[0] + s.x * mu[1];
-        let d0 = self.nominal.x - x;
-        let d1 = s.x - x;
-        let mut p = (self.nominal.P + d0 * d0.transpose()) * mu[0];
-        p += (s.P + d1 * d1.transpose()) * mu[1];
-        (x, 0.5 * (p + p.transpose()))
+        mixture(&self.nominal.x, &self.nominal.P, &s.x, &s.P, self.current_mu(s))
     }
 
     /// Mode probabilities with the current cycle's evidence so far.
     fn current_mu(&self, s: &TightFilter) -> [f64; 2] {
-        let ll = [self.nominal.loglik_so_far(), s.loglik_so_far()];
-        let top = ll[0].max(ll[1]);
-        let w = [(ll[0] - top).exp() * self.c_bar[0], (ll[1] - top).exp() * self.c_bar[1]];
-        let sum = w[0] + w[1];
-        if !(top.is_finite() && sum.is_finite() && sum > 0.0) {
-            return self.mu;
-        }
-        let m1 = (w[1] / sum).clamp(MU_FLOOR, 1.0 - MU_FLOOR);
-        [1.0 - m1, m1]
+        posterior([self.nominal.loglik_so_far(), s.loglik_so_far()], self.c_bar, self.mu)
     }
 
     /// Collapse into the nominal model, started from the mixture (an IMU has become the motion
@@ -284,11 +250,7 @@ impl TightModes {
         let (a, ca) = g(&self.nominal);
         let Some(s) = self.steady.as_deref() else { return (a, ca) };
         let (b, cb) = g(s);
-        let mu = self.current_mu(s);
-        let m = a * mu[0] + b * mu[1];
-        let (da, db) = (a - m, b - m);
-        let c = (ca + da * da.transpose()) * mu[0] + (cb + db * db.transpose()) * mu[1];
-        (m, 0.5 * (c + c.transpose()))
+        mixture(&a, &ca, &b, &cb, self.current_mu(s))
     }
 
     /// The range to `node` implied by the mixture and its σ (see [`TightFilter::implied_range`]).
@@ -321,6 +283,36 @@ impl TightModes {
         let k = self.nominal.correlation_factor();
         self.steady.as_deref().map_or(k, |s| k.max(s.correlation_factor()))
     }
+}
+
+/// Mode probabilities `μⱼ ∝ e^{llⱼ}·priorⱼ` from log-likelihoods `ll` (computed relative to the
+/// larger, so that neither underflows), each kept within [`MU_FLOOR`, 1 − `MU_FLOOR`];
+/// `fallback` when the likelihoods say nothing usable.
+fn posterior(ll: [f64; 2], prior: [f64; 2], fallback: [f64; 2]) -> [f64; 2] {
+    let top = ll[0].max(ll[1]);
+    let w = [(ll[0] - top).exp() * prior[0], (ll[1] - top).exp() * prior[1]];
+    let sum = w[0] + w[1];
+    if !(top.is_finite() && sum.is_finite() && sum > 0.0) {
+        return fallback;
+    }
+    let m1 = (w[1] / sum).clamp(MU_FLOOR, 1.0 - MU_FLOOR);
+    [1.0 - m1, m1]
+}
+
+/// The moments of the mixture `w[0]·N(a, pa) + w[1]·N(b, pb)` (weights summing to 1): mean
+/// `m = Σ wᵢ xᵢ`, covariance `Σ wᵢ (Pᵢ + (xᵢ − m)(xᵢ − m)ᵀ)`, symmetrised.
+fn mixture<const N: usize>(
+    a: &SVector<f64, N>,
+    pa: &SMatrix<f64, N, N>,
+    b: &SVector<f64, N>,
+    pb: &SMatrix<f64, N, N>,
+    w: [f64; 2],
+) -> (SVector<f64, N>, SMatrix<f64, N, N>) {
+    let m = a * w[0] + b * w[1];
+    let (da, db) = (a - m, b - m);
+    let mut p = (pa + da * da.transpose()) * w[0];
+    p += (pb + db * db.transpose()) * w[1];
+    (m, 0.5 * (p + p.transpose()))
 }
 
 #[cfg(test)]
