@@ -79,6 +79,14 @@ struct Ledger {
 }
 
 impl Ledger {
+    /// Before every attempt but the first: count a retry and wait 30 ms.
+    async fn pause_before_retry(&self, first: &mut bool) {
+        if !std::mem::take(first) {
+            self.retries.fetch_add(1, Ordering::Relaxed);
+            tokio::time::sleep(Duration::from_millis(30)).await;
+        }
+    }
+
     fn fail(&self, why: String) {
         self.failure.lock().unwrap().get_or_insert(why);
         self.stop.store(true, Ordering::SeqCst);
@@ -106,11 +114,7 @@ async fn http_client(k: usize, base: String, ledger: Arc<Ledger>) {
         let body = json!({"batch_id": b.id, "reports": b.json()});
         let mut first = true;
         loop {
-            if !first {
-                ledger.retries.fetch_add(1, Ordering::Relaxed);
-                tokio::time::sleep(Duration::from_millis(30)).await;
-            }
-            first = false;
+            ledger.pause_before_retry(&mut first).await;
             let r = match client.post(format!("{base}/api/v1/reports")).json(&body).send().await {
                 Ok(r) => r,
                 Err(_) => continue, // killed, or not up yet
@@ -145,11 +149,7 @@ async fn ws_client(k: usize, port: u16, ledger: Arc<Ledger>) {
         let frame = json!({"seq": seq, "reports": b.json()}).to_string();
         let mut first = true;
         loop {
-            if !first {
-                ledger.retries.fetch_add(1, Ordering::Relaxed);
-                tokio::time::sleep(Duration::from_millis(30)).await;
-            }
-            first = false;
+            ledger.pause_before_retry(&mut first).await;
             if ws.is_none() {
                 match tokio_tungstenite::connect_async(url.as_str()).await {
                     Ok((s, _)) => ws = Some(s),

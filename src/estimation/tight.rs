@@ -617,15 +617,7 @@ impl TightFilter {
     /// The range implied by the state to a node at `node` and its σ (the position covariance
     /// projected on the line of sight).
     pub fn implied_range(&self, node: &Vector3<f64>) -> (f64, f64) {
-        let diff = self.position() - node;
-        let d = diff.norm();
-        if d < 1e-9 {
-            let tr = self.P.fixed_view::<3, 3>(IP, IP).trace() / 3.0;
-            return (d, tr.max(0.0).sqrt());
-        }
-        let u = diff / d;
-        let var = (u.transpose() * self.P.fixed_view::<3, 3>(IP, IP) * u)[0];
-        (d, var.max(0.0).sqrt())
+        implied_range(&self.position(), &self.position_cov(), node)
     }
 
     /// Scalar update with a sparse measurement row: `H[idx[k]] = h[k]`, innovation `nu`, noise `r`.
@@ -666,6 +658,18 @@ impl TightFilter {
 /// Gauss–Markov step of correlation time `tau` and stationary σ `sigma`: (a, σ²(1 − a²)).
 /// Largest [`TightFilter::correlation_factor`].
 pub const MAX_CORRELATION_FACTOR: f64 = 9.0;
+
+/// The range from a position `pos` (covariance `cov`) to a node at `node`, and its σ: the
+/// covariance projected on the line of sight (its mean diagonal when they coincide).
+pub fn implied_range(pos: &Vector3<f64>, cov: &Matrix3<f64>, node: &Vector3<f64>) -> (f64, f64) {
+    let diff = pos - node;
+    let d = diff.norm();
+    if d < 1e-9 {
+        return (d, (cov.trace() / 3.0).max(0.0).sqrt());
+    }
+    let u = diff / d;
+    (d, (u.transpose() * cov * u)[0].max(0.0).sqrt())
+}
 
 /// `1 + 2·Σ_{L=1}^{16} (1 − L/17)·ρ_L` from the correlations `rho` at lags 1, 2, 4, 8 and 16
 /// (a lag between two kept ones takes the next kept one's ρ), when that sum is beyond 1.96 σ of

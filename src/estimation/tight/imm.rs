@@ -255,17 +255,8 @@ impl TightModes {
 
     /// The range to `node` implied by the mixture and its σ (see [`TightFilter::implied_range`]).
     pub fn implied_range(&self, node: &Vector3<f64>) -> (f64, f64) {
-        if self.steady.is_none() {
-            return self.nominal.implied_range(node);
-        }
         let (x, ppp) = self.mixture_of(|f| (f.position(), f.position_cov()));
-        let diff = x - node;
-        let d = diff.norm();
-        if d < 1e-9 {
-            return (d, (ppp.trace() / 3.0).max(0.0).sqrt());
-        }
-        let u = diff / d;
-        (d, (u.transpose() * ppp * u)[0].max(0.0).sqrt())
+        super::implied_range(&x, &ppp, node)
     }
 
     /// The white RSS variance in use (the nominal filter's adaptive estimate).
