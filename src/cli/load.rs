@@ -51,7 +51,9 @@ pub struct LoadArgs {
     /// How batches travel: one POST each, or frames on the ingest WebSocket.
     #[arg(long, env = "SWARMLOC_LOAD_TRANSPORT", value_enum, default_value_t = Transport::Http)]
     pub transport: Transport,
-    /// Requests in flight at most (HTTP) or ingest sockets (WS, one frame in flight each).
+    /// Requests (HTTP) or frames (WS) in flight at most, over all streams. Each stream (a node's
+    /// reports and positions, the IMU, or the one gateway) sends its batches in order, one at a
+    /// time, on a WebSocket of its own with `--transport ws`.
     #[arg(long, env = "SWARMLOC_LOAD_CONCURRENCY", default_value_t = 4)]
     pub concurrency: usize,
     /// Bearer token (needs the ingest role); also passed as `?token=` on WebSockets.

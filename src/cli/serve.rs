@@ -233,8 +233,8 @@ pub struct EngineArgs {
     /// Longest a silent node or UAV link holds back the others' inputs (s).
     #[arg(long, default_value_t = ScheduleConfig::default().max_hold_s, value_name = "S")]
     pub max_hold_s: f64,
-    /// A node or UAV link more than this (s) behind the median one holds back no one; its
-    /// inputs behind the others are stored and counted late.
+    /// A node more than this (s) behind the median node, or a UAV link behind the median UAV
+    /// link, holds back no one; its inputs behind the others are stored and counted late.
     #[arg(long, default_value_t = ScheduleConfig::default().max_lag_s, value_name = "S")]
     pub max_lag_s: f64,
 }

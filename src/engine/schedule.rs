@@ -10,8 +10,12 @@
 //! RSSI, then arrival order) once the *release point*
 //!
 //! ```text
-//! R = max(min over active sources of the watermark,  median of them − max_lag_s) − reorder_window_s
+//! R = max( min over kinds k of  min { w_s : s active, of kind k, w_s ≥ median_k − max_lag_s },
+//!          max over kinds of median_k − KIND_LAG_FACTOR × max_lag_s )  − reorder_window_s
 //! ```
+//!
+//! (kinds: the nodes, the UAVs' telemetry links; `median_k` is the median watermark of the
+//! active sources of that kind)
 //!
 //! has passed them (`t < R`), so an input is applied as soon as every source that could still
 //! send an earlier one has moved past it — not after a fixed delay. An input that arrives with
@@ -29,8 +33,13 @@
 //!   none is, everything buffered is applied (the idle flush).
 //! - **Clock ahead**: a source whose clock runs ahead has a watermark ahead of the others; the
 //!   minimum ignores it, so it delays nobody (its own inputs wait for the others, in time order).
-//! - **Clock behind**: a source more than `max_lag_s` behind the median of the active sources no
-//!   longer holds the others; its inputs behind `R` are late.
+//! - **Clock behind**: a source more than `max_lag_s` behind the median of the active sources of
+//!   its kind no longer holds the others; its inputs behind `R` are late. Nodes are compared with
+//!   nodes and UAV links with UAV links: a thousand UAVs' IMU must not outvote eight nodes, or a
+//!   reporting path that runs uniformly seconds behind the telemetry (a slow gateway, a server
+//!   behind on its RSSI) would make every report late. A whole kind further than
+//!   `KIND_LAG_FACTOR × max_lag_s` behind the other holds no one back either, so that what is
+//!   buffered stays bounded.
 //!
 //! The arrival clock is the caller's: wall-clock seconds in the server, the input's own time in a
 //! replay (one [`Source::Ordered`] stream, where nothing is ever late).
@@ -80,6 +89,19 @@ impl Source {
     }
 }
 
+/// Kinds of source whose watermarks are compared with each other (the lag rule): the nodes,
+/// and the UAVs' links with the ordered stream of a replay.
+const KINDS: usize = 2;
+/// A kind of source further than this many `max_lag_s` behind the median of another holds no
+/// one back (20 s by default): the inputs buffered for it stay bounded when, say, the reports
+/// of an overloaded server fall ever further behind the telemetry.
+const KIND_LAG_FACTOR: f64 = 10.0;
+
+/// The kind of the source in `slot` (see [`Source::slot`]): 0 for a node, 1 otherwise.
+fn kind(slot: usize) -> usize {
+    usize::from(slot.is_multiple_of(2))
+}
+
 /// Hold time of a source before its first gap is known (s).
 pub const FIRST_HOLD_S: f64 = 0.5;
 /// A source is silent after this many of its mean gaps without a delivery.
@@ -99,7 +121,8 @@ pub struct ScheduleConfig {
     pub min_hold_s: f64,
     /// Longest a silent source holds the others back (s).
     pub max_hold_s: f64,
-    /// A source further than this (s) behind the median active source holds no one back.
+    /// A source further than this (s) behind the median active source of its kind (node, UAV
+    /// link) holds no one back.
     pub max_lag_s: f64,
     /// A UAV without applied input for this long (s of data time) is no longer asked for fixes.
     pub uav_silence_s: f64,
@@ -256,7 +279,8 @@ pub struct Scheduler {
     sources: Vec<Option<SourceState>>,
     /// Slots in use (the sources seen so far).
     known: Vec<usize>,
-    scratch: Vec<f64>,
+    /// Per kind of source, the watermarks of its active sources (see `active_medians`).
+    scratch: [Vec<f64>; KINDS],
     /// Arrival clock of the first delivery.
     first_arrival: Option<f64>,
     release: f64,
@@ -283,7 +307,7 @@ impl Scheduler {
             seq: 0,
             sources: Vec::new(),
             known: Vec::new(),
-            scratch: Vec::new(),
+            scratch: Default::default(),
             first_arrival: None,
             release: f64::NEG_INFINITY,
             inclusive: false,
@@ -446,38 +470,42 @@ impl Scheduler {
         self.known.iter().filter_map(|&s| self.sources[s]).map(|s| s.watermark).fold(f64::NEG_INFINITY, f64::max)
     }
 
-    /// Watermark, lead over the median and activity of `source` at arrival clock `now`.
+    /// Watermark, lead over the median of its kind and activity of `source` at arrival clock `now`.
     #[cfg(test)]
     pub fn source_view(&mut self, source: Source, now: f64) -> Option<SourceView> {
         let s = (*self.sources.get(source.slot())?)?;
-        let median = self.active_median(now);
+        let median = self.active_medians(now)[kind(source.slot())];
         let active = now - s.last_arrival <= s.hold(&self.config);
         Some(SourceView { watermark: s.watermark, lead_s: s.watermark - median.unwrap_or(s.watermark), active })
     }
 
-    /// The median watermark of the active sources, with their watermarks left in `scratch`.
-    /// Active: delivered within its hold; when no source is, every source that delivered within
-    /// `max_hold_s` (a pause of the whole swarm's traffic — a slow commit, a network hiccup —
-    /// must not release past the sources about to deliver).
-    fn active_median(&mut self, now: f64) -> Option<f64> {
+    /// Per kind of source (see [`kind`]), the median watermark of its active sources, with their
+    /// watermarks left in `scratch[kind]`. Active: delivered within its hold; when no source is,
+    /// every source that delivered within `max_hold_s` (a pause of the whole swarm's traffic — a
+    /// slow commit, a network hiccup — must not release past the sources about to deliver).
+    fn active_medians(&mut self, now: f64) -> [Option<f64>; KINDS] {
         let c = self.config;
         for within_max_hold in [false, true] {
-            self.scratch.clear();
+            for v in &mut self.scratch {
+                v.clear();
+            }
             for &slot in &self.known {
                 if let Some(s) = self.sources[slot] {
                     let hold = if within_max_hold { c.max_hold_s } else { s.hold(&c) };
                     if now - s.last_arrival <= hold {
-                        self.scratch.push(s.watermark);
+                        self.scratch[kind(slot)].push(s.watermark);
                     }
                 }
             }
-            if !self.scratch.is_empty() {
-                let mid = self.scratch.len() / 2;
-                let (_, m, _) = self.scratch.select_nth_unstable_by(mid, f64::total_cmp);
-                return Some(*m);
+            if self.scratch.iter().any(|v| !v.is_empty()) {
+                return std::array::from_fn(|k| {
+                    let v = &mut self.scratch[k];
+                    let mid = v.len() / 2;
+                    (!v.is_empty()).then(|| *v.select_nth_unstable_by(mid, f64::total_cmp).1)
+                });
             }
         }
-        None
+        [None; KINDS]
     }
 
     /// The release point at arrival clock `now`, and whether it is inclusive (nothing active).
@@ -486,20 +514,32 @@ impl Scheduler {
         if let [slot] = self.known[..]
             && let Some(s) = self.sources[slot]
         {
-            // Active within its hold or, alone, within `max_hold_s` (as `active_median`).
+            // Active within its hold or, alone, within `max_hold_s` (as `active_medians`).
             return if now - s.last_arrival <= self.config.max_hold_s {
                 (s.watermark - self.config.reorder_window_s, false)
             } else {
                 (s.watermark, true)
             };
         }
-        let Some(median) = self.active_median(now) else {
+        let medians = self.active_medians(now);
+        if medians.iter().all(Option::is_none) {
             return (self.newest(), true);
-        };
-        let floor = median - self.config.max_lag_s;
-        // The smallest active watermark at or above the lag floor.
-        let min = self.scratch.iter().copied().filter(|&w| w >= floor).fold(f64::INFINITY, f64::min);
-        (min.max(floor) - self.config.reorder_window_s, false)
+        }
+        // Per kind, the smallest active watermark at or above its lag floor (the median is one);
+        // the release point is the smallest of them.
+        // A whole kind further than KIND_LAG_FACTOR × max_lag_s behind another holds no longer
+        // (what the buffer of the one ahead may hold is bounded).
+        let mut release = f64::INFINITY;
+        let mut kind_floor = f64::NEG_INFINITY;
+        for (k, median) in medians.iter().enumerate() {
+            if let Some(median) = median {
+                let floor = median - self.config.max_lag_s;
+                let min = self.scratch[k].iter().copied().filter(|&w| w >= floor).fold(f64::INFINITY, f64::min);
+                release = release.min(min);
+                kind_floor = kind_floor.max(median - KIND_LAG_FACTOR * self.config.max_lag_s);
+            }
+        }
+        (release.max(kind_floor) - self.config.reorder_window_s, false)
     }
 
     fn release_to(&mut self, upto: f64, inclusive: bool, sink: &mut dyn ScheduleSink) {
@@ -726,6 +766,28 @@ mod tests {
         // Floor = median − 1 s: the lagging node's reports are late, the others flow.
         assert!((s.release_point() - 100.99).abs() < 1e-9, "{}", s.release_point());
         assert!(s.stats.late > 0);
+    }
+
+    #[test]
+    fn reports_uniformly_behind_the_uavs_telemetry_are_not_late() {
+        // Every node's reports come 3 s behind the IMU of ten UAVs (a slow reporting path). The
+        // ten UAV links must not outvote the two nodes: the reports hold the release point.
+        let mut s = sched(ScheduleConfig { max_lag_s: 1.0, ..cfg() });
+        let uavs: Vec<UavIx> = (0..10).map(|i| s.engine_mut().uav_ix(&format!("u{i}"))).collect();
+        let mut log = Log::default();
+        for i in 0..200 {
+            let (t, now) = (100.0 + 0.01 * f64::from(i), 0.01 * f64::from(i));
+            for &u in &uavs {
+                let imu = Input::Imu { t, uav: u, vel: nalgebra::Vector3::zeros(), alt: None };
+                s.offer(imu, Source::Uav(u), now);
+            }
+            for node in 0..2 {
+                s.offer(Input::Rssi { t: t - 3.0, uav: uavs[0], node, rssi_dbm: -60.0 }, Source::Node(node), now);
+            }
+            s.advance(now, &mut log);
+        }
+        assert_eq!(s.stats.late, 0);
+        assert!((s.release_point() - 98.99).abs() < 1e-9, "held by the reports: {}", s.release_point());
     }
 
     #[test]

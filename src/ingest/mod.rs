@@ -499,12 +499,9 @@ fn uav_mark<'a>(
     }))
 }
 
+/// The names in first-seen order, each once (a batch of 1 000 UAVs' IMU samples names 1 000
+/// UAVs: a set, not a scan of the list for each).
 fn distinct<'a>(names: impl Iterator<Item = &'a String>) -> Vec<String> {
-    let mut v: Vec<String> = Vec::new();
-    for n in names {
-        if !v.iter().any(|x| x == n) {
-            v.push(n.clone());
-        }
-    }
-    v
+    let mut seen: std::collections::HashSet<&str> = std::collections::HashSet::new();
+    names.filter(|n| seen.insert(n.as_str())).cloned().collect()
 }

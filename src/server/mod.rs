@@ -401,6 +401,7 @@ pub async fn run(
     let (writer, writer_handle, sink) = Writer::connect(&store, 4096, committed_tx).await?;
     let writer_stop = CancellationToken::new();
     let writer_task = tokio::spawn(writer.run(writer_stop.clone()));
+    tokio::spawn(crate::storage::writer::checkpoint(store.clone(), writer_stop.clone()));
 
     let records = store.nodes().await?;
     // A node stored outside the site (before `--site-radius-m` existed, or with a larger one)

@@ -9,7 +9,16 @@
 //! of the database's rowids.
 //!
 //! Fixes produced by the engine arrive on a separate unbounded channel ([`FixSink`]): the engine
-//! must never block on the writer while the writer blocks on the engine.
+//! must never block on the writer while the writer blocks on the engine. The writer stores them
+//! in rounds, every [`FIX_WRITE_EVERY`], not as they come: the `fixes` table is keyed by (UAV, t),
+//! so a write touches one page per UAV, and a write per engine step (10 a second) rewrote every
+//! UAV's page ten times a second. A round's fixes, sorted by UAV, ride along in the next group
+//! commits, at most [`FIX_ROWS_PER_GROUP`] in each, so that no batch waits behind a transaction of
+//! fixes (one of 600 fixes took 20–40 ms: it was the p99 of the acknowledgement latency) and no
+//! fsync is spent on them alone; when no batch comes, they are written on their own
+//! [`FIX_WRITE_EVERY`] later. Live fixes wait for none of it (the engine publishes them
+//! itself). Fixes are derived data: after a crash, the ones not yet written are recomputed by
+//! the restart's resume from the stored inputs.
 
 use std::collections::{HashMap, HashSet};
 use std::sync::{Arc, Mutex, PoisonError};
@@ -33,6 +42,17 @@ pub const RETAIN_STEP_ROWS: i64 = 50_000;
 pub const BATCH_ID_RETENTION_S: f64 = 86_400.0;
 /// How often (at most) the writer deletes expired batch ids.
 const BATCH_ID_PRUNE_EVERY: Duration = Duration::from_secs(60);
+/// How often the writer stores the fixes the engine has sent (see the module doc).
+pub const FIX_WRITE_EVERY: Duration = Duration::from_millis(250);
+/// Most fixes of a round added to one group commit (see the module doc).
+pub const FIX_ROWS_PER_GROUP: usize = 64;
+/// Most fixes in one transaction of fixes alone.
+const FIX_ROWS_ALONE: usize = 4_096;
+/// How often [`checkpoint`] copies the WAL into the database file.
+pub const CHECKPOINT_EVERY: Duration = Duration::from_millis(500);
+/// The writer's own automatic checkpoint, a backstop for when [`checkpoint`] falls behind:
+/// WAL pages (4 KiB) before a commit checkpoints by itself (SQLite's default is 1 000).
+const WRITER_AUTOCHECKPOINT_PAGES: u32 = 16_384;
 
 /// The id of a batch sent under a batch id (`crate::ingest::BatchId`): its key in `batch_ids`
 /// and a fingerprint of its content, to tell a retry from another batch under the same id.
@@ -271,6 +291,10 @@ pub struct Writer {
     store: Store,
     /// When expired batch ids were last deleted.
     pruned: Option<Instant>,
+    /// When the next round of fixes is due (see the module doc).
+    fixes_due: tokio::time::Instant,
+    /// The fixes of the current round not yet written, by UAV.
+    fixes_pending: std::collections::VecDeque<FixRecord>,
 }
 
 impl Writer {
@@ -287,6 +311,10 @@ impl Writer {
             // The cap of `--max-db-bytes`: beyond it SQLite refuses writes with SQLITE_FULL.
             sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA max_page_count = {pages}"))).execute(&mut conn).await?;
         }
+        // Checkpoints run beside the writer ([`checkpoint`]), not inside its commits.
+        sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA wal_autocheckpoint = {WRITER_AUTOCHECKPOINT_PAGES}")))
+            .execute(&mut conn)
+            .await?;
         let uav_ids = sqlx::query_as::<_, (String, i64)>("SELECT name, id FROM uavs")
             .fetch_all(&mut conn)
             .await?
@@ -310,6 +338,8 @@ impl Writer {
             health: health.clone(),
             store: store.clone(),
             pruned: None,
+            fixes_due: tokio::time::Instant::now() + FIX_WRITE_EVERY,
+            fixes_pending: Default::default(),
         };
         Ok((w, WriterHandle { jobs: jobs_tx, health }, FixSink(fix_tx)))
     }
@@ -320,11 +350,15 @@ impl Writer {
         loop {
             let first = tokio::select! {
                 biased;
-                j = self.jobs.recv() => match j { Some(j) => Some(j), None => break },
-                f = self.fixes.recv() => { if let Some(f) = f { self.write_fixes(f).await; } continue; }
+                j = self.jobs.recv() => match j { Some(j) => j, None => break },
+                // No batch to carry them: the fixes go on their own.
+                _ = tokio::time::sleep_until(self.fixes_due + FIX_WRITE_EVERY) => {
+                    self.write_fixes_alone().await;
+                    continue;
+                }
                 _ = stop.cancelled() => break,
             };
-            let mut jobs: Vec<Job> = first.into_iter().collect();
+            let mut jobs = vec![first];
             self.gather(&mut jobs);
             self.process(jobs).await;
         }
@@ -340,8 +374,12 @@ impl Writer {
         // Dropping `committed` tells the engine no more input comes: it flushes and drops its sinks.
         let (dummy, _) = mpsc::channel(1);
         drop(std::mem::replace(&mut self.committed, dummy));
+        let mut last: Vec<FixRecord> = self.fixes_pending.drain(..).collect();
         while let Some(f) = self.fixes.recv().await {
-            self.write_fixes(f).await;
+            last.extend(f);
+        }
+        for chunk in last.chunks(FIX_ROWS_ALONE) {
+            self.store_fixes(chunk).await;
         }
         let _ = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&mut self.conn).await;
         let _ = self.conn.close().await;
@@ -392,8 +430,13 @@ impl Writer {
         let written = if nothing_to_write {
             Ok(batches.iter().map(|_| Written::default()).collect())
         } else {
-            let w = self.write_group(&batches).await;
+            let fixes = self.fixes_for_group();
+            let w = self.write_group(&batches, &fixes).await;
             self.health.record(w.as_ref().map(|_| ()));
+            if w.is_err() {
+                // Stored on their own, so that they cannot fail the batches again.
+                self.store_fixes(&fixes).await;
+            }
             w
         };
         match written {
@@ -413,7 +456,7 @@ impl Writer {
                 tracing::warn!(error = %e, "group commit failed; retrying batch by batch");
                 for (b, key, ack) in writes {
                     let start = Instant::now();
-                    let w = self.write_group(&[(&b, key.as_ref())]).await;
+                    let w = self.write_group(&[(&b, key.as_ref())], &[]).await;
                     self.health.record(w.as_ref().map(|_| ()));
                     match w {
                         Ok(mut w) => {
@@ -436,8 +479,13 @@ impl Writer {
 
     /// Write `batches` in one transaction: a batch whose batch id is already stored (or appears
     /// earlier in the group) writes nothing; reports already stored are ignored (the unique index
-    /// `rssi_once`); each batch with a batch id has its answer stored in the same transaction.
-    async fn write_group(&mut self, batches: &[(&Batch, Option<&BatchKey>)]) -> Result<Vec<Written>, StorageError> {
+    /// `rssi_once`); each batch with a batch id has its answer stored in the same transaction;
+    /// `fixes` ride along (see the module doc).
+    async fn write_group(
+        &mut self,
+        batches: &[(&Batch, Option<&BatchKey>)],
+        fixes: &[FixRecord],
+    ) -> Result<Vec<Written>, StorageError> {
         // SQLite would commit into a deleted file (its descriptor stays open) and acknowledge
         // data that is lost at the next start: refuse instead (one `stat` per group commit).
         if let Some(problem) = self.store.file_problem() {
@@ -559,6 +607,7 @@ impl Writer {
         insert_chunked(&mut tx, &sql::NODE_POS, &pos, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4))
             .await?;
         insert_chunked(&mut tx, &sql::GPS, &gps, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4)).await?;
+        insert_fixes(&mut tx, &self.uav_ids, &mut new_uavs, fixes).await?;
         // The answers of the batch ids written now, in the same transaction as their rows.
         for (key, &i) in &group_keys {
             let (b, k) = batches[i];
@@ -602,34 +651,53 @@ impl Writer {
         Ok(results)
     }
 
-    async fn write_fixes(&mut self, mut fixes: Vec<FixRecord>) {
+    /// Start a round of fixes when one is due and the last is written: every fix received
+    /// since, by UAV (so that a transaction touches each UAV's pages of `fixes` once).
+    fn next_fix_round(&mut self) {
+        if !self.fixes_pending.is_empty() || tokio::time::Instant::now() < self.fixes_due {
+            return;
+        }
+        self.fixes_due = tokio::time::Instant::now() + FIX_WRITE_EVERY;
+        let mut fixes = Vec::new();
         while let Ok(more) = self.fixes.try_recv() {
             fixes.extend(more);
         }
+        fixes.sort_by(|a, b| a.uav.cmp(&b.uav).then(a.t.total_cmp(&b.t)));
+        self.fixes_pending = fixes.into();
+    }
+
+    /// The fixes the next group commit carries: [`FIX_ROWS_PER_GROUP`], or up to
+    /// [`FIX_ROWS_ALONE`] when the round is late (the next one is due), so that they cannot pile
+    /// up when the groups are few and large.
+    fn fixes_for_group(&mut self) -> Vec<FixRecord> {
+        let late = !self.fixes_pending.is_empty() && tokio::time::Instant::now() >= self.fixes_due;
+        self.next_fix_round();
+        let quota = if late { FIX_ROWS_ALONE } else { FIX_ROWS_PER_GROUP };
+        let n = self.fixes_pending.len().min(quota);
+        self.fixes_pending.drain(..n).collect()
+    }
+
+    /// Write the rest of the round, and the fixes received since, in transactions of their own.
+    async fn write_fixes_alone(&mut self) {
+        let mut fixes: Vec<FixRecord> = self.fixes_pending.drain(..).collect();
+        self.fixes_due = tokio::time::Instant::now();
+        self.next_fix_round();
+        fixes.extend(self.fixes_pending.drain(..));
+        for chunk in fixes.chunks(FIX_ROWS_ALONE) {
+            self.store_fixes(chunk).await;
+        }
+    }
+
+    async fn store_fixes(&mut self, fixes: &[FixRecord]) {
+        if fixes.is_empty() {
+            return;
+        }
         self.health.start();
+        let start = Instant::now();
         let r: Result<(), StorageError> = async {
             let mut tx = self.conn.begin().await?;
             let mut new_uavs = HashMap::new();
-            let mut rows = Vec::with_capacity(fixes.len());
-            for f in &fixes {
-                let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, &f.uav).await?;
-                rows.push((u, f));
-            }
-            insert_chunked(&mut tx, &sql::FIX, &rows, |mut q, (u, f)| {
-                q = q.bind(*u).bind(f.t).bind(f.pos[0]).bind(f.pos[1]).bind(f.pos[2]);
-                for c in f.cov {
-                    q = q.bind(c);
-                }
-                q = q.bind(f.method.clone()).bind(f.links as i64).bind(f.gdop);
-                for k in 0..3 {
-                    q = q.bind(f.vel.map(|v| v[k]));
-                }
-                for k in 0..6 {
-                    q = q.bind(f.vel_cov.map(|c| c[k]));
-                }
-                q
-            })
-            .await?;
+            insert_fixes(&mut tx, &self.uav_ids, &mut new_uavs, fixes).await?;
             tx.commit().await?;
             self.uav_ids.extend(new_uavs);
             Ok(())
@@ -637,8 +705,9 @@ impl Writer {
         .await;
         self.health.record(r.as_ref().map(|_| ()));
         self.health.finish();
-        if let Err(e) = r {
-            tracing::error!(error = %e, fixes = fixes.len(), "storing fixes failed");
+        match r {
+            Ok(()) => tracing::debug!(fixes = fixes.len(), seconds = elapsed(start), "fixes stored"),
+            Err(e) => tracing::error!(error = %e, fixes = fixes.len(), "storing fixes failed"),
         }
     }
 
@@ -653,6 +722,27 @@ impl Writer {
                 sqlx::query(q).bind(cutoff).bind(RETAIN_STEP_ROWS).execute(&mut self.conn).await?.rows_affected();
         }
         Ok(deleted)
+    }
+}
+
+/// Copy the WAL into the database file every [`CHECKPOINT_EVERY`] until `stop`, on a
+/// connection of its own, so that the writer's commits never do it. SQLite checkpoints by
+/// itself inside the commit that fills the WAL past `wal_autocheckpoint` pages (1 000 by
+/// default): that commit writes every page back to the database file and fsyncs it, and each
+/// batch waiting behind it waits too (the p99 of the acknowledgement latency). A passive
+/// checkpoint takes no writer lock, so commits go on while it runs; the writer's own automatic
+/// checkpoint stays as a backstop at [`WRITER_AUTOCHECKPOINT_PAGES`].
+pub async fn checkpoint(store: Store, stop: CancellationToken) {
+    let mut iv = tokio::time::interval(CHECKPOINT_EVERY);
+    iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = stop.cancelled() => break,
+            _ = iv.tick() => {}
+        }
+        if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)").execute(store.pool()).await {
+            tracing::warn!(error = %e, "WAL checkpoint failed");
+        }
     }
 }
 
@@ -725,6 +815,34 @@ async fn lookup(conn: &mut SqliteConnection, key: &str) -> Result<Option<StoredA
     }))
 }
 
+/// Insert `fixes` (ids of UAVs not yet in `known` are added to `new`).
+async fn insert_fixes(
+    conn: &mut SqliteConnection,
+    known: &HashMap<String, i64>,
+    new: &mut HashMap<String, i64>,
+    fixes: &[FixRecord],
+) -> Result<(), StorageError> {
+    let mut rows = Vec::with_capacity(fixes.len());
+    for f in fixes {
+        rows.push((uav_id(conn, known, new, &f.uav).await?, f));
+    }
+    insert_chunked(conn, &sql::FIX, &rows, |mut q, (u, f)| {
+        q = q.bind(*u).bind(f.t).bind(f.pos[0]).bind(f.pos[1]).bind(f.pos[2]);
+        for c in f.cov {
+            q = q.bind(c);
+        }
+        q = q.bind(f.method.clone()).bind(f.links as i64).bind(f.gdop);
+        for k in 0..3 {
+            q = q.bind(f.vel.map(|v| v[k]));
+        }
+        for k in 0..6 {
+            q = q.bind(f.vel_cov.map(|c| c[k]));
+        }
+        q
+    })
+    .await
+}
+
 async fn uav_id(
     conn: &mut SqliteConnection,
     known: &HashMap<String, i64>,
@@ -795,5 +913,62 @@ mod tests {
         task.await.unwrap();
         let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rssi").fetch_one(store.pool()).await.unwrap();
         assert_eq!(n, 4);
+    }
+
+    fn fix(uav: &str, t: f64) -> FixRecord {
+        FixRecord {
+            uav: uav.into(),
+            t,
+            pos: [1.0, 2.0, 3.0],
+            cov: [1.0, 1.0, 1.0, 0.0, 0.0, 0.0],
+            method: "tight".into(),
+            links: 3,
+            gdop: 1.5,
+            vel: None,
+            vel_cov: None,
+        }
+    }
+
+    async fn count(store: &Store, sql: &str) -> i64 {
+        sqlx::query_scalar(sqlx::AssertSqlSafe(sql.to_owned())).fetch_one(store.pool()).await.unwrap()
+    }
+
+    /// Fixes are stored in rounds: with batches coming, at most FIX_ROWS_PER_GROUP of a round
+    /// ride along in each group commit; with none, the round goes on its own within
+    /// 2 × FIX_WRITE_EVERY; at shutdown, whatever is left.
+    #[tokio::test]
+    async fn fixes_ride_along_with_group_commits_or_go_alone_and_none_is_lost_at_shutdown() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("w.db"), SyncMode::Normal).await.unwrap();
+        let (tx, mut rx) = mpsc::channel(1024);
+        let (w, h, fixes) = Writer::connect(&store, 16, tx).await.unwrap();
+        let stop = CancellationToken::new();
+        let task = tokio::spawn(w.run(stop.clone()));
+        tokio::spawn(async move { while rx.recv().await.is_some() {} });
+        h.commit(Batch::Node(NodeSpec { node: "a".into(), pos: Some([0.0, 0.0, 1.0]), p0_dbm: None, gamma: None }))
+            .await
+            .unwrap();
+        // A round of 3 × FIX_ROWS_PER_GROUP fixes of 10 UAVs, then one batch per 10 ms: the
+        // round is written 64 fixes per group commit, in the 3 commits after it is due.
+        let n = 3 * FIX_ROWS_PER_GROUP;
+        fixes.store((0..n).map(|i| fix(&format!("u{}", i % 10), (i / 10) as f64 * 0.1)).collect());
+        tokio::time::sleep(FIX_WRITE_EVERY + Duration::from_millis(20)).await;
+        let mut stored = Vec::new();
+        for k in 0..4 {
+            h.commit(Batch::Reports(vec![report(f64::from(k), "a")])).await.unwrap();
+            stored.push(count(&store, "SELECT COUNT(*) FROM fixes").await as usize);
+        }
+        assert_eq!(stored, vec![FIX_ROWS_PER_GROUP, 2 * FIX_ROWS_PER_GROUP, n, n], "per group commit");
+        // No batch: a round goes alone within 2 × FIX_WRITE_EVERY.
+        fixes.store(vec![fix("u1", 100.0), fix("u2", 100.0)]);
+        tokio::time::sleep(2 * FIX_WRITE_EVERY + Duration::from_millis(100)).await;
+        assert_eq!(count(&store, "SELECT COUNT(*) FROM fixes").await as usize, n + 2, "alone");
+        // Shutdown stores what is left.
+        fixes.store(vec![fix("u3", 200.0)]);
+        stop.cancel();
+        drop(h);
+        drop(fixes);
+        task.await.unwrap();
+        assert_eq!(count(&store, "SELECT COUNT(*) FROM fixes").await as usize, n + 3, "at shutdown");
     }
 }

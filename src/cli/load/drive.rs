@@ -1,16 +1,19 @@
 //! Open-loop driving of a server: a dispatcher releases each batch of the [`Swarm`] at its due
-//! time into the bounded queue of one of `concurrency` workers (HTTP requests on a shared
-//! keep-alive pool, or one ingest WebSocket each) — always the same worker for one stream (a
-//! node's reports and positions, the IMU), so each stream's batches are sent in order. When every worker is busy and the queue is
-//! full the dispatcher waits — and counts that batch late — rather than silently slowing the
-//! offered rate: the report then says the generator did not keep up.
+//! time into the queue of its stream (a node's reports and positions, the IMU, or the one
+//! gateway). Each stream has a worker of its own that sends its batches in order, one at a time
+//! (HTTP requests on a shared keep-alive pool, or an ingest WebSocket of its own), like the
+//! independent devices they stand for: one node's slow answer holds back that node only. At most
+//! `concurrency` requests are in flight over all streams. A batch that leaves after its due
+//! time (its stream's previous batch not yet answered, or no request slot free) is booked late,
+//! rather than the offered rate silently slowing: the report then says the generator did not
+//! keep up.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use futures_util::{SinkExt, StreamExt};
-use tokio::sync::mpsc;
+use tokio::sync::{Semaphore, mpsc};
 use tokio_tungstenite::tungstenite::Message;
 
 use super::live::Departures;
@@ -23,7 +26,7 @@ use super::swarm::{Batch, Kind, Swarm, unix_now};
 pub enum Transport {
     /// One POST per batch (`/api/v1/reports`, `/api/v1/imu`, `/api/v1/nodes/{node}/positions`).
     Http,
-    /// Frames on `/api/v1/ingest`, one socket per worker, one frame in flight per socket.
+    /// Frames on `/api/v1/ingest`, one socket per stream, one frame in flight per socket.
     Ws,
 }
 
@@ -99,27 +102,27 @@ pub async fn drive(
     mut stop: tokio::sync::watch::Receiver<bool>,
     progress: &(dyn Fn(Duration) + Sync),
 ) -> anyhow::Result<()> {
-    let workers = target.concurrency.max(1);
-    // One queue per worker; a stream always goes to the same worker, so its batches leave in
-    // order, one at a time.
-    let (txs, rxs): (Vec<_>, Vec<_>) = (0..workers).map(|_| mpsc::channel::<Job>(2)).unzip();
+    let slots = Arc::new(Semaphore::new(target.concurrency.max(1)));
     let client = reqwest::Client::builder()
-        .pool_max_idle_per_host(workers)
+        .pool_max_idle_per_host(target.concurrency.max(1))
         .tcp_nodelay(true)
         .timeout(Duration::from_secs(30))
         .build()?;
+    // One queue and worker per stream, made when the stream's first batch is due.
+    let mut streams: std::collections::HashMap<String, mpsc::UnboundedSender<Job>> = Default::default();
     let mut handles = Vec::new();
-    for rx in rxs {
-        let shared = shared.clone();
-        let target = target.clone();
-        let client = client.clone();
+    let mut spawn_worker = |stream: &str| {
+        let (tx, rx) = mpsc::unbounded_channel::<Job>();
+        let (shared, target, client, slots) = (shared.clone(), target.clone(), client.clone(), slots.clone());
         handles.push(tokio::spawn(async move {
             match target.transport {
-                Transport::Http => http_worker(rx, &client, &target, &shared).await,
-                Transport::Ws => ws_worker(rx, &target, &shared).await,
+                Transport::Http => http_worker(rx, &client, &target, &shared, &slots).await,
+                Transport::Ws => ws_worker(rx, &target, &shared, &slots).await,
             }
         }));
-    }
+        tracing::debug!(stream, "load stream started");
+        tx
+    };
     // Unix time ↔ monotonic clock, fixed once.
     let (start, start_unix) = (Instant::now(), unix_now());
     let at = |due_unix: f64| start + Duration::from_secs_f64((due_unix - start_unix).max(0.0));
@@ -137,18 +140,13 @@ pub async fn drive(
             _ = stop.changed() => break 'run,
         }
         for b in side.drain(..).chain(std::iter::once(batch)) {
-            let tx = &txs[worker_of(&b.stream, workers)];
             let job = Job { due: at(b.due_unix), batch: b };
-            match tx.try_send(job) {
-                Ok(()) => {}
-                Err(mpsc::error::TrySendError::Full(job)) => {
-                    // Every worker busy: the offered rate is not being held. Wait; the lag of
-                    // this batch (due → sent) is booked by the worker that takes it.
-                    if tx.send(job).await.is_err() {
-                        break 'run;
-                    }
-                }
-                Err(mpsc::error::TrySendError::Closed(_)) => break 'run,
+            let tx = match streams.get(&job.batch.stream) {
+                Some(tx) => tx,
+                None => streams.entry(job.batch.stream.clone()).or_insert_with(|| spawn_worker(&job.batch.stream)),
+            };
+            if tx.send(job).is_err() {
+                break 'run;
             }
         }
         if let Ok(mut s) = shared.stats.lock() {
@@ -156,19 +154,11 @@ pub async fn drive(
         }
         progress(start.elapsed());
     }
-    drop(txs);
+    drop(streams);
     for h in handles {
         let _ = h.await;
     }
     Ok(())
-}
-
-/// The worker of a stream (stable for the run).
-fn worker_of(stream: &str, workers: usize) -> usize {
-    use std::hash::{Hash, Hasher};
-    let mut h = std::hash::DefaultHasher::new();
-    stream.hash(&mut h);
-    (h.finish() % workers.max(1) as u64) as usize
 }
 
 /// Book the departure of a job; returns the send instant.
@@ -211,8 +201,15 @@ fn accepted_of(body: &[u8]) -> Result<u64, String> {
     v.get("accepted").and_then(|a| a.as_u64()).ok_or_else(|| "200 without accepted".to_string())
 }
 
-async fn http_worker(mut rx: mpsc::Receiver<Job>, client: &reqwest::Client, target: &Target, shared: &Shared) {
+async fn http_worker(
+    mut rx: mpsc::UnboundedReceiver<Job>,
+    client: &reqwest::Client,
+    target: &Target,
+    shared: &Shared,
+    slots: &Semaphore,
+) {
     while let Some(job) = rx.recv().await {
+        let Ok(_slot) = slots.acquire().await else { break };
         let body = job.batch.http_body();
         let mut req = client.post(target.http_url(&job.batch.kind)).header("content-type", "application/json");
         if let Some(t) = &target.token {
@@ -235,11 +232,12 @@ async fn http_worker(mut rx: mpsc::Receiver<Job>, client: &reqwest::Client, targ
 
 type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
-async fn ws_worker(mut rx: mpsc::Receiver<Job>, target: &Target, shared: &Shared) {
+async fn ws_worker(mut rx: mpsc::UnboundedReceiver<Job>, target: &Target, shared: &Shared, slots: &Semaphore) {
     let url = target.ws_url("/api/v1/ingest");
     let mut socket: Option<Ws> = None;
     let mut seq: u64 = 0;
     while let Some(job) = rx.recv().await {
+        let Ok(_slot) = slots.acquire().await else { break };
         if socket.is_none() {
             socket = tokio_tungstenite::connect_async(url.as_str()).await.ok().map(|(s, _)| s);
         }
