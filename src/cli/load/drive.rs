@@ -6,7 +6,8 @@
 //! `concurrency` requests are in flight over all streams. A batch that leaves after its due
 //! time (its stream's previous batch not yet answered, or no request slot free) is booked late,
 //! rather than the offered rate silently slowing: the report then says the generator did not
-//! keep up.
+//! keep up. When the run ends, what a stream has not sent yet is not sent: the run's offered
+//! rate is what left within it.
 
 use std::collections::BTreeMap;
 use std::sync::{Arc, Mutex};
@@ -103,6 +104,8 @@ pub async fn drive(
     progress: &(dyn Fn(Duration) + Sync),
 ) -> anyhow::Result<()> {
     let slots = Arc::new(Semaphore::new(target.concurrency.max(1)));
+    // Set when the run ends: the workers send nothing more (their backlog is not offered).
+    let over = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let client = reqwest::Client::builder()
         .pool_max_idle_per_host(target.concurrency.max(1))
         .tcp_nodelay(true)
@@ -113,11 +116,12 @@ pub async fn drive(
     let mut handles = Vec::new();
     let mut spawn_worker = |stream: &str| {
         let (tx, rx) = mpsc::unbounded_channel::<Job>();
-        let (shared, target, client, slots) = (shared.clone(), target.clone(), client.clone(), slots.clone());
+        let (shared, target, client) = (shared.clone(), target.clone(), client.clone());
+        let gate = Gate { slots: slots.clone(), over: over.clone() };
         handles.push(tokio::spawn(async move {
             match target.transport {
-                Transport::Http => http_worker(rx, &client, &target, &shared, &slots).await,
-                Transport::Ws => ws_worker(rx, &target, &shared, &slots).await,
+                Transport::Http => http_worker(rx, &client, &target, &shared, &gate).await,
+                Transport::Ws => ws_worker(rx, &target, &shared, &gate).await,
             }
         }));
         tracing::debug!(stream, "load stream started");
@@ -154,11 +158,26 @@ pub async fn drive(
         }
         progress(start.elapsed());
     }
+    over.store(true, std::sync::atomic::Ordering::Relaxed);
     drop(streams);
     for h in handles {
         let _ = h.await;
     }
     Ok(())
+}
+
+/// What a worker waits for before it sends: a request slot, unless the run is over.
+struct Gate {
+    slots: Arc<Semaphore>,
+    over: Arc<std::sync::atomic::AtomicBool>,
+}
+
+impl Gate {
+    /// A request slot, or `None` once the run is over.
+    async fn pass(&self) -> Option<tokio::sync::SemaphorePermit<'_>> {
+        let permit = self.slots.acquire().await.ok()?;
+        (!self.over.load(std::sync::atomic::Ordering::Relaxed)).then_some(permit)
+    }
 }
 
 /// Book the departure of a job; returns the send instant.
@@ -206,10 +225,10 @@ async fn http_worker(
     client: &reqwest::Client,
     target: &Target,
     shared: &Shared,
-    slots: &Semaphore,
+    gate: &Gate,
 ) {
     while let Some(job) = rx.recv().await {
-        let Ok(_slot) = slots.acquire().await else { break };
+        let Some(_slot) = gate.pass().await else { break };
         let body = job.batch.http_body();
         let mut req = client.post(target.http_url(&job.batch.kind)).header("content-type", "application/json");
         if let Some(t) = &target.token {
@@ -232,12 +251,12 @@ async fn http_worker(
 
 type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
 
-async fn ws_worker(mut rx: mpsc::UnboundedReceiver<Job>, target: &Target, shared: &Shared, slots: &Semaphore) {
+async fn ws_worker(mut rx: mpsc::UnboundedReceiver<Job>, target: &Target, shared: &Shared, gate: &Gate) {
     let url = target.ws_url("/api/v1/ingest");
     let mut socket: Option<Ws> = None;
     let mut seq: u64 = 0;
     while let Some(job) = rx.recv().await {
-        let Ok(_slot) = slots.acquire().await else { break };
+        let Some(_slot) = gate.pass().await else { break };
         if socket.is_none() {
             socket = tokio_tungstenite::connect_async(url.as_str()).await.ok().map(|(s, _)| s);
         }
