@@ -128,7 +128,8 @@ fn load(path: &Path) -> anyhow::Result<toml::Table> {
 }
 
 /// The (flag, value) pairs of a config file that apply to `subcommand`.
-pub fn read_config(path: &Path, subcommand: Option<&str>) -> anyhow::Result<Vec<(String, String)>> {
+#[cfg(test)]
+fn read_config(path: &Path, subcommand: Option<&str>) -> anyhow::Result<Vec<(String, String)>> {
     pairs(path, &load(path)?, subcommand)
 }
 

@@ -24,16 +24,16 @@
 //! add a range filter or a transport.
 
 pub mod cli;
-pub mod config;
+pub(crate) mod config;
 pub mod engine;
 pub mod estimation;
 pub mod eval;
 #[doc(hidden)]
 pub mod fuzzing;
-pub mod ingest;
-pub mod metrics;
+pub(crate) mod ingest;
+pub(crate) mod metrics;
 pub mod model;
 pub mod server;
 pub mod storage;
-pub mod telemetry;
+pub(crate) mod telemetry;
 pub mod trace;

@@ -36,7 +36,7 @@ use std::sync::{Arc, Mutex};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use histogram::{BATCH_ITEMS, COMMIT_SECONDS, Histogram};
-pub use nodes::{NodeStat, RATE_WINDOW_S};
+pub use nodes::NodeStat;
 use render::{escape_label, fmt_f64, header, single};
 
 /// The content type of `GET /metrics`.

@@ -15,7 +15,7 @@
 use super::rejection::{MAX_DETAILS, Problem, Rejection, sentence};
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
-pub use crate::model::{MAX_ID_BYTES, RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
+pub use crate::model::{RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
 
 /// Default site radius (m) around the site's centre (see [`Site`]).
 pub const DEFAULT_SITE_RADIUS_M: f64 = 100_000.0;
