@@ -17,7 +17,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 
 /// The environment variable the option `flag` of `subcommand` reads (see the module doc).
-pub fn env_name(subcommand: Option<&str>, flag: &str) -> String {
+pub(crate) fn env_name(subcommand: Option<&str>, flag: &str) -> String {
     let flag = flag.replace('-', "_").to_ascii_uppercase();
     match subcommand {
         None | Some("serve") => format!("SWARMLOC_{flag}"),
@@ -90,7 +90,7 @@ fn suggest(key: &str, valid: &[&str], what: &str) -> String {
 
 /// Find `--config FILE` (or `SWARMLOC_CONFIG`) in `argv`; check it against `schema`, load it and
 /// export its values.
-pub fn apply_config_file(argv: &[OsString], schema: &Schema) -> anyhow::Result<()> {
+pub(crate) fn apply_config_file(argv: &[OsString], schema: &Schema) -> anyhow::Result<()> {
     let Some(path) = config_path(argv) else {
         return Ok(());
     };

@@ -36,11 +36,11 @@ use std::sync::{Arc, Mutex};
 use std::time::{SystemTime, UNIX_EPOCH};
 
 use histogram::{BATCH_ITEMS, COMMIT_SECONDS, Histogram};
-pub use nodes::NodeStat;
+pub(crate) use nodes::NodeStat;
 use render::{escape_label, fmt_f64, header, single};
 
 /// The content type of `GET /metrics`.
-pub const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
+pub(crate) const CONTENT_TYPE: &str = "text/plain; version=0.0.4; charset=utf-8";
 
 #[derive(Debug)]
 struct Inner {

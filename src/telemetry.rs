@@ -21,7 +21,7 @@ fn colour_wanted() -> bool {
 
 /// Install the global subscriber. `RUST_LOG` overrides `default_filter` (e.g. `info`).
 /// Logs go to stderr so that commands' outputs (`--json`) stay clean on stdout.
-pub fn init(format: LogFormat, default_filter: &str) {
+pub(crate) fn init(format: LogFormat, default_filter: &str) {
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default_filter));
     let builder =
         tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_ansi(colour_wanted());

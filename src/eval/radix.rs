@@ -26,7 +26,7 @@ fn from_key(k: u64) -> f64 {
 }
 
 /// Sort `v` ascending by [`f64::total_cmp`] (same result as `v.sort_by(f64::total_cmp)`).
-pub fn sort_total(v: &mut [f64]) {
+pub(super) fn sort_total(v: &mut [f64]) {
     let n = v.len();
     if n < MIN_RADIX_LEN {
         v.sort_by(f64::total_cmp);

@@ -46,7 +46,7 @@ pub(crate) struct Series {
 }
 
 impl Series {
-    pub fn line(name: Option<String>, color: &str, width: f64, points: Vec<(f64, f64)>) -> Self {
+    pub(super) fn line(name: Option<String>, color: &str, width: f64, points: Vec<(f64, f64)>) -> Self {
         Series { name, color: color.into(), style: Style::Line { width }, runs: vec![points], bars: Vec::new() }
     }
 }

@@ -33,13 +33,13 @@ pub(crate) struct Named<'a> {
 
 impl LiveUavs {
     /// `cap` 0: no cap, nothing tracked.
-    pub fn new(cap: usize, idle_s: f64) -> Self {
+    pub(crate) fn new(cap: usize, idle_s: f64) -> Self {
         Self { cap, idle_s, seen: Arc::default() }
     }
 
     /// Count the UAVs of a batch live at `now`, or refuse the batch when its new ones would
     /// pass the cap. Returns the UAVs it made live (for [`LiveUavs::forget`] if the commit fails).
-    pub fn admit<'a>(&self, names: impl Iterator<Item = Named<'a>>, now: f64) -> Result<Vec<String>, Rejection> {
+    pub(crate) fn admit<'a>(&self, names: impl Iterator<Item = Named<'a>>, now: f64) -> Result<Vec<String>, Rejection> {
         if self.cap == 0 {
             return Ok(Vec::new());
         }
@@ -93,7 +93,7 @@ impl LiveUavs {
     }
 
     /// Take back the UAVs a refused commit made live.
-    pub fn forget(&self, added: &[String]) {
+    pub(crate) fn forget(&self, added: &[String]) {
         let mut seen = self.seen.lock().unwrap_or_else(PoisonError::into_inner);
         for u in added {
             seen.remove(u);

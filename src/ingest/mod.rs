@@ -12,9 +12,9 @@
 //! arrived.
 
 pub(crate) mod live_uavs;
-pub mod registry;
-pub mod rejection;
-pub mod validate;
+pub(crate) mod registry;
+pub(crate) mod rejection;
+pub(crate) mod validate;
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -23,10 +23,10 @@ use serde::Serialize;
 
 pub use self::live_uavs::{DEFAULT_MAX_UAVS, DEFAULT_UAV_IDLE_S};
 use self::live_uavs::{LiveUavs, Named};
-pub use self::registry::Registry;
+pub(crate) use self::registry::Registry;
 use self::registry::newest_position;
-pub use self::rejection::Rejection;
-pub use self::validate::TimeRule;
+pub(crate) use self::rejection::Rejection;
+pub(crate) use self::validate::TimeRule;
 use crate::metrics::Metrics;
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 use crate::storage::writer::{BatchKey, Outcome, StoredAnswer};
@@ -98,7 +98,7 @@ fn is_zero(n: &usize) -> bool {
 }
 
 /// Longest batch id (bytes).
-pub const MAX_BATCH_ID_LEN: usize = 128;
+pub(crate) const MAX_BATCH_ID_LEN: usize = 128;
 
 /// The id a client gives a batch so that a retry is answered as the first time without storing
 /// again (docs/API.md "Retries and batch ids"): `batch_id` / `Idempotency-Key`, or a WebSocket
@@ -188,7 +188,7 @@ pub struct Ingest {
 }
 
 /// Server clock, Unix seconds.
-pub fn now() -> f64 {
+pub(crate) fn now() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0.0, |d| d.as_secs_f64())
 }
 
@@ -444,7 +444,12 @@ impl Ingest {
 /// Every rule a submission must pass before it is committed (`validate`), against the
 /// registered nodes of `registry` and the `site`: what [`Ingest::submit`] checks, whatever the
 /// transport. Pure (no I/O): the fuzz targets call it too (`fuzz/`).
-pub fn check(s: &Submission, rule: &TimeRule, registry: &Registry, site: &validate::Site) -> Result<(), Rejection> {
+pub(crate) fn check(
+    s: &Submission,
+    rule: &TimeRule,
+    registry: &Registry,
+    site: &validate::Site,
+) -> Result<(), Rejection> {
     match s {
         Submission::Reports { items, until } => {
             let quiet = until.as_ref().map_or(&[][..], |u| &u.quiet[..]);

@@ -56,7 +56,7 @@ pub struct NodeOut {
 
 /// The item with the largest `t` of `positions` (the last of equal ones, as the database's
 /// newest rowid), if any.
-pub fn newest_position(positions: impl Iterator<Item = (f64, [f64; 3])>) -> Option<(f64, [f64; 3])> {
+pub(crate) fn newest_position(positions: impl Iterator<Item = (f64, [f64; 3])>) -> Option<(f64, [f64; 3])> {
     positions.fold(None, |best, p| match best {
         Some(b) if b.0 > p.0 => Some(b),
         _ => Some(p),

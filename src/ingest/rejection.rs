@@ -22,7 +22,7 @@ use crate::storage::StorageError;
 pub const MAX_DETAILS: usize = 100;
 
 /// `Retry-After` (s) of a batch refused because the database is full.
-pub const STORAGE_FULL_RETRY_AFTER_S: u64 = 30;
+pub(crate) const STORAGE_FULL_RETRY_AFTER_S: u64 = 30;
 
 /// One problem of a batch: which item (`index`), which field, and what is wrong.
 #[derive(Debug, Clone, PartialEq, Serialize)]
@@ -82,7 +82,7 @@ impl From<StorageError> for Rejection {
 }
 
 #[derive(Serialize)]
-pub struct ErrorBody<'a> {
+pub(crate) struct ErrorBody<'a> {
     pub error: String,
     pub details: &'a [Problem],
 }
@@ -159,11 +159,11 @@ pub fn sentence(details: &[Problem]) -> String {
 }
 
 /// Most characters of a client's value echoed in an error (then `…`).
-pub const MAX_ECHO_CHARS: usize = 64;
+pub(crate) const MAX_ECHO_CHARS: usize = 64;
 
 /// `text` with every quoted value longer than [`MAX_ECHO_CHARS`] cut to that many characters and
 /// `…` (a 1 MB wrong-type string is not sent back), and the whole capped at 4 × as much.
-pub fn cap_echo(text: &str) -> String {
+pub(crate) fn cap_echo(text: &str) -> String {
     let mut out = String::with_capacity(text.len().min(4 * MAX_ECHO_CHARS + 64));
     let mut chars = text.chars().peekable();
     while let Some(c) = chars.next() {
@@ -196,7 +196,7 @@ pub fn cap_echo(text: &str) -> String {
 }
 
 /// [`parse_json`] for a body that must be a JSON object (every body and frame of the API).
-pub fn parse_json_object<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Rejection> {
+pub(crate) fn parse_json_object<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Rejection> {
     match bytes.iter().find(|b| !b.is_ascii_whitespace()) {
         Some(b'{') | None => parse_json(bytes),
         Some(b'[') => Err(Rejection::invalid(
@@ -215,7 +215,7 @@ pub fn parse_json_object<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Rejecti
 /// `deserialize_with` for a list of items that must each be a JSON object with named fields:
 /// serde's derived structs also accept positional arrays (`[t, "u", "gs-a", -70]`), which the
 /// API does not (a field order is no contract, and a missing field would shift the others).
-pub fn objects<'de, D, T>(d: D) -> Result<Vec<T>, D::Error>
+pub(crate) fn objects<'de, D, T>(d: D) -> Result<Vec<T>, D::Error>
 where
     D: serde::Deserializer<'de>,
     T: serde::Deserialize<'de>,
@@ -224,7 +224,7 @@ where
 }
 
 /// [`objects`] for an optional list (use with `#[serde(default)]`).
-pub fn objects_opt<'de, D, T>(d: D) -> Result<Option<Vec<T>>, D::Error>
+pub(crate) fn objects_opt<'de, D, T>(d: D) -> Result<Option<Vec<T>>, D::Error>
 where
     D: serde::Deserializer<'de>,
     T: serde::Deserialize<'de>,

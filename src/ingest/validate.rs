@@ -15,14 +15,14 @@
 use super::rejection::{MAX_DETAILS, Problem, Rejection, sentence};
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
-pub use crate::model::{RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
+pub(crate) use crate::model::{RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
 
 /// Default site radius (m) around the site's centre (see [`Site`]).
-pub const DEFAULT_SITE_RADIUS_M: f64 = 100_000.0;
+pub(crate) const DEFAULT_SITE_RADIUS_M: f64 = 100_000.0;
 
 /// No coordinate of any local frame is farther than this (m) from its (0, 0, 0): beyond the
 /// Earth's radius, whatever the frame (ENU, a map grid, ECEF).
-pub const MAX_COORD_M: f64 = 1e7;
+pub(crate) const MAX_COORD_M: f64 = 1e7;
 
 /// Where positions may be: within `radius` m of the site's centre, and never beyond
 /// [`MAX_COORD_M`] of the frame's (0, 0, 0). The centre is (0, 0, 0) when the server has a WGS84
@@ -77,7 +77,7 @@ fn distance(pos: [f64; 3]) -> f64 {
 
 /// The time window of accepted data.
 #[derive(Debug, Clone, Copy)]
-pub struct TimeRule {
+pub(crate) struct TimeRule {
     pub now: f64,
     pub future_margin_s: f64,
     pub max_age_s: f64,
@@ -173,7 +173,7 @@ impl Problems {
 /// Validate a batch's `until` (the sender has sent everything up to it): finite, not before any
 /// item of the batch (the items are up to it), and within the accepted time window.
 /// `quiet` ids must be valid, and registered nodes when `known_node` is given (a report batch).
-pub fn until(
+pub(crate) fn until(
     until: Option<&super::Until>,
     times: impl Iterator<Item = f64>,
     rule: &TimeRule,
@@ -212,7 +212,11 @@ pub fn until(
 }
 
 /// Validate RSSI reports; `known_node` says whether a node is registered.
-pub fn reports(items: &[RssiReport], rule: &TimeRule, known_node: impl Fn(&str) -> bool) -> Result<(), Rejection> {
+pub(crate) fn reports(
+    items: &[RssiReport],
+    rule: &TimeRule,
+    known_node: impl Fn(&str) -> bool,
+) -> Result<(), Rejection> {
     let mut p = Problems::default();
     for (i, r) in items.iter().enumerate() {
         let i = Some(i);
@@ -232,7 +236,7 @@ pub fn reports(items: &[RssiReport], rule: &TimeRule, known_node: impl Fn(&str) 
 }
 
 /// Validate IMU samples.
-pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), Rejection> {
+pub(crate) fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), Rejection> {
     let mut p = Problems::default();
     for (i, s) in items.iter().enumerate() {
         let i = Some(i);
@@ -249,7 +253,7 @@ pub fn imu(items: &[ImuSample], rule: &TimeRule) -> Result<(), Rejection> {
 }
 
 /// Validate GPS positions of UAVs (inside `site`).
-pub fn gps(items: &[GpsFix], rule: &TimeRule, site: &Site) -> Result<(), Rejection> {
+pub(crate) fn gps(items: &[GpsFix], rule: &TimeRule, site: &Site) -> Result<(), Rejection> {
     let mut p = Problems::default();
     for (i, s) in items.iter().enumerate() {
         let i = Some(i);
@@ -265,7 +269,12 @@ pub fn gps(items: &[GpsFix], rule: &TimeRule, site: &Site) -> Result<(), Rejecti
 
 /// Validate positions of a moving node (`moving`: whether the node is declared as moving),
 /// inside `site`.
-pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>, site: &Site) -> Result<(), Rejection> {
+pub(crate) fn positions(
+    items: &[NodePosition],
+    rule: &TimeRule,
+    known: Option<bool>,
+    site: &Site,
+) -> Result<(), Rejection> {
     let mut p = Problems::default();
     if let Some(first) = items.first() {
         match known {
@@ -291,7 +300,7 @@ pub fn positions(items: &[NodePosition], rule: &TimeRule, known: Option<bool>, s
 }
 
 /// Validate a node declaration (a fixed node inside `site`).
-pub fn node(spec: &NodeSpec, partial_position: bool, site: &Site) -> Result<(), Rejection> {
+pub(crate) fn node(spec: &NodeSpec, partial_position: bool, site: &Site) -> Result<(), Rejection> {
     let mut p = Problems::default();
     if partial_position {
         p.add(

@@ -10,7 +10,7 @@ use std::sync::RwLock;
 use std::sync::atomic::{AtomicU64, Ordering::Relaxed};
 
 /// Whole seconds the report rate is averaged over (the seconds before the current one).
-pub const RATE_WINDOW_S: u64 = 10;
+pub(super) const RATE_WINDOW_S: u64 = 10;
 const SLOTS: usize = RATE_WINDOW_S as usize + 2;
 /// Most nodes tracked; reports of further nodes are counted in `overflow` instead.
 pub(super) const MAX_NODES: usize = 10_000;
@@ -34,7 +34,7 @@ pub struct NodeStat {
 }
 
 /// A node whose clock leads the server's by more than this (s) is flagged `clock_ahead`.
-pub const CLOCK_AHEAD_FLAG_S: f64 = 0.5;
+pub(super) const CLOCK_AHEAD_FLAG_S: f64 = 0.5;
 
 impl NodeStat {
     /// The node's clock runs ahead of the server's by more than [`CLOCK_AHEAD_FLAG_S`].

@@ -71,7 +71,7 @@ fn apply(v: &mut Vehicle, msg: &MavMessage, origin: &Origin, now: f64) -> Option
 }
 
 /// Listen on `addr` until `cancel`, ingesting the telemetry of mapped vehicles.
-pub async fn run(
+pub(crate) async fn run(
     addr: SocketAddr,
     ingest: Ingest,
     sysids: SysidMap,

@@ -14,7 +14,7 @@ use crate::storage::writer::{Committed, RETAIN_STEP_ROWS};
 use crate::storage::{Batch, Store, WriterHandle};
 
 /// Replay the last `resume_s` seconds of stored inputs into the fresh engine.
-pub async fn resume(store: &Store, resume_s: f64, metrics: &Metrics, pipeline: &Pipeline) -> anyhow::Result<()> {
+pub(super) async fn resume(store: &Store, resume_s: f64, metrics: &Metrics, pipeline: &Pipeline) -> anyhow::Result<()> {
     let Some(tmax) = store.latest_report_t().await? else { return Ok(()) };
     let from = tmax - resume_s;
     for (node, t) in store.last_heard_since(from).await? {
@@ -39,10 +39,10 @@ pub async fn resume(store: &Store, resume_s: f64, metrics: &Metrics, pipeline: &
 }
 
 /// How often the shards are ticked.
-pub const TICK: Duration = Duration::from_millis(20);
+pub(super) const TICK: Duration = Duration::from_millis(20);
 
 /// Forward committed batches to the engine in commit order; tick the shards; flush at the end.
-pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, metrics: Metrics) {
+pub(super) async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, metrics: Metrics) {
     // Ticks let a shard notice a silent source (its hold is ≥ 50 ms) without waiting for input.
     let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
@@ -93,7 +93,7 @@ pub async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, met
 }
 
 /// Retention of raw rows and the database-size gauge.
-pub async fn maintenance(
+pub(super) async fn maintenance(
     writer: WriterHandle,
     store: Store,
     metrics: Metrics,

@@ -30,7 +30,7 @@ fn civil_from_days(z: i64) -> (i64, i64, i64) {
 }
 
 /// `t` (Unix seconds) as ISO 8601 UTC with milliseconds, e.g. `2025-12-13T10:00:00.100Z`.
-pub fn iso8601(t: f64) -> String {
+pub(super) fn iso8601(t: f64) -> String {
     let ms = (t * 1000.0).round() as i64;
     let (secs, ms) = (ms.div_euclid(1000), ms.rem_euclid(1000));
     let (days, sod) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
@@ -61,12 +61,12 @@ const LEAPS: [(i64, i64, i64); 18] = [
 ];
 
 /// GPS − UTC (s) at Unix time `t`.
-pub fn gps_minus_utc(t: f64) -> i64 {
+pub(super) fn gps_minus_utc(t: f64) -> i64 {
     LEAPS.iter().filter(|&&(y, m, d)| t >= (days_from_civil(y, m, d) * 86_400) as f64).count() as i64
 }
 
 /// GPS week number and milliseconds of the week of Unix time `t` (`None` before the GPS epoch).
-pub fn gps_week_ms(t: f64) -> Option<(u16, u32)> {
+pub(super) fn gps_week_ms(t: f64) -> Option<(u16, u32)> {
     let epoch = days_from_civil(1980, 1, 6) * 86_400;
     let gps = t - epoch as f64 + gps_minus_utc(t) as f64;
     if gps.is_nan() || gps < 0.0 {

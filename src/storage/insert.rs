@@ -65,7 +65,7 @@ pub(super) mod sql {
     use std::sync::LazyLock;
 
     /// (rows per statement, statement text), largest first, ending with 1.
-    pub type Chunks = LazyLock<Vec<(usize, String)>>;
+    pub(crate) type Chunks = LazyLock<Vec<(usize, String)>>;
 
     fn build(head: &str, cols: usize) -> Vec<(usize, String)> {
         build_with(head, cols, "")
@@ -83,13 +83,13 @@ pub(super) mod sql {
 
     /// An exact duplicate (same UAV, node and t: the unique index `rssi_once`) is ignored;
     /// RETURNING names the rows inserted.
-    pub static RSSI: Chunks = LazyLock::new(|| {
+    pub(crate) static RSSI: Chunks = LazyLock::new(|| {
         build_with("INSERT OR IGNORE INTO rssi (t, uav_id, node_id, rssi_dbm)", 4, " RETURNING t, uav_id, node_id")
     });
-    pub static IMU: Chunks = LazyLock::new(|| build("INSERT INTO imu (t, uav_id, vx, vy, vz, alt)", 6));
-    pub static GPS: Chunks = LazyLock::new(|| build("INSERT INTO gps (t, uav_id, x, y, z)", 5));
-    pub static NODE_POS: Chunks = LazyLock::new(|| build("INSERT INTO node_positions (t, node_id, x, y, z)", 5));
-    pub static FIX: Chunks = LazyLock::new(|| {
+    pub(crate) static IMU: Chunks = LazyLock::new(|| build("INSERT INTO imu (t, uav_id, vx, vy, vz, alt)", 6));
+    pub(crate) static GPS: Chunks = LazyLock::new(|| build("INSERT INTO gps (t, uav_id, x, y, z)", 5));
+    pub(crate) static NODE_POS: Chunks = LazyLock::new(|| build("INSERT INTO node_positions (t, node_id, x, y, z)", 5));
+    pub(crate) static FIX: Chunks = LazyLock::new(|| {
         build(
             "INSERT OR IGNORE INTO fixes (uav_id, t, x, y, z, sxx, syy, szz, sxy, sxz, syz, method, links, gdop, \
              vx, vy, vz, svxx, svyy, svzz, svxy, svxz, svyz)",

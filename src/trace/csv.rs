@@ -24,7 +24,7 @@ pub(crate) struct CsvFile {
 
 impl CsvFile {
     /// Read `dir/name`. `Ok(None)` when the file does not exist and is not `required`.
-    pub fn open(dir: &Path, name: &str, required: bool) -> Result<Option<CsvFile>, TraceError> {
+    pub(super) fn open(dir: &Path, name: &str, required: bool) -> Result<Option<CsvFile>, TraceError> {
         let path = dir.join(name);
         let file = path.display().to_string();
         let bytes = match std::fs::read(&path) {
@@ -50,7 +50,7 @@ impl CsvFile {
     }
 
     /// The header and the body. An empty file (no header) is an error.
-    pub fn table(&self) -> Result<Table<'_>, TraceError> {
+    pub(super) fn table(&self) -> Result<Table<'_>, TraceError> {
         let text = self.text.strip_prefix('\u{feff}').unwrap_or(&self.text);
         let mut line = 0u64;
         let mut rest = text;
@@ -82,12 +82,12 @@ pub(crate) struct Table<'a> {
 
 impl<'a> Table<'a> {
     /// Index of an optional column.
-    pub fn col(&self, name: &str) -> Option<usize> {
+    pub(super) fn col(&self, name: &str) -> Option<usize> {
         self.header.iter().position(|h| *h == name)
     }
 
     /// Index of a required column, or an error naming the file and the missing column.
-    pub fn require(&self, name: &str) -> Result<usize, TraceError> {
+    pub(super) fn require(&self, name: &str) -> Result<usize, TraceError> {
         self.col(name).ok_or_else(|| TraceError::Line {
             file: self.file.to_string(),
             line: self.first_line - 1,
@@ -96,12 +96,12 @@ impl<'a> Table<'a> {
     }
 
     /// A rough upper bound of the number of data rows, for `Vec::with_capacity`.
-    pub fn row_estimate(&self, min_row_bytes: usize) -> usize {
+    pub(super) fn row_estimate(&self, min_row_bytes: usize) -> usize {
         self.body.len() / min_row_bytes.max(1) + 1
     }
 
     /// Call `f` on every non-blank data row in file order. A table without data rows is an error.
-    pub fn for_each_row<F>(&self, mut f: F) -> Result<(), TraceError>
+    pub(super) fn for_each_row<F>(&self, mut f: F) -> Result<(), TraceError>
     where
         F: FnMut(&Row<'_, 'a>) -> Result<(), TraceError>,
     {
@@ -159,7 +159,7 @@ pub(crate) struct Row<'t, 'a> {
 
 impl<'a> Row<'_, 'a> {
     /// An error at column `col` of this row.
-    pub fn err(&self, col: usize, problem: impl Into<String>) -> TraceError {
+    pub(super) fn err(&self, col: usize, problem: impl Into<String>) -> TraceError {
         TraceError::At {
             file: self.table.file.to_string(),
             line: self.line,
@@ -171,13 +171,13 @@ impl<'a> Row<'_, 'a> {
 
     /// The trimmed raw value of column `col`.
     #[inline]
-    pub fn raw(&self, col: usize) -> &'a str {
+    pub(super) fn raw(&self, col: usize) -> &'a str {
         self.fields[col].trim_ascii()
     }
 
     /// A non-empty id.
     #[inline]
-    pub fn id(&self, col: usize) -> Result<&'a str, TraceError> {
+    pub(super) fn id(&self, col: usize) -> Result<&'a str, TraceError> {
         let v = self.raw(col);
         if v.is_empty() {
             return Err(self.err(col, "empty id"));
@@ -187,7 +187,7 @@ impl<'a> Row<'_, 'a> {
 
     /// A required finite number.
     #[inline]
-    pub fn num(&self, col: usize) -> Result<f64, TraceError> {
+    pub(super) fn num(&self, col: usize) -> Result<f64, TraceError> {
         if let Some(x) = parse_plain_decimal(self.raw(col).as_bytes()) {
             return Ok(x);
         }
@@ -205,7 +205,7 @@ impl<'a> Row<'_, 'a> {
 
     /// An optional finite number: empty = `None`.
     #[inline]
-    pub fn opt_num(&self, col: usize) -> Result<Option<f64>, TraceError> {
+    pub(super) fn opt_num(&self, col: usize) -> Result<Option<f64>, TraceError> {
         let v = self.raw(col);
         if v.is_empty() {
             return Ok(None);
@@ -222,7 +222,7 @@ impl<'a> Row<'_, 'a> {
 
     /// An optional column's optional number (`None` when the column is absent or the value empty).
     #[inline]
-    pub fn opt_col_num(&self, col: Option<usize>) -> Result<Option<f64>, TraceError> {
+    pub(super) fn opt_col_num(&self, col: Option<usize>) -> Result<Option<f64>, TraceError> {
         match col {
             Some(c) => self.opt_num(c),
             None => Ok(None),

@@ -54,7 +54,7 @@ fn norm(a: [f64; 3]) -> f64 {
 
 impl Flight {
     /// Start at a random point of the box, already flying towards the first waypoint.
-    pub fn new(limits: FlightLimits, rng: &mut ChaCha8Rng) -> Self {
+    pub(super) fn new(limits: FlightLimits, rng: &mut ChaCha8Rng) -> Self {
         let pos = Self::random_point(&limits, rng);
         let mut f = Flight { t: 0.0, pos, vel: [0.0; 3], acc: [0.0; 3], waypoint: pos, cruise_mps: 0.0, limits };
         f.next_leg(rng);
@@ -89,7 +89,7 @@ impl Flight {
     }
 
     /// Integrate up to time `t` (no-op if `t` is not later than the current time).
-    pub fn advance_to(&mut self, t: f64, rng: &mut ChaCha8Rng) {
+    pub(super) fn advance_to(&mut self, t: f64, rng: &mut ChaCha8Rng) {
         while self.t < t {
             let remaining = t - self.t;
             let h = remaining.min(MAX_STEP_S);
@@ -133,7 +133,7 @@ pub(crate) struct Orbit {
 }
 
 impl Orbit {
-    pub fn position(&self, t: f64) -> [f64; 3] {
+    pub(super) fn position(&self, t: f64) -> [f64; 3] {
         let w = self.speed_mps / self.radius_m.max(1e-9);
         let a = self.phase_rad + w * t;
         [self.radius_m * a.cos(), self.radius_m * a.sin(), self.alt_m]

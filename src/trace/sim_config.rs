@@ -13,7 +13,7 @@ const C_MPS: f64 = 299_792_458.0;
 
 /// RSS at 1 m (dBm) of a transmitter of `tx_power_dbm` at `freq_hz` over free space with 0 dBi
 /// antennas: `P_t − 20·log10(4π·d0·f/c)`, d0 = 1 m. At 2.462 GHz the loss at 1 m is 40.27 dB.
-pub fn free_space_p0_dbm(tx_power_dbm: f64, freq_hz: f64) -> f64 {
+pub(super) fn free_space_p0_dbm(tx_power_dbm: f64, freq_hz: f64) -> f64 {
     tx_power_dbm - 20.0 * (4.0 * std::f64::consts::PI * freq_hz / C_MPS).log10()
 }
 

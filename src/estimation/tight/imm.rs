@@ -33,17 +33,17 @@ use crate::estimation::params::NoiseParams;
 /// probabilities at its end, where the filters are mixed. A tenth of a second (the fix grid at
 /// 10 Hz) is short against the time a motion lasts and long enough that the mixing, an
 /// `NX × NX` operation, costs less than the reports of the cycle.
-pub const MIX_INTERVAL_S: f64 = 0.1;
+pub(super) const MIX_INTERVAL_S: f64 = 0.1;
 
 /// Long-run share of the steady model in the transition matrix: the probability a mode change
 /// lands in it. Below one half, so that the nominal model is the belief while the reports cannot
 /// tell the models apart (far nodes, a noisy channel) and the steady one must be earned by
 /// evidence: a steady model taken on no evidence lags behind a target that manoeuvres.
-pub const STEADY_SHARE: f64 = 0.2;
+pub(super) const STEADY_SHARE: f64 = 0.2;
 
 /// Smallest mode probability kept: a mode whose probability falls below stays at this, so it can
 /// win back within a few cycles when the motion changes.
-pub const MU_FLOOR: f64 = 1e-4;
+pub(super) const MU_FLOOR: f64 = 1e-4;
 
 /// The `tight` filter with its motion modes (or one mode, see the module documentation).
 #[derive(Debug, Clone)]

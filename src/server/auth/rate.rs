@@ -135,9 +135,9 @@ impl IpBuckets {
 
 /// Failed authentications (401) from one address within [`AUTH_FAILURE_WINDOW_S`] after which
 /// every further attempt from it is answered 429 until the window ends.
-pub const AUTH_FAILURES_PER_WINDOW: u32 = 20;
+pub(super) const AUTH_FAILURES_PER_WINDOW: u32 = 20;
 /// The window of [`AUTH_FAILURES_PER_WINDOW`], seconds.
-pub const AUTH_FAILURE_WINDOW_S: u64 = 60;
+pub(super) const AUTH_FAILURE_WINDOW_S: u64 = 60;
 
 /// Failed authentications per client IP: a fixed window per address, opened by its first
 /// failure (bounded memory like [`IpBuckets`]).
