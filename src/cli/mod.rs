@@ -4,15 +4,15 @@
 //! each option in `--help`), or in a TOML file passed with `--config FILE` (see `crate::config`).
 //! Precedence: flag, then environment, then config file, then the built-in default.
 
-pub mod allan;
-pub mod calibrate;
-pub mod demo;
-pub mod evaluate;
+pub(crate) mod allan;
+pub(crate) mod calibrate;
+pub(crate) mod demo;
+pub(crate) mod evaluate;
 pub mod export;
-pub mod healthcheck;
+pub(crate) mod healthcheck;
 pub mod load;
-pub mod serve;
-pub mod simulate;
+pub(crate) mod serve;
+pub(crate) mod simulate;
 
 use std::path::PathBuf;
 use std::process::ExitCode;

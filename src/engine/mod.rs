@@ -8,12 +8,12 @@
 //! [`UavIx`] the first time they are seen. The hot path works on indices only.
 
 pub(crate) mod link_filter;
-pub mod method;
-pub mod node_links;
-pub mod nodes;
+pub(crate) mod method;
+pub(crate) mod node_links;
+pub(crate) mod nodes;
 pub mod range;
 pub mod schedule;
-pub mod tight;
+pub(crate) mod tight;
 
 use std::collections::HashMap;
 

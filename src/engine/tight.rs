@@ -108,11 +108,6 @@ impl TightUav {
         }
     }
 
-    /// How many consistency checks widened the covariance so far (diagnostics).
-    pub fn inflations(&self) -> u64 {
-        self.inflations
-    }
-
     /// The mean RSS per link since the last check/initialisation, as multilateration input.
     fn window_links(&self, nodes: &NodeTable, t: f64, buf: &mut [InitLink; MAX_LINKS]) -> usize {
         let mut m = 0;

@@ -131,6 +131,7 @@ impl AllanAccumulator {
 }
 
 /// Allan curve of one evenly treated series `y` (no gaps) with sample interval `dt_s`.
+#[cfg(test)]
 pub fn allan_variance(y: &[f64], dt_s: f64, confidence: f64) -> Result<Vec<AllanPoint>, NumError> {
     let mut acc = AllanAccumulator::new();
     acc.add_segment(y);
@@ -165,6 +166,7 @@ pub fn split_segments(t: &[f64], dt_s: f64) -> Vec<std::ops::Range<usize>> {
 
 /// Weighted least-squares slope of ln AVAR against ln τ (weights F/2, the inverse variance of
 /// ln AVAR), with its standard error. White noise has slope −1.
+#[cfg(test)]
 pub fn loglog_slope(points: &[AllanPoint]) -> Result<(f64, f64), NumError> {
     if points.len() < 3 {
         return Err(NumError::TooFew { have: points.len(), need: 3 });

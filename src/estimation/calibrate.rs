@@ -86,6 +86,7 @@ impl ChannelFitter {
 
     /// Add one report: true distance `d_m` (clamped to [`MIN_DISTANCE_M`]) and RSS `rssi_dbm`.
     /// Non-finite pairs are ignored and do not count.
+    #[cfg(test)]
     pub fn push(&mut self, d_m: f64, rssi_dbm: f64) {
         self.push_in(d_m, rssi_dbm, None);
     }
@@ -119,14 +120,6 @@ impl ChannelFitter {
         self.sxx += dx * (x - self.mean_x);
         self.sxy += dx * (rssi_dbm - self.mean_y);
         self.syy += dy * (rssi_dbm - self.mean_y);
-    }
-
-    pub fn len(&self) -> usize {
-        self.n
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.n == 0
     }
 
     /// The least-squares fit, or why there is none (too few reports, no spread in log d).
@@ -307,7 +300,7 @@ mod tests {
         assert_eq!(f.fit(), Err(NumError::TooFew { have: 2, need: 3 }));
         f.push(3.0, -62.0);
         f.push(f64::NAN, -62.0);
-        assert_eq!(f.len(), 3);
+        assert_eq!(f.n, 3, "the NaN pair does not count");
         assert!(matches!(f.fit(), Err(NumError::Singular(_))));
     }
 }

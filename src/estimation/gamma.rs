@@ -143,6 +143,7 @@ fn finish(fit: GammaFit, opt: &GammaOptions) -> Result<GammaFit, NumError> {
 }
 
 /// P0 and γ jointly (P0 unknown), damped Gauss–Newton on `[P0, γ]` from `(p0_0, gamma0)`.
+#[cfg(test)]
 pub fn fit_p0_gamma<I>(samples: I, p0_0: f64, gamma0: f64, opt: &GammaOptions) -> Result<GammaFit, NumError>
 where
     I: Iterator<Item = (f64, f64)> + Clone,

@@ -2,19 +2,19 @@
 //!
 //! Every file names the equations of `docs/METHOD.md` it implements.
 
-pub mod allan;
-pub mod calibrate;
+pub(crate) mod allan;
+pub(crate) mod calibrate;
 pub mod channel;
-pub mod channel_est;
-pub mod gamma;
+pub(crate) mod channel_est;
+pub(crate) mod gamma;
 pub mod geodesy;
 pub mod ls;
-pub mod multilat;
+pub(crate) mod multilat;
 pub mod params;
 pub mod range_ekf;
-pub mod range_ekf_colored;
-pub mod range_ekf_imu;
-pub mod range_ekf_white;
+pub(crate) mod range_ekf_colored;
+pub(crate) mod range_ekf_imu;
+pub(crate) mod range_ekf_white;
 pub mod tight;
 
 use thiserror::Error;

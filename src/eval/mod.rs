@@ -9,16 +9,16 @@
 //! [`calibration`] (P0/γ per node, docs/METHOD.md eq. 4–5), [`noise`] (Allan analysis, eq. 6–11) and
 //! [`nodes_file`] (a `nodes.csv` on its own, for `--nodes FILE`).
 
-pub mod calibration;
-pub mod figures;
+pub(crate) mod calibration;
+pub(crate) mod figures;
 pub mod nodes_file;
-pub mod noise;
+pub(crate) mod noise;
 mod radix;
 pub mod replay;
 pub mod report;
 pub mod score;
 mod svg;
-pub mod truth;
+pub(crate) mod truth;
 
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};

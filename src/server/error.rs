@@ -10,7 +10,7 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 use thiserror::Error;
 
-pub use crate::ingest::rejection::{MAX_DETAILS, Problem, Rejection, parse_json, sentence};
+pub use crate::ingest::rejection::Rejection;
 use crate::storage::StorageError;
 
 /// Errors of the HTTP layer; each maps to one status.
@@ -48,15 +48,6 @@ impl ApiError {
     /// A 422 for a refused query parameter value ([`Rejection::invalid_param`]).
     pub fn invalid_param(field: &str, problem: impl Into<String>, reason: &'static str) -> Self {
         ApiError::Rejected(Rejection::invalid_param(field, problem, reason))
-    }
-
-    /// The metric label of this error.
-    pub fn reason(&self) -> &'static str {
-        match self {
-            ApiError::Rejected(r) => r.reason(),
-            ApiError::NotFound(_) => "not_found",
-            ApiError::BadQuery { .. } => "bad_query",
-        }
     }
 
     /// The JSON body.

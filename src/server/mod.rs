@@ -15,22 +15,22 @@
 //! everything queued, flush the engine's window and store the last fixes, checkpoint the WAL.
 
 pub mod auth;
-pub mod error;
-pub mod guard;
-pub mod http;
-pub mod ingest;
+pub(crate) mod error;
+pub(crate) mod guard;
+pub(crate) mod http;
+pub(crate) mod ingest;
 pub mod ingest_ws;
-pub mod live;
+pub(crate) mod live;
 pub mod mavlink;
 pub(crate) mod mavlink_in;
 pub mod mqtt;
 pub mod openapi;
-pub mod pipeline;
-pub mod read;
+pub(crate) mod pipeline;
+pub(crate) mod read;
 mod tasks;
 mod utc;
 pub mod web;
-pub mod ws;
+pub(crate) mod ws;
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
