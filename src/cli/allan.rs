@@ -141,7 +141,7 @@ fn noise_toml(
     s
 }
 
-pub fn run(args: AllanArgs) -> anyhow::Result<()> {
+pub(crate) fn run(args: AllanArgs) -> anyhow::Result<()> {
     let mut trace = crate::trace::load(&args.trace)?;
     if let Some(path) = &args.nodes {
         let file_nodes = nodes_file::read_nodes_file(path)?;

@@ -23,7 +23,7 @@ pub struct CalibrateArgs {
     pub json: bool,
 }
 
-pub fn run(args: CalibrateArgs) -> anyhow::Result<()> {
+pub(crate) fn run(args: CalibrateArgs) -> anyhow::Result<()> {
     let trace = crate::trace::load(&args.trace)?;
     let cal = calibration::calibrate_trace(&trace)?;
     let failed: Vec<&str> = cal.iter().filter(|c| c.fit.is_err()).map(|c| c.node.as_str()).collect();

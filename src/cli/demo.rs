@@ -61,7 +61,7 @@ pub struct DemoArgs {
 }
 
 /// The demo's site when MAVLink needs one and none is given: 52.2297° N, 21.0122° E, 110 m.
-pub const DEFAULT_ORIGIN: crate::model::Origin = crate::model::Origin { lat: 52.2297, lon: 21.0122, alt: 110.0 };
+pub(crate) const DEFAULT_ORIGIN: crate::model::Origin = crate::model::Origin { lat: 52.2297, lon: 21.0122, alt: 110.0 };
 
 /// A database file that is removed (with its WAL and shared-memory files) when dropped.
 struct TempDb(PathBuf);
@@ -83,13 +83,13 @@ impl Drop for TempDb {
     }
 }
 
-pub fn run(args: DemoArgs) -> anyhow::Result<()> {
+pub(crate) fn run(args: DemoArgs) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;
     rt.block_on(run_async(args))
 }
 
 /// The URL a browser on this machine opens for a server bound at `addr`.
-pub fn page_url(addr: SocketAddr) -> String {
+pub(crate) fn page_url(addr: SocketAddr) -> String {
     let host = if addr.ip().is_unspecified() { "127.0.0.1".to_string() } else { addr.ip().to_string() };
     let host = if host.contains(':') { format!("[{host}]") } else { host };
     format!("http://{host}:{}/", addr.port())

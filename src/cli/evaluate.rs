@@ -66,7 +66,7 @@ pub struct EvaluateArgs {
     pub threads: Option<usize>,
 }
 
-pub fn run(args: EvaluateArgs) -> anyhow::Result<()> {
+pub(crate) fn run(args: EvaluateArgs) -> anyhow::Result<()> {
     let mut trace = crate::trace::load(&args.trace)?;
     if let Some(path) = &args.nodes {
         let file_nodes = nodes_file::read_nodes_file(path)?;

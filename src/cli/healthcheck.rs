@@ -17,7 +17,7 @@ pub struct HealthcheckArgs {
     pub timeout_s: f64,
 }
 
-pub fn run(args: HealthcheckArgs) -> anyhow::Result<()> {
+pub(crate) fn run(args: HealthcheckArgs) -> anyhow::Result<()> {
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     rt.block_on(async {
         let client = reqwest::Client::builder().timeout(Duration::from_secs_f64(args.timeout_s.max(0.1))).build()?;

@@ -241,7 +241,7 @@ pub struct EngineArgs {
 
 /// Apply `--tight` and `--channel-prior` (JSON objects; unknown fields are errors that name them)
 /// to `config`: shared by `serve` and `evaluate`.
-pub fn apply_filter_json(
+pub(crate) fn apply_filter_json(
     config: &mut EngineConfig,
     tight: Option<&str>,
     channel_prior: Option<&str>,
@@ -416,7 +416,7 @@ impl ServeArgs {
     }
 }
 
-pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+pub(crate) fn run(args: ServeArgs) -> anyhow::Result<()> {
     let config = args.config()?;
     log_effective(&config);
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build()?;

@@ -151,7 +151,7 @@ impl SimulateArgs {
     }
 }
 
-pub fn run(args: SimulateArgs) -> anyhow::Result<()> {
+pub(crate) fn run(args: SimulateArgs) -> anyhow::Result<()> {
     let cfg = args.config();
     let trace = simulate(&cfg).context("simulating")?;
     crate::trace::write(&args.out, &trace).context("writing the trace")?;

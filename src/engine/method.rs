@@ -155,7 +155,7 @@ impl fmt::Display for GammaMode {
 }
 
 /// A fresh filter for a newly seen UAV running the configured method.
-pub fn new_filter(config: &EngineConfig, uav: UavIx) -> Box<dyn UavFilter> {
+pub(crate) fn new_filter(config: &EngineConfig, uav: UavIx) -> Box<dyn UavFilter> {
     match config.method.family() {
         Family::Tight => Box::new(super::tight::TightUav::new(config, uav)),
         Family::Range(m) => Box::new(super::range::RangeUav::new(config, uav, m)),

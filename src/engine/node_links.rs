@@ -15,9 +15,9 @@ use super::{ChannelObs, NodeIx, NodeTable};
 use crate::estimation::params::NoiseParams;
 
 /// Reports of a node pair averaged into one calibration observation.
-pub const PAIR_REPORTS: u32 = 20;
+pub(crate) const PAIR_REPORTS: u32 = 20;
 /// Relative change of a pair's distance after which it counts as a new observation.
-pub const PAIR_MOVE_SHARE: f64 = 0.2;
+pub(crate) const PAIR_MOVE_SHARE: f64 = 0.2;
 
 #[derive(Debug, Clone, Copy, Default)]
 struct Pair {
@@ -30,14 +30,14 @@ struct Pair {
 
 /// The node-to-node reports seen by one engine.
 #[derive(Debug, Clone, Default)]
-pub struct NodeLinks {
+pub(crate) struct NodeLinks {
     pairs: HashMap<(NodeIx, NodeIx), Pair>,
 }
 
 impl NodeLinks {
     /// A report of node `tx` heard by node `rx` at `t`: the calibration observation it completes,
     /// if any. Reports where either position is unknown are ignored (nothing to calibrate with).
-    pub fn on_report(
+    pub(crate) fn on_report(
         &mut self,
         nodes: &NodeTable,
         noise: &NoiseParams,

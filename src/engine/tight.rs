@@ -16,13 +16,13 @@ use crate::estimation::params::NoiseParams;
 use crate::estimation::tight::{Gate, InitLink, InnovationStats, MAX_LINKS, TightModes, TightParams, multilaterate};
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
-pub const GDOP_CAP: f64 = 1e6;
+pub(crate) const GDOP_CAP: f64 = 1e6;
 
 /// The height anchor (`TightParams::height_anchor_sigma_m`) is applied only while the mean
 /// squared vertical line-of-sight component is below this (elevation angles under ~13°): the target
 /// is in the nodes' layer and the reports say almost nothing about its height. A UAV above the
 /// nodes sees them at larger elevations and keeps its height from the reports alone.
-pub const VERTICAL_SHARE_WEAK: f64 = 0.05;
+pub(crate) const VERTICAL_SHARE_WEAK: f64 = 0.05;
 
 #[derive(Debug, Clone, Copy)]
 struct Slot {
@@ -44,9 +44,9 @@ const EMPTY: Slot = Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0
 
 /// A GPS position at most this old (s) makes a report a calibration report (its distance is
 /// known to the GPS's accuracy).
-pub const GPS_CALIBRATION_AGE_S: f64 = 1.0;
+pub(crate) const GPS_CALIBRATION_AGE_S: f64 = 1.0;
 
-pub struct TightUav {
+pub(crate) struct TightUav {
     uav: UavIx,
     params: TightParams,
     noise: NoiseParams,
@@ -83,7 +83,7 @@ pub struct TightUav {
 }
 
 impl TightUav {
-    pub fn new(config: &EngineConfig, uav: UavIx) -> Self {
+    pub(crate) fn new(config: &EngineConfig, uav: UavIx) -> Self {
         Self {
             uav,
             params: config.tight,

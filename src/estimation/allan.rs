@@ -9,17 +9,17 @@
 //! segment, and segments (and links, for the pooled curve) are combined by summing the squared
 //! differences and their counts at each m. The fit of eq. 8–11 is in [`fit`].
 
-pub mod chi2;
-pub mod fit;
+pub(crate) mod chi2;
+pub(crate) mod fit;
 
 use super::NumError;
 
 /// A gap longer than this many median intervals splits a series into segments.
-pub const GAP_FACTOR: f64 = 10.0;
+pub(crate) const GAP_FACTOR: f64 = 10.0;
 
 /// One point of the Allan curve.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct AllanPoint {
+pub(crate) struct AllanPoint {
     /// Cluster size (samples).
     pub m: usize,
     /// τ = m·Δ (s).
@@ -35,26 +35,26 @@ pub struct AllanPoint {
 
 impl AllanPoint {
     /// Allan deviation.
-    pub fn adev(&self) -> f64 {
+    pub(crate) fn adev(&self) -> f64 {
         self.avar.sqrt()
     }
 }
 
 /// Sums of squared cluster-mean differences per m = 2^i, over any number of segments.
 #[derive(Debug, Clone, Default)]
-pub struct AllanAccumulator {
+pub(crate) struct AllanAccumulator {
     /// (Σ (μ_{k+1} − μ_k)², number of differences) for m = 2^i.
     levels: Vec<(f64, usize)>,
     samples: usize,
 }
 
 impl AllanAccumulator {
-    pub fn new() -> Self {
+    pub(crate) fn new() -> Self {
         Self::default()
     }
 
     /// Add one contiguous segment of consecutive samples.
-    pub fn add_segment(&mut self, y: &[f64]) {
+    pub(crate) fn add_segment(&mut self, y: &[f64]) {
         self.samples += y.len();
         let mut m = 1usize;
         let mut level = 0usize;
@@ -81,14 +81,14 @@ impl AllanAccumulator {
     }
 
     /// Add the segments of a series with (sorted) times `t`, split at gaps > [`GAP_FACTOR`]·`dt_s`.
-    pub fn add_series(&mut self, t: &[f64], y: &[f64], dt_s: f64) {
+    pub(crate) fn add_series(&mut self, t: &[f64], y: &[f64], dt_s: f64) {
         for r in split_segments(t, dt_s) {
             self.add_segment(&y[r]);
         }
     }
 
     /// Combine with another accumulator (pooling links).
-    pub fn merge(&mut self, other: &AllanAccumulator) {
+    pub(crate) fn merge(&mut self, other: &AllanAccumulator) {
         if self.levels.len() < other.levels.len() {
             self.levels.resize(other.levels.len(), (0.0, 0));
         }
@@ -99,13 +99,13 @@ impl AllanAccumulator {
         self.samples += other.samples;
     }
 
-    pub fn samples(&self) -> usize {
+    pub(crate) fn samples(&self) -> usize {
         self.samples
     }
 
     /// The Allan curve with τ = m·`dt_s` and intervals at `confidence` (e.g. 0.95); points with
     /// fewer than `min_dof` degrees of freedom are left out.
-    pub fn points(&self, dt_s: f64, confidence: f64, min_dof: usize) -> Result<Vec<AllanPoint>, NumError> {
+    pub(crate) fn points(&self, dt_s: f64, confidence: f64, min_dof: usize) -> Result<Vec<AllanPoint>, NumError> {
         let alpha = 1.0 - confidence;
         let mut out = Vec::new();
         for (i, &(ss, count)) in self.levels.iter().enumerate() {
@@ -139,7 +139,7 @@ pub fn allan_variance(y: &[f64], dt_s: f64, confidence: f64) -> Result<Vec<Allan
 }
 
 /// Median of the positive intervals between consecutive (sorted) times.
-pub fn median_interval(t: &[f64]) -> Option<f64> {
+pub(crate) fn median_interval(t: &[f64]) -> Option<f64> {
     let mut d: Vec<f64> = t.windows(2).map(|w| w[1] - w[0]).filter(|d| *d > 0.0 && d.is_finite()).collect();
     if d.is_empty() {
         return None;
@@ -149,7 +149,7 @@ pub fn median_interval(t: &[f64]) -> Option<f64> {
 }
 
 /// Index ranges of `t` without a gap longer than [`GAP_FACTOR`]·`dt_s`.
-pub fn split_segments(t: &[f64], dt_s: f64) -> Vec<std::ops::Range<usize>> {
+pub(crate) fn split_segments(t: &[f64], dt_s: f64) -> Vec<std::ops::Range<usize>> {
     let mut out = Vec::new();
     let mut start = 0;
     for i in 1..t.len() {

@@ -18,14 +18,14 @@ use super::NumError;
 use super::channel::MIN_DISTANCE_M;
 
 /// Fewest reports a node needs for a fit with a residual variance (two parameters + one).
-pub const MIN_REPORTS: usize = 3;
+pub(crate) const MIN_REPORTS: usize = 3;
 
 /// Smallest standard deviation of log10 d (decades) that still identifies γ.
-pub const MIN_LOG_SPREAD: f64 = 1e-3;
+pub(crate) const MIN_LOG_SPREAD: f64 = 1e-3;
 
 /// The fitted channel of one node.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct ChannelFit {
+pub(crate) struct ChannelFit {
     /// RSS at 1 m (dBm).
     pub p0_dbm: f64,
     /// Path-loss exponent.
@@ -64,7 +64,7 @@ struct ClusterSums {
 
 /// Online accumulator of `(d, y)` pairs for [`ChannelFit`]: constant memory per cluster.
 #[derive(Debug, Clone, Default)]
-pub struct ChannelFitter {
+pub(crate) struct ChannelFitter {
     n: usize,
     mean_x: f64,
     mean_y: f64,
@@ -77,10 +77,10 @@ pub struct ChannelFitter {
 }
 
 /// Fewest clusters for a cluster-robust standard error (with fewer, the sandwich says nothing).
-pub const MIN_CLUSTERS: usize = 3;
+pub(crate) const MIN_CLUSTERS: usize = 3;
 
 impl ChannelFitter {
-    pub fn new() -> Self {
+    pub(crate) fn new() -> Self {
         Self { d_min: f64::INFINITY, d_max: 0.0, ..Default::default() }
     }
 
@@ -93,7 +93,7 @@ impl ChannelFitter {
 
     /// [`push`](Self::push) with the report's cluster: reports with the same key share their
     /// shadowing (e.g. the same cell of the true position).
-    pub fn push_in(&mut self, d_m: f64, rssi_dbm: f64, cluster: Option<[i64; 3]>) {
+    pub(crate) fn push_in(&mut self, d_m: f64, rssi_dbm: f64, cluster: Option<[i64; 3]>) {
         if !(d_m.is_finite() && rssi_dbm.is_finite()) {
             return;
         }
@@ -123,7 +123,7 @@ impl ChannelFitter {
     }
 
     /// The least-squares fit, or why there is none (too few reports, no spread in log d).
-    pub fn fit(&self) -> Result<ChannelFit, NumError> {
+    pub(crate) fn fit(&self) -> Result<ChannelFit, NumError> {
         if self.n < MIN_REPORTS {
             return Err(NumError::TooFew { have: self.n, need: MIN_REPORTS });
         }

@@ -82,9 +82,9 @@ impl ChannelPrior {
 }
 
 /// Smallest γ an estimate may take (a value below is a filter gone wrong, not a channel).
-pub const GAMMA_MIN: f64 = 1.0;
+pub(crate) const GAMMA_MIN: f64 = 1.0;
 /// Largest γ an estimate may take.
-pub const GAMMA_MAX: f64 = 6.0;
+pub(crate) const GAMMA_MAX: f64 = 6.0;
 
 /// The estimate of one node's channel.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -211,7 +211,7 @@ impl ChannelEstimate {
 }
 
 /// Variance of the mean RSS `P0 − 10·γ·lg` at `lg = log10 d` for a covariance `cov` of [P0, γ].
-pub fn mean_rssi_variance(cov: &Matrix2<f64>, lg: f64) -> f64 {
+pub(crate) fn mean_rssi_variance(cov: &Matrix2<f64>, lg: f64) -> f64 {
     let l = -10.0 * lg;
     (cov[(0, 0)] + 2.0 * l * cov[(0, 1)] + l * l * cov[(1, 1)]).max(0.0)
 }
@@ -221,7 +221,7 @@ pub fn mean_rssi_variance(cov: &Matrix2<f64>, lg: f64) -> f64 {
 /// `interval_s`: `σφ²·max(1, 2T/Δ)`. Processing n such reports in sequence gives the posterior
 /// variance `≈ 2σφ²T/(nΔ)`, the variance of the mean of a Gauss–Markov process over a window
 /// `nΔ ≫ T` — the filter does not take n correlated reports for n independent ones.
-pub fn correlated_variance(sigma_phi2: f64, tau_s: f64, interval_s: f64) -> f64 {
+pub(crate) fn correlated_variance(sigma_phi2: f64, tau_s: f64, interval_s: f64) -> f64 {
     let ratio = if interval_s > 0.0 { 2.0 * tau_s / interval_s } else { 1.0 };
     sigma_phi2 * ratio.max(1.0)
 }

@@ -24,7 +24,7 @@ use super::NumError;
 
 /// Options of the damped Gauss–Newton and of the identifiability tests.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GammaOptions {
+pub(crate) struct GammaOptions {
     /// Damping θ of the step (the paper: 0.5).
     pub theta: f64,
     /// Stop when the cost changes by at most μ (dB²).
@@ -63,7 +63,7 @@ impl Default for GammaOptions {
 
 /// Result of a fit.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct GammaFit {
+pub(crate) struct GammaFit {
     pub gamma: f64,
     pub p0_dbm: f64,
     /// Standard error of γ from the residual variance (white-noise assumption: optimistic under
@@ -94,7 +94,7 @@ fn cost<I: Iterator<Item = (f64, f64)>>(samples: I, p0: f64, gamma: f64) -> f64 
 }
 
 /// γ with P0 known, by the paper's damped Gauss–Newton from `gamma0`. Samples are `(y_k, d_k)`.
-pub fn fit_gamma<I>(samples: I, p0_dbm: f64, gamma0: f64, opt: &GammaOptions) -> Result<GammaFit, NumError>
+pub(crate) fn fit_gamma<I>(samples: I, p0_dbm: f64, gamma0: f64, opt: &GammaOptions) -> Result<GammaFit, NumError>
 where
     I: Iterator<Item = (f64, f64)> + Clone,
 {

@@ -24,11 +24,11 @@ use super::NumError;
 
 /// Capacity of link arrays the engine hands to [`solve`] (a caller-provided slice of any length
 /// works; the engine keeps the best-σ `MAX_LINKS` fresh links).
-pub const MAX_LINKS: usize = 16;
+pub(crate) const MAX_LINKS: usize = 16;
 
 /// One range to one reference node.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct RangeObs {
+pub(crate) struct RangeObs {
     pub node: Vector3<f64>,
     pub d: f64,
     pub sigma: f64,
@@ -36,13 +36,13 @@ pub struct RangeObs {
 
 /// A barometric altitude constraint `x_z = alt ± sigma`.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct AltConstraint {
+pub(crate) struct AltConstraint {
     pub alt: f64,
     pub sigma: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct MultilatOptions {
+pub(crate) struct MultilatOptions {
     pub max_iter: usize,
     /// Stop when the step is below this (m) ...
     pub tol_m: f64,
@@ -62,7 +62,7 @@ impl Default for MultilatOptions {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Solution {
+pub(crate) struct Solution {
     pub pos: Vector3<f64>,
     /// `(JᵀWJ)⁻¹` (m²).
     pub cov: Matrix3<f64>,
@@ -164,7 +164,7 @@ fn lm(
 
 /// Eigenvalues of a symmetric 3×3 matrix, ascending, in closed form (Smith 1961): no iteration,
 /// no allocation. Absolute accuracy ~1e-15·‖A‖, enough for the conditioning test.
-pub fn sym3_eigenvalues(a: &Matrix3<f64>) -> [f64; 3] {
+pub(crate) fn sym3_eigenvalues(a: &Matrix3<f64>) -> [f64; 3] {
     let p1 = a[(0, 1)] * a[(0, 1)] + a[(0, 2)] * a[(0, 2)] + a[(1, 2)] * a[(1, 2)];
     let q = a.trace() / 3.0;
     if p1 <= f64::MIN_POSITIVE {
@@ -211,7 +211,7 @@ fn node_plane(obs: &[RangeObs]) -> (Vector3<f64>, Vector3<f64>) {
 }
 
 /// Solve the position from `obs` (and `alt`), starting at `guess` when given.
-pub fn solve(
+pub(crate) fn solve(
     obs: &[RangeObs],
     alt: Option<AltConstraint>,
     guess: Option<Vector3<f64>>,

@@ -17,21 +17,21 @@ use super::truth::TruthTable;
 /// for the standard errors (`ChannelFitter::push_in`): indoor and near-ground shadowing
 /// decorrelates over a few metres, so reports from one 2 m cell, at whatever time, are one
 /// place's worth of evidence.
-pub const CLUSTER_CELL_M: f64 = 2.0;
+pub(crate) const CLUSTER_CELL_M: f64 = 2.0;
 
 /// A fitted γ outside this range is implausible for a radio channel (free space is 2; corridors
 /// go down to ~1.6, cluttered rooms up to ~4–6): the fit says more about the geometry of the
 /// calibration data (distances that barely vary, a node behind a wall) than about the channel.
-pub const PLAUSIBLE_GAMMA: std::ops::RangeInclusive<f64> = 1.5..=6.0;
+pub(crate) const PLAUSIBLE_GAMMA: std::ops::RangeInclusive<f64> = 1.5..=6.0;
 
 #[derive(Debug, Clone, PartialEq)]
-pub struct NodeCalibration {
+pub(crate) struct NodeCalibration {
     pub node: String,
     pub fit: Result<ChannelFit, NumError>,
 }
 
 /// Fit P0 and γ of every node of `trace` from its reports with known true distance.
-pub fn calibrate_trace(trace: &Trace) -> Result<Vec<NodeCalibration>, EvalError> {
+pub(crate) fn calibrate_trace(trace: &Trace) -> Result<Vec<NodeCalibration>, EvalError> {
     let truth = TruthTable::new(trace);
     if !truth.has_truth() {
         return Err(super::no_truth(trace, "calibration needs the true distances"));
@@ -50,7 +50,7 @@ pub fn calibrate_trace(trace: &Trace) -> Result<Vec<NodeCalibration>, EvalError>
 /// What a user should know about each fit before trusting it: γ outside [`PLAUSIBLE_GAMMA`],
 /// and fits from fewer than `MIN_CLUSTERS` places (their standard errors count every report
 /// as independent).
-pub fn warnings(cal: &[NodeCalibration]) -> Vec<(String, String)> {
+pub(crate) fn warnings(cal: &[NodeCalibration]) -> Vec<(String, String)> {
     let mut out = Vec::new();
     for c in cal {
         let Ok(f) = &c.fit else { continue };
@@ -83,7 +83,7 @@ pub fn warnings(cal: &[NodeCalibration]) -> Vec<(String, String)> {
     out
 }
 
-pub fn calibrated_nodes(trace: &Trace, cal: &[NodeCalibration]) -> Vec<NodeSpec> {
+pub(crate) fn calibrated_nodes(trace: &Trace, cal: &[NodeCalibration]) -> Vec<NodeSpec> {
     trace
         .nodes
         .iter()
@@ -101,7 +101,7 @@ pub fn calibrated_nodes(trace: &Trace, cal: &[NodeCalibration]) -> Vec<NodeSpec>
 /// shadowing is a constant offset, so an Allan analysis over time cannot see it; a target that
 /// moves through the places meets it as coloured noise.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct PlaceShadowing {
+pub(crate) struct PlaceShadowing {
     /// σ (dB) of the per-cell mean residual about its node's mean, after removing what the white
     /// noise of a cell's mean contributes.
     pub sigma_db: f64,
@@ -111,11 +111,11 @@ pub struct PlaceShadowing {
 }
 
 /// Fewest reports of one node in one cell for its mean to count in [`place_shadowing`].
-pub const MIN_CELL_REPORTS: usize = 10;
+pub(crate) const MIN_CELL_REPORTS: usize = 10;
 
 /// [`PlaceShadowing`] of `trace` under the calibrated `nodes`; `None` when no node was heard
 /// from two places.
-pub fn place_shadowing(trace: &Trace, nodes: &[NodeSpec]) -> Result<Option<PlaceShadowing>, EvalError> {
+pub(crate) fn place_shadowing(trace: &Trace, nodes: &[NodeSpec]) -> Result<Option<PlaceShadowing>, EvalError> {
     let truth = TruthTable::new(trace);
     let channels = node_channels(nodes)?;
     // (node, cell) → (n, Σr, Σr²)
@@ -172,7 +172,7 @@ fn node_channels(nodes: &[NodeSpec]) -> Result<Vec<Channel>, EvalError> {
 }
 
 #[derive(Debug, Clone, PartialEq)]
-pub struct LinkResiduals {
+pub(crate) struct LinkResiduals {
     pub uav: u32,
     pub node: u32,
     pub t: Vec<f64>,
@@ -182,7 +182,7 @@ pub struct LinkResiduals {
 
 /// Model residuals of every link with true distances, using the P0 and γ of `nodes` (which
 /// must be calibrated: a node without them is an error naming it).
-pub fn link_residuals(trace: &Trace, nodes: &[NodeSpec]) -> Result<Vec<LinkResiduals>, EvalError> {
+pub(crate) fn link_residuals(trace: &Trace, nodes: &[NodeSpec]) -> Result<Vec<LinkResiduals>, EvalError> {
     let truth = TruthTable::new(trace);
     if !truth.has_truth() {
         return Err(super::no_truth(trace, "the noise analysis needs the true distances"));

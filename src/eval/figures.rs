@@ -59,7 +59,7 @@ fn cdf_panel(title: &str, ev: &Evaluation, pick: impl Fn(&super::MethodResult) -
 }
 
 /// The error CDFs: range (left) and position (right).
-pub fn cdf_svg(ev: &Evaluation) -> String {
+pub(crate) fn cdf_svg(ev: &Evaluation) -> String {
     let range = cdf_panel("range error CDF", ev, |m| &m.scores.range_errors);
     let pos = cdf_panel("position error CDF", ev, |m| &m.scores.position_errors);
     render(&[range, pos], 2)
@@ -84,7 +84,7 @@ fn runs(points: &[(f64, f64, f64)], gap: f64) -> Vec<Vec<(f64, f64)>> {
 
 /// Tracks in the x–y plane: truth (grey) and each method's fixes, a panel per method, for at
 /// most `max_uavs` UAVs.
-pub fn tracks_svg(trace: &Trace, ev: &Evaluation, max_uavs: usize) -> String {
+pub(crate) fn tracks_svg(trace: &Trace, ev: &Evaluation, max_uavs: usize) -> String {
     let truth = TruthTable::new(trace);
     let n_uavs = trace.uavs.len().min(max_uavs);
     let mut per_uav_truth: Vec<Vec<(f64, f64, f64)>> = vec![Vec::new(); n_uavs];
@@ -199,7 +199,7 @@ fn allan_series(l: &LinkNoise, col: &str, name: Option<String>, bars: bool) -> V
 }
 
 /// Allan deviation: pooled with its intervals and fit (left), every link (right).
-pub fn allan_svg(a: &NoiseAnalysis) -> String {
+pub(crate) fn allan_svg(a: &NoiseAnalysis) -> String {
     let all = std::iter::once(&a.pooled).chain(&a.links);
     let (mut t0, mut t1, mut d0, mut d1) = (f64::INFINITY, 0.0_f64, f64::INFINITY, 0.0_f64);
     for l in all {

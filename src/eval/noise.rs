@@ -16,11 +16,11 @@ use super::EvalError;
 use super::calibration::LinkResiduals;
 
 /// Points with fewer degrees of freedom are not reported or fitted.
-pub const MIN_DOF: usize = 3;
+pub(crate) const MIN_DOF: usize = 3;
 
 /// Allan curve and noise fit of one link (or of the pool: `uav` and `node` = `"*"`).
 #[derive(Debug, Clone, Serialize)]
-pub struct LinkNoise {
+pub(crate) struct LinkNoise {
     pub uav: String,
     pub node: String,
     /// Residual samples used.
@@ -43,7 +43,7 @@ fn ser_fit<S: serde::Serializer>(fit: &Result<NoiseFit, NumError>, s: S) -> Resu
 
 /// Per-link and pooled analysis.
 #[derive(Debug, Clone, Serialize)]
-pub struct NoiseAnalysis {
+pub(crate) struct NoiseAnalysis {
     pub confidence: f64,
     pub links: Vec<LinkNoise>,
     pub pooled: LinkNoise,
@@ -72,7 +72,7 @@ fn finish(
 
 /// Analyse the residuals of `trace`'s links (from `calibration::link_residuals`) at `confidence`
 /// (e.g. 0.95). Links with fewer than two reports are skipped.
-pub fn analyse(trace: &Trace, residuals: &[LinkResiduals], confidence: f64) -> Result<NoiseAnalysis, EvalError> {
+pub(crate) fn analyse(trace: &Trace, residuals: &[LinkResiduals], confidence: f64) -> Result<NoiseAnalysis, EvalError> {
     if !(confidence > 0.0 && confidence < 1.0) {
         return Err(EvalError::Option(format!("confidence must be in (0, 1), not {confidence}")));
     }

@@ -10,7 +10,7 @@ use nalgebra::Vector3;
 use crate::trace::{PosRow, Trace};
 
 /// Longest gap between truth rows that is interpolated across (s).
-pub const TRUTH_MAX_GAP_S: f64 = 1.0;
+pub(crate) const TRUTH_MAX_GAP_S: f64 = 1.0;
 
 /// Tolerance on gap comparisons (truth written at exactly 1 Hz has gaps of 1 s ± rounding).
 const GAP_EPS: f64 = 1e-6;

@@ -19,7 +19,7 @@ use thiserror::Error;
 use crate::storage::StorageError;
 
 /// Most problems listed in one error body.
-pub const MAX_DETAILS: usize = 100;
+pub(crate) const MAX_DETAILS: usize = 100;
 
 /// `Retry-After` (s) of a batch refused because the database is full.
 pub(crate) const STORAGE_FULL_RETRY_AFTER_S: u64 = 30;
@@ -144,7 +144,7 @@ impl Rejection {
 }
 
 /// "item 3: rssi_dbm must be ..." for the first problem, with a count of the others.
-pub fn sentence(details: &[Problem]) -> String {
+pub(crate) fn sentence(details: &[Problem]) -> String {
     let Some(p) = details.first() else { return "invalid request".into() };
     let at = match p.index {
         Some(i) => format!("item {i}, field {}", p.field),
@@ -301,7 +301,7 @@ impl<'de, T: serde::Deserialize<'de>> serde::de::Visitor<'de> for ObjectSeed<T> 
 /// The fast path is plain `serde_json::from_slice` (no path tracking: it costs about a fifth of
 /// the parse on report batches); only a body that fails is parsed again with
 /// `serde_path_to_error` to name the item and field, so the error is the same either way.
-pub fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Rejection> {
+pub(crate) fn parse_json<T: DeserializeOwned>(bytes: &[u8]) -> Result<T, Rejection> {
     if let Ok(v) = serde_json::from_slice::<T>(bytes) {
         return Ok(v);
     }

@@ -10,12 +10,12 @@ use serde::Serialize;
 use serde::de::DeserializeOwned;
 use thiserror::Error;
 
-pub use crate::ingest::rejection::Rejection;
+pub(crate) use crate::ingest::rejection::Rejection;
 use crate::storage::StorageError;
 
 /// Errors of the HTTP layer; each maps to one status.
 #[derive(Debug, Error)]
-pub enum ApiError {
+pub(crate) enum ApiError {
     #[error(transparent)]
     Rejected(#[from] Rejection),
     #[error("{0}")]
@@ -32,7 +32,7 @@ impl From<StorageError> for ApiError {
 }
 
 impl ApiError {
-    pub fn status(&self) -> StatusCode {
+    pub(crate) fn status(&self) -> StatusCode {
         match self {
             ApiError::Rejected(r) => status_of(r),
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
@@ -41,17 +41,17 @@ impl ApiError {
     }
 
     /// A 422 for one problem.
-    pub fn invalid(index: Option<usize>, field: &str, problem: impl Into<String>, reason: &'static str) -> Self {
+    pub(crate) fn invalid(index: Option<usize>, field: &str, problem: impl Into<String>, reason: &'static str) -> Self {
         ApiError::Rejected(Rejection::invalid(index, field, problem, reason))
     }
 
     /// A 422 for a refused query parameter value ([`Rejection::invalid_param`]).
-    pub fn invalid_param(field: &str, problem: impl Into<String>, reason: &'static str) -> Self {
+    pub(crate) fn invalid_param(field: &str, problem: impl Into<String>, reason: &'static str) -> Self {
         ApiError::Rejected(Rejection::invalid_param(field, problem, reason))
     }
 
     /// The JSON body.
-    pub fn body(&self) -> serde_json::Value {
+    pub(crate) fn body(&self) -> serde_json::Value {
         match self {
             ApiError::Rejected(r) => r.body(),
             ApiError::BadQuery { field, problem } => serde_json::json!({
@@ -64,7 +64,7 @@ impl ApiError {
 }
 
 /// The HTTP status of a rejection.
-pub fn status_of(r: &Rejection) -> StatusCode {
+pub(crate) fn status_of(r: &Rejection) -> StatusCode {
     match r {
         Rejection::Malformed(_) => StatusCode::BAD_REQUEST,
         Rejection::Invalid { .. } => StatusCode::UNPROCESSABLE_ENTITY,
@@ -93,7 +93,7 @@ impl IntoResponse for ApiError {
 /// Query-string extractor with the server's JSON error body (`400`, the parameter named)
 /// instead of the framework's plain text.
 #[derive(Debug, Clone, Copy, Default)]
-pub struct AppQuery<T>(pub T);
+pub(crate) struct AppQuery<T>(pub T);
 
 impl<S: Send + Sync, T: DeserializeOwned> axum::extract::FromRequestParts<S> for AppQuery<T> {
     type Rejection = ApiError;
@@ -119,7 +119,7 @@ impl<S: Send + Sync, T: DeserializeOwned> axum::extract::FromRequestParts<S> for
 /// `Content-Type: application/json` (`415` otherwise: a cross-site form or `text/plain` post
 /// cannot), and the body must be a JSON object: every body of the API is one.
 #[derive(Debug, Clone, Copy, Default)]
-pub struct AppJson<T>(pub T);
+pub(crate) struct AppJson<T>(pub T);
 
 impl<S: Send + Sync, T: DeserializeOwned> FromRequest<S> for AppJson<T> {
     type Rejection = ApiError;

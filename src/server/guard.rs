@@ -29,7 +29,7 @@ use crate::ingest::rejection::cap_echo;
 
 /// What the guard lets through.
 #[derive(Debug, Clone, Default)]
-pub struct SiteGuard {
+pub(crate) struct SiteGuard {
     /// Off when tokens are configured.
     pub enabled: bool,
     /// The listening address.
@@ -54,11 +54,11 @@ fn host_part(authority: &str) -> String {
 }
 
 /// Normalised `--allowed-hosts` and `--allowed-origins` entries.
-pub fn normalise_hosts(v: &[String]) -> Vec<String> {
+pub(crate) fn normalise_hosts(v: &[String]) -> Vec<String> {
     v.iter().map(|h| if h == "*" { h.clone() } else { host_part(h) }).filter(|h| !h.is_empty()).collect()
 }
 
-pub fn normalise_origins(v: &[String]) -> Vec<String> {
+pub(crate) fn normalise_origins(v: &[String]) -> Vec<String> {
     v.iter().map(|o| o.trim().trim_end_matches('/').to_ascii_lowercase()).filter(|o| !o.is_empty()).collect()
 }
 
@@ -101,7 +101,7 @@ impl SiteGuard {
     }
 
     /// The refusal of `req`, if any.
-    pub fn check(&self, method: &Method, headers: &HeaderMap, uri_host: Option<&str>) -> Option<Response> {
+    pub(crate) fn check(&self, method: &Method, headers: &HeaderMap, uri_host: Option<&str>) -> Option<Response> {
         if !self.enabled {
             return None;
         }
@@ -143,7 +143,7 @@ impl SiteGuard {
 }
 
 /// The middleware (`from_fn_with_state`).
-pub async fn guard(State(g): State<Arc<SiteGuard>>, req: Request, next: Next) -> Response {
+pub(crate) async fn guard(State(g): State<Arc<SiteGuard>>, req: Request, next: Next) -> Response {
     let uri_host = req.uri().authority().map(|a| a.as_str().to_owned());
     if let Some(r) = g.check(req.method(), req.headers(), uri_host.as_deref()) {
         return r;

@@ -43,11 +43,11 @@ use crate::metrics::Metrics;
 pub struct ConnSlot(#[allow(dead_code)] Arc<OwnedSemaphorePermit>);
 
 /// Most refusals (the `503` of a connection over the cap) being written at once.
-pub const MAX_REFUSING: usize = 64;
+pub(crate) const MAX_REFUSING: usize = 64;
 
 /// The connection bounds (from `serve`'s options).
 #[derive(Debug, Clone, Copy)]
-pub struct HttpLimits {
+pub(crate) struct HttpLimits {
     pub header_read_timeout: Duration,
     pub idle_timeout: Duration,
     pub max_connections: usize,
@@ -56,7 +56,7 @@ pub struct HttpLimits {
 const REFUSAL_BODY: &str = r#"{"error":"too many connections: the server's connection limit (--max-connections) is reached; retry shortly","details":[]}"#;
 
 /// Serve `router` on `listener` until `stop` is cancelled, then drain for at most `drain`.
-pub async fn serve(
+pub(crate) async fn serve(
     listener: TcpListener,
     router: Router,
     limits: HttpLimits,

@@ -17,7 +17,7 @@ use crate::model::{GpsFix, ImuSample, NodeSpec, RssiReport};
 
 /// Every ingest body may carry `until`: see `crate::ingest`.
 #[derive(Debug, Deserialize)]
-pub struct ReportsBody {
+pub(crate) struct ReportsBody {
     #[serde(deserialize_with = "objects")]
     pub reports: Vec<RssiReport>,
     pub until: Option<f64>,
@@ -27,7 +27,7 @@ pub struct ReportsBody {
 }
 
 #[derive(Debug, Deserialize)]
-pub struct ImuBody {
+pub(crate) struct ImuBody {
     #[serde(deserialize_with = "objects")]
     pub imu: Vec<ImuSample>,
     pub until: Option<f64>,
@@ -37,7 +37,7 @@ pub struct ImuBody {
 }
 
 #[derive(Debug, Deserialize)]
-pub struct GpsBody {
+pub(crate) struct GpsBody {
     #[serde(deserialize_with = "objects")]
     pub gps: Vec<GpsFix>,
     pub until: Option<f64>,
@@ -47,7 +47,7 @@ pub struct GpsBody {
 }
 
 #[derive(Debug, Deserialize)]
-pub struct PositionsBody {
+pub(crate) struct PositionsBody {
     #[serde(deserialize_with = "objects")]
     pub positions: Vec<PositionIn>,
     pub until: Option<f64>,
@@ -59,7 +59,7 @@ pub struct PositionsBody {
 /// `PUT /api/v1/nodes/{node}`: x, y, z all null (or absent) for a moving node; or, on a server
 /// with a WGS84 origin, `lat`, `lon`, `alt` (degrees, ellipsoidal metres) instead of x, y, z.
 #[derive(Debug, Deserialize)]
-pub struct NodeBody {
+pub(crate) struct NodeBody {
     pub x: Option<f64>,
     pub y: Option<f64>,
     pub z: Option<f64>,
@@ -72,32 +72,32 @@ pub struct NodeBody {
 
 impl ReportsBody {
     /// The submission this body carries (REST, MQTT).
-    pub fn submission(self) -> Result<Submission, Rejection> {
+    pub(crate) fn submission(self) -> Result<Submission, Rejection> {
         Ok(Submission::Reports { items: self.reports, until: Until::from_fields(self.until, self.quiet)? })
     }
 }
 
 impl ImuBody {
-    pub fn submission(self) -> Result<Submission, Rejection> {
+    pub(crate) fn submission(self) -> Result<Submission, Rejection> {
         Ok(Submission::Imu { items: self.imu, until: Until::from_fields(self.until, self.quiet)? })
     }
 }
 
 impl GpsBody {
-    pub fn submission(self) -> Result<Submission, Rejection> {
+    pub(crate) fn submission(self) -> Result<Submission, Rejection> {
         Ok(Submission::Gps { items: self.gps, until: Until::from_fields(self.until, self.quiet)? })
     }
 }
 
 impl PositionsBody {
     /// The submission of `node`'s positions.
-    pub fn submission(self, node: String) -> Result<Submission, Rejection> {
+    pub(crate) fn submission(self, node: String) -> Result<Submission, Rejection> {
         Ok(Submission::Positions { node, items: self.positions, until: Until::from_fields(self.until, self.quiet)? })
     }
 }
 
 /// The header that may carry a batch id instead of the body's `batch_id`.
-pub const IDEMPOTENCY_KEY: &str = "idempotency-key";
+pub(crate) const IDEMPOTENCY_KEY: &str = "idempotency-key";
 
 /// Submit what a body carries under its batch id (body `batch_id` or `Idempotency-Key`); a body
 /// that carries no valid submission is counted like any refusal.
@@ -126,7 +126,7 @@ async fn submit(
     Ok(Json(state.ingest.submit_with_id(s, id).await?))
 }
 
-pub async fn post_reports(
+pub(crate) async fn post_reports(
     State(state): State<AppState>,
     headers: HeaderMap,
     AppJson(mut b): AppJson<ReportsBody>,
@@ -135,7 +135,7 @@ pub async fn post_reports(
     submit(&state, &headers, id, b.submission()).await
 }
 
-pub async fn post_imu(
+pub(crate) async fn post_imu(
     State(state): State<AppState>,
     headers: HeaderMap,
     AppJson(mut b): AppJson<ImuBody>,
@@ -144,7 +144,7 @@ pub async fn post_imu(
     submit(&state, &headers, id, b.submission()).await
 }
 
-pub async fn post_gps(
+pub(crate) async fn post_gps(
     State(state): State<AppState>,
     headers: HeaderMap,
     AppJson(mut b): AppJson<GpsBody>,
@@ -153,7 +153,7 @@ pub async fn post_gps(
     submit(&state, &headers, id, b.submission()).await
 }
 
-pub async fn post_positions(
+pub(crate) async fn post_positions(
     State(state): State<AppState>,
     Path(node): Path<String>,
     headers: HeaderMap,
@@ -164,7 +164,7 @@ pub async fn post_positions(
 }
 
 /// `PUT /api/v1/nodes/{node}`: declare or replace a node; answers the stored node.
-pub async fn put_node(
+pub(crate) async fn put_node(
     State(state): State<AppState>,
     Path(node): Path<String>,
     AppJson(b): AppJson<NodeBody>,
@@ -225,11 +225,11 @@ fn node_geo(b: &NodeBody, origin: Option<&crate::model::Origin>) -> Result<Optio
 /// autopilot over MAVLink (`--mavlink-out`); `null` stops that. One UAV per system id.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub struct UavBody {
+pub(crate) struct UavBody {
     pub mavlink_sysid: Option<serde_json::Value>,
 }
 
-pub async fn put_uav(
+pub(crate) async fn put_uav(
     State(state): State<AppState>,
     Path(uav): Path<String>,
     AppJson(b): AppJson<UavBody>,

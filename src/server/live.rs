@@ -203,13 +203,13 @@ impl LiveHub {
 }
 
 #[derive(Debug, Deserialize)]
-pub struct LiveQuery {
+pub(crate) struct LiveQuery {
     /// Comma-separated UAV names; absent = every UAV.
     pub uav: Option<String>,
 }
 
 /// `GET /api/v1/live` (WebSocket).
-pub async fn handler(
+pub(crate) async fn handler(
     State(state): State<AppState>,
     AppQuery(q): AppQuery<LiveQuery>,
     proto: Option<Extension<BearerSubprotocol>>,

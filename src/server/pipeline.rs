@@ -41,7 +41,7 @@ const SHARD_QUEUE: usize = 256;
 
 /// One committed input, with names (interned by the shard that applies it).
 #[derive(Debug, Clone, PartialEq)]
-pub enum Item {
+pub(crate) enum Item {
     Rssi(RssiReport),
     Imu(ImuSample),
     Gps(GpsFix),
@@ -55,7 +55,7 @@ pub enum Item {
 }
 
 impl Item {
-    pub fn t(&self) -> f64 {
+    pub(crate) fn t(&self) -> f64 {
         match self {
             Item::Rssi(r) => r.t,
             Item::Imu(s) => s.t,
@@ -76,7 +76,7 @@ enum ShardMsg {
 
 /// Pipeline settings.
 #[derive(Debug, Clone)]
-pub struct PipelineConfig {
+pub(crate) struct PipelineConfig {
     pub engine: EngineConfig,
     pub shards: usize,
     pub schedule: ScheduleConfig,
@@ -160,7 +160,7 @@ impl UavStatus {
 }
 
 /// How often a shard publishes its node channel estimates for `GET /api/v1/nodes`.
-pub const CHANNEL_PUBLISH_EVERY: Duration = Duration::from_millis(500);
+pub(crate) const CHANNEL_PUBLISH_EVERY: Duration = Duration::from_millis(500);
 
 impl PipelineStats {
     /// The estimate of `node` from the shard whose UAVs taught it most.
@@ -192,7 +192,7 @@ fn now_ms() -> u64 {
 }
 
 /// The running shards.
-pub struct Pipeline {
+pub(crate) struct Pipeline {
     txs: Vec<mpsc::Sender<ShardMsg>>,
     threads: Vec<std::thread::JoinHandle<()>>,
     pub stats: Arc<PipelineStats>,
@@ -212,14 +212,14 @@ fn status_entry<'a>(
 }
 
 /// Stable shard of a UAV name (SipHash with fixed keys).
-pub fn shard_of(uav: &str, shards: usize) -> usize {
+pub(crate) fn shard_of(uav: &str, shards: usize) -> usize {
     let mut h = std::hash::DefaultHasher::new();
     uav.hash(&mut h);
     (h.finish() % shards.max(1) as u64) as usize
 }
 
 impl Pipeline {
-    pub fn start(
+    pub(crate) fn start(
         cfg: &PipelineConfig,
         nodes: &[NodeSpec],
         sink: FixSink,
@@ -272,7 +272,7 @@ impl Pipeline {
     }
 
     /// Declare or replace a node in every shard.
-    pub async fn node(&self, spec: &NodeSpec) {
+    pub(crate) async fn node(&self, spec: &NodeSpec) {
         for tx in &self.txs {
             let _ = tx.send(ShardMsg::Node(spec.clone())).await;
         }
@@ -280,7 +280,7 @@ impl Pipeline {
 
     /// Route committed inputs to their shards (node positions to all), with every node's
     /// watermark to every shard.
-    pub async fn items(&self, items: Vec<Item>) {
+    pub(crate) async fn items(&self, items: Vec<Item>) {
         let n = self.txs.len();
         let mut per: Vec<Vec<Item>> = (0..n).map(|_| Vec::new()).collect();
         let mut marks: Vec<(String, f64)> = Vec::new();
@@ -334,20 +334,20 @@ impl Pipeline {
     }
 
     /// Nudge every shard (idle flush, heartbeat). Never waits: a busy shard skips the tick.
-    pub fn tick(&self) {
+    pub(crate) fn tick(&self) {
         for tx in &self.txs {
             let _ = tx.try_send(ShardMsg::Tick);
         }
     }
 
     /// Inputs waiting in the shards' queues.
-    pub fn queue_depth(&self) -> i64 {
+    pub(crate) fn queue_depth(&self) -> i64 {
         self.stats.queued.load(Ordering::Relaxed)
     }
 
     /// Apply everything buffered, emit the last fixes, and stop the shards.
     /// (Called once the dispatcher has forwarded every committed batch.)
-    pub async fn finish(self) {
+    pub(crate) async fn finish(self) {
         for tx in &self.txs {
             let _ = tx.send(ShardMsg::Flush).await;
         }

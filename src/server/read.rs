@@ -17,9 +17,9 @@ use super::live::FixOut;
 use crate::ingest::registry::NodeOut;
 
 /// Largest track answered at once (ask again from the last `t` for more).
-pub const MAX_TRACK_FIXES: i64 = 1_000_000;
+pub(crate) const MAX_TRACK_FIXES: i64 = 1_000_000;
 
-pub async fn nodes(State(state): State<AppState>) -> Json<Vec<NodeOut>> {
+pub(crate) async fn nodes(State(state): State<AppState>) -> Json<Vec<NodeOut>> {
     let mut nodes = state.registry.snapshot(&state.metrics);
     for n in &mut nodes {
         n.channel_estimate = state.engine_stats.channel_of(&n.node);
@@ -28,7 +28,7 @@ pub async fn nodes(State(state): State<AppState>) -> Json<Vec<NodeOut>> {
 }
 
 #[derive(Debug, Deserialize)]
-pub struct UavsQuery {
+pub(crate) struct UavsQuery {
     /// `all=true`: also the UAVs heard that have no fix yet (entries without a position).
     pub all: Option<bool>,
 }
@@ -36,7 +36,7 @@ pub struct UavsQuery {
 /// `GET /api/v1/uavs`: the latest fix of each UAV (API version 1), each with its `status` (is
 /// the last fix due given, and if not why; the whiteness check of its filter). With `all=true`,
 /// also the UAVs that have never had a fix, as `{"uav", "status"}`.
-pub async fn uavs(State(state): State<AppState>, AppQuery(q): AppQuery<UavsQuery>) -> Response {
+pub(crate) async fn uavs(State(state): State<AppState>, AppQuery(q): AppQuery<UavsQuery>) -> Response {
     let status = state.engine_stats.uav_status.lock().unwrap_or_else(std::sync::PoisonError::into_inner).clone();
     let mut out: Vec<(String, serde_json::Value)> = Vec::new();
     let mut with_fix = std::collections::HashSet::new();
@@ -65,14 +65,14 @@ pub async fn uavs(State(state): State<AppState>, AppQuery(q): AppQuery<UavsQuery
 }
 
 #[derive(Debug, Deserialize)]
-pub struct TrackQuery {
+pub(crate) struct TrackQuery {
     pub from: Option<f64>,
     pub to: Option<f64>,
     pub format: Option<String>,
     pub limit: Option<i64>,
 }
 
-pub async fn track(
+pub(crate) async fn track(
     State(state): State<AppState>,
     Path(uav): Path<String>,
     AppQuery(q): AppQuery<TrackQuery>,
@@ -206,7 +206,7 @@ fn xml_escape(s: &str) -> String {
 /// `GET /healthz`: `200` when the database answers, its file is still there, the last commit
 /// succeeded, no commit is overdue (`--commit-overdue-s`) and every engine shard is alive;
 /// otherwise `503` with the `reason` (and `Retry-After` when the database is full).
-pub async fn healthz(State(state): State<AppState>) -> Response {
+pub(crate) async fn healthz(State(state): State<AppState>) -> Response {
     use crate::storage::writer::WriterProblem;
     let db = state.store.check().await.is_ok();
     let file = state.store.file_problem();

@@ -16,17 +16,17 @@ use tokio_util::sync::CancellationToken;
 
 /// Time a WebSocket task may still spend on its client once shutdown has begun, per phase (the
 /// send in progress, then the remaining acks of the ingest socket).
-pub const SHUTDOWN_GRACE: Duration = Duration::from_millis(1500);
+pub(crate) const SHUTDOWN_GRACE: Duration = Duration::from_millis(1500);
 
 /// Time given to a close frame.
-pub const CLOSE_TIMEOUT: Duration = Duration::from_millis(500);
+pub(crate) const CLOSE_TIMEOUT: Duration = Duration::from_millis(500);
 
 /// The sink half of a server WebSocket.
-pub type Sink = SplitSink<WebSocket, Message>;
+pub(crate) type Sink = SplitSink<WebSocket, Message>;
 
 /// How a send ended.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Sent {
+pub(crate) enum Sent {
     Ok,
     /// The connection is gone (the client closed it, or a write failed).
     Closed,
@@ -37,7 +37,7 @@ pub enum Sent {
 
 /// Send `msg` within `write_timeout`, and within [`SHUTDOWN_GRACE`] of `cancel` if it is
 /// cancelled meanwhile.
-pub async fn send(sink: &mut Sink, msg: Message, write_timeout: Duration, cancel: &CancellationToken) -> Sent {
+pub(crate) async fn send(sink: &mut Sink, msg: Message, write_timeout: Duration, cancel: &CancellationToken) -> Sent {
     let grace_over = async {
         cancel.cancelled().await;
         tokio::time::sleep(SHUTDOWN_GRACE).await;
@@ -53,13 +53,13 @@ pub async fn send(sink: &mut Sink, msg: Message, write_timeout: Duration, cancel
 }
 
 /// Send a close frame (`code`, `reason`), giving up after [`CLOSE_TIMEOUT`].
-pub async fn close(sink: &mut Sink, code: u16, reason: &'static str) {
+pub(crate) async fn close(sink: &mut Sink, code: u16, reason: &'static str) {
     let frame = CloseFrame { code, reason: reason.into() };
     let _ = tokio::time::timeout(CLOSE_TIMEOUT, sink.send(Message::Close(Some(frame)))).await;
 }
 
 /// Drop a client that does not read: a close 1008 is attempted (the caller then drops the socket).
-pub async fn drop_stalled(sink: &mut Sink, metrics: &crate::metrics::Metrics, endpoint: &'static str) {
+pub(crate) async fn drop_stalled(sink: &mut Sink, metrics: &crate::metrics::Metrics, endpoint: &'static str) {
     metrics.ws_client_dropped(endpoint);
     tracing::info!(endpoint, "dropping a WebSocket client that does not read (write timeout)");
     close(sink, 1008, "client does not read; write timeout").await;
@@ -67,7 +67,7 @@ pub async fn drop_stalled(sink: &mut Sink, metrics: &crate::metrics::Metrics, en
 
 /// The close code and reason for a frame that could not be read: 1009 when over the size limit,
 /// 1007 for invalid UTF-8 in a text frame, 1002 (protocol error) otherwise.
-pub fn close_for_read_error(e: &axum::Error) -> (u16, &'static str) {
+pub(crate) fn close_for_read_error(e: &axum::Error) -> (u16, &'static str) {
     let text = e.to_string();
     if text.contains("too long") || text.contains("too big") {
         (1009, "frame or message larger than the server's limit")

@@ -8,7 +8,7 @@
 use crate::estimation::NumError;
 
 /// ln Γ(x) for x > 0 (Lanczos, g = 7, 9 terms; relative error ~1e-15).
-pub fn ln_gamma(x: f64) -> f64 {
+pub(crate) fn ln_gamma(x: f64) -> f64 {
     const G: f64 = 7.0;
     const C: [f64; 9] = [
         0.999_999_999_999_809_9,
@@ -36,7 +36,7 @@ pub fn ln_gamma(x: f64) -> f64 {
 }
 
 /// Regularised lower incomplete gamma P(a, x), a > 0, x ≥ 0.
-pub fn gamma_p(a: f64, x: f64) -> f64 {
+pub(crate) fn gamma_p(a: f64, x: f64) -> f64 {
     if x <= 0.0 {
         return 0.0;
     }
@@ -85,7 +85,7 @@ pub fn gamma_p(a: f64, x: f64) -> f64 {
 }
 
 /// Standard normal quantile (Acklam's rational approximation, refined by one Halley step).
-pub fn normal_quantile(p: f64) -> f64 {
+pub(crate) fn normal_quantile(p: f64) -> f64 {
     const A: [f64; 6] = [
         -3.969683028665376e1,
         2.209460984245205e2,
@@ -128,14 +128,14 @@ pub fn normal_quantile(p: f64) -> f64 {
 }
 
 /// Wilson–Hilferty approximation of the χ² quantile.
-pub fn chi2_quantile_wh(p: f64, dof: f64) -> f64 {
+pub(crate) fn chi2_quantile_wh(p: f64, dof: f64) -> f64 {
     let z = normal_quantile(p);
     let k = 2.0 / (9.0 * dof);
     (dof * (1.0 - k + z * k.sqrt()).powi(3)).max(0.0)
 }
 
 /// The quantile `χ²_p(F)`: the x with `P(χ²_F ≤ x) = p`, for 0 < p < 1 and F > 0.
-pub fn chi2_quantile(p: f64, dof: f64) -> Result<f64, NumError> {
+pub(crate) fn chi2_quantile(p: f64, dof: f64) -> Result<f64, NumError> {
     let p_ok = p > 0.0 && p < 1.0;
     let dof_ok = dof > 0.0 && dof.is_finite();
     if !(p_ok && dof_ok) {

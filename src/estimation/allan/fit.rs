@@ -12,7 +12,7 @@ use crate::estimation::NumError;
 
 /// The noise parameters read off an Allan curve.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct NoiseFit {
+pub(crate) struct NoiseFit {
     /// White-noise standard deviation σv per sample (units of the series, dB for RSS).
     pub sigma_v: f64,
     /// Stationary standard deviation σφ of the Gauss–Markov process.
@@ -28,7 +28,7 @@ pub struct NoiseFit {
 }
 
 /// `g(τ; T)`, the Allan variance of a unit-variance Gauss–Markov process.
-pub fn gm_unit(tau: f64, t_corr: f64) -> f64 {
+pub(crate) fn gm_unit(tau: f64, t_corr: f64) -> f64 {
     let u = tau / t_corr;
     if u < 1e-3 {
         // Series: 2u/3 − u²/2 + 7u³/30 (the closed form cancels catastrophically here).
@@ -39,7 +39,7 @@ pub fn gm_unit(tau: f64, t_corr: f64) -> f64 {
 }
 
 /// The model Allan variance at τ for sample interval `dt_s`.
-pub fn model_avar(tau: f64, dt_s: f64, sigma_v2: f64, sigma_phi2: f64, t_corr: f64) -> f64 {
+pub(crate) fn model_avar(tau: f64, dt_s: f64, sigma_v2: f64, sigma_phi2: f64, t_corr: f64) -> f64 {
     sigma_v2 * dt_s / tau + sigma_phi2 * gm_unit(tau, t_corr)
 }
 
@@ -85,7 +85,7 @@ fn solve_fixed_t(points: &[AllanPoint], dt_s: f64, t_corr: f64) -> (f64, f64, f6
 }
 
 /// Fit σv, σφ and T to an Allan curve of a series sampled every `dt_s` seconds.
-pub fn fit_noise(points: &[AllanPoint], dt_s: f64) -> Result<NoiseFit, NumError> {
+pub(crate) fn fit_noise(points: &[AllanPoint], dt_s: f64) -> Result<NoiseFit, NumError> {
     let pts: Vec<AllanPoint> =
         points.iter().copied().filter(|p| p.avar > 0.0 && p.avar.is_finite() && p.dof > 0).collect();
     if pts.len() < 3 {
