@@ -731,7 +731,10 @@ impl Writer {
 /// default): that commit writes every page back to the database file and fsyncs it, and each
 /// batch waiting behind it waits too (the p99 of the acknowledgement latency). A passive
 /// checkpoint takes no writer lock, so commits go on while it runs; the writer's own automatic
-/// checkpoint stays as a backstop at [`WRITER_AUTOCHECKPOINT_PAGES`].
+/// checkpoint stays as a backstop at [`WRITER_AUTOCHECKPOINT_PAGES`]. Under steady ingestion a
+/// commit lands during nearly every passive checkpoint, so the WAL is seldom found fully copied
+/// and restarted: it grows to the backstop, whose checkpoint inside a commit then has only the
+/// last frames left to copy, and restarts it (the file stays at that size, about 64 MiB).
 pub async fn checkpoint(store: Store, stop: CancellationToken) {
     let mut iv = tokio::time::interval(CHECKPOINT_EVERY);
     iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
