@@ -29,7 +29,13 @@ use swarmloc::server::mavlink::{Endpoint, MavlinkConfig, Messages};
 const ORIGIN: Origin = Origin { lat: 52.2297, lon: 21.0122, alt: 110.0 };
 
 /// The venv's python with pymavlink, or `None` (the test is skipped) when it cannot be had.
+/// Set up once for the tests of this binary, which run in parallel (`setup.sh` also locks).
 fn pymavlink() -> Option<PathBuf> {
+    static PYTHON: std::sync::OnceLock<Option<PathBuf>> = std::sync::OnceLock::new();
+    PYTHON.get_or_init(install_pymavlink).clone()
+}
+
+fn install_pymavlink() -> Option<PathBuf> {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR"));
     let venv = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join("pymavlink-venv");
     let out = Command::new("bash").arg(root.join("tests/mavlink/setup.sh")).arg(&venv).output();
