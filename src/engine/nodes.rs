@@ -7,15 +7,19 @@ use nalgebra::Vector3;
 
 use super::{EngineConfig, EngineError};
 use crate::estimation::channel::Channel;
-use nalgebra::Matrix2;
+use nalgebra::{Matrix2, Vector2};
 use serde::Serialize;
 
 use crate::estimation::channel::MIN_DISTANCE_M;
 use crate::estimation::channel_est::{ChannelEstimate, mean_rssi_variance};
+use crate::estimation::channel_pool::{NodeEvidence, SitePool};
 use crate::model::NodeSpec;
 
 /// Index of a node inside one engine.
 pub type NodeIx = u32;
+
+/// Report time (s) between refreshes of every pooled node's estimate from the site model.
+pub const SITE_REFRESH_S: f64 = 0.5;
 
 /// How many recent positions of a moving node are kept for interpolation.
 const TRACK_KEEP: usize = 256;
@@ -35,6 +39,9 @@ pub struct NodeEntry {
     /// The online estimate of the channel (prior from the declaration or the defaults), shared by
     /// every UAV of the engine that hears the node; see `crate::estimation::channel_est`.
     pub estimate: ChannelEstimate,
+    /// For a node declared without P0 and γ (and `ChannelPrior::pool_undeclared`), its reports'
+    /// evidence in the site model that sets `estimate` (`crate::estimation::channel_pool`).
+    pub pooled: Option<NodeEvidence>,
 }
 
 impl NodeEntry {
@@ -100,6 +107,10 @@ impl ChannelSummary {
 pub struct NodeTable {
     entries: Vec<NodeEntry>,
     index: HashMap<String, NodeIx>,
+    /// The site model of the pooled (undeclared) nodes, made with the first of them.
+    site: Option<SitePool>,
+    /// Report time of the last refresh of every pooled node's estimate from the site.
+    site_refreshed_t: f64,
 }
 
 impl NodeTable {
@@ -129,6 +140,8 @@ impl NodeTable {
             ),
             p0_known: spec.p0_dbm.is_some(),
             gamma_known: spec.gamma.is_some(),
+            pooled: (config.channel.pool_undeclared && spec.p0_dbm.is_none() && spec.gamma.is_none())
+                .then(NodeEvidence::default),
             estimate: ChannelEstimate::from_prior(
                 spec.p0_dbm,
                 spec.gamma,
@@ -148,9 +161,25 @@ impl NodeTable {
             entry.track = std::mem::take(&mut old.track);
             if old.channel == entry.channel && (old.p0_known, old.gamma_known) == (entry.p0_known, entry.gamma_known) {
                 entry.estimate = old.estimate;
+                if entry.pooled.is_some() {
+                    entry.pooled = old.pooled;
+                }
+            }
+            if let (Some(ev), Some(site)) = (old.pooled, self.site.as_mut())
+                && entry.pooled != old.pooled
+            {
+                site.remove(&ev);
             }
             self.entries[ix as usize] = entry;
             return Ok(ix);
+        }
+        if entry.pooled.is_some() && self.site.is_none() {
+            let c = &config.channel;
+            self.site = SitePool::new(
+                Vector2::new(config.default_p0_dbm, config.default_gamma),
+                Vector2::new(c.unknown_p0_sigma_db, c.unknown_gamma_sigma),
+                Vector2::new(c.node_p0_spread_db, c.node_gamma_spread),
+            );
         }
         let ix = self.entries.len() as NodeIx;
         self.index.insert(spec.node.clone(), ix);
@@ -212,11 +241,43 @@ impl NodeTable {
 
     /// Fold one report's evidence into the node's shared channel estimate (walked to its time
     /// first). A numerically failed update leaves the estimate as it was.
+    ///
+    /// A pooled node's report goes into the site model instead: its own estimate follows at once,
+    /// every other pooled node's (whose prior, the site, moved a little) every
+    /// [`SITE_REFRESH_S`] of report time.
     pub fn apply_channel_obs(&mut self, obs: &super::ChannelObs) {
-        if let Some(e) = self.entries.get_mut(obs.node as usize) {
-            e.estimate.predict(obs.t);
+        let Some(e) = self.entries.get_mut(obs.node as usize) else { return };
+        e.estimate.predict(obs.t);
+        let (Some(ev), Some(site)) = (e.pooled.as_mut(), self.site.as_mut()) else {
             // An error here means a non-finite or non-positive input: the estimate is unchanged.
             let _ = e.estimate.update(obs.d_m, obs.rssi_dbm, obs.r_db2);
+            return;
+        };
+        if !site.add(ev, obs.d_m.max(MIN_DISTANCE_M).log10(), obs.rssi_dbm, obs.r_db2) {
+            return;
         }
+        if let Some((mean, cov)) = site.node(ev) {
+            e.estimate.set(mean, cov);
+        }
+        e.estimate.updates += 1;
+        if !(obs.t - self.site_refreshed_t < SITE_REFRESH_S) {
+            self.site_refreshed_t = obs.t;
+            self.refresh_site();
+        }
+    }
+
+    /// Set every pooled node's estimate from the site model.
+    fn refresh_site(&mut self) {
+        let Some(site) = self.site.as_ref() else { return };
+        for e in &mut self.entries {
+            if let Some((mean, cov)) = e.pooled.as_ref().and_then(|ev| site.node(ev)) {
+                e.estimate.set(mean, cov);
+            }
+        }
+    }
+
+    /// The site's channel and its covariance (pooled nodes only; `None` without any).
+    pub fn site_channel(&self) -> Option<(Vector2<f64>, Matrix2<f64>)> {
+        self.site.as_ref()?.site()
     }
 }

@@ -13,7 +13,10 @@ use super::{ChannelObs, EngineConfig, Fix, MethodKind, NoFix, NodeIx, NodeTable,
 use crate::estimation::channel::{Channel, LN10};
 use crate::estimation::channel_est::correlated_variance;
 use crate::estimation::params::NoiseParams;
-use crate::estimation::tight::{Gate, InitLink, InnovationStats, MAX_LINKS, TightModes, TightParams, multilaterate};
+use crate::estimation::tight::{
+    CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, Gate, InitLink, InnovationStats, MAX_LINKS, TightModes, TightParams,
+    multilaterate,
+};
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
 pub(crate) const GDOP_CAP: f64 = 1e6;
@@ -370,11 +373,25 @@ impl UavFilter for TightUav {
         if let Some(old) = s.used
             && old != ch
         {
-            let delta = (ch.p0_dbm - old.p0_dbm) - 10.0 * (ch.gamma - old.gamma) * lg;
-            f.shift_link_bias(slot, delta);
+            if f.is_consider_slot(slot) {
+                f.shift_consider(slot, &nalgebra::Vector2::new(ch.p0_dbm - old.p0_dbm, ch.gamma - old.gamma));
+            } else {
+                let delta = (ch.p0_dbm - old.p0_dbm) - 10.0 * (ch.gamma - old.gamma) * lg;
+                f.shift_link_bias(slot, delta);
+            }
         }
         let drift = 10.0 * self.params.gamma_drift_sigma * lg.max(0.0);
-        f.set_link_extra_variance(slot, est.rssi_variance_at_log(lg) + drift * drift, fresh_slot);
+        let consider = self.params.channel_consider
+            && (f.is_consider_slot(slot)
+                || est.p0_sigma() > CONSIDER_MIN_P0_SIGMA_DB
+                || est.gamma_sigma() > CONSIDER_MIN_GAMMA_SIGMA);
+        if consider {
+            // The channel's uncertainty is carried by the consider parameters, not the bias.
+            f.set_link_extra_variance(slot, drift * drift, fresh_slot);
+            f.set_link_channel_cov(slot, &est.cov);
+        } else {
+            f.set_link_extra_variance(slot, est.rssi_variance_at_log(lg) + drift * drift, fresh_slot);
+        }
         self.slots[slot].used = Some(ch);
         // Evidence for the node's channel from this report at the prior position (before the
         // report moved it): white noise, correlated shadowing and the position's uncertainty.
@@ -511,8 +528,13 @@ impl UavFilter for TightUav {
         let (vel, mut vel_cov) = f.velocity_at(t);
         if self.params.correlation_correction {
             let k = f.correlation_factor();
-            cov *= k;
-            vel_cov *= k;
+            if k > 1.0 {
+                // The consider parameters' part is modelled already (its errors are the ones
+                // that persist): only the rest is scaled.
+                let c = f.consider_position_cov_at(t);
+                cov = c + scale_psd_part(&(cov - c), k);
+                vel_cov *= k;
+            }
         }
         if let Some(g) = self.params.ground_z_m {
             pos.z = pos.z.max(g);
@@ -525,4 +547,12 @@ impl UavFilter for TightUav {
         let gdop = self.gdop(nodes, t, &pos);
         Ok(Fix { t, uav: self.uav, pos, cov, links: fresh as u32, gdop, method: MethodKind::Tight, velocity })
     }
+}
+
+/// `k·M` for the positive part of the symmetric `m` (negative eigenvalues, round-off of a
+/// difference of covariances, are dropped).
+fn scale_psd_part(m: &Matrix3<f64>, k: f64) -> Matrix3<f64> {
+    let e = (0.5 * (m + m.transpose())).symmetric_eigen();
+    let lam = e.eigenvalues.map(|l| l.max(0.0) * k);
+    e.eigenvectors * Matrix3::from_diagonal(&lam) * e.eigenvectors.transpose()
 }

@@ -44,6 +44,20 @@ pub struct ChannelPrior {
     /// Random-walk intensity of γ (1/s). Default 5e-5: ~0.05 per minute (the paper's section 5.3:
     /// γ changes as the geometry and the ground under the link change).
     pub gamma_walk_per_s: f64,
+    /// Estimate the nodes declared without P0 and γ together, as nodes of one site
+    /// (`crate::estimation::channel_pool`): the site's channel has the undeclared prior above,
+    /// each node's is spread about it by `node_p0_spread_db` / `node_gamma_spread`. Default on:
+    /// alone, a node heard over a narrow span of ranges (a GPS period of seconds) cannot separate
+    /// P0 from γ, and all of them slide the same way along that ridge, to where the prior's mean
+    /// pulls them (README, "Self-calibration").
+    pub pool_undeclared: bool,
+    /// σ of one node's P0 about its site's (dB). Default 4: nodes of one deployment are mostly one
+    /// kind of transmitter and receiver, whose RSS at 1 m differs by a few dB with the antenna,
+    /// its mount and the unit; mixed hardware can set more.
+    pub node_p0_spread_db: f64,
+    /// σ of one node's γ about its site's. Default 0.3: at one site the exponent changes with
+    /// the clutter along each node's links by a few tenths (the scenario grid's 2.0–3.0 is ±0.5).
+    pub node_gamma_spread: f64,
 }
 
 impl Default for ChannelPrior {
@@ -55,6 +69,9 @@ impl Default for ChannelPrior {
             unknown_gamma_sigma: 0.6,
             p0_walk_db2_per_s: 0.005,
             gamma_walk_per_s: 5e-5,
+            pool_undeclared: true,
+            node_p0_spread_db: 4.0,
+            node_gamma_spread: 0.3,
         }
     }
 }
@@ -67,6 +84,8 @@ impl ChannelPrior {
             ("declared_gamma_sigma", self.declared_gamma_sigma),
             ("unknown_p0_sigma_db", self.unknown_p0_sigma_db),
             ("unknown_gamma_sigma", self.unknown_gamma_sigma),
+            ("node_p0_spread_db", self.node_p0_spread_db),
+            ("node_gamma_spread", self.node_gamma_spread),
         ] {
             if !(v.is_finite() && v > 0.0) {
                 return Err(format!("channel.{name} must be a positive number, not {v}"));
@@ -184,6 +203,15 @@ impl ChannelEstimate {
     pub fn innovation(&self, d: f64, y: f64, r: f64) -> (f64, f64) {
         let pred = self.channel().rssi(d);
         (y - pred, self.rssi_variance(d) + r)
+    }
+
+    /// Replace the estimate by `mean` (γ kept within its bounds) with covariance `cov`, computed
+    /// elsewhere (`crate::estimation::channel_pool`); a non-finite or non-positive one is ignored.
+    pub fn set(&mut self, mean: Vector2<f64>, cov: Matrix2<f64>) {
+        if mean.iter().chain(cov.iter()).all(|v| v.is_finite()) && cov[(0, 0)] > 0.0 && cov[(1, 1)] > 0.0 {
+            self.theta = Vector2::new(mean.x, mean.y.clamp(GAMMA_MIN, GAMMA_MAX));
+            self.cov = 0.5 * (cov + cov.transpose());
+        }
     }
 
     /// Update with a report `y` (dBm) at distance `d` (m) whose error variance is `r` (dB²).

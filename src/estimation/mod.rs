@@ -6,6 +6,7 @@ pub(crate) mod allan;
 pub(crate) mod calibrate;
 pub mod channel;
 pub(crate) mod channel_est;
+pub(crate) mod channel_pool;
 pub(crate) mod gamma;
 pub mod geodesy;
 pub mod ls;

@@ -33,9 +33,9 @@ mod params;
 
 pub use imm::TightModes;
 pub use init::{InitLink, InitSolution, multilaterate};
-pub use params::TightParams;
+pub use params::{CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, TightParams};
 
-use nalgebra::{Matrix3, SMatrix, SVector, Vector3};
+use nalgebra::{Matrix2, Matrix3, SMatrix, SVector, Vector2, Vector3};
 
 use super::NumError;
 use super::channel::{Channel, LN10};
@@ -56,7 +56,12 @@ pub const IL: usize = 10;
 /// State dimension.
 pub const NX: usize = IL + MAX_LINKS;
 
+/// Number of consider parameters: [δP0, δγ] per link slot.
+pub const NT: usize = 2 * MAX_LINKS;
+
 pub type StateVec = SVector<f64, NX>;
+/// Sensitivity of the state to the consider parameters (see `TightFilter::sens`).
+pub type Sensitivity = SMatrix<f64, NX, NT>;
 #[allow(non_snake_case)]
 pub type StateCov = SMatrix<f64, NX, NX>;
 
@@ -202,6 +207,16 @@ pub struct TightFilter {
     /// (Gaussian, with each update's innovation and its variance; a rejected fade counts at the
     /// gate): the evidence for this filter's motion model in a bank of them (`imm`).
     loglik: f64,
+    /// Schmidt consider part (docs/METHOD.md "The channel as consider parameters"): the error of
+    /// a link's channel estimate, δθ_j = θ̂_j − θ_j = [δP0, δγ], is a constant with covariance
+    /// `theta_cov[j]` (the node's estimate's), never updated by this filter. `sens` is the
+    /// state's sensitivity to it, `A = ∂x̂/∂θ̂` (columns 2j, 2j+1), so that the cross-covariance is
+    /// `P_xθ = A·Σθ`; `P` is the full error covariance, the part δθ causes included. Only the
+    /// first `sens_cols` columns can be non-zero.
+    sens: Sensitivity,
+    theta_cov: [Matrix2<f64>; MAX_LINKS],
+    consider: [bool; MAX_LINKS],
+    sens_cols: usize,
 }
 
 /// Memory of the recent whiteness check, in innovation pairs.
@@ -243,6 +258,10 @@ impl TightFilter {
             recent: [0.0; 4],
             recent_long: [[0.0; 2]; N_LONG_LAGS],
             loglik: 0.0,
+            sens: Sensitivity::zeros(),
+            theta_cov: [Matrix2::zeros(); MAX_LINKS],
+            consider: [false; MAX_LINKS],
+            sens_cols: 0,
         }
     }
 
@@ -266,6 +285,76 @@ impl TightFilter {
         if reset {
             self.P[(IL + slot, IL + slot)] = self.noise.sigma_phi_db.powi(2) + var_db2;
         }
+    }
+
+    /// Make the channel of link `slot` a consider parameter with covariance `cov` (the node's
+    /// estimate's, [P0, γ]), or update that covariance: the part of `P` that the channel error
+    /// causes, `A_j Σ A_jᵀ`, follows the new Σ. A slot stays a consider slot until it is reset.
+    pub fn set_link_channel_cov(&mut self, slot: usize, cov: &Matrix2<f64>) {
+        if slot >= MAX_LINKS || !cov.iter().all(|v| v.is_finite()) || cov[(0, 0)] < 0.0 || cov[(1, 1)] < 0.0 {
+            return;
+        }
+        let cov = 0.5 * (cov + cov.transpose());
+        let d = cov - self.theta_cov[slot];
+        if self.consider[slot] && d.iter().any(|v| *v != 0.0) {
+            let (c0, c1) = (2 * slot, 2 * slot + 1);
+            let a0 = self.sens.column(c0).into_owned();
+            let a1 = self.sens.column(c1).into_owned();
+            if a0.iter().chain(a1.iter()).any(|v| *v != 0.0) {
+                // P += A_j ΔΣ A_jᵀ, as the sum of two outer products (ΔΣ symmetric).
+                let m0 = a0 * d[(0, 0)] + a1 * d[(1, 0)];
+                let m1 = a0 * d[(0, 1)] + a1 * d[(1, 1)];
+                self.P.ger(1.0, &m0, &a0, 1.0);
+                self.P.ger(1.0, &m1, &a1, 1.0);
+                self.P = 0.5 * (self.P + self.P.transpose());
+            }
+        }
+        self.theta_cov[slot] = cov;
+        self.consider[slot] = true;
+        self.sens_cols = self.sens_cols.max(2 * slot + 2);
+    }
+
+    /// The mixture `w₀ A_a + w₁ A_b` of two filters' sensitivities (their consider parameters
+    /// are the same, so the cross-covariances mix like means).
+    pub(super) fn mixed_sensitivity(a: &TightFilter, b: &TightFilter, w: [f64; 2]) -> Sensitivity {
+        a.sens * w[0] + b.sens * w[1]
+    }
+
+    pub(super) fn set_sensitivity(&mut self, sens: Sensitivity) {
+        self.sens = sens;
+    }
+
+    /// The node's channel estimate of consider slot `slot` moved by `delta` ([ΔP0, Δγ]): the
+    /// state's error due to it was `A_j δθ`, so the state becomes the one the filter would have
+    /// with the new estimate, `x ← x + A_j Δθ` (first order).
+    pub fn shift_consider(&mut self, slot: usize, delta: &Vector2<f64>) {
+        if slot < MAX_LINKS && self.consider[slot] && delta.iter().all(|v| v.is_finite()) {
+            let (c0, c1) = (2 * slot, 2 * slot + 1);
+            let a0 = self.sens.column(c0).into_owned();
+            let a1 = self.sens.column(c1).into_owned();
+            self.x.axpy(delta.x, &a0, 1.0);
+            self.x.axpy(delta.y, &a1, 1.0);
+        }
+    }
+
+    /// The part of the position covariance at `t` (see [`Self::position_at`]) that the consider
+    /// parameters cause: `A_p Σθ A_pᵀ` with the sensitivity propagated, `A_p + Δ·A_v`.
+    pub fn consider_position_cov_at(&self, t: f64) -> Matrix3<f64> {
+        let dt = if t.is_finite() { (t - self.t).max(0.0) } else { 0.0 };
+        let mut c = Matrix3::zeros();
+        for slot in 0..self.sens_cols / 2 {
+            if !self.consider[slot] {
+                continue;
+            }
+            let a = self.sens.fixed_view::<3, 2>(IP, 2 * slot) + self.sens.fixed_view::<3, 2>(IV, 2 * slot) * dt;
+            c += a * self.theta_cov[slot] * a.transpose();
+        }
+        0.5 * (c + c.transpose())
+    }
+
+    /// Whether the channel of link `slot` is a consider parameter.
+    pub fn is_consider_slot(&self, slot: usize) -> bool {
+        slot < MAX_LINKS && self.consider[slot]
     }
 
     /// Shift the bias of link `slot` by `delta_db` (when the node's channel estimate moved the
@@ -369,6 +458,16 @@ impl TightFilter {
                 self.P[(j, IP + i)] = m;
             }
         }
+        // A ← F A (the consider parameters are constant).
+        for c in 0..self.sens_cols {
+            let mut col = self.sens.column_mut(c);
+            for i in 0..3 {
+                col[IP + i] += dt * col[IV + i];
+            }
+            for i in IB..NX {
+                col[i] *= s[i];
+            }
+        }
         // + Q
         let (q_h, q_v) = (self.params.accel_psd_h, self.params.accel_psd_v);
         for (i, q) in [(0, q_h), (1, q_h), (2, q_v)] {
@@ -463,7 +562,16 @@ impl TightFilter {
         } else {
             r_white
         };
-        let hph = (g.transpose() * ppp * g)[0] + 2.0 * g.dot(&ppb) + self.P[(b, b)];
+        let mut hph = (g.transpose() * ppp * g)[0] + 2.0 * g.dot(&ppb) + self.P[(b, b)];
+        // The channel's part (a consider slot): 2·H P_xθ H_θᵀ + H_θ Σθ H_θᵀ.
+        let theta = self.consider[slot].then(|| {
+            let lg = (self.position() - node).norm().max(self.params.min_distance_m).log10();
+            Vector2::new(1.0, -10.0 * lg)
+        });
+        if let Some(ht) = theta {
+            let w = self.consider_cross(slot, &ht);
+            hph += 2.0 * (g.dot(&w.fixed_rows::<3>(IP)) + w[b]) + (ht.transpose() * self.theta_cov[slot] * ht)[0];
+        }
         let s = hph + r_db2;
         let nu = rssi_dbm - pred;
         let e = nu / s.sqrt();
@@ -520,7 +628,7 @@ impl TightFilter {
             gate = Gate::Downweighted;
         }
         self.rejects[slot] = 0;
-        self.update_sparse([IP, IP + 1, IP + 2, b], [g.x, g.y, g.z, 1.0], nu, r.max(r_db2))?;
+        self.update_with([IP, IP + 1, IP + 2, b], [g.x, g.y, g.z, 1.0], nu, r.max(r_db2), theta.map(|ht| (slot, ht)))?;
         Ok(gate)
     }
 
@@ -610,6 +718,12 @@ impl TightFilter {
         self.P.row_mut(b).fill(0.0);
         self.P.column_mut(b).fill(0.0);
         self.P[(b, b)] = self.noise.sigma_phi_db.powi(2) + self.link_extra[slot];
+        // The old node's channel error stays in P (conservative); its sensitivity is forgotten.
+        self.sens.column_mut(2 * slot).fill(0.0);
+        self.sens.column_mut(2 * slot + 1).fill(0.0);
+        self.sens.row_mut(b).fill(0.0);
+        self.theta_cov[slot] = Matrix2::zeros();
+        self.consider[slot] = false;
         self.rejects[slot] = 0;
         self.history[slot] = [f64::NAN; LAG_HISTORY];
     }
@@ -623,6 +737,29 @@ impl TightFilter {
     /// Scalar update with a sparse measurement row: `H[idx[k]] = h[k]`, innovation `nu`, noise `r`.
     /// Symmetric rank-1 form `P ← P − u uᵀ / S`, `u = P Hᵀ`.
     fn update_sparse<const M: usize>(&mut self, idx: [usize; M], h: [f64; M], nu: f64, r: f64) -> Result<(), NumError> {
+        self.update_with(idx, h, nu, r, None)
+    }
+
+    /// `P_xθ H_θᵀ = A_j Σθ_j h_θ` for a report of consider slot `slot` with `H_θ = h_θ`.
+    fn consider_cross(&self, slot: usize, ht: &Vector2<f64>) -> StateVec {
+        let sh = self.theta_cov[slot] * ht;
+        let mut w = self.sens.column(2 * slot) * sh.x;
+        w.axpy(sh.y, &self.sens.column(2 * slot + 1), 1.0);
+        w
+    }
+
+    /// [`Self::update_sparse`] for a measurement that may also depend on the consider parameters
+    /// of one slot, `theta = (slot, h_θ)` (the Schmidt–Kalman update): the gain
+    /// `K = (P Hᵀ + P_xθ H_θᵀ)/S` with `S = H P Hᵀ + 2 H P_xθ H_θᵀ + H_θ Σθ H_θᵀ + R`,
+    /// `P ← P − K S Kᵀ`, and the sensitivity `A ← A − K (H A + H_θ)`; θ itself is not updated.
+    fn update_with<const M: usize>(
+        &mut self,
+        idx: [usize; M],
+        h: [f64; M],
+        nu: f64,
+        r: f64,
+        theta: Option<(usize, Vector2<f64>)>,
+    ) -> Result<(), NumError> {
         let mut u = StateVec::zeros();
         for k in 0..M {
             u.axpy(h[k], &self.P.column(idx[k]), 1.0);
@@ -631,11 +768,36 @@ impl TightFilter {
         for k in 0..M {
             s += h[k] * u[idx[k]];
         }
+        let theta = theta.filter(|(slot, _)| self.is_consider_slot(*slot));
+        if let Some((slot, ht)) = theta {
+            let w = self.consider_cross(slot, &ht);
+            for k in 0..M {
+                s += 2.0 * h[k] * w[idx[k]];
+            }
+            s += (ht.transpose() * self.theta_cov[slot] * ht)[0];
+            u += w;
+        }
         if !(s.is_finite() && s > 0.0 && nu.is_finite()) {
             return Err(NumError::NotPositiveDefinite("innovation variance"));
         }
         self.x.axpy(nu / s, &u, 1.0);
         self.P.ger(-1.0 / s, &u, &u, 1.0);
+        for c in 0..self.sens_cols {
+            let mut ha = 0.0;
+            for k in 0..M {
+                ha += h[k] * self.sens[(idx[k], c)];
+            }
+            if let Some((slot, ht)) = theta {
+                if c == 2 * slot {
+                    ha += ht.x;
+                } else if c == 2 * slot + 1 {
+                    ha += ht.y;
+                }
+            }
+            if ha != 0.0 {
+                self.sens.column_mut(c).axpy(-ha / s, &u, 1.0);
+            }
+        }
         self.loglik -= 0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln());
         self.check("update")
     }
@@ -790,5 +952,99 @@ mod tests {
                 assert!(r >= configured, "σ {true_sigma} dB configured as {configured} dB²: R = {r} fell below it");
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod consider_tests {
+    use super::{TightFilter, TightParams};
+    use crate::estimation::channel::Channel;
+    use crate::estimation::params::NoiseParams;
+    use nalgebra::{Matrix2, Matrix3, Vector2, Vector3};
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
+    use rand_distr::{Distribution, Normal};
+
+    const NODES: [[f64; 3]; 4] = [[0.0, 0.0, 2.0], [40.0, 0.0, 1.0], [0.0, 40.0, 3.0], [40.0, 40.0, 1.5]];
+
+    fn filter(pos: Vector3<f64>) -> TightFilter {
+        let params = TightParams { second_order: false, adaptive_r: false, ..TightParams::default() };
+        let noise = NoiseParams { sigma_v_db: 2.0, sigma_phi_db: 0.5, tau_s: 5.0, q_d: 16.0 };
+        TightFilter::new(0.0, pos, Matrix3::identity() * 0.25, params, noise)
+    }
+
+    /// With a zero channel covariance, the Schmidt update is the plain EKF update.
+    #[test]
+    fn a_consider_slot_with_a_known_channel_is_the_plain_filter() {
+        let ch = Channel::new(-45.0, 2.2);
+        let start = Vector3::new(10.0, 12.0, 5.0);
+        let (mut a, mut b) = (filter(start), filter(start));
+        for j in 0..4 {
+            a.set_link_channel_cov(j, &Matrix2::zeros());
+        }
+        assert!(a.is_consider_slot(0) && !b.is_consider_slot(0));
+        for k in 1..=50 {
+            let t = f64::from(k) * 0.1;
+            for f in [&mut a, &mut b] {
+                f.predict(t).unwrap();
+                for (j, n) in NODES.iter().enumerate() {
+                    let node = Vector3::from(*n);
+                    let y = ch.rssi((start - node).norm()) + if k % 2 == 0 { 1.5 } else { -1.0 };
+                    f.update_rssi(j, &node, &ch, y, 4.0).unwrap();
+                }
+            }
+        }
+        assert!((a.x - b.x).norm() < 1e-9 && (a.P - b.P).norm() < 1e-9);
+        assert_eq!(a.consider_position_cov_at(5.0), Matrix3::zeros());
+    }
+
+    /// Every node's channel estimate is off by a draw from its covariance (the ridge of a short
+    /// calibration: the RSS near 10 m known, P0 and γ apart not). The target starts at a known
+    /// position 10 m from the nodes' centre and moves off with a known velocity, so its
+    /// position comes from the radio alone. Taking the channel error as a constant (consider
+    /// parameters) gives an honest covariance: mean NEES near 3 over 200 flights.
+    #[test]
+    fn consider_parameters_keep_the_covariance_honest_under_a_channel_error() {
+        let truth = Channel::new(-45.0, 2.2);
+        let (s_p0, s_g, rho) = (5.0, 0.5, 0.9);
+        let cov = Matrix2::new(s_p0 * s_p0, rho * s_p0 * s_g, rho * s_p0 * s_g, s_g * s_g);
+        let chol = cov.cholesky().unwrap().l();
+        let n01 = Normal::new(0.0, 1.0).unwrap();
+        let mut nees_consider = 0.0;
+        let runs = 200;
+        for seed in 0..runs {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let est: Vec<Channel> = (0..4)
+                .map(|_| {
+                    let d = chol * Vector2::new(n01.sample(&mut rng), n01.sample(&mut rng));
+                    Channel::new(truth.p0_dbm + d.x, truth.gamma + d.y)
+                })
+                .collect();
+            let noise: Vec<f64> = (0..4 * 400).map(|_| 2.0 * n01.sample(&mut rng)).collect();
+            let start = Vector3::new(20.0, 10.0, 2.0);
+            let vel = Vector3::new(0.0, 1.5, 0.0);
+            {
+                let mut f = filter(start);
+                for j in 0..4 {
+                    f.set_link_channel_cov(j, &cov);
+                }
+                for k in 1..=200 {
+                    let t = f64::from(k) * 0.1;
+                    let p = start + vel * t;
+                    f.predict(t).unwrap();
+                    f.update_velocity(&vel).unwrap();
+                    for (j, n) in NODES.iter().enumerate() {
+                        let node = Vector3::from(*n);
+                        let y = truth.rssi((p - node).norm()) + noise[(k as usize - 1) * 4 + j];
+                        f.update_rssi(j, &node, &est[j], y, 4.0).unwrap();
+                    }
+                }
+                let e = f.position() - (start + vel * 20.0);
+                let nees = (e.transpose() * f.position_cov().try_inverse().unwrap() * e)[0];
+                nees_consider += nees;
+            }
+        }
+        let c = nees_consider / runs as f64;
+        assert!((2.0..=4.5).contains(&c), "mean NEES with the channel as consider parameters: {c}");
     }
 }

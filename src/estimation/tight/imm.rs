@@ -132,10 +132,14 @@ impl TightModes {
         let w = |i: usize, j: usize| p(i, j) * self.mu[i] / c_bar[j];
         let (xa, pa) = mixture(&self.nominal.x, &self.nominal.P, &steady.x, &steady.P, [w(0, 0), w(1, 0)]);
         let (xb, pb) = mixture(&self.nominal.x, &self.nominal.P, &steady.x, &steady.P, [w(0, 1), w(1, 1)]);
+        let sa = TightFilter::mixed_sensitivity(&self.nominal, steady, [w(0, 0), w(1, 0)]);
+        let sb = TightFilter::mixed_sensitivity(&self.nominal, steady, [w(0, 1), w(1, 1)]);
         self.nominal.x = xa;
         self.nominal.P = pa;
+        self.nominal.set_sensitivity(sa);
         steady.x = xb;
         steady.P = pb;
+        steady.set_sensitivity(sb);
         self.c_bar = c_bar;
         self.mixed_t = t;
     }
@@ -159,6 +163,10 @@ impl TightModes {
             return;
         }
         let (x, p) = self.moments();
+        if let Some(s) = self.steady.as_deref() {
+            let sens = TightFilter::mixed_sensitivity(&self.nominal, s, self.current_mu(s));
+            self.nominal.set_sensitivity(sens);
+        }
         self.nominal.x = x;
         self.nominal.P = p;
         self.nominal.take_loglik();
@@ -219,6 +227,32 @@ impl TightModes {
             f.set_link_extra_variance(slot, var_db2, reset);
             Ok(())
         });
+    }
+
+    pub fn set_link_channel_cov(&mut self, slot: usize, cov: &nalgebra::Matrix2<f64>) {
+        let _ = self.each(|f| {
+            f.set_link_channel_cov(slot, cov);
+            Ok(())
+        });
+    }
+
+    /// The consider parameters' part of [`Self::position_at`]'s covariance (the modes' mean).
+    pub fn consider_position_cov_at(&self, t: f64) -> Matrix3<f64> {
+        let a = self.nominal.consider_position_cov_at(t);
+        let Some(s) = self.steady.as_deref() else { return a };
+        let mu = self.current_mu(s);
+        a * mu[0] + s.consider_position_cov_at(t) * mu[1]
+    }
+
+    pub fn shift_consider(&mut self, slot: usize, delta: &nalgebra::Vector2<f64>) {
+        let _ = self.each(|f| {
+            f.shift_consider(slot, delta);
+            Ok(())
+        });
+    }
+
+    pub fn is_consider_slot(&self, slot: usize) -> bool {
+        self.nominal.is_consider_slot(slot)
     }
 
     pub fn shift_link_bias(&mut self, slot: usize, delta_db: f64) {

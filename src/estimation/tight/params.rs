@@ -152,7 +152,23 @@ pub struct TightParams {
     /// σφ 4 dB, T 5 s but evaluated with the defaults 0.60–0.75 → 0.79–0.89; position errors
     /// identical.
     pub correlation_correction: bool,
+    /// Carry an uncertain channel as Schmidt *consider* parameters (docs/METHOD.md "The channel
+    /// as consider parameters"): per link, the error of the node's estimate θ = [P0, γ] is a
+    /// constant with the estimate's covariance, and the filter keeps its cross-covariance with
+    /// the state, so the gain weighs each report by what the channel leaves open and the position
+    /// covariance grows as the target moves to ranges where the error of γ shows. Without it, the
+    /// uncertainty is folded into the link bias as a Gauss–Markov variance `h Σ hᵀ` at the
+    /// current range, which the filter averages down over time and which does not follow the
+    /// range. Used only for nodes whose channel is not known to better than
+    /// [`CONSIDER_MIN_P0_SIGMA_DB`] / [`CONSIDER_MIN_GAMMA_SIGMA`] (a declared or calibrated node
+    /// runs exactly as without it). Default on.
+    pub channel_consider: bool,
 }
+
+/// A node's P0 σ (dB) above which its channel is a consider parameter of the filters.
+pub const CONSIDER_MIN_P0_SIGMA_DB: f64 = 0.5;
+/// A node's γ σ above which its channel is a consider parameter of the filters.
+pub const CONSIDER_MIN_GAMMA_SIGMA: f64 = 0.05;
 
 impl Default for TightParams {
     fn default() -> Self {
@@ -189,6 +205,7 @@ impl Default for TightParams {
             self_calibrate_deweight: 10.0,
             gamma_drift_sigma: 0.0,
             correlation_correction: true,
+            channel_consider: true,
         }
     }
 }
