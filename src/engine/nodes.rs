@@ -260,7 +260,7 @@ impl NodeTable {
             e.estimate.set(mean, cov);
         }
         e.estimate.updates += 1;
-        if !(obs.t - self.site_refreshed_t < SITE_REFRESH_S) {
+        if obs.t - self.site_refreshed_t >= SITE_REFRESH_S {
             self.site_refreshed_t = obs.t;
             self.refresh_site();
         }

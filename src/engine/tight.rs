@@ -14,8 +14,8 @@ use crate::estimation::channel::{Channel, LN10};
 use crate::estimation::channel_est::correlated_variance;
 use crate::estimation::params::NoiseParams;
 use crate::estimation::tight::{
-    CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, Gate, InitLink, InnovationStats, MAX_LINKS, TightModes, TightParams,
-    multilaterate,
+    CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, Gate, InitLink, InnovationStats, MAX_LINKS, TightModes,
+    TightParams, multilaterate,
 };
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).

@@ -34,7 +34,12 @@ pub struct NodeEvidence {
 
 impl Default for NodeEvidence {
     fn default() -> Self {
-        Self { lambda: Matrix2::zeros(), eta: Vector2::zeros(), marg_info: Matrix2::zeros(), marg_vec: Vector2::zeros() }
+        Self {
+            lambda: Matrix2::zeros(),
+            eta: Vector2::zeros(),
+            marg_info: Matrix2::zeros(),
+            marg_vec: Vector2::zeros(),
+        }
     }
 }
 
@@ -144,7 +149,8 @@ mod tests {
         let (mut err2_pooled, mut err2_alone) = (0.0, 0.0);
         let prior = crate::estimation::channel_est::ChannelPrior::default();
         for trial in 0..30 {
-            let mut alone = [crate::estimation::channel_est::ChannelEstimate::from_prior(None, None, -40.0, 2.0, &prior); 12];
+            let mut alone =
+                [crate::estimation::channel_est::ChannelEstimate::from_prior(None, None, -40.0, 2.0, &prior); 12];
             let mut p = pool();
             let mut ev = [NodeEvidence::default(); 12];
             let truth: Vec<Vector2<f64>> = (0..12)
