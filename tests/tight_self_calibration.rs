@@ -66,6 +66,27 @@ fn gps_period_calibrates_every_node_within_its_sigma() {
     assert!(misses <= 1, "{misses} of {checked} nodes outside 3σ");
 }
 
+/// The undeclared nodes are estimated as one site: `evaluate` reports the site's channel, which
+/// lands on the simulated site's γ within its own σ and far inside the prior's 0.6.
+#[test]
+fn the_undeclared_nodes_site_is_estimated_and_reported() {
+    for seed in [3u64, 4] {
+        let cfg = config(seed, false);
+        let trace = simulate(&cfg).unwrap();
+        let ev = eval::evaluate(&trace, &tight(45.0, EngineConfig::default()), &|_| {}).unwrap();
+        let scores = &ev.methods[0].scores;
+        let site = scores.channel_site.expect("a site model for the undeclared nodes");
+        assert_eq!(site.nodes, trace.nodes.len());
+        assert!(site.gamma_sigma < 0.3, "{site:?}");
+        assert!((site.gamma - cfg.gamma).abs() < 3.0 * site.gamma_sigma + 0.1, "{site:?}");
+        // Without the site model there is none to report.
+        let mut alone = EngineConfig::default();
+        alone.channel.pool_undeclared = false;
+        let ev = eval::evaluate(&trace, &tight(45.0, alone), &|_| {}).unwrap();
+        assert!(ev.methods[0].scores.channel_site.is_none());
+    }
+}
+
 #[test]
 fn a_gps_file_calibrates_as_the_gps_period_does() {
     let mut trace = simulate(&config(5, false)).unwrap();
@@ -97,6 +118,7 @@ fn self_calibration_beats_trusting_the_defaults() {
         off.tight.self_calibrate = false;
         off.channel.unknown_p0_sigma_db = 1e-3;
         off.channel.unknown_gamma_sigma = 1e-4;
+        off.channel.pool_undeclared = false;
         let off = p80(off);
         eprintln!("seed {seed}: self-calibrated p80 {on:.2} m, defaults trusted {off:.2} m");
         if on < 0.8 * off {

@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 pub use method::{GammaMode, MethodKind};
-pub use nodes::{ChannelSummary, NodeIx, NodeTable};
+pub use nodes::{ChannelSummary, NodeIx, NodeTable, SiteSummary};
 
 use crate::estimation::channel_est::ChannelPrior;
 use crate::estimation::params::NoiseParams;

@@ -102,6 +102,18 @@ impl ChannelSummary {
     }
 }
 
+/// The site model's channel (the nodes declared without P0 and γ, estimated together).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SiteSummary {
+    pub p0_dbm: f64,
+    pub p0_sigma_db: f64,
+    pub gamma: f64,
+    pub gamma_sigma: f64,
+    pub p0_gamma_cov: f64,
+    /// Nodes in the site model.
+    pub nodes: usize,
+}
+
 /// All reference nodes of one engine.
 #[derive(Debug, Clone, Default)]
 pub struct NodeTable {
@@ -277,7 +289,15 @@ impl NodeTable {
     }
 
     /// The site's channel and its covariance (pooled nodes only; `None` without any).
-    pub fn site_channel(&self) -> Option<(Vector2<f64>, Matrix2<f64>)> {
-        self.site.as_ref()?.site()
+    pub fn site_summary(&self) -> Option<SiteSummary> {
+        let (m, c) = self.site.as_ref()?.site()?;
+        Some(SiteSummary {
+            p0_dbm: m.x,
+            p0_sigma_db: c[(0, 0)].max(0.0).sqrt(),
+            gamma: m.y,
+            gamma_sigma: c[(1, 1)].max(0.0).sqrt(),
+            p0_gamma_cov: c[(0, 1)],
+            nodes: self.entries.iter().filter(|e| e.pooled.is_some()).count(),
+        })
     }
 }

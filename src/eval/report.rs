@@ -60,6 +60,11 @@ pub fn to_json(ev: &Evaluation) -> Value {
                 } else {
                     Value::Null
                 },
+                "channel_site": if m.method == crate::engine::MethodKind::Tight {
+                    json!(m.scores.channel_site)
+                } else {
+                    Value::Null
+                },
             }),
         );
     }

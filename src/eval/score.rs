@@ -15,7 +15,7 @@ use serde::Serialize;
 
 use super::truth::{TruthCursor, TruthTable};
 use crate::engine::schedule::ScheduleSink;
-use crate::engine::{ChannelSummary, Fix, NoFix, RangeEstimate, UavIx};
+use crate::engine::{ChannelSummary, Fix, NoFix, RangeEstimate, SiteSummary, UavIx};
 use crate::estimation::tight::InnovationStats;
 
 /// A fix counts as available at a grid point when it is at most this old (s).
@@ -126,6 +126,7 @@ pub struct Scorer<'a> {
     avail_hits: usize,
     no_fix: NoFixCounts,
     channels: Vec<(String, ChannelSummary)>,
+    channel_site: Option<SiteSummary>,
     innovations: Option<InnovationStats>,
     record: bool,
     pub recorded_ranges: Vec<RangeEstimate>,
@@ -153,6 +154,8 @@ pub struct Scores {
     pub no_fix: NoFixCounts,
     /// Each node's name and channel estimate at the end of the replay.
     pub channels: Vec<(String, ChannelSummary)>,
+    /// The site model's channel of the undeclared nodes at the end of the replay, if any.
+    pub channel_site: Option<SiteSummary>,
     /// The whiteness check of the RSS innovations (`tight`), over the whole replay.
     pub innovations: Option<InnovationStats>,
     /// Sorted errors, for the CDF figures.
@@ -179,6 +182,7 @@ impl<'a> Scorer<'a> {
             avail_hits: 0,
             no_fix: NoFixCounts::default(),
             channels: Vec::new(),
+            channel_site: None,
             innovations: None,
             record,
             recorded_ranges: Vec::new(),
@@ -208,6 +212,7 @@ impl<'a> Scorer<'a> {
             nees_failed: self.nees_failed,
             no_fix: self.no_fix,
             channels: self.channels,
+            channel_site: self.channel_site,
             innovations: self.innovations,
             range_errors: self.range_err,
             position_errors: self.pos_err,
@@ -226,6 +231,7 @@ pub fn nees(e: &Vector3<f64>, cov: &nalgebra::Matrix3<f64>) -> Option<f64> {
 impl ScheduleSink for Scorer<'_> {
     fn finished(&mut self, engine: &crate::engine::Engine) {
         self.channels = engine.nodes().channel_summaries();
+        self.channel_site = engine.nodes().site_summary();
         self.innovations = engine.innovations();
     }
 
