@@ -532,7 +532,7 @@ impl UavFilter for TightUav {
                 // The consider parameters' part is modelled already (its errors are the ones
                 // that persist): only the rest is scaled.
                 let c = f.consider_position_cov_at(t);
-                cov = c + scale_psd_part(&(cov - c), k);
+                cov = if c == Matrix3::zeros() { cov * k } else { c + scale_psd_part(&(cov - c), k) };
                 vel_cov *= k;
             }
         }

@@ -212,8 +212,11 @@ pub struct TightFilter {
     /// `theta_cov[j]` (the node's estimate's), never updated by this filter. `sens` is the
     /// state's sensitivity to it, `A = ∂x̂/∂θ̂` (columns 2j, 2j+1), so that the cross-covariance is
     /// `P_xθ = A·Σθ`; `P` is the full error covariance, the part δθ causes included. Only the
-    /// first `sens_cols` columns can be non-zero.
-    sens: Sensitivity,
+    /// first `sens_cols` columns can be non-zero. On the heap: most filters never use it, and held
+    /// inline (a filter twice the size) it made the replay of declared nodes 1.4 × slower
+    /// (`evaluate` of 50 UAVs × 8 nodes × 120 s, `--methods tight`, one core: 1.46 s against
+    /// 1.07 s; boxed 1.28 s against 1.24 s).
+    sens: Box<Sensitivity>,
     theta_cov: [Matrix2<f64>; MAX_LINKS],
     consider: [bool; MAX_LINKS],
     sens_cols: usize,
@@ -258,7 +261,7 @@ impl TightFilter {
             recent: [0.0; 4],
             recent_long: [[0.0; 2]; N_LONG_LAGS],
             loglik: 0.0,
-            sens: Sensitivity::zeros(),
+            sens: Box::new(Sensitivity::zeros()),
             theta_cov: [Matrix2::zeros(); MAX_LINKS],
             consider: [false; MAX_LINKS],
             sens_cols: 0,
@@ -317,11 +320,11 @@ impl TightFilter {
     /// The mixture `w₀ A_a + w₁ A_b` of two filters' sensitivities (their consider parameters
     /// are the same, so the cross-covariances mix like means).
     pub(super) fn mixed_sensitivity(a: &TightFilter, b: &TightFilter, w: [f64; 2]) -> Sensitivity {
-        a.sens * w[0] + b.sens * w[1]
+        *a.sens * w[0] + *b.sens * w[1]
     }
 
     pub(super) fn set_sensitivity(&mut self, sens: Sensitivity) {
-        self.sens = sens;
+        *self.sens = sens;
     }
 
     /// The node's channel estimate of consider slot `slot` moved by `delta` ([ΔP0, Δγ]): the
@@ -340,8 +343,11 @@ impl TightFilter {
     /// The part of the position covariance at `t` (see [`Self::position_at`]) that the consider
     /// parameters cause: `A_p Σθ A_pᵀ` with the sensitivity propagated, `A_p + Δ·A_v`.
     pub fn consider_position_cov_at(&self, t: f64) -> Matrix3<f64> {
-        let dt = if t.is_finite() { (t - self.t).max(0.0) } else { 0.0 };
         let mut c = Matrix3::zeros();
+        if self.sens_cols == 0 {
+            return c;
+        }
+        let dt = if t.is_finite() { (t - self.t).max(0.0) } else { 0.0 };
         for slot in 0..self.sens_cols / 2 {
             if !self.consider[slot] {
                 continue;
@@ -628,7 +634,11 @@ impl TightFilter {
             gate = Gate::Downweighted;
         }
         self.rejects[slot] = 0;
-        self.update_with([IP, IP + 1, IP + 2, b], [g.x, g.y, g.z, 1.0], nu, r.max(r_db2), theta.map(|ht| (slot, ht)))?;
+        let (idx, h) = ([IP, IP + 1, IP + 2, b], [g.x, g.y, g.z, 1.0]);
+        match theta {
+            Some(ht) => self.update_with(idx, h, nu, r.max(r_db2), Some((slot, ht)))?,
+            None => self.update_sparse(idx, h, nu, r.max(r_db2))?,
+        }
         Ok(gate)
     }
 
@@ -737,7 +747,52 @@ impl TightFilter {
     /// Scalar update with a sparse measurement row: `H[idx[k]] = h[k]`, innovation `nu`, noise `r`.
     /// Symmetric rank-1 form `P ← P − u uᵀ / S`, `u = P Hᵀ`.
     fn update_sparse<const M: usize>(&mut self, idx: [usize; M], h: [f64; M], nu: f64, r: f64) -> Result<(), NumError> {
-        self.update_with(idx, h, nu, r, None)
+        let mut u = StateVec::zeros();
+        for k in 0..M {
+            u.axpy(h[k], &self.P.column(idx[k]), 1.0);
+        }
+        let mut s = r;
+        for k in 0..M {
+            s += h[k] * u[idx[k]];
+        }
+        if !(s.is_finite() && s > 0.0 && nu.is_finite()) {
+            return Err(NumError::NotPositiveDefinite("innovation variance"));
+        }
+        self.x.axpy(nu / s, &u, 1.0);
+        self.P.ger(-1.0 / s, &u, &u, 1.0);
+        if self.sens_cols > 0 {
+            self.update_sensitivity(&idx, &h, &u, s, None);
+        }
+        self.loglik -= 0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln());
+        self.check("update")
+    }
+
+    /// `A ← A − K (H A + H_θ)` with `K = u/s` (see [`Self::update_with`]).
+    #[inline(never)]
+    fn update_sensitivity<const M: usize>(
+        &mut self,
+        idx: &[usize; M],
+        h: &[f64; M],
+        u: &StateVec,
+        s: f64,
+        theta: Option<(usize, Vector2<f64>)>,
+    ) {
+        for c in 0..self.sens_cols {
+            let mut ha = 0.0;
+            for k in 0..M {
+                ha += h[k] * self.sens[(idx[k], c)];
+            }
+            if let Some((slot, ht)) = theta {
+                if c == 2 * slot {
+                    ha += ht.x;
+                } else if c == 2 * slot + 1 {
+                    ha += ht.y;
+                }
+            }
+            if ha != 0.0 {
+                self.sens.column_mut(c).axpy(-ha / s, u, 1.0);
+            }
+        }
     }
 
     /// `P_xθ H_θᵀ = A_j Σθ_j h_θ` for a report of consider slot `slot` with `H_θ = h_θ`.
@@ -782,22 +837,7 @@ impl TightFilter {
         }
         self.x.axpy(nu / s, &u, 1.0);
         self.P.ger(-1.0 / s, &u, &u, 1.0);
-        for c in 0..self.sens_cols {
-            let mut ha = 0.0;
-            for k in 0..M {
-                ha += h[k] * self.sens[(idx[k], c)];
-            }
-            if let Some((slot, ht)) = theta {
-                if c == 2 * slot {
-                    ha += ht.x;
-                } else if c == 2 * slot + 1 {
-                    ha += ht.y;
-                }
-            }
-            if ha != 0.0 {
-                self.sens.column_mut(c).axpy(-ha / s, &u, 1.0);
-            }
-        }
+        self.update_sensitivity(&idx, &h, &u, s, theta);
         self.loglik -= 0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln());
         self.check("update")
     }
