@@ -220,6 +220,10 @@ pub struct TightFilter {
     theta_cov: [Matrix2<f64>; MAX_LINKS],
     consider: [bool; MAX_LINKS],
     sens_cols: usize,
+    /// Per link, beside `history`: the normalised innovation's sensitivity to the link's own
+    /// consider parameters, `(H A_j + h_θ)/√S` (zero for other links), so that the recent
+    /// whiteness check counts only the correlation the consider parameters do not explain.
+    history_g: Box<[[Vector2<f64>; LAG_HISTORY]; MAX_LINKS]>,
 }
 
 /// Memory of the recent whiteness check, in innovation pairs.
@@ -265,6 +269,7 @@ impl TightFilter {
             theta_cov: [Matrix2::zeros(); MAX_LINKS],
             consider: [false; MAX_LINKS],
             sens_cols: 0,
+            history_g: Box::new([[Vector2::zeros(); LAG_HISTORY]; MAX_LINKS]),
         }
     }
 
@@ -591,26 +596,43 @@ impl TightFilter {
             self.r_adapt = ((1.0 - w) * prev + w * sample).clamp(r_cfg, 25.0 * r_cfg);
         }
         if e >= -self.params.fade_gate_sigma {
+            // The correlation a Schmidt filter's innovations have by design (the consider
+            // parameters' error persists): E[e_k e_{k−L}] = g_{k−L}ᵀ Σθ g_k.
+            let gn = match theta {
+                Some(ht) => {
+                    let (c0, c1) = (2 * slot, 2 * slot + 1);
+                    let ha = |c: usize| g.dot(&self.sens.fixed_view::<3, 1>(IP, c)) + self.sens[(b, c)];
+                    Vector2::new(ha(c0) + ht.x, ha(c1) + ht.y) / s.sqrt()
+                }
+                None => Vector2::zeros(),
+            };
+            let sig = self.theta_cov[slot];
+            let expected = |before: &Vector2<f64>| (before.transpose() * sig * gn)[0];
             let at = self.history_at[slot];
-            let prev = self.history[slot][(at + LAG_HISTORY - 1) % LAG_HISTORY];
+            let prev_at = (at + LAG_HISTORY - 1) % LAG_HISTORY;
+            let prev = self.history[slot][prev_at];
             self.innovations.add_pair(prev, e);
             if prev.is_finite() {
                 let k = 1.0 - 1.0 / RECENT_PAIRS;
-                for (acc, v) in self.recent.iter_mut().zip([prev * e, e * e, prev * prev, 1.0]) {
+                let lag = prev * e - expected(&self.history_g[slot][prev_at]);
+                for (acc, v) in self.recent.iter_mut().zip([lag, e * e, prev * prev, 1.0]) {
                     *acc = k * *acc + v;
                 }
             }
             for (i, lag) in LONG_LAGS.into_iter().enumerate() {
-                let before = self.history[slot][(at + LAG_HISTORY - lag) % LAG_HISTORY];
+                let before_at = (at + LAG_HISTORY - lag) % LAG_HISTORY;
+                let before = self.history[slot][before_at];
                 self.innovations.add_long(i, before, e);
                 if before.is_finite() {
                     let k = 1.0 - 1.0 / RECENT_PAIRS;
+                    let prod = before * e - expected(&self.history_g[slot][before_at]);
                     let r = &mut self.recent_long[i];
-                    r[0] = k * r[0] + before * e;
+                    r[0] = k * r[0] + prod;
                     r[1] = k * r[1] + 1.0;
                 }
             }
             self.history[slot][at] = e;
+            self.history_g[slot][at] = gn;
             self.history_at[slot] = (at + 1) % LAG_HISTORY;
         }
         let mut gate = Gate::Accepted;
@@ -736,6 +758,7 @@ impl TightFilter {
         self.consider[slot] = false;
         self.rejects[slot] = 0;
         self.history[slot] = [f64::NAN; LAG_HISTORY];
+        self.history_g[slot] = [Vector2::zeros(); LAG_HISTORY];
     }
 
     /// The range implied by the state to a node at `node` and its σ (the position covariance
