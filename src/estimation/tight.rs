@@ -770,14 +770,7 @@ impl TightFilter {
     /// Scalar update with a sparse measurement row: `H[idx[k]] = h[k]`, innovation `nu`, noise `r`.
     /// Symmetric rank-1 form `P ← P − u uᵀ / S`, `u = P Hᵀ`.
     fn update_sparse<const M: usize>(&mut self, idx: [usize; M], h: [f64; M], nu: f64, r: f64) -> Result<(), NumError> {
-        let mut u = StateVec::zeros();
-        for k in 0..M {
-            u.axpy(h[k], &self.P.column(idx[k]), 1.0);
-        }
-        let mut s = r;
-        for k in 0..M {
-            s += h[k] * u[idx[k]];
-        }
+        let (u, s) = self.gain_terms(&idx, &h, r);
         if !(s.is_finite() && s > 0.0 && nu.is_finite()) {
             return Err(NumError::NotPositiveDefinite("innovation variance"));
         }
@@ -788,6 +781,19 @@ impl TightFilter {
         }
         self.loglik -= 0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln());
         self.check("update")
+    }
+
+    /// `u = P Hᵀ` and `S = H u + r` for a sparse row `H[idx[k]] = h[k]`.
+    fn gain_terms<const M: usize>(&self, idx: &[usize; M], h: &[f64; M], r: f64) -> (StateVec, f64) {
+        let mut u = StateVec::zeros();
+        for k in 0..M {
+            u.axpy(h[k], &self.P.column(idx[k]), 1.0);
+        }
+        let mut s = r;
+        for k in 0..M {
+            s += h[k] * u[idx[k]];
+        }
+        (u, s)
     }
 
     /// `A ← A − K (H A + H_θ)` with `K = u/s` (see [`Self::update_with`]).
@@ -838,14 +844,7 @@ impl TightFilter {
         r: f64,
         theta: Option<(usize, Vector2<f64>)>,
     ) -> Result<(), NumError> {
-        let mut u = StateVec::zeros();
-        for k in 0..M {
-            u.axpy(h[k], &self.P.column(idx[k]), 1.0);
-        }
-        let mut s = r;
-        for k in 0..M {
-            s += h[k] * u[idx[k]];
-        }
+        let (mut u, mut s) = self.gain_terms(&idx, &h, r);
         let theta = theta.filter(|(slot, _)| self.is_consider_slot(*slot));
         if let Some((slot, ht)) = theta {
             let w = self.consider_cross(slot, &ht);
