@@ -303,18 +303,26 @@ impl TightFilter {
             return;
         }
         let cov = 0.5 * (cov + cov.transpose());
-        let d = cov - self.theta_cov[slot];
-        if self.consider[slot] && d.iter().any(|v| *v != 0.0) {
+        let old = self.theta_cov[slot];
+        let d = cov - old;
+        // A change below 10⁻³ of the variances waits until it adds up to more (the walk of an
+        // estimate moves Σ by far less than that per report); the applied Σ is what is stored.
+        let small = |i: usize| d[(i, i)].abs() <= 1e-3 * old[(i, i)];
+        if self.consider[slot] && small(0) && small(1) && d[(0, 1)].abs() <= 1e-3 * (old[(0, 0)] * old[(1, 1)]).sqrt() {
+            return;
+        }
+        if self.consider[slot] {
             let (c0, c1) = (2 * slot, 2 * slot + 1);
             let a0 = self.sens.column(c0).into_owned();
             let a1 = self.sens.column(c1).into_owned();
             if a0.iter().chain(a1.iter()).any(|v| *v != 0.0) {
-                // P += A_j ΔΣ A_jᵀ, as the sum of two outer products (ΔΣ symmetric).
-                let m0 = a0 * d[(0, 0)] + a1 * d[(1, 0)];
-                let m1 = a0 * d[(0, 1)] + a1 * d[(1, 1)];
-                self.P.ger(1.0, &m0, &a0, 1.0);
-                self.P.ger(1.0, &m1, &a1, 1.0);
-                self.P = 0.5 * (self.P + self.P.transpose());
+                // P += A_j ΔΣ A_jᵀ = d₀₀ a₀a₀ᵀ + d₁₁ a₁a₁ᵀ + d₀₁ (a₀a₁ᵀ + a₁a₀ᵀ), the cross term as
+                // ½((a₀+a₁)(a₀+a₁)ᵀ − (a₀−a₁)(a₀−a₁)ᵀ): symmetric outer products keep P symmetric.
+                let (sum, diff) = (a0 + a1, a0 - a1);
+                self.P.ger(d[(0, 0)], &a0, &a0, 1.0);
+                self.P.ger(d[(1, 1)], &a1, &a1, 1.0);
+                self.P.ger(0.5 * d[(0, 1)], &sum, &sum, 1.0);
+                self.P.ger(-0.5 * d[(0, 1)], &diff, &diff, 1.0);
             }
         }
         self.theta_cov[slot] = cov;
