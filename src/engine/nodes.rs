@@ -122,7 +122,7 @@ pub struct NodeTable {
     /// The site model of the pooled (undeclared) nodes, made with the first of them.
     site: Option<SitePool>,
     /// Report time of the last refresh of every pooled node's estimate from the site.
-    site_refreshed_t: f64,
+    site_refreshed_t: Option<f64>,
 }
 
 impl NodeTable {
@@ -186,10 +186,18 @@ impl NodeTable {
             return Ok(ix);
         }
         if entry.pooled.is_some() && self.site.is_none() {
+            // The site's prior is what is left of the undeclared prior once the nodes' spread
+            // is taken out, so that a node nobody has heard yet is exactly that prior
+            // (`σ_site² = σ_unknown² − σ_spread²`, at least a tenth of σ_unknown).
             let c = &config.channel;
+            let site_sigma =
+                |unknown: f64, spread: f64| (unknown * unknown - spread * spread).max(0.01 * unknown * unknown).sqrt();
             self.site = SitePool::new(
                 Vector2::new(config.default_p0_dbm, config.default_gamma),
-                Vector2::new(c.unknown_p0_sigma_db, c.unknown_gamma_sigma),
+                Vector2::new(
+                    site_sigma(c.unknown_p0_sigma_db, c.node_p0_spread_db),
+                    site_sigma(c.unknown_gamma_sigma, c.node_gamma_spread),
+                ),
                 Vector2::new(c.node_p0_spread_db, c.node_gamma_spread),
             );
         }
@@ -272,8 +280,8 @@ impl NodeTable {
             e.estimate.set(mean, cov);
         }
         e.estimate.updates += 1;
-        if obs.t - self.site_refreshed_t >= SITE_REFRESH_S {
-            self.site_refreshed_t = obs.t;
+        if self.site_refreshed_t.is_none_or(|t0| obs.t - t0 >= SITE_REFRESH_S) {
+            self.site_refreshed_t = Some(obs.t);
             self.refresh_site();
         }
     }

@@ -45,8 +45,9 @@ pub struct ChannelPrior {
     /// γ changes as the geometry and the ground under the link change).
     pub gamma_walk_per_s: f64,
     /// Estimate the nodes declared without P0 and γ together, as nodes of one site
-    /// (`crate::estimation::channel_pool`): the site's channel has the undeclared prior above,
-    /// each node's is spread about it by `node_p0_spread_db` / `node_gamma_spread`. Default on:
+    /// (`crate::estimation::channel_pool`): the site's channel has the undeclared prior above less
+    /// the spread (`σ² − spread²`, so that a node nobody has heard is exactly that prior), each
+    /// node's is spread about it by `node_p0_spread_db` / `node_gamma_spread`. Default on:
     /// alone, a node heard over a narrow span of ranges (a GPS period of seconds) cannot separate
     /// P0 from γ, and all of them slide the same way along that ridge, to where the prior's mean
     /// pulls them (README, "Self-calibration").
