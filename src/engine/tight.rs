@@ -373,12 +373,7 @@ impl UavFilter for TightUav {
         if let Some(old) = s.used
             && old != ch
         {
-            if f.is_consider_slot(slot) {
-                f.shift_consider(slot, &nalgebra::Vector2::new(ch.p0_dbm - old.p0_dbm, ch.gamma - old.gamma));
-            } else {
-                let delta = (ch.p0_dbm - old.p0_dbm) - 10.0 * (ch.gamma - old.gamma) * lg;
-                f.shift_link_bias(slot, delta);
-            }
+            f.channel_moved(slot, &old, &ch, lg);
         }
         let drift = 10.0 * self.params.gamma_drift_sigma * lg.max(0.0);
         let consider = self.params.channel_consider

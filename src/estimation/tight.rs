@@ -340,16 +340,29 @@ impl TightFilter {
         *self.sens = sens;
     }
 
-    /// The node's channel estimate of consider slot `slot` moved by `delta` ([ΔP0, Δγ]): the
-    /// state's error due to it was `A_j δθ`, so the state becomes the one the filter would have
-    /// with the new estimate, `x ← x + A_j Δθ` (first order).
-    pub fn shift_consider(&mut self, slot: usize, delta: &Vector2<f64>) {
-        if slot < MAX_LINKS && self.consider[slot] && delta.iter().all(|v| v.is_finite()) {
-            let (c0, c1) = (2 * slot, 2 * slot + 1);
-            let a0 = self.sens.column(c0).into_owned();
-            let a1 = self.sens.column(c1).into_owned();
-            self.x.axpy(delta.x, &a0, 1.0);
-            self.x.axpy(delta.y, &a1, 1.0);
+    /// The node's channel estimate of link `slot` moved from `old` to `new`, seen at
+    /// `lg = log10 d`. A consider slot's state error due to it was `A_j δθ`, so the state becomes
+    /// the one the filter would have with the new estimate, `x ← x + A_j Δθ` (first order);
+    /// another link's bias keeps only what the new estimate leaves of the predicted mean RSS,
+    /// `b_j ← b_j − (ΔP0 − 10 Δγ lg)`.
+    pub fn channel_moved(&mut self, slot: usize, old: &Channel, new: &Channel, lg: f64) {
+        if slot >= MAX_LINKS {
+            return;
+        }
+        let (dp, dg) = (new.p0_dbm - old.p0_dbm, new.gamma - old.gamma);
+        if self.consider[slot] {
+            if dp.is_finite() && dg.is_finite() {
+                let (c0, c1) = (2 * slot, 2 * slot + 1);
+                let a0 = self.sens.column(c0).into_owned();
+                let a1 = self.sens.column(c1).into_owned();
+                self.x.axpy(dp, &a0, 1.0);
+                self.x.axpy(dg, &a1, 1.0);
+            }
+        } else {
+            let delta_db = dp - 10.0 * dg * lg;
+            if delta_db.is_finite() {
+                self.x[IL + slot] -= delta_db;
+            }
         }
     }
 
@@ -374,14 +387,6 @@ impl TightFilter {
     /// Whether the channel of link `slot` is a consider parameter.
     pub fn is_consider_slot(&self, slot: usize) -> bool {
         slot < MAX_LINKS && self.consider[slot]
-    }
-
-    /// Shift the bias of link `slot` by `delta_db` (when the node's channel estimate moved the
-    /// predicted mean RSS by `delta_db`, the bias keeps only what the new estimate leaves).
-    pub fn shift_link_bias(&mut self, slot: usize, delta_db: f64) {
-        if slot < MAX_LINKS && delta_db.is_finite() {
-            self.x[IL + slot] -= delta_db;
-        }
     }
 
     /// The whiteness check of the RSS innovations so far.
@@ -587,8 +592,8 @@ impl TightFilter {
             let lg = (self.position() - node).norm().max(self.params.min_distance_m).log10();
             Vector2::new(1.0, -10.0 * lg)
         });
-        if let Some(ht) = theta {
-            let w = self.consider_cross(slot, &ht);
+        let cross = theta.map(|ht| self.consider_cross(slot, &ht));
+        if let (Some(ht), Some(w)) = (theta, &cross) {
             hph += 2.0 * (g.dot(&w.fixed_rows::<3>(IP)) + w[b]) + (ht.transpose() * self.theta_cov[slot] * ht)[0];
         }
         let s = hph + r_db2;
@@ -665,9 +670,9 @@ impl TightFilter {
         }
         self.rejects[slot] = 0;
         let (idx, h) = ([IP, IP + 1, IP + 2, b], [g.x, g.y, g.z, 1.0]);
-        match theta {
-            Some(ht) => self.update_with(idx, h, nu, r.max(r_db2), Some((slot, ht)))?,
-            None => self.update_sparse(idx, h, nu, r.max(r_db2))?,
+        match (theta, cross) {
+            (Some(ht), Some(w)) => self.update_with(idx, h, nu, r.max(r_db2), (slot, ht, &w))?,
+            _ => self.update_sparse(idx, h, nu, r.max(r_db2))?,
         }
         Ok(gate)
     }
@@ -840,8 +845,10 @@ impl TightFilter {
         w
     }
 
-    /// [`Self::update_sparse`] for a measurement that may also depend on the consider parameters
-    /// of one slot, `theta = (slot, h_θ)` (the Schmidt–Kalman update): the gain
+    /// [`Self::update_sparse`] for a measurement that also depends on the consider parameters of
+    /// `channel = (slot, h_θ, w)`: slot `slot` through `H_θ = h_θ`, with `w = P_xθ H_θᵀ`
+    /// ([`Self::consider_cross`])
+    /// (the Schmidt–Kalman update): the gain
     /// `K = (P Hᵀ + P_xθ H_θᵀ)/S` with `S = H P Hᵀ + 2 H P_xθ H_θᵀ + H_θ Σθ H_θᵀ + R`,
     /// `P ← P − K S Kᵀ`, and the sensitivity `A ← A − K (H A + H_θ)`; θ itself is not updated.
     fn update_with<const M: usize>(
@@ -850,24 +857,21 @@ impl TightFilter {
         h: [f64; M],
         nu: f64,
         r: f64,
-        theta: Option<(usize, Vector2<f64>)>,
+        channel: (usize, Vector2<f64>, &StateVec),
     ) -> Result<(), NumError> {
+        let (slot, ht, w) = channel;
         let (mut u, mut s) = self.gain_terms(&idx, &h, r);
-        let theta = theta.filter(|(slot, _)| self.is_consider_slot(*slot));
-        if let Some((slot, ht)) = theta {
-            let w = self.consider_cross(slot, &ht);
-            for k in 0..M {
-                s += 2.0 * h[k] * w[idx[k]];
-            }
-            s += (ht.transpose() * self.theta_cov[slot] * ht)[0];
-            u += w;
+        for k in 0..M {
+            s += 2.0 * h[k] * w[idx[k]];
         }
+        s += (ht.transpose() * self.theta_cov[slot] * ht)[0];
+        u += w;
         if !(s.is_finite() && s > 0.0 && nu.is_finite()) {
             return Err(NumError::NotPositiveDefinite("innovation variance"));
         }
         self.x.axpy(nu / s, &u, 1.0);
         self.P.ger(-1.0 / s, &u, &u, 1.0);
-        self.update_sensitivity(&idx, &h, &u, s, theta);
+        self.update_sensitivity(&idx, &h, &u, s, Some((slot, ht)));
         self.loglik -= 0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln());
         self.check("update")
     }

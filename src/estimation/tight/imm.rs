@@ -244,22 +244,15 @@ impl TightModes {
         a * mu[0] + s.consider_position_cov_at(t) * mu[1]
     }
 
-    pub fn shift_consider(&mut self, slot: usize, delta: &nalgebra::Vector2<f64>) {
+    pub fn channel_moved(&mut self, slot: usize, old: &Channel, new: &Channel, lg: f64) {
         let _ = self.each(|f| {
-            f.shift_consider(slot, delta);
+            f.channel_moved(slot, old, new, lg);
             Ok(())
         });
     }
 
     pub fn is_consider_slot(&self, slot: usize) -> bool {
         self.nominal.is_consider_slot(slot)
-    }
-
-    pub fn shift_link_bias(&mut self, slot: usize, delta_db: f64) {
-        let _ = self.each(|f| {
-            f.shift_link_bias(slot, delta_db);
-            Ok(())
-        });
     }
 
     pub fn position(&self) -> Vector3<f64> {
