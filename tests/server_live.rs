@@ -89,6 +89,40 @@ async fn a_lagging_client_is_told_and_resynced_and_never_stalls_the_others() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn fix_retention_deletes_old_fixes_and_keeps_the_raw_rows() {
+    let s = TestServer::start(|c| {
+        c.retention_s = 0.0;
+        c.fix_retention_s = 8.0;
+        c.resume_s = 1.0;
+    })
+    .await;
+    // 20 s of flight ending 1 s ago: its first 12 s of fixes are already past the retention.
+    let tr = flight(1, 20.0, 3);
+    declare_nodes(&s, &tr).await;
+    for (path, body) in bodies(&tr, 0.5) {
+        let (st, b) = s.post(&path, &body).await;
+        assert_eq!(st, 200, "{b}");
+    }
+    let s2 = &s;
+    // Old fixes deleted while the recent ones are still there (one retention period of 2 s, and
+    // the time the query takes, of slack).
+    wait_for("fixes older than 8 s deleted, newer ones kept", Duration::from_secs(30), || async {
+        let oldest =
+            s2.db_scalar("SELECT COALESCE(CAST(1000 * MIN(t) AS INTEGER), 0) FROM fixes").await as f64 / 1000.0;
+        (s2.db_scalar("SELECT COUNT(*) FROM fixes").await > 0 && oldest >= now() - 8.0 - 3.0).then_some(())
+    })
+    .await;
+    let emitted = s.metric("swarmloc_fixes_emitted_total").await;
+    assert!(emitted >= 0.8 * 10.0 * 20.0, "{emitted} fixes emitted");
+    wait_for("every fix deleted once older than 8 s", Duration::from_secs(30), || async {
+        (s2.db_scalar("SELECT COUNT(*) FROM fixes").await == 0).then_some(())
+    })
+    .await;
+    assert_eq!(s.db_scalar("SELECT COUNT(*) FROM rssi").await, tr.rssi.len() as i64, "raw rows are kept");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn retention_deletes_old_raw_rows_and_keeps_fixes() {
     let s = TestServer::start(|c| c.retention_s = 2.0).await;
     let (st, _) = s.put_node("gs-a", &json!({"x": 0, "y": 0, "z": 1})).await;

@@ -47,6 +47,10 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_RETENTION_S", default_value_t = 604_800.0)]
     pub retention_s: f64,
 
+    /// Keep stored fixes (the tracks) this long (s); 0 keeps them forever. At least --resume-s.
+    #[arg(long, env = "SWARMLOC_FIX_RETENTION_S", default_value_t = 0.0)]
+    pub fix_retention_s: f64,
+
     /// Seconds of stored inputs replayed into the engine at start-up so tracks continue.
     #[arg(long, env = "SWARMLOC_RESUME_S", default_value_t = 30.0)]
     pub resume_s: f64,
@@ -384,6 +388,7 @@ impl ServeArgs {
             sync: self.sync,
             shards: if self.shards == 0 { d.shards } else { self.shards },
             retention_s: self.retention_s,
+            fix_retention_s: self.fix_retention_s,
             resume_s: self.resume_s,
             uav_idle_s: self.uav_idle_s,
             max_uavs: self.max_uavs,
@@ -445,6 +450,8 @@ fn log_effective(c: &crate::server::ServerConfig) {
         shards = c.shards,
         max_uavs = c.max_uavs,
         uav_idle_s = c.uav_idle_s,
+        retention_s = c.retention_s,
+        fix_retention_s = c.fix_retention_s,
         mqtt = c.mqtt.as_ref().map(|m| format!("{}:{}", m.host, m.port)),
         "effective configuration"
     );

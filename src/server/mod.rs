@@ -77,8 +77,11 @@ pub struct ServerConfig {
     pub shards: usize,
     /// When inputs are applied and fixes are due (`crate::engine::schedule`).
     pub schedule: ScheduleConfig,
-    /// Raw rows older than this (s) are deleted; 0 keeps them forever. Fixes are kept.
+    /// Raw rows older than this (s) are deleted; 0 keeps them forever.
     pub retention_s: f64,
+    /// Fixes older than this (s) are deleted; 0 (the default) keeps them forever. At least
+    /// `resume_s` when set.
+    pub fix_retention_s: f64,
     /// Seconds of stored inputs replayed into fresh filters at start-up.
     pub resume_s: f64,
     /// A UAV without data for this long (s) stops counting against `max_uavs` and its filter is
@@ -145,6 +148,7 @@ impl Default for ServerConfig {
             shards: std::thread::available_parallelism().map_or(2, |n| n.get()),
             schedule: ScheduleConfig::default(),
             retention_s: 7.0 * 86_400.0,
+            fix_retention_s: 0.0,
             resume_s: 30.0,
             uav_idle_s: DEFAULT_UAV_IDLE_S,
             max_uavs: DEFAULT_MAX_UAVS,
@@ -328,10 +332,19 @@ fn check_config(c: &ServerConfig) -> anyhow::Result<()> {
             bail!("{name} must be a positive number (got {v})");
         }
     }
-    for (name, v) in [("--retention-s", c.retention_s), ("--resume-s", c.resume_s)] {
+    for (name, v) in
+        [("--retention-s", c.retention_s), ("--fix-retention-s", c.fix_retention_s), ("--resume-s", c.resume_s)]
+    {
         if !(v.is_finite() && v >= 0.0) {
             bail!("{name} must be a finite number ≥ 0 (got {v})");
         }
+    }
+    if c.fix_retention_s > 0.0 && c.fix_retention_s < c.resume_s {
+        bail!(
+            "--fix-retention-s must be 0 (keep) or at least --resume-s ({} s): a restart recomputes the fixes of the inputs it replays (got {})",
+            c.resume_s,
+            c.fix_retention_s
+        );
     }
     if !(c.uav_idle_s.is_finite() && c.uav_idle_s >= c.resume_s && c.uav_idle_s > 0.0) {
         bail!(
@@ -491,6 +504,7 @@ pub async fn run(
         store.clone(),
         metrics.clone(),
         config.retention_s,
+        config.fix_retention_s,
         cancel.clone(),
     ));
     let auth = config.auth.clone();

@@ -10,7 +10,7 @@ use tokio_util::sync::CancellationToken;
 
 use super::pipeline::{Item, Pipeline};
 use crate::metrics::Metrics;
-use crate::storage::writer::{Committed, RETAIN_STEP_ROWS};
+use crate::storage::writer::{Committed, RETAIN_STEP_ROWS, Retention};
 use crate::storage::{Batch, Store, WriterHandle};
 
 /// Replay the last `resume_s` seconds of stored inputs into the fresh engine.
@@ -92,15 +92,18 @@ pub(super) async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeli
     pipeline.finish().await;
 }
 
-/// Retention of raw rows and the database-size gauge.
+/// Retention of raw rows and of fixes, and the database-size gauge. A retention of 0 keeps
+/// those rows forever.
 pub(super) async fn maintenance(
     writer: WriterHandle,
     store: Store,
     metrics: Metrics,
     retention_s: f64,
+    fix_retention_s: f64,
     cancel: CancellationToken,
 ) {
-    let period = if retention_s > 0.0 { (retention_s / 4.0).clamp(0.2, 10.0) } else { 10.0 };
+    let shortest = [retention_s, fix_retention_s].into_iter().filter(|&r| r > 0.0).fold(f64::INFINITY, f64::min);
+    let period = if shortest.is_finite() { (shortest / 4.0).clamp(0.2, 10.0) } else { 10.0 };
     let mut iv = tokio::time::interval(Duration::from_secs_f64(period));
     loop {
         tokio::select! {
@@ -108,12 +111,14 @@ pub(super) async fn maintenance(
             _ = iv.tick() => {}
         }
         metrics.database_bytes(store.disk_bytes());
-        if retention_s <= 0.0 {
+        if !shortest.is_finite() {
             continue;
         }
-        let cutoff = crate::ingest::now() - retention_s;
+        let now = crate::ingest::now();
+        let before = |r: f64| (r > 0.0).then_some(now - r);
+        let step = Retention { raw_before: before(retention_s), fixes_before: before(fix_retention_s) };
         loop {
-            match writer.retain(cutoff).await {
+            match writer.retain(step).await {
                 Ok(n) if n >= RETAIN_STEP_ROWS as u64 => continue,
                 Ok(_) => break,
                 Err(e) => {

@@ -35,8 +35,17 @@ use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
 /// Most rows gathered into one transaction.
 pub const MAX_GROUP_ROWS: usize = 200_000;
-/// Most raw rows one retention step deletes per table (keeps each transaction short).
+/// Most rows one retention step deletes per table (per UAV for fixes; keeps each step short).
 pub const RETAIN_STEP_ROWS: i64 = 50_000;
+
+/// What one retention step deletes: rows older than each cutoff (a time, s), `None` keeps them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Retention {
+    /// Raw inputs: reports, IMU samples, node positions.
+    pub raw_before: Option<f64>,
+    /// Stored fixes (the tracks).
+    pub fixes_before: Option<f64>,
+}
 /// How long the answer of a batch with a batch id is kept (`batch_ids`, migration 0003): a
 /// retry within this time gets the first answer and stores nothing again.
 pub const BATCH_ID_RETENTION_S: f64 = 86_400.0;
@@ -129,7 +138,7 @@ type Ack = oneshot::Sender<Result<Outcome, StorageError>>;
 
 enum Job {
     Write(Batch, Option<BatchKey>, Ack),
-    Retain(f64, oneshot::Sender<Result<u64, StorageError>>),
+    Retain(Retention, oneshot::Sender<Result<u64, StorageError>>),
     Lookup(String, oneshot::Sender<Result<Option<StoredAnswer>, StorageError>>),
 }
 
@@ -247,10 +256,11 @@ impl WriterHandle {
         rx.await.map_err(|_| StorageError::WriterGone)?
     }
 
-    /// Delete up to [`RETAIN_STEP_ROWS`] raw rows per table older than `cutoff`; returns how many.
-    pub async fn retain(&self, cutoff: f64) -> Result<u64, StorageError> {
+    /// Delete up to [`RETAIN_STEP_ROWS`] rows per table older than the cutoffs of `r`; returns
+    /// how many.
+    pub async fn retain(&self, r: Retention) -> Result<u64, StorageError> {
         let (tx, rx) = oneshot::channel();
-        self.jobs.send(Job::Retain(cutoff, tx)).await.map_err(|_| StorageError::WriterGone)?;
+        self.jobs.send(Job::Retain(r, tx)).await.map_err(|_| StorageError::WriterGone)?;
         rx.await.map_err(|_| StorageError::WriterGone)?
     }
 
@@ -711,15 +721,34 @@ impl Writer {
         }
     }
 
-    async fn retain(&mut self, cutoff: f64) -> Result<u64, StorageError> {
+    async fn retain(&mut self, r: Retention) -> Result<u64, StorageError> {
         let mut deleted = 0;
-        for q in [
-            "DELETE FROM rssi WHERE rowid IN (SELECT rowid FROM rssi WHERE t < ? LIMIT ?)",
-            "DELETE FROM imu WHERE rowid IN (SELECT rowid FROM imu WHERE t < ? LIMIT ?)",
-            "DELETE FROM node_positions WHERE rowid IN (SELECT rowid FROM node_positions WHERE t < ? LIMIT ?)",
-        ] {
-            deleted +=
-                sqlx::query(q).bind(cutoff).bind(RETAIN_STEP_ROWS).execute(&mut self.conn).await?.rows_affected();
+        if let Some(cutoff) = r.raw_before {
+            for q in [
+                "DELETE FROM rssi WHERE rowid IN (SELECT rowid FROM rssi WHERE t < ? LIMIT ?)",
+                "DELETE FROM imu WHERE rowid IN (SELECT rowid FROM imu WHERE t < ? LIMIT ?)",
+                "DELETE FROM node_positions WHERE rowid IN (SELECT rowid FROM node_positions WHERE t < ? LIMIT ?)",
+            ] {
+                deleted +=
+                    sqlx::query(q).bind(cutoff).bind(RETAIN_STEP_ROWS).execute(&mut self.conn).await?.rows_affected();
+            }
+        }
+        if let Some(cutoff) = r.fixes_before {
+            // `fixes` is keyed (uav, t) without a rowid: delete per UAV along its key, at most
+            // RETAIN_STEP_ROWS per UAV and step (the bound is the t of the row that many in).
+            let uavs: Vec<i64> = sqlx::query_scalar("SELECT id FROM uavs").fetch_all(&mut self.conn).await?;
+            for uav in uavs {
+                deleted += sqlx::query(
+                    "DELETE FROM fixes WHERE uav_id = ?1 AND t < min(?2, coalesce(
+                         (SELECT t FROM fixes WHERE uav_id = ?1 ORDER BY t LIMIT 1 OFFSET ?3), ?2))",
+                )
+                .bind(uav)
+                .bind(cutoff)
+                .bind(RETAIN_STEP_ROWS)
+                .execute(&mut self.conn)
+                .await?
+                .rows_affected();
+            }
         }
         Ok(deleted)
     }
