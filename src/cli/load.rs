@@ -56,6 +56,11 @@ pub struct LoadArgs {
     /// time, on a WebSocket of its own with `--transport ws`.
     #[arg(long, env = "SWARMLOC_LOAD_CONCURRENCY", default_value_t = 4)]
     pub concurrency: usize,
+    /// With `--transport ws`: frames each stream sends before it waits for the oldest one's
+    /// ack (a streaming node sends each batch when it is due). 1 = one at a time, as over HTTP.
+    /// The frames in flight count against `--concurrency`.
+    #[arg(long, env = "SWARMLOC_LOAD_WS_WINDOW", default_value_t = 1)]
+    pub ws_window: usize,
     /// Bearer token (needs the ingest role); also passed as `?token=` on WebSockets.
     #[arg(long, env = "SWARMLOC_LOAD_TOKEN")]
     pub token: Option<String>,
@@ -187,6 +192,7 @@ pub async fn measure(
         token: args.token.clone(),
         transport: args.transport,
         concurrency: args.concurrency.max(1),
+        ws_window: args.ws_window.max(1),
     };
     let shared = Shared {
         stats: Arc::new(Mutex::new(SendStats::default())),
@@ -282,7 +288,10 @@ pub async fn measure(
     let behind = (s.batches > 0 && s.late * 100 > s.batches) || offered < 0.95 * scheduled;
     Ok(Report {
         target: base.to_string(),
-        transport: format!("{:?}", args.transport).to_lowercase(),
+        transport: match args.transport {
+            Transport::Ws if target.ws_window > 1 => format!("ws, {} frames in flight per stream", target.ws_window),
+            t => format!("{t:?}").to_lowercase(),
+        },
         uavs: args.uavs,
         nodes: args.nodes,
         rate_hz: args.rate,

@@ -1,15 +1,16 @@
 //! Open-loop driving of a server: a dispatcher releases each batch of the [`Swarm`] at its due
 //! time into the queue of its stream (a node's reports and positions, the IMU, or the one
 //! gateway). Each stream has a worker of its own that sends its batches in order, one at a time
-//! (HTTP requests on a shared keep-alive pool, or an ingest WebSocket of its own), like the
-//! independent devices they stand for: one node's slow answer holds back that node only. At most
+//! (HTTP requests on a shared keep-alive pool, or an ingest WebSocket of its own, which may keep
+//! `ws_window` frames in flight), like the independent devices they stand for: one node's slow
+//! answer holds back that node only. At most
 //! `concurrency` requests are in flight over all streams. A batch that leaves after its due
 //! time (its stream's previous batch not yet answered, or no request slot free) is booked late,
 //! rather than the offered rate silently slowing: the report then says the generator did not
 //! keep up. When the run ends, what a stream has not sent yet is not sent: the run's offered
 //! rate is what left within it.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
@@ -27,7 +28,8 @@ use super::swarm::{Batch, Kind, Swarm, unix_now};
 pub enum Transport {
     /// One POST per batch (`/api/v1/reports`, `/api/v1/imu`, `/api/v1/nodes/{node}/positions`).
     Http,
-    /// Frames on `/api/v1/ingest`, one socket per stream, one frame in flight per socket.
+    /// Frames on `/api/v1/ingest`, one socket per stream, up to `Target::ws_window` frames in
+    /// flight per socket (acks come back in frame order).
     Ws,
 }
 
@@ -39,6 +41,10 @@ pub struct Target {
     pub token: Option<String>,
     pub transport: Transport,
     pub concurrency: usize,
+    /// Frames one WebSocket stream sends before it waits for the oldest one's ack (1: one at a
+    /// time, like an HTTP stream). A streaming node sends its next batch when it is due, not
+    /// when the last one is answered.
+    pub ws_window: usize,
 }
 
 impl Target {
@@ -253,50 +259,91 @@ type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<t
 
 async fn ws_worker(mut rx: mpsc::UnboundedReceiver<Job>, target: &Target, shared: &Shared, gate: &Gate) {
     let url = target.ws_url("/api/v1/ingest");
-    let mut socket: Option<Ws> = None;
+    let window = target.ws_window.max(1);
+    let mut socket: Option<(WsSink, WsStream)> = None;
     let mut seq: u64 = 0;
-    while let Some(job) = rx.recv().await {
-        let Some(_slot) = gate.pass().await else { break };
-        if socket.is_none() {
-            socket = tokio_tungstenite::connect_async(url.as_str()).await.ok().map(|(s, _)| s);
+    // Frames sent and not answered yet, oldest first, each with its request slot.
+    let mut in_flight: VecDeque<(u64, Job, Instant, tokio::sync::SemaphorePermit<'_>)> = VecDeque::new();
+    let mut open = true;
+    loop {
+        tokio::select! {
+            job = rx.recv(), if open && in_flight.len() < window => {
+                let Some(job) = job else { open = false; continue };
+                let Some(slot) = gate.pass().await else { open = false; continue };
+                if socket.is_none() {
+                    socket = tokio_tungstenite::connect_async(url.as_str()).await.ok().map(|(s, _)| s.split());
+                }
+                let Some((sink, _)) = socket.as_mut() else {
+                    let sent = depart(shared, &job);
+                    answer(shared, &job, sent, Err("ws connect failed".into()));
+                    continue;
+                };
+                seq += 1;
+                let frame = job.batch.ws_frame(seq);
+                let sent = depart(shared, &job);
+                in_flight.push_back((seq, job, sent, slot));
+                if sink.send(Message::Text(frame.into())).await.is_err() {
+                    fail_all(shared, &mut in_flight, "ws closed on send");
+                    socket = None;
+                }
+            }
+            msg = next_frame(&mut socket), if !in_flight.is_empty() => match msg {
+                Ok(v) => {
+                    // Acks come in frame order; anything else (a server notice) is skipped.
+                    let front = in_flight.front().map(|f| f.0);
+                    if v.get("ack").and_then(|a| a.as_u64()) != front {
+                        continue;
+                    }
+                    if let Some((_, job, sent, _slot)) = in_flight.pop_front() {
+                        answer(shared, &job, sent, ack_result(&v));
+                    }
+                }
+                Err(what) => {
+                    fail_all(shared, &mut in_flight, what);
+                    socket = None;
+                }
+            },
+            else => break,
         }
-        let Some(ws) = socket.as_mut() else {
-            let sent = depart(shared, &job);
-            answer(shared, &job, sent, Err("ws connect failed".into()));
-            continue;
-        };
-        seq += 1;
-        let frame = job.batch.ws_frame(seq);
-        let sent = depart(shared, &job);
-        let result = ws_round_trip(ws, frame, seq).await;
-        if result.as_ref().is_err_and(|e| e.starts_with("ws closed")) {
-            socket = None;
-        }
-        answer(shared, &job, sent, result);
     }
-    if let Some(mut ws) = socket {
-        let _ = ws.close(None).await;
+    if let Some((mut sink, _)) = socket {
+        let _ = sink.close().await;
     }
 }
 
-async fn ws_round_trip(ws: &mut Ws, frame: String, seq: u64) -> Result<u64, String> {
-    ws.send(Message::Text(frame.into())).await.map_err(|_| "ws closed on send".to_string())?;
+type WsSink = futures_util::stream::SplitSink<Ws, Message>;
+type WsStream = futures_util::stream::SplitStream<Ws>;
+
+/// The next JSON text frame of the socket (pending forever without one).
+async fn next_frame(socket: &mut Option<(WsSink, WsStream)>) -> Result<serde_json::Value, &'static str> {
+    let Some((_, stream)) = socket.as_mut() else { return std::future::pending().await };
     loop {
-        let msg = match ws.next().await {
-            Some(Ok(m)) => m,
-            _ => return Err("ws closed before ack".into()),
-        };
-        let Message::Text(text) = msg else { continue };
-        let Ok(v) = serde_json::from_str::<serde_json::Value>(text.as_str()) else {
-            return Err("ws non-JSON answer".into());
-        };
-        if v.get("ack").and_then(|a| a.as_u64()) != Some(seq) {
-            continue; // an answer to something else (e.g. a server notice)
+        match stream.next().await {
+            Some(Ok(Message::Text(text))) => {
+                return serde_json::from_str(text.as_str()).map_err(|_| "ws non-JSON answer");
+            }
+            Some(Ok(_)) => continue,
+            _ => return Err("ws closed before ack"),
         }
-        if let Some(e) = v.get("error") {
-            let code = e.get("status").or_else(|| e.get("code")).map(|c| c.to_string()).unwrap_or_default();
-            return Err(format!("ws error {code}").trim_end().to_string());
-        }
-        return v.get("accepted").and_then(|a| a.as_u64()).ok_or_else(|| "ws ack without accepted".into());
     }
+}
+
+/// Every frame in flight failed with `what` (the socket is gone).
+fn fail_all(
+    shared: &Shared,
+    in_flight: &mut VecDeque<(u64, Job, Instant, tokio::sync::SemaphorePermit<'_>)>,
+    what: &str,
+) {
+    for (_, job, sent, _slot) in in_flight.drain(..) {
+        answer(shared, &job, sent, Err(what.to_string()));
+    }
+}
+
+/// The outcome an ack reports.
+fn ack_result(v: &serde_json::Value) -> Result<u64, String> {
+    if let Some(e) = v.get("error") {
+        let code = e.get("status").or_else(|| e.get("code")).map(|c| c.to_string()).unwrap_or_default();
+        return Err(format!("ws error {code}").trim_end().to_string());
+    }
+    v.get("accepted").and_then(|a| a.as_u64()).ok_or_else(|| "ws ack without accepted".into())
 }
