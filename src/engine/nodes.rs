@@ -296,6 +296,16 @@ impl NodeTable {
         }
     }
 
+    /// The covariance of the channel errors of nodes `a` ≠ `b` (`SitePool::cross`): `None` unless
+    /// both are pooled (a declared node's error is its own).
+    pub fn channel_cross(&self, a: NodeIx, b: NodeIx) -> Option<Matrix2<f64>> {
+        if a == b {
+            return None;
+        }
+        let site = self.site.as_ref()?;
+        site.cross(self.get(a)?.pooled.as_ref()?, self.get(b)?.pooled.as_ref()?)
+    }
+
     /// The site's channel and its covariance (pooled nodes only; `None` without any).
     pub fn site_summary(&self) -> Option<SiteSummary> {
         let (m, c) = self.site.as_ref()?.site()?;

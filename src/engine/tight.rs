@@ -384,6 +384,14 @@ impl UavFilter for TightUav {
             // The channel's uncertainty is carried by the consider parameters, not the bias.
             f.set_link_extra_variance(slot, drift * drift, fresh_slot);
             f.set_link_channel_cov(slot, &est.cov);
+            // Nodes of one site share its error: the other consider links' errors correlate.
+            for (i, other) in self.slots.iter().enumerate() {
+                if let Some(n) = other.node.filter(|_| i != slot && f.is_consider_slot(i))
+                    && let Some(c) = nodes.channel_cross(node, n)
+                {
+                    f.set_link_channel_cross(slot, i, &c);
+                }
+            }
         } else {
             f.set_link_extra_variance(slot, est.rssi_variance_at_log(lg) + drift * drift, fresh_slot);
         }

@@ -112,6 +112,16 @@ impl SitePool {
         Some((cov * (self.prior_vec + self.sum_vec), cov))
     }
 
+    /// The covariance of two different nodes' channels: they share the site's, so with
+    /// `θ_j | θ̄ ~ N(B_j (S θ̄ + η_j), B_j)`, `Cov(θ_a, θ_b) = K_a Σ̄ K_bᵀ`, `K_j = B_j S`, `Σ̄` the
+    /// site's covariance (and `Var θ_j = B_j + K_j Σ̄ K_jᵀ`, what [`Self::node`] gives).
+    pub fn cross(&self, a: &NodeEvidence, b: &NodeEvidence) -> Option<Matrix2<f64>> {
+        let (_, site_cov) = self.site()?;
+        let gain = |ev: &NodeEvidence| (ev.lambda + self.spread_info).try_inverse().map(|b| b * self.spread_info);
+        let c = gain(a)? * site_cov * gain(b)?.transpose();
+        c.iter().all(|v| v.is_finite()).then_some(c)
+    }
+
     /// Node `ev`'s channel and its covariance: the site from the other nodes, widened by the
     /// spread, as its prior; its own reports on top.
     pub fn node(&self, ev: &NodeEvidence) -> Option<(Vector2<f64>, Matrix2<f64>)> {
@@ -187,6 +197,45 @@ mod tests {
         assert!(misses <= 12, "{misses} of 360 node estimates outside their 99 % region");
         let (rms_pooled, rms_alone) = ((err2_pooled / 360.0).sqrt(), (err2_alone / 360.0).sqrt());
         assert!(rms_pooled < 0.6 * rms_alone, "γ error RMS pooled {rms_pooled} vs alone {rms_alone}");
+    }
+
+    /// The leave-one-out posterior of a node is the marginal of the joint one: its covariance is
+    /// `B_j + K_j Σ̄ K_jᵀ`, the diagonal block whose off-diagonal blocks [`SitePool::cross`] gives;
+    /// and the joint covariance of the nodes is positive definite.
+    #[test]
+    fn the_cross_covariance_completes_the_nodes_joint_posterior() {
+        let mut p = pool();
+        let mut ev = [NodeEvidence::default(); 4];
+        let mut rng = ChaCha8Rng::seed_from_u64(9);
+        for (j, e) in ev.iter_mut().enumerate() {
+            for _ in 0..30 {
+                let d: f64 = (2.0 + 3.0 * j as f64) * rng.random_range(0.9..1.1);
+                assert!(p.add(
+                    e,
+                    d.log10(),
+                    -50.0 - 22.0 * d.log10() + 3.0 * rng.sample::<f64, _>(StandardNormal),
+                    9.0
+                ));
+            }
+        }
+        let (_, site_cov) = p.site().unwrap();
+        let mut joint = nalgebra::SMatrix::<f64, 8, 8>::zeros();
+        for a in 0..4 {
+            let (_, c) = p.node(&ev[a]).unwrap();
+            let k = (ev[a].lambda + p.spread_info).try_inverse().unwrap() * p.spread_info;
+            let b = (ev[a].lambda + p.spread_info).try_inverse().unwrap();
+            let want = b + k * site_cov * k.transpose();
+            assert!((c - want).norm() < 1e-9 * c.norm(), "node {a}: {c} vs {want}");
+            for bb in 0..4 {
+                let blk = if a == bb { c } else { p.cross(&ev[a], &ev[bb]).unwrap() };
+                joint.fixed_view_mut::<2, 2>(2 * a, 2 * bb).copy_from(&blk);
+            }
+        }
+        assert!((joint - joint.transpose()).norm() < 1e-9 * joint.norm());
+        assert!(joint.cholesky().is_some(), "the joint covariance is positive definite");
+        // Nodes share the site: their errors are positively correlated.
+        let c01 = p.cross(&ev[0], &ev[1]).unwrap();
+        assert!(c01[(0, 0)] > 0.0 && c01[(1, 1)] > 0.0);
     }
 
     /// Without reports a node's estimate is the site's prior widened by the spread; adding and

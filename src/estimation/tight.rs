@@ -62,6 +62,8 @@ pub const NT: usize = 2 * MAX_LINKS;
 pub type StateVec = SVector<f64, NX>;
 /// Sensitivity of the state to the consider parameters (see `TightFilter::sens`).
 pub type Sensitivity = SMatrix<f64, NX, NT>;
+/// Covariance of the consider parameters (see `TightFilter::theta_cov`).
+pub type ThetaCov = SMatrix<f64, NT, NT>;
 #[allow(non_snake_case)]
 pub type StateCov = SMatrix<f64, NX, NX>;
 
@@ -209,7 +211,9 @@ pub struct TightFilter {
     loglik: f64,
     /// Schmidt consider part (docs/METHOD.md "The channel as consider parameters"): the error of
     /// a link's channel estimate, δθ_j = θ̂_j − θ_j = [δP0, δγ], is a constant with covariance
-    /// `theta_cov[j]` (the node's estimate's), never updated by this filter. `sens` is the
+    /// the block (j, j) of `theta_cov` (the node's estimate's), never updated by this filter; the
+    /// block (i, j) is the covariance of two links' errors (nodes of one site share the site's
+    /// error, `crate::estimation::channel_pool`). `sens` is the
     /// state's sensitivity to it, `A = ∂x̂/∂θ̂` (columns 2j, 2j+1), so that the cross-covariance is
     /// `P_xθ = A·Σθ`; `P` is the full error covariance, the part δθ causes included. Only the
     /// first `sens_cols` columns can be non-zero. On the heap: most filters never use it, and held
@@ -217,7 +221,7 @@ pub struct TightFilter {
     /// (`evaluate` of 50 UAVs × 8 nodes × 120 s, `--methods tight`, one core: 1.46 s against
     /// 1.07 s; boxed 1.28 s against 1.24 s).
     sens: Box<Sensitivity>,
-    theta_cov: [Matrix2<f64>; MAX_LINKS],
+    theta_cov: Box<ThetaCov>,
     consider: [bool; MAX_LINKS],
     sens_cols: usize,
     /// Per link, beside `history`: the normalised innovation's sensitivity to the link's own
@@ -266,7 +270,7 @@ impl TightFilter {
             recent_long: [[0.0; 2]; N_LONG_LAGS],
             loglik: 0.0,
             sens: Box::new(Sensitivity::zeros()),
-            theta_cov: [Matrix2::zeros(); MAX_LINKS],
+            theta_cov: Box::new(ThetaCov::zeros()),
             consider: [false; MAX_LINKS],
             sens_cols: 0,
             history_g: Box::new([[Vector2::zeros(); LAG_HISTORY]; MAX_LINKS]),
@@ -303,7 +307,7 @@ impl TightFilter {
             return;
         }
         let cov = 0.5 * (cov + cov.transpose());
-        let old = self.theta_cov[slot];
+        let old = self.theta_block(slot, slot);
         let d = cov - old;
         // A change below 10⁻³ of the variances waits until it adds up to more (the walk of an
         // estimate moves Σ by far less than that per report); the applied Σ is what is stored.
@@ -325,9 +329,47 @@ impl TightFilter {
                 self.P.ger(-0.5 * d[(0, 1)], &diff, &diff, 1.0);
             }
         }
-        self.theta_cov[slot] = cov;
+        self.theta_cov.fixed_view_mut::<2, 2>(2 * slot, 2 * slot).copy_from(&cov);
         self.consider[slot] = true;
         self.sens_cols = self.sens_cols.max(2 * slot + 2);
+    }
+
+    /// Block (a, b) of the consider parameters' covariance.
+    fn theta_block(&self, a: usize, b: usize) -> Matrix2<f64> {
+        self.theta_cov.fixed_view::<2, 2>(2 * a, 2 * b).into_owned()
+    }
+
+    /// Set the covariance of the channel errors of two consider slots `a` ≠ `b` (`cov` =
+    /// E[δθ_a δθ_bᵀ]); the part of `P` it causes, `A_a Σ_ab A_bᵀ + A_b Σ_ba A_aᵀ`, follows it.
+    /// Nothing for a slot that is not a consider slot, or a change below 10⁻³ of the variances.
+    pub fn set_link_channel_cross(&mut self, a: usize, b: usize, cov: &Matrix2<f64>) {
+        if a >= MAX_LINKS || b >= MAX_LINKS || a == b || !self.consider[a] || !self.consider[b] {
+            return;
+        }
+        if !cov.iter().all(|v| v.is_finite()) {
+            return;
+        }
+        let d = cov - self.theta_block(a, b);
+        let (va, vb) = (self.theta_block(a, a), self.theta_block(b, b));
+        let scale = |p: usize, q: usize| 1e-3 * (va[(p, p)] * vb[(q, q)]).sqrt();
+        if (0..2).all(|p| (0..2).all(|q| d[(p, q)].abs() <= scale(p, q))) {
+            return;
+        }
+        for p in 0..2 {
+            let x = self.sens.column(2 * a + p).into_owned();
+            for q in 0..2 {
+                let y = self.sens.column(2 * b + q).into_owned();
+                if d[(p, q)] == 0.0 || x.iter().chain(y.iter()).all(|v| *v == 0.0) {
+                    continue;
+                }
+                // x yᵀ + y xᵀ = ½((x+y)(x+y)ᵀ − (x−y)(x−y)ᵀ): symmetric outer products.
+                let (sum, diff) = (x + y, x - y);
+                self.P.ger(0.5 * d[(p, q)], &sum, &sum, 1.0);
+                self.P.ger(-0.5 * d[(p, q)], &diff, &diff, 1.0);
+            }
+        }
+        self.theta_cov.fixed_view_mut::<2, 2>(2 * a, 2 * b).copy_from(cov);
+        self.theta_cov.fixed_view_mut::<2, 2>(2 * b, 2 * a).copy_from(&cov.transpose());
     }
 
     /// The mixture `w₀ A_a + w₁ A_b` of two filters' sensitivities (their consider parameters
@@ -374,13 +416,9 @@ impl TightFilter {
             return c;
         }
         let dt = if t.is_finite() { (t - self.t).max(0.0) } else { 0.0 };
-        for slot in 0..self.sens_cols / 2 {
-            if !self.consider[slot] {
-                continue;
-            }
-            let a = self.sens.fixed_view::<3, 2>(IP, 2 * slot) + self.sens.fixed_view::<3, 2>(IV, 2 * slot) * dt;
-            c += a * self.theta_cov[slot] * a.transpose();
-        }
+        let n = self.sens_cols;
+        let a = self.sens.view((IP, 0), (3, n)) + self.sens.view((IV, 0), (3, n)) * dt;
+        c += &a * self.theta_cov.view((0, 0), (n, n)) * a.transpose();
         0.5 * (c + c.transpose())
     }
 
@@ -594,7 +632,8 @@ impl TightFilter {
         });
         let cross = theta.map(|ht| self.consider_cross(slot, &ht));
         if let (Some(ht), Some(w)) = (theta, &cross) {
-            hph += 2.0 * (g.dot(&w.fixed_rows::<3>(IP)) + w[b]) + (ht.transpose() * self.theta_cov[slot] * ht)[0];
+            hph +=
+                2.0 * (g.dot(&w.fixed_rows::<3>(IP)) + w[b]) + (ht.transpose() * self.theta_block(slot, slot) * ht)[0];
         }
         let s = hph + r_db2;
         let nu = rssi_dbm - pred;
@@ -610,7 +649,8 @@ impl TightFilter {
         }
         if e >= -self.params.fade_gate_sigma {
             // The correlation a Schmidt filter's innovations have by design (the consider
-            // parameters' error persists): E[e_k e_{k−L}] = g_{k−L}ᵀ Σθ g_k.
+            // parameters' error persists): E[e_k e_{k−L}] = g_{k−L}ᵀ Σθ g_k, counted for the
+            // link's own two parameters (`history_g`).
             let gn = match theta {
                 Some(ht) => {
                     let (c0, c1) = (2 * slot, 2 * slot + 1);
@@ -619,7 +659,7 @@ impl TightFilter {
                 }
                 None => Vector2::zeros(),
             };
-            let sig = self.theta_cov[slot];
+            let sig = self.theta_block(slot, slot);
             let expected = |before: &Vector2<f64>| (before.transpose() * sig * gn)[0];
             let at = self.history_at[slot];
             let prev_at = (at + LAG_HISTORY - 1) % LAG_HISTORY;
@@ -767,7 +807,8 @@ impl TightFilter {
         self.sens.column_mut(2 * slot).fill(0.0);
         self.sens.column_mut(2 * slot + 1).fill(0.0);
         self.sens.row_mut(b).fill(0.0);
-        self.theta_cov[slot] = Matrix2::zeros();
+        self.theta_cov.rows_mut(2 * slot, 2).fill(0.0);
+        self.theta_cov.columns_mut(2 * slot, 2).fill(0.0);
         self.consider[slot] = false;
         self.rejects[slot] = 0;
         self.history[slot] = [f64::NAN; LAG_HISTORY];
@@ -837,12 +878,12 @@ impl TightFilter {
         }
     }
 
-    /// `P_xθ H_θᵀ = A_j Σθ_j h_θ` for a report of consider slot `slot` with `H_θ = h_θ`.
+    /// `P_xθ H_θᵀ = A Σθ[:, j] h_θ` for a report of consider slot `j = slot` with `H_θ = h_θ`
+    /// (every link whose channel error is correlated with slot j's contributes).
     fn consider_cross(&self, slot: usize, ht: &Vector2<f64>) -> StateVec {
-        let sh = self.theta_cov[slot] * ht;
-        let mut w = self.sens.column(2 * slot) * sh.x;
-        w.axpy(sh.y, &self.sens.column(2 * slot + 1), 1.0);
-        w
+        let n = self.sens_cols;
+        let sh = self.theta_cov.view((0, 2 * slot), (n, 2)) * ht;
+        self.sens.columns(0, n) * sh
     }
 
     /// [`Self::update_sparse`] for a measurement that also depends on the consider parameters of
@@ -864,7 +905,7 @@ impl TightFilter {
         for k in 0..M {
             s += 2.0 * h[k] * w[idx[k]];
         }
-        s += (ht.transpose() * self.theta_cov[slot] * ht)[0];
+        s += (ht.transpose() * self.theta_block(slot, slot) * ht)[0];
         u += w;
         if !(s.is_finite() && s > 0.0 && nu.is_finite()) {
             return Err(NumError::NotPositiveDefinite("innovation variance"));
@@ -1120,5 +1161,69 @@ mod consider_tests {
         }
         let c = nees_consider / runs as f64;
         assert!((2.0..=4.5).contains(&c), "mean NEES with the channel as consider parameters: {c}");
+    }
+
+    /// Nodes of one site share most of their channel error (`channel_pool`): the links' errors
+    /// are drawn jointly, correlated 0.7 across nodes. Given the whole covariance (the blocks
+    /// between links with `set_link_channel_cross`), the filter stays honest; taking the links'
+    /// errors as independent, it is conservative.
+    #[test]
+    fn correlated_channel_errors_of_one_site_keep_the_covariance_honest() {
+        let truth = Channel::new(-45.0, 2.2);
+        let (s_p0, s_g, rho, share) = (5.0, 0.5, 0.9, 0.7);
+        let c = Matrix2::new(s_p0 * s_p0, rho * s_p0 * s_g, rho * s_p0 * s_g, s_g * s_g);
+        let mut joint = nalgebra::SMatrix::<f64, 8, 8>::zeros();
+        for a in 0..4 {
+            for b in 0..4 {
+                let blk = if a == b { c } else { c * share };
+                joint.fixed_view_mut::<2, 2>(2 * a, 2 * b).copy_from(&blk);
+            }
+        }
+        let chol = joint.cholesky().unwrap().l();
+        let n01 = Normal::new(0.0, 1.0).unwrap();
+        let runs = 200;
+        let (mut nees_joint, mut nees_independent) = (0.0, 0.0);
+        for seed in 0..runs {
+            let mut rng = ChaCha8Rng::seed_from_u64(1000 + seed);
+            let d = chol * nalgebra::SVector::<f64, 8>::from_fn(|_, _| n01.sample(&mut rng));
+            let est: Vec<Channel> =
+                (0..4).map(|j| Channel::new(truth.p0_dbm + d[2 * j], truth.gamma + d[2 * j + 1])).collect();
+            let noise: Vec<f64> = (0..4 * 200).map(|_| 2.0 * n01.sample(&mut rng)).collect();
+            let start = Vector3::new(20.0, 10.0, 2.0);
+            let vel = Vector3::new(0.0, 1.5, 0.0);
+            for cross in [true, false] {
+                let mut f = filter(start);
+                for j in 0..4 {
+                    f.set_link_channel_cov(j, &c);
+                }
+                if cross {
+                    for a in 0..4 {
+                        for b in 0..4 {
+                            f.set_link_channel_cross(a, b, &(c * share));
+                        }
+                    }
+                }
+                for k in 1..=200 {
+                    let t = f64::from(k) * 0.1;
+                    let p = start + vel * t;
+                    f.predict(t).unwrap();
+                    f.update_velocity(&vel).unwrap();
+                    for (j, n) in NODES.iter().enumerate() {
+                        let node = Vector3::from(*n);
+                        let y = truth.rssi((p - node).norm()) + noise[(k as usize - 1) * 4 + j];
+                        f.update_rssi(j, &node, &est[j], y, 4.0).unwrap();
+                    }
+                }
+                let e = f.position() - (start + vel * 20.0);
+                let nees = (e.transpose() * f.position_cov().try_inverse().unwrap() * e)[0];
+                *(if cross { &mut nees_joint } else { &mut nees_independent }) += nees / runs as f64;
+            }
+        }
+        eprintln!("mean NEES: joint {nees_joint:.2}, links taken as independent {nees_independent:.2}");
+        assert!((2.0..=4.5).contains(&nees_joint), "mean NEES with the joint channel covariance: {nees_joint}");
+        // A shared error partly cancels in the position (every link off the same way moves the
+        // fix less than independent errors would): assuming independence books the spread of
+        // independent errors, too wide.
+        assert!(nees_independent < 2.0, "mean NEES with independent channel errors: {nees_independent}");
     }
 }

@@ -236,6 +236,13 @@ impl TightModes {
         });
     }
 
+    pub fn set_link_channel_cross(&mut self, a: usize, b: usize, cov: &nalgebra::Matrix2<f64>) {
+        let _ = self.each(|f| {
+            f.set_link_channel_cross(a, b, cov);
+            Ok(())
+        });
+    }
+
     /// The consider parameters' part of [`Self::position_at`]'s covariance (the modes' mean).
     pub fn consider_position_cov_at(&self, t: f64) -> Matrix3<f64> {
         let a = self.nominal.consider_position_cov_at(t);
