@@ -71,16 +71,37 @@ pub struct MemorySlope {
     /// 2 s apart and their noise is allocator churn, so this is a lower bound).
     pub bytes_per_hour: f64,
     pub se_bytes_per_hour: f64,
+    /// The same over the second half of the fitted span (NaN with too few samples there).
+    pub second_half_bytes_per_hour: f64,
+    pub second_half_se_bytes_per_hour: f64,
     /// Resident memory at the first and last fitted sample (bytes).
     pub first_rss_bytes: u64,
     pub last_rss_bytes: u64,
 }
 
-/// The trend of `(seconds since start, rss bytes)` samples after the first fifth of the run;
-/// `None` with fewer than 10 samples there.
+/// The trend of `(seconds since start, rss bytes)` samples after the first fifth of the run,
+/// and of its second half alone (a trend that levels off shows there); `None` with fewer than
+/// 10 samples after the first fifth.
 pub fn memory_slope(samples: &[(f64, u64)]) -> Option<MemorySlope> {
     let end = samples.last()?.0;
     let from = 0.2 * end;
+    let (b, se, n) = least_squares(samples, from)?;
+    let (b2, se2, _) = least_squares(samples, 0.6 * end).unwrap_or((f64::NAN, f64::NAN, 0));
+    let first = samples.iter().find(|(t, _)| *t >= from)?.1;
+    Some(MemorySlope {
+        from_s: from,
+        samples: n,
+        bytes_per_hour: b * 3600.0,
+        se_bytes_per_hour: se * 3600.0,
+        second_half_bytes_per_hour: b2 * 3600.0,
+        second_half_se_bytes_per_hour: se2 * 3600.0,
+        first_rss_bytes: first,
+        last_rss_bytes: samples.last()?.1,
+    })
+}
+
+/// Slope (bytes per s), its standard error and the sample count of the samples from `from` s.
+fn least_squares(samples: &[(f64, u64)], from: f64) -> Option<(f64, f64, usize)> {
     let fit: Vec<(f64, f64)> = samples.iter().filter(|(t, _)| *t >= from).map(|&(t, r)| (t, r as f64)).collect();
     let n = fit.len();
     if n < 10 {
@@ -94,16 +115,7 @@ pub fn memory_slope(samples: &[(f64, u64)]) -> Option<MemorySlope> {
     }
     let b = fit.iter().map(|p| (p.0 - mt) * (p.1 - mr)).sum::<f64>() / stt;
     let resid: f64 = fit.iter().map(|p| (p.1 - mr - b * (p.0 - mt)).powi(2)).sum();
-    let se = (resid / (nf - 2.0) / stt).sqrt();
-    let first = samples.iter().find(|(t, _)| *t >= from)?.1;
-    Some(MemorySlope {
-        from_s: from,
-        samples: n,
-        bytes_per_hour: b * 3600.0,
-        se_bytes_per_hour: se * 3600.0,
-        first_rss_bytes: first,
-        last_rss_bytes: samples.last()?.1,
-    })
+    Some((b, (resid / (nf - 2.0) / stt).sqrt(), n))
 }
 
 /// The report of one run against one target.
@@ -212,13 +224,15 @@ fn rows(r: &Report) -> Vec<(&'static str, String)> {
         v.push((
             "memory trend after warm-up",
             format!(
-                "{:+.2} ± {:.2} MiB/h ({} → {} over {} samples from {:.0} s)",
+                "{:+.2} ± {:.2} MiB/h ({} → {} over {} samples from {:.0} s; second half {:+.2} ± {:.2})",
                 s.bytes_per_hour / MIB,
                 s.se_bytes_per_hour / MIB,
                 mib(s.first_rss_bytes),
                 mib(s.last_rss_bytes),
                 s.samples,
-                s.from_s
+                s.from_s,
+                s.second_half_bytes_per_hour / MIB,
+                s.second_half_se_bytes_per_hour / MIB
             ),
         ));
     }
@@ -286,6 +300,11 @@ mod tests {
         let flat: Vec<(f64, u64)> = (0..=50).map(|k| (2.0 * k as f64, 50 << 20)).collect();
         assert_eq!(memory_slope(&flat).unwrap().bytes_per_hour, 0.0);
         assert!(memory_slope(&flat[..8]).is_none());
+        // Growth that levels off (a cache filling to its bound): the second half is flat.
+        let level: Vec<(f64, u64)> =
+            (0..=100).map(|k| (2.0 * k as f64, ((10.0 + (k.min(40) as f64) / 40.0) * mib) as u64)).collect();
+        let m = memory_slope(&level).unwrap();
+        assert!(m.bytes_per_hour > 0.0 && m.second_half_bytes_per_hour == 0.0, "{m:?}");
     }
 
     #[test]
