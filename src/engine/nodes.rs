@@ -123,6 +123,9 @@ pub struct NodeTable {
     site: Option<SitePool>,
     /// Report time of the last refresh of every pooled node's estimate from the site.
     site_refreshed_t: Option<f64>,
+    /// How many times the site's estimates were refreshed: the covariances between pooled
+    /// nodes' errors ([`NodeTable::channel_cross`]) are re-read by the filters when it moves.
+    site_epoch: u64,
 }
 
 impl NodeTable {
@@ -289,11 +292,17 @@ impl NodeTable {
     /// Set every pooled node's estimate from the site model.
     fn refresh_site(&mut self) {
         let Some(site) = self.site.as_ref() else { return };
+        self.site_epoch += 1;
         for e in &mut self.entries {
             if let Some((mean, cov)) = e.pooled.as_ref().and_then(|ev| site.node(ev)) {
                 e.estimate.set(mean, cov);
             }
         }
+    }
+
+    /// Refreshes of the site model so far (see `site_epoch`).
+    pub fn site_epoch(&self) -> u64 {
+        self.site_epoch
     }
 
     /// The covariance of the channel errors of nodes `a` ≠ `b` (`SitePool::cross`): `None` unless

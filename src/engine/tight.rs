@@ -38,12 +38,16 @@ struct Slot {
     used: Option<Channel>,
     /// Running mean of the interval between the link's reports (s); 0 before the second report.
     interval_s: f64,
+    /// The site epoch (`NodeTable::site_epoch`) at which the slot's error covariances with the
+    /// other links were last set; `None`: never.
+    cross_epoch: Option<u64>,
 }
 
 const BLANK_LINK: InitLink =
     InitLink { node: Vector3::new(0.0, 0.0, 0.0), channel: Channel::new(0.0, 2.0), rssi_dbm: 0.0, sigma_db: 1.0 };
 
-const EMPTY: Slot = Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0, used: None, interval_s: 0.0 };
+const EMPTY: Slot =
+    Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0, used: None, interval_s: 0.0, cross_epoch: None };
 
 /// A GPS position at most this old (s) makes a report a calibration report (its distance is
 /// known to the GPS's accuracy).
@@ -203,6 +207,7 @@ impl TightUav {
             s.sum = 0.0;
             s.n = 0;
             s.used = None;
+            s.cross_epoch = None;
         }
         if why.is_some() {
             self.failure = why;
@@ -384,12 +389,24 @@ impl UavFilter for TightUav {
             // The channel's uncertainty is carried by the consider parameters, not the bias.
             f.set_link_extra_variance(slot, drift * drift, fresh_slot);
             f.set_link_channel_cov(slot, &est.cov);
-            // Nodes of one site share its error: the other consider links' errors correlate.
-            for (i, other) in self.slots.iter().enumerate() {
-                if let Some(n) = other.node.filter(|_| i != slot && f.is_consider_slot(i))
-                    && let Some(c) = nodes.channel_cross(node, n)
-                {
-                    f.set_link_channel_cross(slot, i, &c);
+            // Nodes of one site share its error: the consider links' errors correlate. Re-read
+            // when the site's estimates are refreshed, and when this slot is new to it.
+            let epoch = nodes.site_epoch();
+            if entry.pooled.is_some() && self.slots[slot].cross_epoch != Some(epoch) {
+                let mut blocks = Vec::new();
+                for (i, si) in self.slots.iter().enumerate() {
+                    let Some(ni) = si.node.filter(|_| f.is_consider_slot(i)) else { continue };
+                    for (j, sj) in self.slots.iter().enumerate().skip(i + 1) {
+                        if let Some(nj) = sj.node.filter(|_| f.is_consider_slot(j))
+                            && let Some(c) = nodes.channel_cross(ni, nj)
+                        {
+                            blocks.push((i, j, c));
+                        }
+                    }
+                }
+                f.set_link_channel_crosses(&blocks);
+                for s in &mut self.slots {
+                    s.cross_epoch = Some(epoch);
                 }
             }
         } else {

@@ -339,37 +339,39 @@ impl TightFilter {
         self.theta_cov.fixed_view::<2, 2>(2 * a, 2 * b).into_owned()
     }
 
-    /// Set the covariance of the channel errors of two consider slots `a` ≠ `b` (`cov` =
-    /// E[δθ_a δθ_bᵀ]); the part of `P` it causes, `A_a Σ_ab A_bᵀ + A_b Σ_ba A_aᵀ`, follows it.
-    /// Nothing for a slot that is not a consider slot, or a change below 10⁻³ of the variances.
-    pub fn set_link_channel_cross(&mut self, a: usize, b: usize, cov: &Matrix2<f64>) {
-        if a >= MAX_LINKS || b >= MAX_LINKS || a == b || !self.consider[a] || !self.consider[b] {
-            return;
-        }
-        if !cov.iter().all(|v| v.is_finite()) {
-            return;
-        }
-        let d = cov - self.theta_block(a, b);
-        let (va, vb) = (self.theta_block(a, a), self.theta_block(b, b));
-        let scale = |p: usize, q: usize| 1e-3 * (va[(p, p)] * vb[(q, q)]).sqrt();
-        if (0..2).all(|p| (0..2).all(|q| d[(p, q)].abs() <= scale(p, q))) {
-            return;
-        }
-        for p in 0..2 {
-            let x = self.sens.column(2 * a + p).into_owned();
-            for q in 0..2 {
-                let y = self.sens.column(2 * b + q).into_owned();
-                if d[(p, q)] == 0.0 || x.iter().chain(y.iter()).all(|v| *v == 0.0) {
-                    continue;
-                }
-                // x yᵀ + y xᵀ = ½((x+y)(x+y)ᵀ − (x−y)(x−y)ᵀ): symmetric outer products.
-                let (sum, diff) = (x + y, x - y);
-                self.P.ger(0.5 * d[(p, q)], &sum, &sum, 1.0);
-                self.P.ger(-0.5 * d[(p, q)], &diff, &diff, 1.0);
+    /// Set the covariances of the channel errors between consider slots: each `(a, b, cov)`
+    /// with `a` ≠ `b` sets `E[δθ_a δθ_bᵀ] = cov` (and its transpose). The part of `P` they cause
+    /// follows, `P += A ΔΣθ Aᵀ`, in one product for all of them. A block whose change is below
+    /// 10⁻³ of its variances, or of a slot that is not a consider slot, is left as it was.
+    pub fn set_link_channel_crosses(&mut self, blocks: &[(usize, usize, Matrix2<f64>)]) {
+        let n = self.sens_cols;
+        let mut delta = ThetaCov::zeros();
+        let mut any = false;
+        for &(a, b, cov) in blocks {
+            if a >= MAX_LINKS || b >= MAX_LINKS || a == b || !self.consider[a] || !self.consider[b] {
+                continue;
             }
+            if !cov.iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            let d = cov - self.theta_block(a, b);
+            let (va, vb) = (self.theta_block(a, a), self.theta_block(b, b));
+            if (0..2).all(|p| (0..2).all(|q| d[(p, q)].abs() <= 1e-3 * (va[(p, p)] * vb[(q, q)]).sqrt())) {
+                continue;
+            }
+            delta.fixed_view_mut::<2, 2>(2 * a, 2 * b).copy_from(&d);
+            delta.fixed_view_mut::<2, 2>(2 * b, 2 * a).copy_from(&d.transpose());
+            self.theta_cov.fixed_view_mut::<2, 2>(2 * a, 2 * b).copy_from(&cov);
+            self.theta_cov.fixed_view_mut::<2, 2>(2 * b, 2 * a).copy_from(&cov.transpose());
+            any = true;
         }
-        self.theta_cov.fixed_view_mut::<2, 2>(2 * a, 2 * b).copy_from(cov);
-        self.theta_cov.fixed_view_mut::<2, 2>(2 * b, 2 * a).copy_from(&cov.transpose());
+        if !any {
+            return;
+        }
+        let a = self.sens.columns(0, n);
+        let m = a * delta.view((0, 0), (n, n));
+        self.P += m * a.transpose();
+        self.P = 0.5 * (self.P + self.P.transpose());
     }
 
     /// The mixture `w₀ A_a + w₁ A_b` of two filters' sensitivities (their consider parameters
@@ -1197,11 +1199,9 @@ mod consider_tests {
                     f.set_link_channel_cov(j, &c);
                 }
                 if cross {
-                    for a in 0..4 {
-                        for b in 0..4 {
-                            f.set_link_channel_cross(a, b, &(c * share));
-                        }
-                    }
+                    let blocks: Vec<_> =
+                        (0..4).flat_map(|a| (0..4).filter(move |&b| b != a).map(move |b| (a, b, c * share))).collect();
+                    f.set_link_channel_crosses(&blocks);
                 }
                 for k in 1..=200 {
                     let t = f64::from(k) * 0.1;

@@ -236,9 +236,9 @@ impl TightModes {
         });
     }
 
-    pub fn set_link_channel_cross(&mut self, a: usize, b: usize, cov: &nalgebra::Matrix2<f64>) {
+    pub fn set_link_channel_crosses(&mut self, blocks: &[(usize, usize, nalgebra::Matrix2<f64>)]) {
         let _ = self.each(|f| {
-            f.set_link_channel_cross(a, b, cov);
+            f.set_link_channel_crosses(blocks);
             Ok(())
         });
     }
