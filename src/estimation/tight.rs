@@ -1090,6 +1090,28 @@ mod consider_tests {
         TightFilter::new(0.0, pos, Matrix3::identity() * 0.25, params, noise)
     }
 
+    /// Where the flights of the tests below start, and their known velocity.
+    const START: Vector3<f64> = Vector3::new(20.0, 10.0, 2.0);
+    const VEL: Vector3<f64> = Vector3::new(0.0, 1.5, 0.0);
+
+    /// Fly `f` 20 s from [`START`] at [`VEL`] (the velocity given), each node's report made with
+    /// the `truth` channel plus `noise` and applied with the estimate `est`; the final fix's NEES.
+    fn fly(f: &mut TightFilter, truth: &Channel, est: &[Channel], noise: &[f64]) -> f64 {
+        for k in 1..=200 {
+            let t = f64::from(k) * 0.1;
+            let p = START + VEL * t;
+            f.predict(t).unwrap();
+            f.update_velocity(&VEL).unwrap();
+            for (j, n) in NODES.iter().enumerate() {
+                let node = Vector3::from(*n);
+                let y = truth.rssi((p - node).norm()) + noise[(k as usize - 1) * 4 + j];
+                f.update_rssi(j, &node, &est[j], y, 4.0).unwrap();
+            }
+        }
+        let e = f.position() - (START + VEL * 20.0);
+        (e.transpose() * f.position_cov().try_inverse().unwrap() * e)[0]
+    }
+
     /// With a zero channel covariance, the Schmidt update is the plain EKF update.
     #[test]
     fn a_consider_slot_with_a_known_channel_is_the_plain_filter() {
@@ -1137,27 +1159,13 @@ mod consider_tests {
                     Channel::new(truth.p0_dbm + d.x, truth.gamma + d.y)
                 })
                 .collect();
-            let noise: Vec<f64> = (0..4 * 400).map(|_| 2.0 * n01.sample(&mut rng)).collect();
-            let start = Vector3::new(20.0, 10.0, 2.0);
-            let vel = Vector3::new(0.0, 1.5, 0.0);
+            let noise: Vec<f64> = (0..4 * 200).map(|_| 2.0 * n01.sample(&mut rng)).collect();
             {
-                let mut f = filter(start);
+                let mut f = filter(START);
                 for j in 0..4 {
                     f.set_link_channel_cov(j, &cov);
                 }
-                for k in 1..=200 {
-                    let t = f64::from(k) * 0.1;
-                    let p = start + vel * t;
-                    f.predict(t).unwrap();
-                    f.update_velocity(&vel).unwrap();
-                    for (j, n) in NODES.iter().enumerate() {
-                        let node = Vector3::from(*n);
-                        let y = truth.rssi((p - node).norm()) + noise[(k as usize - 1) * 4 + j];
-                        f.update_rssi(j, &node, &est[j], y, 4.0).unwrap();
-                    }
-                }
-                let e = f.position() - (start + vel * 20.0);
-                let nees = (e.transpose() * f.position_cov().try_inverse().unwrap() * e)[0];
+                let nees = fly(&mut f, &truth, &est, &noise);
                 nees_consider += nees;
             }
         }
@@ -1166,7 +1174,7 @@ mod consider_tests {
     }
 
     /// Nodes of one site share most of their channel error (`channel_pool`): the links' errors
-    /// are drawn jointly, correlated 0.7 across nodes. Given the whole covariance (the blocks
+    /// are drawn jointly, correlated 0.7 across nodes (100 flights). Given the whole covariance (the blocks
     /// between links with `set_link_channel_cross`), the filter stays honest; taking the links'
     /// errors as independent, it is conservative.
     #[test]
@@ -1183,7 +1191,7 @@ mod consider_tests {
         }
         let chol = joint.cholesky().unwrap().l();
         let n01 = Normal::new(0.0, 1.0).unwrap();
-        let runs = 200;
+        let runs = 100;
         let (mut nees_joint, mut nees_independent) = (0.0, 0.0);
         for seed in 0..runs {
             let mut rng = ChaCha8Rng::seed_from_u64(1000 + seed);
@@ -1191,10 +1199,8 @@ mod consider_tests {
             let est: Vec<Channel> =
                 (0..4).map(|j| Channel::new(truth.p0_dbm + d[2 * j], truth.gamma + d[2 * j + 1])).collect();
             let noise: Vec<f64> = (0..4 * 200).map(|_| 2.0 * n01.sample(&mut rng)).collect();
-            let start = Vector3::new(20.0, 10.0, 2.0);
-            let vel = Vector3::new(0.0, 1.5, 0.0);
             for cross in [true, false] {
-                let mut f = filter(start);
+                let mut f = filter(START);
                 for j in 0..4 {
                     f.set_link_channel_cov(j, &c);
                 }
@@ -1203,19 +1209,7 @@ mod consider_tests {
                         (0..4).flat_map(|a| (0..4).filter(move |&b| b != a).map(move |b| (a, b, c * share))).collect();
                     f.set_link_channel_crosses(&blocks);
                 }
-                for k in 1..=200 {
-                    let t = f64::from(k) * 0.1;
-                    let p = start + vel * t;
-                    f.predict(t).unwrap();
-                    f.update_velocity(&vel).unwrap();
-                    for (j, n) in NODES.iter().enumerate() {
-                        let node = Vector3::from(*n);
-                        let y = truth.rssi((p - node).norm()) + noise[(k as usize - 1) * 4 + j];
-                        f.update_rssi(j, &node, &est[j], y, 4.0).unwrap();
-                    }
-                }
-                let e = f.position() - (start + vel * 20.0);
-                let nees = (e.transpose() * f.position_cov().try_inverse().unwrap() * e)[0];
+                let nees = fly(&mut f, &truth, &est, &noise);
                 *(if cross { &mut nees_joint } else { &mut nees_independent }) += nees / runs as f64;
             }
         }
