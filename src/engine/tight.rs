@@ -38,16 +38,12 @@ struct Slot {
     used: Option<Channel>,
     /// Running mean of the interval between the link's reports (s); 0 before the second report.
     interval_s: f64,
-    /// The site epoch (`NodeTable::site_epoch`) at which the slot's error covariances with the
-    /// other links were last set; `None`: never.
-    cross_epoch: Option<u64>,
 }
 
 const BLANK_LINK: InitLink =
     InitLink { node: Vector3::new(0.0, 0.0, 0.0), channel: Channel::new(0.0, 2.0), rssi_dbm: 0.0, sigma_db: 1.0 };
 
-const EMPTY: Slot =
-    Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0, used: None, interval_s: 0.0, cross_epoch: None };
+const EMPTY: Slot = Slot { node: None, last_t: f64::NEG_INFINITY, sum: 0.0, n: 0, used: None, interval_s: 0.0 };
 
 /// A GPS position at most this old (s) makes a report a calibration report (its distance is
 /// known to the GPS's accuracy).
@@ -84,6 +80,9 @@ pub(crate) struct TightUav {
     last_gps_t: f64,
     /// Evidence about a node's channel from the last report, for the engine to apply.
     pending: Option<ChannelObs>,
+    /// The site epoch (`NodeTable::site_epoch`) at which the covariances between the links'
+    /// channel errors were last set; `None` after a slot changed node or the filter restarted.
+    cross_epoch: Option<u64>,
     /// Whiteness check of the innovations of the filters already dropped (the live one keeps
     /// its own).
     innovations_done: InnovationStats,
@@ -111,6 +110,7 @@ impl TightUav {
             anchor_from_gps: false,
             last_gps_t: f64::NEG_INFINITY,
             pending: None,
+            cross_epoch: None,
             innovations_done: InnovationStats::default(),
         }
     }
@@ -195,6 +195,7 @@ impl TightUav {
             }
         };
         self.slots[i] = Slot { node: Some(node), ..EMPTY };
+        self.cross_epoch = None;
         i
     }
 
@@ -207,8 +208,8 @@ impl TightUav {
             s.sum = 0.0;
             s.n = 0;
             s.used = None;
-            s.cross_epoch = None;
         }
+        self.cross_epoch = None;
         if why.is_some() {
             self.failure = why;
         }
@@ -392,7 +393,7 @@ impl UavFilter for TightUav {
             // Nodes of one site share its error: the consider links' errors correlate. Re-read
             // when the site's estimates are refreshed, and when this slot is new to it.
             let epoch = nodes.site_epoch();
-            if entry.pooled.is_some() && self.slots[slot].cross_epoch != Some(epoch) {
+            if entry.pooled.is_some() && self.cross_epoch != Some(epoch) {
                 let mut blocks = Vec::new();
                 for (i, si) in self.slots.iter().enumerate() {
                     let Some(ni) = si.node.filter(|_| f.is_consider_slot(i)) else { continue };
@@ -405,9 +406,7 @@ impl UavFilter for TightUav {
                     }
                 }
                 f.set_link_channel_crosses(&blocks);
-                for s in &mut self.slots {
-                    s.cross_epoch = Some(epoch);
-                }
+                self.cross_epoch = Some(epoch);
             }
         } else {
             f.set_link_extra_variance(slot, est.rssi_variance_at_log(lg) + drift * drift, fresh_slot);

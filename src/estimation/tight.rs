@@ -1175,7 +1175,7 @@ mod consider_tests {
 
     /// Nodes of one site share most of their channel error (`channel_pool`): the links' errors
     /// are drawn jointly, correlated 0.7 across nodes (100 flights). Given the whole covariance (the blocks
-    /// between links with `set_link_channel_cross`), the filter stays honest; taking the links'
+    /// between links with `set_link_channel_crosses`), the filter stays honest; taking the links'
     /// errors as independent, it is conservative.
     #[test]
     fn correlated_channel_errors_of_one_site_keep_the_covariance_honest() {
