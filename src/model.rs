@@ -2,6 +2,9 @@
 //! JSON fields of the ingestion API (`docs/API.md`). No behaviour lives here.
 
 use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+pub mod schema;
 
 /// A reference node as declared in `nodes.csv` or `PUT /api/v1/nodes/{node}`.
 ///
@@ -15,18 +18,28 @@ pub struct NodeSpec {
     pub gamma: Option<f64>,
 }
 
-/// Longest node or UAV id (bytes).
-pub const MAX_ID_BYTES: usize = 64;
+/// Longest node or UAV id, in characters (Unicode scalar values, as JSON Schema's `maxLength`
+/// counts them).
+pub const MAX_ID_CHARS: usize = 64;
+/// The id rule of [`check_id`] as an ECMA-262 pattern (the OpenAPI document's): no comma, no
+/// double quote, no control character (Unicode Cc), no white space (Unicode White_Space) at
+/// either end. A test holds the two together.
+pub const ID_PATTERN: &str = "^[^,\"\\u0000-\\u001f\\u007f-\\u009f \\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000]\
+                              ([^,\"\\u0000-\\u001f\\u007f-\\u009f]*\
+                              [^,\"\\u0000-\\u001f\\u007f-\\u009f \\u00a0\\u1680\\u2000-\\u200a\\u2028\\u2029\\u202f\\u205f\\u3000])?$";
 /// Accepted RSS range (dBm), for reports and a node's P0.
 pub const RSSI_MIN_DBM: f64 = -130.0;
 pub const RSSI_MAX_DBM: f64 = 20.0;
+/// No coordinate of any local frame is farther than this (m) from its 0, coordinate by
+/// coordinate: beyond the Earth's radius, whatever the frame (ENU, a map grid, ECEF).
+pub const MAX_COORD_M: f64 = 1e7;
 /// Largest accepted path-loss exponent (free space is 2, dense indoor rarely above 6).
 pub const GAMMA_MAX: f64 = 10.0;
 
 /// Why `id` is not a valid node or UAV id, if it is not. This is the one id rule: every ingest
 /// route (REST, WebSocket, MQTT), live subscriptions, the trace reader and writer, the nodes file
 /// and `export` apply it, so that whatever the server accepts can be exported and read back as the
-/// same text. A valid id is non-empty, at most [`MAX_ID_BYTES`] bytes, has no comma and no double
+/// same text. A valid id is non-empty, at most [`MAX_ID_CHARS`] characters, has no comma and no double
 /// quote (the trace format is CSV without quoting, and other CSV readers take `"` as quoting), no
 /// control characters (line breaks, tabs), and no white space at either end (the trace reader
 /// trims values, so `" u1"` would come back as `"u1"`, another UAV).
@@ -34,8 +47,9 @@ pub fn check_id(id: &str) -> Result<(), String> {
     if id.is_empty() {
         return Err("must not be empty".into());
     }
-    if id.len() > MAX_ID_BYTES {
-        return Err(format!("must be at most {MAX_ID_BYTES} bytes (is {})", id.len()));
+    let chars = id.chars().count();
+    if chars > MAX_ID_CHARS {
+        return Err(format!("must be at most {MAX_ID_CHARS} characters (is {chars})"));
     }
     if id.contains(',') {
         return Err("must not contain a comma".into());
@@ -96,33 +110,49 @@ impl NodeSpec {
 }
 
 /// One received message: node `node` heard UAV `uav` at time `t` with strength `rssi_dbm`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[schema(example = json!({ "t": 1765620000.1, "uav": "uav-1", "node": "gs-a", "rssi_dbm": -71 }))]
 pub struct RssiReport {
+    #[schema(schema_with = schema::time)]
     pub t: f64,
+    #[schema(schema_with = schema::uav_id)]
     pub uav: String,
+    #[schema(schema_with = schema::declared_node)]
     pub node: String,
+    #[schema(schema_with = schema::rssi_dbm)]
     pub rssi_dbm: f64,
 }
 
 /// The UAV's own inertial estimate: ENU velocity (m/s) and optional barometric altitude (m, ENU z).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct ImuSample {
+    #[schema(schema_with = schema::time)]
     pub t: f64,
+    #[schema(schema_with = schema::uav_id)]
     pub uav: String,
+    /// East velocity, m/s.
     pub vx: f64,
+    /// North velocity, m/s.
     pub vy: f64,
+    /// Up velocity, m/s.
     pub vz: f64,
+    /// Barometric altitude in the ENU frame, m; null or absent when unknown.
     pub alt: Option<f64>,
 }
 
 /// A trusted position of a UAV (its GPS still works), ENU metres: what the `tight` filter
 /// calibrates the nodes' channels against.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 pub struct GpsFix {
+    #[schema(schema_with = schema::time)]
     pub t: f64,
+    #[schema(schema_with = schema::uav_id)]
     pub uav: String,
+    #[schema(schema_with = schema::east)]
     pub x: f64,
+    #[schema(schema_with = schema::north)]
     pub y: f64,
+    #[schema(schema_with = schema::up)]
     pub z: f64,
 }
 

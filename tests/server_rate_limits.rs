@@ -26,7 +26,7 @@ fn frame(seq: usize, t: f64) -> String {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn websocket_frames_are_charged_like_requests() {
     // Tokenless: one bucket per client IP, 8 requests then one every 10 s.
-    let rate = RateLimit { requests_per_s: 0.1, burst: 8 };
+    let rate = RateLimit { requests_per_s: 0.1, burst: 8, ..RateLimit::default() };
     let s = TestServer::start(move |c| c.auth = Auth::disabled_with_rate(rate).unwrap()).await;
     assert_eq!(s.put_node("gs-a", &json!({"x": 0, "y": 0, "z": 1})).await.0, 200); // 1 request
     let (mut ws, _) = tokio_tungstenite::connect_async(s.ws_url("/api/v1/ingest")).await.unwrap(); // 2

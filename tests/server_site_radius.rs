@@ -22,7 +22,7 @@ async fn positions_outside_the_site_radius_are_refused_naming_the_field() {
     assert_eq!(st, 422, "{b}");
     let (index, field, problem) = detail(&b);
     assert_eq!((index, field.as_str()), (None, "x"), "{b}");
-    assert!(problem.contains("no local frame reaches beyond 1e7 m"), "{b}");
+    assert!(problem.contains("beyond ±1e7 m; no local frame reaches that far"), "{b}");
     assert_eq!(s.db_scalar("SELECT COUNT(*) FROM nodes").await, 0);
     // Inside the radius it is accepted.
     assert_eq!(s.put_node("gs-a", &json!({"x": 4000, "y": 0, "z": 2})).await.0, 200);

@@ -175,6 +175,11 @@ pub struct ServeArgs {
     /// Burst of requests allowed above the rate limit.
     #[arg(long, env = "SWARMLOC_RATE_BURST", default_value_t = RateLimit::default().burst)]
     pub rate_burst: u32,
+
+    /// Failed authentications (401) from one client address within a minute after which its
+    /// requests are refused (429) until the minute ends: a bound on guessing tokens.
+    #[arg(long, env = "SWARMLOC_AUTH_FAILURES_PER_MIN", default_value_t = RateLimit::default().auth_failures_per_min)]
+    pub auth_failures_per_min: u32,
 }
 
 /// The engine and scheduler options, shared by `serve` and `evaluate` (everything but the
@@ -374,7 +379,11 @@ pub(crate) fn parse_origin(s: &str) -> Result<Origin, String> {
 impl ServeArgs {
     /// The server configuration these options describe.
     pub fn config(&self) -> anyhow::Result<ServerConfig> {
-        let rate = RateLimit { requests_per_s: self.rate_limit_per_s, burst: self.rate_burst };
+        let rate = RateLimit {
+            requests_per_s: self.rate_limit_per_s,
+            burst: self.rate_burst,
+            auth_failures_per_min: self.auth_failures_per_min,
+        };
         let auth = Auth::load(self.tokens_file.as_deref(), self.tokens.as_deref(), rate)?;
         let d = ServerConfig::default();
         Ok(ServerConfig {

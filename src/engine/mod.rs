@@ -154,7 +154,21 @@ pub enum NoFix {
     Unavailable(&'static str),
 }
 
+/// The schema of a method name: one of [`MethodKind::ALL`]'s names.
+pub fn method_schema() -> utoipa::openapi::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .enum_values(Some(MethodKind::ALL.map(MethodKind::name)))
+        .description(Some("The positioning method that made the fix."))
+        .build()
+}
+
 impl NoFix {
+    /// Every [`NoFix::code`], in declaration order.
+    pub const CODES: [&'static str; 6] =
+        ["too_few_links", "singular_geometry", "not_converged", "not_initialised", "numerical", "unavailable"];
+
     /// The reason as a short label (`too_few_links`, ...), as in the JSON of `evaluate`.
     pub fn code(&self) -> &'static str {
         match self {

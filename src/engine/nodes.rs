@@ -68,11 +68,18 @@ impl NodeEntry {
 
 /// A node's channel estimate as it is reported outside the engine (`evaluate --json`'s
 /// `channels`, `GET /api/v1/nodes`' `channel_estimate`).
-#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+///
+/// The default filter's current estimate of the node's channel: the prior (declared values, or
+/// the defaults with wide σ) until GPS periods calibrate it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct ChannelSummary {
+    /// Estimated RSS at 1 m, dBm.
     pub p0_dbm: f64,
+    /// Its standard deviation, dB.
     pub p0_sigma_db: f64,
+    /// Estimated path-loss exponent.
     pub gamma: f64,
+    /// Its standard deviation.
     pub gamma_sigma: f64,
     /// Covariance of P0 and γ (dB): they trade off along the ranges flown.
     pub p0_gamma_cov: f64,

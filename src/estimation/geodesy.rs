@@ -101,15 +101,19 @@ pub fn enu_cov_to_ned(c: &Matrix3<f64>) -> Matrix3<f64> {
     ENU_TO_NED * c * ENU_TO_NED.transpose()
 }
 
+/// The accepted ranges of latitude, longitude (degrees) and ellipsoidal altitude (m).
+pub const WGS84_BOUNDS: ((f64, f64), (f64, f64), (f64, f64)) = ((-90.0, 90.0), (-180.0, 180.0), (-12_000.0, 100_000.0));
+
 /// Why `lat`, `lon`, `alt` are not a usable WGS84 position, if they are not (the field and why).
 pub fn check_wgs84(lat: f64, lon: f64, alt: f64) -> Result<(), (&'static str, String)> {
-    if !(lat.is_finite() && (-90.0..=90.0).contains(&lat)) {
+    let ((lat0, lat1), (lon0, lon1), (alt0, alt1)) = WGS84_BOUNDS;
+    if !(lat.is_finite() && (lat0..=lat1).contains(&lat)) {
         return Err(("lat", format!("{lat} must be a latitude in degrees, −90…90")));
     }
-    if !(lon.is_finite() && (-180.0..=180.0).contains(&lon)) {
+    if !(lon.is_finite() && (lon0..=lon1).contains(&lon)) {
         return Err(("lon", format!("{lon} must be a longitude in degrees, −180…180")));
     }
-    if !(alt.is_finite() && (-12_000.0..=100_000.0).contains(&alt)) {
+    if !(alt.is_finite() && (alt0..=alt1).contains(&alt)) {
         return Err(("alt", format!("{alt} must be an ellipsoidal altitude in metres, −12 000…100 000")));
     }
     Ok(())

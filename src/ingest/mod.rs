@@ -75,21 +75,32 @@ impl Until {
 }
 
 /// A position of a moving node, as posted (the node is named by the path, frame or topic).
-#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, serde::Deserialize, utoipa::ToSchema)]
+#[schema(as = NodePosition)]
 pub struct PositionIn {
+    #[schema(schema_with = crate::model::schema::time)]
     pub t: f64,
+    #[schema(schema_with = crate::model::schema::east)]
     pub x: f64,
+    #[schema(schema_with = crate::model::schema::north)]
     pub y: f64,
+    #[schema(schema_with = crate::model::schema::up)]
     pub z: f64,
 }
 
 /// What an accepted batch was: `accepted` items, of which `duplicates` reports were already
 /// stored (same UAV, node and t) and were not stored or applied again (omitted when 0, so a
 /// version 1 answer is unchanged).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+///
+/// The whole batch is committed to the database: a crash after this answer loses none of it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, utoipa::ToSchema)]
 pub struct Accepted {
+    #[schema(minimum = 0)]
     pub accepted: usize,
+    /// Reports of the batch already stored (same uav, node and t): not stored or applied again.
+    /// Absent when none.
     #[serde(skip_serializing_if = "is_zero")]
+    #[schema(minimum = 1, required = false)]
     pub duplicates: usize,
 }
 
@@ -99,6 +110,22 @@ fn is_zero(n: &usize) -> bool {
 
 /// Longest batch id (bytes).
 pub(crate) const MAX_BATCH_ID_LEN: usize = 128;
+
+/// The schema of a batch id (`batch_id`, `Idempotency-Key`): [`BatchId::check`]'s rule, or null.
+pub fn batch_id_schema() -> utoipa::openapi::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, SchemaType, Type};
+    ObjectBuilder::new()
+        .schema_type(SchemaType::Array(vec![Type::String, Type::Null]))
+        .min_length(Some(1))
+        .max_length(Some(MAX_BATCH_ID_LEN))
+        .pattern(Some("^[ -~]*$"))
+        .description(Some(format!(
+            "The batch's id for retries (or the Idempotency-Key header): 1 to {MAX_BATCH_ID_LEN} printable ASCII \
+             characters. A batch sent again under the same id within 24 h gets the first answer and is not stored \
+             again."
+        )))
+        .build()
+}
 
 /// The id a client gives a batch so that a retry is answered as the first time without storing
 /// again (docs/API.md "Retries and batch ids"): `batch_id` / `Idempotency-Key`, or a WebSocket
@@ -137,7 +164,7 @@ impl BatchId {
                 None,
                 "batch_id",
                 "differs from the Idempotency-Key header; send one, or the same in both",
-                "invalid_batch_id",
+                "batch_id_mismatch",
             )),
             (b, h) => Ok(b.or(h).map(BatchId::Explicit)),
         }

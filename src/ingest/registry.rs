@@ -26,24 +26,36 @@ impl NodeState {
 }
 
 /// A node as `GET /api/v1/nodes` shows it.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
+#[schema(as = Node)]
 pub struct NodeOut {
+    #[schema(schema_with = crate::model::schema::node_id)]
     pub node: String,
+    /// East, m; for a moving node its latest known position (null until it sent one).
     pub x: Option<f64>,
+    /// North, m.
     pub y: Option<f64>,
+    /// Up, m.
     pub z: Option<f64>,
+    /// RSS at 1 m as declared, dBm (null: to be estimated).
     pub p0_dbm: Option<f64>,
+    /// Path-loss exponent as declared (null: to be estimated).
     pub gamma: Option<f64>,
+    /// Declared with x, y, z null: positions come from `POST /api/v1/nodes/{node}/positions`.
     pub moving: bool,
     /// Time of the position in `x, y, z` of a moving node (absent for fixed nodes and for a
     /// moving node that has not sent a position yet).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub position_t: Option<f64>,
+    /// Time of the last report heard from this node; null if never.
     pub last_heard_t: Option<f64>,
+    /// Reports per second over the last 10 s.
     pub reports_per_s: f64,
     /// How far the node's clock runs ahead of the server's (s; newest report time of a batch
     /// minus its commit time, smoothed): slightly negative when healthy. Absent until heard.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub clock_lead_s: Option<f64>,
     /// The clock leads the server's by more than 0.5 s: its reports carry times later than
     /// they were taken (the scheduler keeps them from delaying the other nodes).
@@ -51,6 +63,7 @@ pub struct NodeOut {
     /// The engine's current estimate of the node's P0 and γ with their σ: the prior (declared,
     /// or the documented defaults when not declared) until GPS periods calibrate it.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub channel_estimate: Option<crate::engine::ChannelSummary>,
 }
 

@@ -24,15 +24,40 @@ pub(crate) const MAX_DETAILS: usize = 100;
 /// `Retry-After` (s) of a batch refused because the database is full.
 pub(crate) const STORAGE_FULL_RETRY_AFTER_S: u64 = 30;
 
+/// The reasons of a 422 that no JSON schema can rule out, because they depend on the server's
+/// state or configuration — the time window (the server's clock), a node not declared or not
+/// moving, a position outside the site (around the declared nodes), a MAVLink system id held by
+/// another UAV, a batch id already used for another batch, WGS84 input on a server without an
+/// origin — or relate two parts of a request: `until` before the batch's own items, a body's
+/// `batch_id` unlike its `Idempotency-Key` header. Every other reason is a rule that the OpenAPI
+/// document states (its `x-swarmloc-beyond-schema-reasons` lists these).
+pub const BEYOND_SCHEMA_REASONS: &[&str] = &[
+    "time",
+    "unknown_node",
+    "not_moving",
+    "out_of_site",
+    "sysid_taken",
+    "batch_id_reused",
+    "no_origin",
+    "until_before_items",
+    "batch_id_mismatch",
+];
+
 /// One problem of a batch: which item (`index`), which field, and what is wrong.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct Problem {
+    /// Index of the item in the batch, when the problem is in one item.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(minimum = 0)]
     pub index: Option<usize>,
+    /// The JSON field (or query parameter, or header).
     pub field: String,
+    /// What is wrong with it, as a sentence.
     pub problem: String,
-    /// Metric label of the rejection ("invalid_value", "unknown_node", "time", ...).
-    #[serde(skip)]
+    /// The kind of problem, a stable label (also that of `/metrics`' rejection counter):
+    /// `invalid_value`, `invalid_id`, `wrong_type`, `invalid_batch_id`, `too_many_uavs`, or one of
+    /// the reasons that no schema can rule out (`x-swarmloc-beyond-schema-reasons`).
+    #[schema(value_type = String)]
     pub reason: &'static str,
 }
 
@@ -81,9 +106,14 @@ impl From<StorageError> for Rejection {
     }
 }
 
-#[derive(Serialize)]
+/// Every 4xx/5xx body. `details` names each bad item of a batch (empty otherwise).
+#[derive(Serialize, utoipa::ToSchema)]
+#[schema(as = Error, example = json!({ "error": "invalid batch: item 3, field rssi_dbm: must be a finite number between -130 and 20 dBm",
+    "details": [{ "index": 3, "field": "rssi_dbm", "problem": "must be a finite number between -130 and 20 dBm", "reason": "invalid_value" }] }))]
 pub(crate) struct ErrorBody<'a> {
+    /// A human sentence saying what is wrong.
     pub error: String,
+    #[schema(value_type = Vec<Problem>)]
     pub details: &'a [Problem],
 }
 
@@ -129,6 +159,11 @@ impl Rejection {
 
     /// The JSON body (also used inside WebSocket error acks).
     pub fn body(&self) -> serde_json::Value {
+        serde_json::to_value(self.error_body()).unwrap_or_default()
+    }
+
+    /// The error body of this rejection (an internal error is logged here, never sent).
+    pub(crate) fn error_body(&self) -> ErrorBody<'_> {
         if let Rejection::Internal(e) = self {
             tracing::error!(error = %e, "internal error");
         }
@@ -139,7 +174,7 @@ impl Rejection {
             Rejection::Internal(_) => ("internal server error; see the server log".into(), &[]),
             e => (e.to_string(), &[]),
         };
-        serde_json::to_value(ErrorBody { error, details }).unwrap_or_default()
+        ErrorBody { error, details }
     }
 }
 

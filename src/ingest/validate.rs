@@ -5,8 +5,9 @@
 //! - ids (`uav`, `node`): the one id rule, [`check_id`] (also the trace reader's and writer's);
 //! - numbers finite; `rssi_dbm` within [`RSSI_MIN_DBM`]…[`RSSI_MAX_DBM`];
 //! - positions (a fixed node's declaration, a moving node's positions, GPS) inside the [`Site`]:
-//!   within `--site-radius-m` ([`DEFAULT_SITE_RADIUS_M`]) of its centre and [`MAX_COORD_M`] of
-//!   (0, 0, 0): a finite but absurd coordinate (1e308) would otherwise poison the estimates;
+//!   within `--site-radius-m` ([`DEFAULT_SITE_RADIUS_M`]) of its centre, and each coordinate
+//!   within [`MAX_COORD_M`] of 0: a finite but absurd coordinate (1e308) would otherwise poison
+//!   the estimates;
 //! - `t` at most `future_margin_s` ahead of the server clock and at most `max_age_s` old;
 //! - a report's `node` must be registered (`PUT /api/v1/nodes/{node}`): reports naming an unknown
 //!   node are rejected, never auto-registered, because a node without a position cannot be used
@@ -15,17 +16,13 @@
 use super::rejection::{MAX_DETAILS, Problem, Rejection, sentence};
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
-pub(crate) use crate::model::{RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
+pub(crate) use crate::model::{MAX_COORD_M, RSSI_MAX_DBM, RSSI_MIN_DBM, check_id};
 
 /// Default site radius (m) around the site's centre (see [`Site`]).
 pub(crate) const DEFAULT_SITE_RADIUS_M: f64 = 100_000.0;
 
-/// No coordinate of any local frame is farther than this (m) from its (0, 0, 0): beyond the
-/// Earth's radius, whatever the frame (ENU, a map grid, ECEF).
-pub(crate) const MAX_COORD_M: f64 = 1e7;
-
-/// Where positions may be: within `radius` m of the site's centre, and never beyond
-/// [`MAX_COORD_M`] of the frame's (0, 0, 0). The centre is (0, 0, 0) when the server has a WGS84
+/// Where positions may be: within `radius` m of the site's centre, and no coordinate beyond
+/// [`MAX_COORD_M`] of the frame's 0. The centre is (0, 0, 0) when the server has a WGS84
 /// origin (`--origin`: the ENU frame is centred there); otherwise the median, coordinate by
 /// coordinate, of the declared fixed nodes (a robust centroid: one absurd node does not move
 /// it); with neither, only the absolute bound applies.
@@ -40,9 +37,7 @@ pub struct Site {
 impl Site {
     /// Whether `pos` is finite and inside the site.
     pub fn contains(&self, pos: [f64; 3]) -> bool {
-        pos.iter().all(|v| v.is_finite())
-            && distance(pos) <= MAX_COORD_M
-            && self.center.is_none_or(|c| distance(sub(pos, c)) <= self.radius)
+        in_frame(pos) && self.center.is_none_or(|c| distance(sub(pos, c)) <= self.radius)
     }
 
     /// The site of `radius` around `origin`'s (0, 0, 0) (`from_origin`), or around the median of
@@ -64,6 +59,11 @@ impl Site {
         };
         Site { radius, center: Some([median(0), median(1), median(2)]), from_origin }
     }
+}
+
+/// Every coordinate finite and within [`MAX_COORD_M`] of 0 (the OpenAPI document's bounds).
+fn in_frame(pos: [f64; 3]) -> bool {
+    pos.iter().all(|v| v.is_finite() && v.abs() <= MAX_COORD_M)
 }
 
 fn sub(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -130,8 +130,11 @@ impl Problems {
         // Short numbers whatever the value (`{}` would print 1e308 with 309 digits).
         let num = |v: f64| if v.abs() < 1e7 { format!("{v}") } else { format!("{v:e}") };
         let at = format!("the position ({}, {}, {})", num(pos[0]), num(pos[1]), num(pos[2]));
+        // Outside a site with a centre is `out_of_site` even beyond the frame: a position given in
+        // WGS84 lands anywhere on Earth, and no schema of lat, lon can say where the site ends.
+        let reason = if site.center.is_some() { "out_of_site" } else { "invalid_value" };
         let (off, p) = match site.center {
-            Some(c) if distance(pos) <= MAX_COORD_M => {
+            Some(c) if in_frame(pos) => {
                 let off = sub(pos, c);
                 let from = if site.from_origin {
                     "the site origin (0, 0, 0) (--origin)".to_string()
@@ -150,16 +153,10 @@ impl Problems {
                 );
                 (off, p)
             }
-            _ => (
-                pos,
-                format!(
-                    "{at} is {:.3e} m from (0, 0, 0); no local frame reaches beyond {MAX_COORD_M:e} m",
-                    distance(pos)
-                ),
-            ),
+            _ => (pos, format!("{at} has a coordinate beyond ±{MAX_COORD_M:e} m; no local frame reaches that far")),
         };
         let k = (0..3).max_by(|&a, &b| off[a].abs().total_cmp(&off[b].abs())).unwrap_or(0);
-        self.add(index, ["x", "y", "z"][k], p, "out_of_site");
+        self.add(index, ["x", "y", "z"][k], p, reason);
     }
 
     fn finish(self) -> Result<(), Rejection> {
@@ -198,7 +195,7 @@ pub(crate) fn until(
             None,
             "until",
             format!("is {:.3} s before the batch's newest item (t = {t}); it must not be", t - u),
-            "invalid_value",
+            "until_before_items",
         );
     } else if u > rule.now + rule.future_margin_s {
         p.add(
@@ -283,7 +280,7 @@ pub(crate) fn positions(
                 None,
                 "node",
                 format!("node {:?} has a fixed position; declare it with x, y, z null to send positions", first.node),
-                "invalid_value",
+                "not_moving",
             ),
             Some(true) => {}
         }
@@ -359,7 +356,11 @@ mod tests {
         let Err(Rejection::Invalid { details, .. }) = positions(&items, &rule(), Some(true), &site) else { panic!() };
         let got: Vec<_> = details.iter().map(|p| (p.index.unwrap(), p.field.as_str(), p.reason)).collect();
         assert_eq!(got, vec![(1, "x", "out_of_site"), (2, "y", "out_of_site")]);
-        assert!(details[0].problem.starts_with("the position (1e308, 0, 10) is 1.000e308 m"), "{}", details[0].problem);
+        assert!(
+            details[0].problem.starts_with("the position (1e308, 0, 10) has a coordinate beyond ±1e7 m"),
+            "{}",
+            details[0].problem
+        );
         assert!(positions(&items[..1], &rule(), Some(true), &site).is_ok());
         let far = NodeSpec { node: "gs".into(), pos: Some([0.0, 0.0, 1e6]), p0_dbm: None, gamma: None };
         let Err(Rejection::Invalid { details, .. }) = node(&far, false, &site) else { panic!() };

@@ -327,10 +327,10 @@ mod tests {
     #[test]
     fn invalid_rate_limits_are_refused() {
         for bad in [
-            RateLimit { requests_per_s: 0.0, burst: 10 },
-            RateLimit { requests_per_s: f64::NAN, burst: 10 },
-            RateLimit { requests_per_s: -1.0, burst: 10 },
-            RateLimit { requests_per_s: 10.0, burst: 0 },
+            RateLimit { requests_per_s: 0.0, burst: 10, ..RateLimit::default() },
+            RateLimit { requests_per_s: f64::NAN, burst: 10, ..RateLimit::default() },
+            RateLimit { requests_per_s: -1.0, burst: 10, ..RateLimit::default() },
+            RateLimit { requests_per_s: 10.0, burst: 0, ..RateLimit::default() },
         ] {
             let err = Auth::from_tokens(vec![(Role::Read, R.into())], bad).unwrap_err();
             assert!(matches!(err, AuthError::RateLimit(_)), "{bad:?}: {err}");

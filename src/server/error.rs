@@ -23,6 +23,15 @@ pub(crate) enum ApiError {
     /// A query string that does not parse (`400`, with the parameter named).
     #[error("invalid query string: parameter {field}: {problem}")]
     BadQuery { field: String, problem: String },
+    /// A request to a WebSocket route that is not a WebSocket upgrade (`426`).
+    #[error("this route is a WebSocket: {0} (send a WebSocket upgrade, RFC 6455)")]
+    NotWebSocket(String),
+}
+
+impl From<axum::extract::ws::rejection::WebSocketUpgradeRejection> for ApiError {
+    fn from(e: axum::extract::ws::rejection::WebSocketUpgradeRejection) -> Self {
+        ApiError::NotWebSocket(e.body_text())
+    }
 }
 
 impl From<StorageError> for ApiError {
@@ -37,6 +46,7 @@ impl ApiError {
             ApiError::Rejected(r) => status_of(r),
             ApiError::NotFound(_) => StatusCode::NOT_FOUND,
             ApiError::BadQuery { .. } => StatusCode::BAD_REQUEST,
+            ApiError::NotWebSocket(_) => StatusCode::UPGRADE_REQUIRED,
         }
     }
 
@@ -56,7 +66,7 @@ impl ApiError {
             ApiError::Rejected(r) => r.body(),
             ApiError::BadQuery { field, problem } => serde_json::json!({
                 "error": self.to_string(),
-                "details": [{"field": field, "problem": problem}],
+                "details": [{"field": field, "problem": problem, "reason": "bad_query"}],
             }),
             e => serde_json::json!({"error": e.to_string(), "details": []}),
         }

@@ -17,20 +17,22 @@ use axum::Extension;
 use axum::extract::{Query, State};
 use std::time::Duration;
 
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::response::{IntoResponse, Response};
 use futures_util::future::{BoxFuture, FutureExt};
 use futures_util::stream::FuturesOrdered;
 use futures_util::{SinkExt, StreamExt};
-use serde::Deserialize;
-use serde_json::{Value, json};
+use serde::{Deserialize, Serialize};
+use serde_json::Value;
+use utoipa::ToSchema;
 
 use super::AppState;
 use super::auth::{BearerSubprotocol, Caller};
 use super::error::status_of;
 use super::ws::{self, Sent};
-use crate::ingest::rejection::{objects_opt, parse_json_object};
-use crate::ingest::{BatchId, PositionIn, Rejection, Submission, Until};
+use crate::ingest::rejection::{ErrorBody, objects_opt, parse_json_object};
+use crate::ingest::{Accepted, BatchId, PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, RssiReport};
 
 /// Frames of one connection waiting for their commit at once.
@@ -41,9 +43,14 @@ pub const ABUSE_REFUSED_FRAMES: u32 = 100;
 /// The window of [`ABUSE_REFUSED_FRAMES`].
 pub const ABUSE_WINDOW: Duration = Duration::from_secs(10);
 
-#[derive(Debug, Deserialize)]
-struct Frame {
+/// A client text frame of `/api/v1/ingest`: one batch with a sequence number, all or nothing like
+/// the REST batches. Exactly one of `reports`, `imu`, `gps` or `positions` (with `node`).
+#[derive(Debug, Deserialize, ToSchema)]
+#[schema(as = IngestFrame)]
+pub(crate) struct Frame {
+    /// A number or a string, echoed as `ack`; with the connection's `client_id`, the frame's batch id.
     #[serde(default)]
+    #[schema(value_type = Object)]
     seq: Value,
     #[serde(default, deserialize_with = "objects_opt")]
     reports: Option<Vec<RssiReport>>,
@@ -51,18 +58,28 @@ struct Frame {
     imu: Option<Vec<ImuSample>>,
     #[serde(default, deserialize_with = "objects_opt")]
     gps: Option<Vec<GpsFix>>,
+    /// The moving node of a `positions` frame.
+    #[schema(schema_with = crate::model::schema::node_id)]
     node: Option<String>,
     #[serde(default, deserialize_with = "objects_opt")]
     positions: Option<Vec<PositionIn>>,
+    #[schema(schema_with = crate::model::schema::until_or_null)]
     until: Option<f64>,
+    #[schema(schema_with = crate::model::schema::quiet_sources)]
     quiet: Option<Vec<String>>,
+    #[schema(schema_with = crate::ingest::batch_id_schema)]
     batch_id: Option<String>,
 }
 
 /// The upgrade's query string: `client_id` (other parameters, such as `token`, are the auth
 /// layer's).
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct IngestParams {
+    /// The client's id: each frame's seq, with it, is the frame's batch id (a frame sent again
+    /// within 24 h is acked as the first time, storing nothing). The batch id rule (1 to 128
+    /// printable ASCII characters).
+    #[param(min_length = 1, max_length = 128, pattern = "^[ -~]*$")]
     client_id: Option<String>,
 }
 
@@ -73,14 +90,25 @@ struct SeqOnly {
 }
 
 /// `GET /api/v1/ingest` (WebSocket upgrade).
+#[utoipa::path(get, path = "/api/v1/ingest", operation_id = "ingest", tag = "ingest",
+    summary = "Ingest batches over a WebSocket",
+    description = "WebSocket upgrade for sustained ingestion; same validation and durability as the REST batches. Each client text frame is an IngestFrame; the server answers each with an IngestAck once the batch is committed. Frames above the size limit close the connection (1009). A request that is not a WebSocket upgrade is answered 426 with the JSON error.",
+    params(IngestParams, super::openapi::WsHeaders),
+    responses(
+        (status = 101, description = "Switching to the WebSocket protocol; server text frames are IngestAcks.", body = IngestAck),
+        (status = 426, description = "Not a WebSocket upgrade request.", body = crate::ingest::rejection::ErrorBody)))]
 pub async fn handler(
     State(state): State<AppState>,
     proto: Option<Extension<BearerSubprotocol>>,
     caller: Option<Extension<Caller>>,
     slot: Option<Extension<super::http::ConnSlot>>,
     params: Result<Query<IngestParams>, axum::extract::rejection::QueryRejection>,
-    mut ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Response {
+    let mut ws = match ws {
+        Ok(ws) => ws,
+        Err(e) => return super::error::ApiError::from(e).into_response(),
+    };
     let client = match params.map(|Query(p)| p.client_id) {
         Ok(None) => None,
         Ok(Some(c)) => match BatchId::check(&c, "client_id") {
@@ -106,15 +134,43 @@ pub async fn handler(
     })
 }
 
+/// The server's answer to one ingest frame, sent once the batch is committed (or refused).
+#[derive(Serialize, ToSchema)]
+#[serde(untagged)]
+pub(crate) enum IngestAck<'a> {
+    Accepted {
+        /// The frame's `seq`.
+        #[schema(value_type = Object)]
+        ack: Value,
+        #[serde(flatten)]
+        accepted: Accepted,
+    },
+    Refused {
+        #[schema(value_type = Object)]
+        ack: Value,
+        error: AckError<'a>,
+    },
+}
+
+/// Why a frame was refused: the error body of the REST routes with the HTTP status it would have
+/// had and, when a retry may succeed, after how many seconds.
+#[derive(Serialize, ToSchema)]
+pub(crate) struct AckError<'a> {
+    status: u16,
+    #[serde(flatten)]
+    #[schema(inline)]
+    body: ErrorBody<'a>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    retry_after_s: Option<u64>,
+}
+
+fn to_text(ack: &IngestAck<'_>) -> String {
+    serde_json::to_string(ack).unwrap_or_default()
+}
+
 pub(crate) fn error_ack(seq: Value, e: &Rejection) -> String {
-    let mut body = e.body();
-    if let Value::Object(m) = &mut body {
-        m.insert("status".into(), json!(status_of(e).as_u16()));
-        if let Some(s) = e.retry_after_s() {
-            m.insert("retry_after_s".into(), json!(s));
-        }
-    }
-    json!({"ack": seq, "error": body}).to_string()
+    let error = AckError { status: status_of(e).as_u16(), body: e.error_body(), retry_after_s: e.retry_after_s() };
+    to_text(&IngestAck::Refused { ack: seq, error })
 }
 
 /// What an ingest frame carries: its `seq`, its submission and batch id (`client`: the
@@ -181,10 +237,7 @@ async fn handle_frame(state: AppState, text: String, client: Option<std::sync::A
     };
     let r = state.ingest.submit_with_id(submission, id).await;
     match r {
-        Ok(a) if a.duplicates > 0 => {
-            json!({"ack": seq, "accepted": a.accepted, "duplicates": a.duplicates}).to_string()
-        }
-        Ok(a) => json!({"ack": seq, "accepted": a.accepted}).to_string(),
+        Ok(accepted) => to_text(&IngestAck::Accepted { ack: seq, accepted }),
         Err(e) => error_ack(seq, &e),
     }
 }
@@ -192,13 +245,11 @@ async fn handle_frame(state: AppState, text: String, client: Option<std::sync::A
 /// The error ack of a frame refused by the rate limit (the frame is not looked at beyond its `seq`).
 fn limited_ack(text: &str, retry_after_s: u64) -> String {
     let seq = serde_json::from_str::<SeqOnly>(text).map(|s| s.seq).unwrap_or(Value::Null);
-    let error = json!({
-        "status": 429,
-        "error": format!("too many frames for this client (--rate-limit-per-s); nothing of this frame was stored; retry in {retry_after_s} s"),
-        "details": [],
-        "retry_after_s": retry_after_s,
-    });
-    json!({"ack": seq, "error": error}).to_string()
+    let error = format!(
+        "too many frames for this client (--rate-limit-per-s); nothing of this frame was stored; retry in {retry_after_s} s"
+    );
+    let body = ErrorBody { error, details: &[] };
+    to_text(&IngestAck::Refused { ack: seq, error: AckError { status: 429, body, retry_after_s: Some(retry_after_s) } })
 }
 
 /// Frames refused by the rate limit in the current window of one connection.

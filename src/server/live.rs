@@ -21,6 +21,9 @@ use axum::response::Response;
 use futures_util::StreamExt;
 use serde::{Deserialize, Serialize};
 use tokio::sync::mpsc;
+use utoipa::{IntoParams, ToSchema};
+
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 
 use super::AppState;
 use super::auth::BearerSubprotocol;
@@ -30,27 +33,48 @@ use crate::estimation::geodesy::enu_to_wgs84;
 use crate::model::Origin;
 use crate::storage::FixRecord;
 
-/// A fix as the API shows it (`GET /api/v1/uavs`, tracks, live frames).
-#[derive(Debug, Clone, PartialEq, Serialize)]
+/// A fix as the API shows it (`GET /api/v1/uavs`, tracks, live frames): a position estimate of
+/// one UAV in the local ENU frame; lat, lon, alt only when the server has a WGS84 origin.
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
+#[schema(as = Fix)]
 pub struct FixOut {
+    #[schema(schema_with = crate::model::schema::uav_id)]
     pub uav: String,
+    /// Time of the fix, Unix s.
     pub t: f64,
+    /// East, m.
     pub x: f64,
+    /// North, m.
     pub y: f64,
+    /// Up, m.
     pub z: f64,
+    /// Position covariance, m²: `[sxx, syy, szz, sxy, sxz, syz]`.
+    #[schema(min_items = 6, max_items = 6)]
     pub cov: [f64; 6],
+    #[schema(schema_with = crate::engine::method_schema)]
     pub method: String,
+    /// Links (nodes) that contributed.
     pub links: u32,
+    /// Geometric dilution of precision of the contributing nodes.
     pub gdop: f64,
+    /// WGS84 latitude, degrees (with an origin only).
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub lat: Option<f64>,
+    /// WGS84 longitude, degrees.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub lon: Option<f64>,
+    /// WGS84 ellipsoidal altitude, m.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub alt: Option<f64>,
-    /// ENU velocity `[vx, vy, vz]` (m/s) and its covariance `[sxx, syy, szz, sxy, sxz, syz]`
-    /// ((m/s)²): `null` for the methods that do not estimate it (the range methods).
+    /// ENU velocity `[vx, vy, vz]`, m/s, for the methods that estimate it (tight); null for the
+    /// range methods.
+    #[schema(min_items = 3, max_items = 3, required = true)]
     pub vel: Option<[f64; 3]>,
+    /// Velocity covariance, (m/s)²: `[sxx, syy, szz, sxy, sxz, syz]`; null with `vel`.
+    #[schema(min_items = 6, max_items = 6, required = true)]
     pub vel_cov: Option<[f64; 6]>,
 }
 
@@ -83,12 +107,16 @@ pub struct LiveFix {
     pub frame: String,
 }
 
-#[derive(Serialize)]
-struct Frame<'a> {
-    #[serde(rename = "type")]
-    kind: &'static str,
-    #[serde(flatten)]
-    fix: &'a FixOut,
+/// A server frame of `/api/v1/live`: a new fix (`type` `fix`), or (`type` `lagged`) the client
+/// fell behind and `missed` frames were dropped; the latest fix of every UAV it follows then comes.
+#[derive(Serialize, ToSchema)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub(crate) enum LiveFrame {
+    Fix(Box<FixOut>),
+    Lagged {
+        #[schema(minimum = 1)]
+        missed: u64,
+    },
 }
 
 /// The live hub (cheap to clone).
@@ -169,7 +197,7 @@ impl LiveHub {
     /// UAV.
     pub fn publish(&self, f: &FixRecord) {
         let fix = FixOut::new(f, self.origin.as_ref());
-        let frame = serde_json::to_string(&Frame { kind: "fix", fix: &fix }).unwrap_or_default();
+        let frame = serde_json::to_string(&LiveFrame::Fix(Box::new(fix.clone()))).unwrap_or_default();
         let live = Arc::new(LiveFix { fix, frame });
         {
             let mut latest = self.latest.lock().unwrap_or_else(PoisonError::into_inner);
@@ -202,20 +230,29 @@ impl LiveHub {
     }
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
+#[into_params(parameter_in = Query)]
 pub(crate) struct LiveQuery {
-    /// Comma-separated UAV names; absent = every UAV.
+    /// Comma-separated UAV ids (each under the id rule); absent: every UAV.
     pub uav: Option<String>,
 }
 
 /// `GET /api/v1/live` (WebSocket).
+#[utoipa::path(get, path = "/api/v1/live", operation_id = "live", tag = "live",
+    summary = "Live fixes over a WebSocket",
+    description = "WebSocket upgrade (RFC 6455: Connection: Upgrade, Upgrade: websocket, Sec-WebSocket-Key, Sec-WebSocket-Version: 13); the server sends a LiveFrame per new fix. A request that is not a WebSocket upgrade is answered 426 with the JSON error.",
+    params(LiveQuery, super::openapi::WsHeaders),
+    responses(
+        (status = 101, description = "Switching to the WebSocket protocol; server text frames are LiveFrames.", body = LiveFrame),
+        (status = 426, description = "Not a WebSocket upgrade request.", body = crate::ingest::rejection::ErrorBody)))]
 pub(crate) async fn handler(
     State(state): State<AppState>,
     AppQuery(q): AppQuery<LiveQuery>,
     proto: Option<Extension<BearerSubprotocol>>,
     slot: Option<Extension<super::http::ConnSlot>>,
-    mut ws: WebSocketUpgrade,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
+    let mut ws = ws?;
     if let Some(Extension(p)) = proto {
         ws.set_selected_protocol(p.0);
     }
@@ -273,7 +310,7 @@ async fn live_loop(state: AppState, socket: WebSocket, filter: Option<HashSet<St
                 }
                 Some(Live::Lagged(n)) => {
                     state.metrics.live_dropped(n);
-                    let lag = serde_json::json!({"type": "lagged", "missed": n}).to_string();
+                    let lag = serde_json::to_string(&LiveFrame::Lagged { missed: n }).unwrap_or_default();
                     let mut sent = ws::send(&mut sink, Message::Text(lag.into()), wt, &cancel).await;
                     for f in state.live.latest() {
                         if sent != Sent::Ok {

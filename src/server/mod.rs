@@ -235,7 +235,7 @@ pub fn app(state: AppState) -> Router {
     // `/metrics` names nodes and rates: role `read`, like every read route (openapi::ROUTE_ROLES).
     let metrics = metrics_router(state.metrics.clone()).route_layer(from_fn_with_state(a_metrics, auth::require_read));
     api.merge(web::router())
-        .merge(openapi::router())
+        .merge(openapi::router(&openapi::DocConfig::of(&state.config)))
         .merge(metrics)
         .fallback(no_route)
         .method_not_allowed_fallback(wrong_method)
@@ -271,6 +271,7 @@ async fn request_timeout(
                     "field": "batch_id",
                     "problem": "a batch may have been stored all the same: retry it with the same batch_id \
                                 (or Idempotency-Key header) to get its answer without storing it twice",
+                    "reason": "timeout",
                 }],
             });
             (StatusCode::REQUEST_TIMEOUT, axum::Json(body)).into_response()
@@ -302,7 +303,12 @@ async fn wrong_method(method: axum::http::Method, uri: axum::http::Uri) -> axum:
     (StatusCode::METHOD_NOT_ALLOWED, axum::Json(body)).into_response()
 }
 
-async fn serve_metrics(axum::extract::State(m): axum::extract::State<Metrics>) -> impl axum::response::IntoResponse {
+#[utoipa::path(get, path = "/metrics", operation_id = "metrics", tag = "server",
+    summary = "Prometheus metrics",
+    responses((status = 200, description = "The text exposition format 0.0.4.", content_type = "text/plain; version=0.0.4", body = String)))]
+pub(crate) async fn serve_metrics(
+    axum::extract::State(m): axum::extract::State<Metrics>,
+) -> impl axum::response::IntoResponse {
     ([(axum::http::header::CONTENT_TYPE, metrics::CONTENT_TYPE)], m.render())
 }
 

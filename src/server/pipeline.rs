@@ -112,30 +112,46 @@ pub struct PipelineStats {
 
 /// What the engine last said about one UAV (`GET /api/v1/uavs`): whether the last fix that was
 /// due could be given, why not, and the whiteness check of its filter.
-#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, utoipa::ToSchema)]
 pub struct UavStatus {
-    /// Time of the last fix that was due (s).
+    /// Time of the last fix that was due, Unix s.
     pub t: f64,
     /// Whether it could be given.
     pub fix: bool,
-    /// Why not (`too_few_links`, ...) and the sentence for it ("too few fresh links: 2 of 3").
+    /// Why not.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(schema_with = no_fix_reason, required = false)]
     pub reason: Option<&'static str>,
+    /// The reason as a sentence, e.g. "too few fresh links: 2 of 3".
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub detail: Option<String>,
-    /// Time of the last fix given (s), if any.
+    /// Time of the last fix given, Unix s, if any.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub last_fix_t: Option<f64>,
     /// Lag-one correlation of the filter's consecutive normalised RSS innovations and how many
     /// pairs it rests on (`tight`; docs/METHOD.md "Checking the noise model"), and whether it
     /// says they are not white (`InnovationStats::rho1_significant`): the noise model misses
     /// shadowing, and the fix's covariance has been widened for it.
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub innovation_rho1: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub innovation_pairs: Option<u64>,
     #[serde(skip_serializing_if = "Option::is_none")]
+    #[schema(required = false, nullable = false)]
     pub innovations_correlated: Option<bool>,
+}
+
+fn no_fix_reason() -> utoipa::openapi::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .enum_values(Some(crate::engine::NoFix::CODES))
+        .description(Some("Why the fix could not be given."))
+        .build()
 }
 
 impl UavStatus {

@@ -49,7 +49,10 @@ fn respond(a: &Asset) -> Response {
         .into_response()
 }
 
-async fn index() -> Response {
+#[utoipa::path(get, path = "/", operation_id = "webMap", tag = "server",
+    summary = "The live web map",
+    responses((status = 200, description = "HTML page of the map; its assets are served beside it (/static/).", content_type = "text/html", body = String)))]
+pub(crate) async fn index() -> Response {
     match asset("index.html") {
         Some(a) => respond(a),
         None => StatusCode::NOT_FOUND.into_response(),

@@ -173,6 +173,22 @@ try {
     if (wide < 800) throw new Error(`at 1400 px the map is ${wide} px wide`);
   });
 
+  await check('the API page lists every operation and schema, with code spans rendered', async () => {
+    const docs = await context.newPage();
+    docs.on('pageerror', (e) => consoleErrors.push(`api page: ${e.message}`));
+    await docs.goto(new URL('api/v1/docs', url).href, { waitUntil: 'load' });
+    await docs.waitForFunction(() => document.querySelectorAll('#ops details.op').length >= 16, null, { timeout: T });
+    const got = await docs.evaluate(() => ({
+      ops: document.querySelectorAll('#ops details.op').length,
+      schemas: document.querySelectorAll('#schemas details.op').length,
+      codeInText: document.querySelectorAll('#ops p code').length,
+      backticks: [...document.querySelectorAll('#ops p')].some((p) => p.textContent.includes('`')),
+    }));
+    await docs.close();
+    if (got.schemas < 20) throw new Error(`only ${got.schemas} schemas listed`);
+    if (got.codeInText === 0 || got.backticks) throw new Error(`code spans not rendered: ${JSON.stringify(got)}`);
+  });
+
   await check('no console errors', async () => {
     if (consoleErrors.length) throw new Error(consoleErrors.join(' | '));
   });

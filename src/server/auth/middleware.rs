@@ -77,9 +77,10 @@ pub(super) enum Rejection {
     Limited {
         retry_after_s: u64,
     },
-    /// Too many failed authentications from this address (`rate::AUTH_FAILURES_PER_WINDOW`).
+    /// Too many failed authentications from this address (`RateLimit::auth_failures_per_min`).
     Throttled {
         retry_after_s: u64,
+        limit: u32,
     },
 }
 
@@ -140,7 +141,11 @@ impl Auth {
         }
         // An address that failed too often is refused before its token is even looked at.
         if let Some(ip) = ip {
-            self.inner.auth_failures.check(ip, now).map_err(|retry_after_s| Rejection::Throttled { retry_after_s })?;
+            let limit = self.inner.rate.auth_failures_per_min;
+            self.inner
+                .auth_failures
+                .check(ip, now, limit)
+                .map_err(|retry_after_s| Rejection::Throttled { retry_after_s, limit })?;
         }
         let websocket = is_websocket_upgrade(req);
         let found = find_token(req.headers(), req.uri(), websocket).and_then(|(candidate, carrier)| {
@@ -337,11 +342,10 @@ impl IntoResponse for Rejection {
                 return (StatusCode::TOO_MANY_REQUESTS, [(header::RETRY_AFTER, retry_after_s.to_string())], body)
                     .into_response();
             }
-            Rejection::Throttled { retry_after_s } => {
+            Rejection::Throttled { retry_after_s, limit } => {
                 let body = Json(serde_json::json!({
                     "error": format!(
-                        "too many failed authentications from this address (more than {} in {} s); retry in {retry_after_s} s",
-                        super::rate::AUTH_FAILURES_PER_WINDOW - 1,
+                        "too many failed authentications from this address ({limit} in {} s, --auth-failures-per-min); retry in {retry_after_s} s",
                         super::rate::AUTH_FAILURE_WINDOW_S
                     ),
                     "details": [],

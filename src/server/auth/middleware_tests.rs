@@ -231,7 +231,7 @@ fn every_token_is_compared_in_constant_time() {
 
 #[tokio::test]
 async fn rate_limit_answers_429_with_retry_after() {
-    let app = app(auth(RateLimit { requests_per_s: 0.01, burst: 2 }));
+    let app = app(auth(RateLimit { requests_per_s: 0.01, burst: 2, ..RateLimit::default() }));
     for _ in 0..2 {
         assert_eq!(call(&app, bearer("/read", READ)).await.status, StatusCode::OK);
     }
@@ -242,7 +242,7 @@ async fn rate_limit_answers_429_with_retry_after() {
     // the bucket is per token: another token is not affected
     assert_eq!(call(&app, bearer("/read", INGEST)).await.status, StatusCode::OK);
     // refused requests (wrong role) do not use the bucket
-    let app2 = self::app(auth(RateLimit { requests_per_s: 0.01, burst: 1 }));
+    let app2 = self::app(auth(RateLimit { requests_per_s: 0.01, burst: 1, ..RateLimit::default() }));
     assert_eq!(call(&app2, bearer("/admin", READ)).await.status, StatusCode::FORBIDDEN);
     assert_eq!(call(&app2, bearer("/read", READ)).await.status, StatusCode::OK);
 }
@@ -255,7 +255,7 @@ fn from_peer(path: &str, peer: &str) -> Request<Body> {
 
 #[tokio::test]
 async fn disabled_allows_all_as_admin_and_limits_per_client_ip() {
-    let auth = Auth::disabled_with_rate(RateLimit { requests_per_s: 0.01, burst: 1 }).unwrap();
+    let auth = Auth::disabled_with_rate(RateLimit { requests_per_s: 0.01, burst: 1, ..RateLimit::default() }).unwrap();
     let app = app(auth);
     let a = call(&app, Request::get("/admin?token=ignored").body(Body::empty()).unwrap()).await;
     assert_eq!((a.status, a.body.as_str()), (StatusCode::OK, "admin /admin?token=ignored -"));
@@ -344,7 +344,7 @@ async fn websocket_tokens_over_a_real_socket() {
 
 #[tokio::test]
 async fn websocket_frames_are_charged_to_the_callers_bucket() {
-    let auth = auth(RateLimit { requests_per_s: 0.01, burst: 3 });
+    let auth = auth(RateLimit { requests_per_s: 0.01, burst: 3, ..RateLimit::default() });
     let mut req = bearer("/read", READ);
     auth.authorize(Role::Read, &mut req, std::time::Instant::now()).unwrap();
     let caller = *req.extensions().get::<Caller>().unwrap();
@@ -355,7 +355,8 @@ async fn websocket_frames_are_charged_to_the_callers_bucket() {
     assert_eq!(auth.charge(&caller), Err(100));
     assert_eq!(call(&app(auth.clone()), bearer("/read", READ)).await.status, StatusCode::TOO_MANY_REQUESTS);
 
-    let disabled = Auth::disabled_with_rate(RateLimit { requests_per_s: 0.01, burst: 1 }).unwrap();
+    let disabled =
+        Auth::disabled_with_rate(RateLimit { requests_per_s: 0.01, burst: 1, ..RateLimit::default() }).unwrap();
     let mut req = from_peer("/read", "10.9.9.9:1");
     disabled.authorize(Role::Read, &mut req, std::time::Instant::now()).unwrap();
     let caller = *req.extensions().get::<Caller>().unwrap();
@@ -364,7 +365,7 @@ async fn websocket_frames_are_charged_to_the_callers_bucket() {
 
 #[tokio::test]
 async fn nested_middlewares_check_once_and_charge_once() {
-    let auth = auth(RateLimit { requests_per_s: 0.01, burst: 2 });
+    let auth = auth(RateLimit { requests_per_s: 0.01, burst: 2, ..RateLimit::default() });
     let inner = Router::new().route("/x", get(echo)).layer(from_fn_with_state(auth.clone(), require_ingest));
     let app = inner.layer(from_fn_with_state(auth, require_read));
     // the outer layer strips the query token; the inner one must not then answer 401

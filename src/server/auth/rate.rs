@@ -20,17 +20,21 @@ use super::AuthError;
 pub struct RateLimit {
     pub requests_per_s: f64,
     pub burst: u32,
+    /// Failed authentications (401) from one address within [`AUTH_FAILURE_WINDOW_S`] after
+    /// which every further attempt from it is answered 429 until the window ends.
+    pub auth_failures_per_min: u32,
 }
 
 impl Default for RateLimit {
     fn default() -> Self {
-        RateLimit { requests_per_s: 1000.0, burst: 2000 }
+        RateLimit { requests_per_s: 1000.0, burst: 2000, auth_failures_per_min: AUTH_FAILURES_PER_WINDOW }
     }
 }
 
 impl RateLimit {
     /// No limit at all.
-    pub const UNLIMITED: RateLimit = RateLimit { requests_per_s: f64::INFINITY, burst: u32::MAX };
+    pub const UNLIMITED: RateLimit =
+        RateLimit { requests_per_s: f64::INFINITY, burst: u32::MAX, auth_failures_per_min: AUTH_FAILURES_PER_WINDOW };
 
     /// Whether this limit lets everything through.
     pub fn is_unlimited(&self) -> bool {
@@ -46,6 +50,9 @@ impl RateLimit {
         }
         if self.burst == 0 {
             return Err(AuthError::RateLimit("the burst must be at least 1 request".to_string()));
+        }
+        if self.auth_failures_per_min == 0 {
+            return Err(AuthError::RateLimit("the failed authentications allowed must be at least 1".to_string()));
         }
         Ok(())
     }
@@ -133,9 +140,8 @@ impl IpBuckets {
     }
 }
 
-/// Failed authentications (401) from one address within [`AUTH_FAILURE_WINDOW_S`] after which
-/// every further attempt from it is answered 429 until the window ends.
-pub(super) const AUTH_FAILURES_PER_WINDOW: u32 = 20;
+/// The default of [`RateLimit::auth_failures_per_min`].
+pub const AUTH_FAILURES_PER_WINDOW: u32 = 20;
 /// The window of [`AUTH_FAILURES_PER_WINDOW`], seconds.
 pub(super) const AUTH_FAILURE_WINDOW_S: u64 = 60;
 
@@ -157,17 +163,18 @@ fn window_open(w: &(Instant, u32), now: Instant) -> bool {
     now.saturating_duration_since(w.0).as_secs() < AUTH_FAILURE_WINDOW_S
 }
 
-/// Seconds (≥ 1) until the window `w` ends, if its address is throttled now.
-fn throttled(w: &(Instant, u32), now: Instant) -> Option<u64> {
-    (window_open(w, now) && w.1 >= AUTH_FAILURES_PER_WINDOW)
+/// Seconds (≥ 1) until the window `w` ends, if its address is throttled now (`limit` failures
+/// per window).
+fn throttled(w: &(Instant, u32), now: Instant, limit: u32) -> Option<u64> {
+    (window_open(w, now) && w.1 >= limit)
         .then(|| (AUTH_FAILURE_WINDOW_S - now.saturating_duration_since(w.0).as_secs()).max(1))
 }
 
 impl AuthFailures {
     /// Whether `ip` has failed too often: the seconds until it may try again.
-    pub(super) fn check(&self, ip: IpAddr, now: Instant) -> Result<(), u64> {
+    pub(super) fn check(&self, ip: IpAddr, now: Instant, limit: u32) -> Result<(), u64> {
         let st = self.state.lock().unwrap_or_else(|e| e.into_inner());
-        match st.by_ip.get(&ip).or(st.overflow.as_ref()).and_then(|w| throttled(w, now)) {
+        match st.by_ip.get(&ip).or(st.overflow.as_ref()).and_then(|w| throttled(w, now, limit)) {
             Some(s) => Err(s),
             None => Ok(()),
         }
@@ -200,7 +207,7 @@ mod tests {
 
     #[test]
     fn bucket_allows_burst_then_refills_at_rate() {
-        let lim = RateLimit { requests_per_s: 2.0, burst: 3 };
+        let lim = RateLimit { requests_per_s: 2.0, burst: 3, ..RateLimit::default() };
         let t0 = Instant::now();
         let mut b = Bucket::default();
         for _ in 0..3 {
@@ -219,7 +226,7 @@ mod tests {
 
     #[test]
     fn retry_after_is_whole_seconds_until_a_request_is_available() {
-        let lim = RateLimit { requests_per_s: 0.25, burst: 1 };
+        let lim = RateLimit { requests_per_s: 0.25, burst: 1, ..RateLimit::default() };
         let t0 = Instant::now();
         let mut b = Bucket::default();
         assert_eq!(b.take(&lim, t0), Ok(()));
@@ -234,14 +241,22 @@ mod tests {
         let a = IpAddr::V4(Ipv4Addr::new(10, 0, 0, 1));
         let b = IpAddr::V4(Ipv4Addr::new(10, 0, 0, 2));
         for _ in 0..AUTH_FAILURES_PER_WINDOW {
-            assert_eq!(f.check(a, t0), Ok(()));
+            assert_eq!(f.check(a, t0, AUTH_FAILURES_PER_WINDOW), Ok(()));
             f.record(a, t0);
         }
-        assert_eq!(f.check(a, t0 + Duration::from_secs(15)), Err(45), "until the window ends");
-        assert_eq!(f.check(b, t0), Ok(()), "another address is not throttled");
-        assert_eq!(f.check(a, t0 + Duration::from_secs(AUTH_FAILURE_WINDOW_S)), Ok(()), "a new window");
+        assert_eq!(
+            f.check(a, t0 + Duration::from_secs(15), AUTH_FAILURES_PER_WINDOW),
+            Err(45),
+            "until the window ends"
+        );
+        assert_eq!(f.check(b, t0, AUTH_FAILURES_PER_WINDOW), Ok(()), "another address is not throttled");
+        assert_eq!(
+            f.check(a, t0 + Duration::from_secs(AUTH_FAILURE_WINDOW_S), AUTH_FAILURES_PER_WINDOW),
+            Ok(()),
+            "a new window"
+        );
         f.record(a, t0 + Duration::from_secs(AUTH_FAILURE_WINDOW_S));
-        assert_eq!(f.check(a, t0 + Duration::from_secs(AUTH_FAILURE_WINDOW_S)), Ok(()));
+        assert_eq!(f.check(a, t0 + Duration::from_secs(AUTH_FAILURE_WINDOW_S), AUTH_FAILURES_PER_WINDOW), Ok(()));
     }
 
     #[test]
@@ -253,7 +268,7 @@ mod tests {
 
     #[test]
     fn ip_buckets_are_separate_and_bounded() {
-        let lim = RateLimit { requests_per_s: 1.0, burst: 1 };
+        let lim = RateLimit { requests_per_s: 1.0, burst: 1, ..RateLimit::default() };
         let ips = IpBuckets::default();
         let now = Instant::now();
         let a = IpAddr::V4(Ipv4Addr::new(10, 0, 0, 1));
