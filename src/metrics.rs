@@ -21,6 +21,7 @@
 //! | `swarmloc_uavs_evicted_total` | counter | [`Metrics::uavs_evicted`]: idle UAVs whose filter was evicted (`--uav-idle-s`) |
 //! | `swarmloc_database_bytes` | gauge (set) | [`Metrics::database_bytes`] |
 //! | `process_resident_memory_bytes` | gauge | `VmRSS` of `/proc/self/status`, read at render |
+//! | `swarmloc_sqlite_memory_bytes`, `swarmloc_sqlite_memory_highwater_bytes` | gauges | SQLite's own allocations (page caches, statements, schema), now and at their peak, read at render ([`crate::storage::sqlite_memory`]) |
 //!
 //! The age is the server's wall clock minus the last report time, clamped at 0; the rate is
 //! reports per second over the last 10 whole seconds of server time.
@@ -370,6 +371,11 @@ impl Metrics {
         if let Some(rss) = render::resident_memory_bytes() {
             single(&mut out, "process_resident_memory_bytes", "Resident memory of the server process.", "gauge", rss);
         }
+        let sqlite = crate::storage::sqlite_memory();
+        let help = "Memory held by SQLite's own allocator (page caches, prepared statements, schema).";
+        single(&mut out, "swarmloc_sqlite_memory_bytes", help, "gauge", sqlite.used);
+        let help = "The most memory SQLite's allocator has held since the start.";
+        single(&mut out, "swarmloc_sqlite_memory_highwater_bytes", help, "gauge", sqlite.highwater);
         out
     }
 }

@@ -172,6 +172,25 @@ fn file_id(path: &Path) -> Option<(u64, u64)> {
     }
 }
 
+/// What SQLite's own allocator holds (bytes), for every connection of the process together.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SqliteMemory {
+    pub used: u64,
+    pub highwater: u64,
+}
+
+/// SQLite's memory statistics (`sqlite3_memory_used`, `sqlite3_memory_highwater`): the page
+/// caches (at most `cache_size`, 2 MiB by default, per connection), prepared statements and
+/// schemas of every connection. What of the process's memory SQLite holds, apart from the rest.
+pub fn sqlite_memory() -> SqliteMemory {
+    // SAFETY: both functions only read SQLite's global memory counters, under its own mutex;
+    // they take no pointer and may be called from any thread at any time (sqlite.org, "Memory
+    // Allocation Subsystem"), also before any connection is opened.
+    let (used, highwater) =
+        unsafe { (libsqlite3_sys::sqlite3_memory_used(), libsqlite3_sys::sqlite3_memory_highwater(0)) };
+    SqliteMemory { used: used.max(0) as u64, highwater: highwater.max(0) as u64 }
+}
+
 impl Store {
     /// Open (creating if missing) and migrate the database at `path`.
     pub async fn open(path: &Path, sync: SyncMode) -> Result<Self, StorageError> {

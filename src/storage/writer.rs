@@ -903,6 +903,18 @@ mod tests {
         RssiReport { t, uav: "u1".into(), node: node.into(), rssi_dbm: -60.0 }
     }
 
+    /// SQLite keeps its memory statistics (`/metrics`' `swarmloc_sqlite_memory_bytes`): with a
+    /// database open and read, its allocator holds something, and its peak at least as much.
+    #[tokio::test]
+    async fn sqlite_memory_statistics_are_kept() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("m.db"), SyncMode::Normal).await.unwrap();
+        let _: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rssi").fetch_one(store.pool()).await.unwrap();
+        let m = crate::storage::sqlite_memory();
+        assert!(m.used > 0, "{m:?}: SQLite was built without memory statistics");
+        assert!(m.highwater >= m.used, "{m:?}");
+    }
+
     /// What reaches the engine: a report already stored is not handed over again, a replay of a
     /// batch id hands over nothing (issue 9 item 12: duplicates were applied twice).
     #[tokio::test]
