@@ -90,6 +90,33 @@ pub struct LoadArgs {
     /// Do not subscribe to /api/v1/live (no report-to-fix latency).
     #[arg(long, env = "SWARMLOC_LOAD_NO_LIVE")]
     pub no_live: bool,
+    /// Subscribe to the live fixes of the first N UAVs only (`/api/v1/live?uav=...`): the latency
+    /// of a sample, so that the generator need not read every fix at high fix rates. 0: all.
+    #[arg(long, env = "SWARMLOC_LOAD_LIVE_UAVS", value_name = "N", default_value_t = 0)]
+    pub live_uavs: usize,
+}
+
+/// `uav=` of a live subscription to `names` (percent-encoded but for unreserved characters).
+fn uav_query(names: &[String]) -> String {
+    let mut q = String::from("uav=");
+    for (i, n) in names.iter().enumerate() {
+        if i > 0 {
+            q.push_str("%2C");
+        }
+        for b in n.bytes() {
+            if b.is_ascii_alphanumeric() || b"-_.~".contains(&b) {
+                q.push(b as char);
+            } else {
+                q.push_str(&format!("%{b:02X}"));
+            }
+        }
+    }
+    q
+}
+
+/// The UAVs whose live fixes the generator follows.
+fn live_uavs(args: &LoadArgs) -> usize {
+    if args.live_uavs == 0 { args.uavs } else { args.live_uavs.min(args.uavs) }
 }
 
 pub fn run(args: LoadArgs) -> anyhow::Result<()> {
@@ -204,7 +231,12 @@ pub async fn measure(
         None
     } else {
         let ix: HashMap<String, u32> = trace.uavs.iter().enumerate().map(|(i, u)| (u.clone(), i as u32)).collect();
-        let url = target.ws_url("/api/v1/live");
+        let mut url = target.ws_url("/api/v1/live");
+        if args.live_uavs > 0 {
+            let sample = &trace.uavs[..args.live_uavs.min(trace.uavs.len())];
+            url.push(if url.contains('?') { '&' } else { '?' });
+            url.push_str(&uav_query(sample));
+        }
         Some(live::subscribe(&url, ix, shared.departures.clone(), live_stats.clone(), stop_rx.clone()).await?)
     };
     // Resident memory: sampled every 2 s, for the peak and the trend.
@@ -309,7 +341,7 @@ pub async fn measure(
         report_to_fix: l.latency.summary(),
         due_to_fix: l.due_latency.summary(),
         fixes_received: l.fixes,
-        fixes_per_uav_per_s: l.fixes as f64 / (args.uavs.max(1) as f64 * elapsed),
+        fixes_per_uav_per_s: l.fixes as f64 / (live_uavs(&args).max(1) as f64 * elapsed),
         late_reports: late_before.zip(late_after).map(|(a, b)| b.saturating_sub(a)),
         send_lag: s.lag.summary(),
         batches_late: s.late,
@@ -357,4 +389,15 @@ fn progress_bar(duration: Duration, quiet: bool) -> indicatif::ProgressBar {
         bar.set_style(style);
     }
     bar
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_live_sample_is_one_encoded_uav_parameter() {
+        let names = ["uav-1".to_string(), "u 2".to_string(), "é".to_string()];
+        assert_eq!(uav_query(&names), "uav=uav-1%2Cu%202%2C%C3%A9");
+    }
 }

@@ -16,7 +16,7 @@ use crate::ingest::rejection::objects;
 use crate::ingest::{Accepted, BatchId, PositionIn, Rejection, Submission, Until};
 use crate::model::{GpsFix, ImuSample, NodeSpec, RssiReport, schema};
 
-/// Every ingest body may carry `until`: see `crate::ingest`.
+/// A batch of RSSI reports, all or nothing; `until` (with `quiet`) is the sender's watermark.
 #[derive(Debug, Deserialize, ToSchema)]
 #[schema(as = ReportBatch)]
 pub(crate) struct ReportsBody {
@@ -32,6 +32,7 @@ pub(crate) struct ReportsBody {
     pub batch_id: Option<String>,
 }
 
+/// A batch of IMU samples, all or nothing; `until` (with `quiet`) is the sender's watermark.
 #[derive(Debug, Deserialize, ToSchema)]
 #[schema(as = ImuBatch)]
 pub(crate) struct ImuBody {
@@ -47,6 +48,8 @@ pub(crate) struct ImuBody {
     pub batch_id: Option<String>,
 }
 
+/// A batch of GPS positions of UAVs, all or nothing; `until` (with `quiet`) is the sender's
+/// watermark.
 #[derive(Debug, Deserialize, ToSchema)]
 #[schema(as = GpsBatch)]
 pub(crate) struct GpsBody {
@@ -62,6 +65,7 @@ pub(crate) struct GpsBody {
     pub batch_id: Option<String>,
 }
 
+/// A batch of positions of the moving node of the path, all or nothing; `until` is its watermark.
 #[derive(Debug, Deserialize, ToSchema)]
 #[schema(as = PositionBatch)]
 pub(crate) struct PositionsBody {
@@ -185,22 +189,20 @@ impl PositionsBody {
 /// The header that may carry a batch id instead of the body's `batch_id`.
 pub(crate) const IDEMPOTENCY_KEY: &str = "idempotency-key";
 
-/// The `{node}` of a path, as the document states it.
-#[derive(utoipa::IntoParams)]
+/// The `{node}` of a path.
+#[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Path)]
-#[allow(dead_code)] // only its parameter description is used (the handlers take `Path<String>`)
 pub(crate) struct NodePath {
     #[param(schema_with = schema::node_id)]
-    node: String,
+    pub node: String,
 }
 
-/// The `{uav}` of a path, as the document states it.
-#[derive(utoipa::IntoParams)]
+/// The `{uav}` of a path.
+#[derive(Deserialize, utoipa::IntoParams)]
 #[into_params(parameter_in = Path)]
-#[allow(dead_code)] // only its parameter description is used (the handlers take `Path<String>`)
 pub(crate) struct UavPath {
     #[param(schema_with = schema::uav_id)]
-    uav: String,
+    pub uav: String,
 }
 
 /// The `Idempotency-Key` header of the batch routes, as the document states it.
@@ -290,7 +292,7 @@ pub(crate) async fn post_gps(
     responses((status = 200, description = "The batch is committed.", body = Accepted)))]
 pub(crate) async fn post_positions(
     State(state): State<AppState>,
-    Path(node): Path<String>,
+    Path(NodePath { node }): Path<NodePath>,
     headers: HeaderMap,
     AppJson(mut b): AppJson<PositionsBody>,
 ) -> Result<Json<Accepted>, ApiError> {
@@ -307,7 +309,7 @@ pub(crate) async fn post_positions(
 /// `PUT /api/v1/nodes/{node}`: declare or replace a node; answers the stored node.
 pub(crate) async fn put_node(
     State(state): State<AppState>,
-    Path(node): Path<String>,
+    Path(NodePath { node }): Path<NodePath>,
     AppJson(b): AppJson<NodeBody>,
 ) -> Result<Json<NodeOut>, ApiError> {
     let geo = node_geo(&b, state.config.origin.as_ref()).inspect_err(|e| {
@@ -399,7 +401,7 @@ pub(crate) struct UavOut {
     responses((status = 200, description = "The UAV's setting as stored.", body = UavOut)))]
 pub(crate) async fn put_uav(
     State(state): State<AppState>,
-    Path(uav): Path<String>,
+    Path(UavPath { uav }): Path<UavPath>,
     AppJson(b): AppJson<UavBody>,
 ) -> Result<Json<UavOut>, ApiError> {
     let invalid = |field: &str, problem: String| ApiError::invalid(None, field, problem, "invalid_value");

@@ -147,7 +147,7 @@ fn track_format_schema() -> utoipa::openapi::Object {
         (status = 404, description = "No such UAV has been seen.", body = crate::ingest::rejection::ErrorBody)))]
 pub(crate) async fn track(
     State(state): State<AppState>,
-    Path(uav): Path<String>,
+    Path(super::ingest::UavPath { uav }): Path<super::ingest::UavPath>,
     AppQuery(q): AppQuery<TrackQuery>,
 ) -> Result<Response, ApiError> {
     let from = q.from.unwrap_or(f64::NEG_INFINITY);
