@@ -341,7 +341,7 @@ pub async fn measure(
         report_to_fix: l.latency.summary(),
         due_to_fix: l.due_latency.summary(),
         fixes_received: l.fixes,
-        fixes_per_uav_per_s: l.fixes as f64 / (live_uavs(&args).max(1) as f64 * elapsed),
+        fixes_per_uav_per_s: l.fixes as f64 / (live_uavs(args).max(1) as f64 * elapsed),
         late_reports: late_before.zip(late_after).map(|(a, b)| b.saturating_sub(a)),
         send_lag: s.lag.summary(),
         batches_late: s.late,
