@@ -157,12 +157,13 @@ fn table_output_lists_every_method() {
 fn options_come_from_the_config_file_and_the_environment() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tmp.path().join("c.toml");
-    std::fs::write(&cfg, "[evaluate]\nmethods = [\"ls\", \"tight\"]\nfix-rate-hz = 5\n").unwrap();
+    std::fs::write(&cfg, "[evaluate]\nmethods = [\"ls\", \"tight\"]\nfix-rate-hz = 5\nfix-times = \"broadcast\"\n")
+        .unwrap();
     let track = common::data("danis-straight-01");
     let out = swarmloc(&[os("--config"), os(&cfg), os("evaluate"), os(&track), os("--json")]);
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     common::assert_shape(&v, &[MethodKind::Ls, MethodKind::Tight]);
-    assert_eq!(v["fix_rate_hz"], 5.0);
+    assert_eq!((&v["fix_rate_hz"], &v["fix_times"]), (&serde_json::json!(5.0), &serde_json::json!("broadcast")));
     // The environment beats the file; the flag beats the environment.
     let out = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
         .env("SWARMLOC_EVALUATE_METHODS", "ekf-white")
@@ -173,6 +174,13 @@ fn options_come_from_the_config_file_and_the_environment() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
     common::assert_shape(&v, &[MethodKind::EkfWhite]);
     assert_eq!(v["fix_rate_hz"], 2.0);
+    // A mistyped choice names the choices.
+    let out = Command::new(env!("CARGO_BIN_EXE_swarmloc"))
+        .args([os("evaluate"), os(&track), os("--fix-times"), os("sometimes")])
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("grid or broadcast"), "{err}");
 }
 
 #[test]

@@ -6,11 +6,22 @@ mod server_support;
 use server_support::*;
 use swarmloc::cli::export::{ExportArgs, load};
 use swarmloc::engine::EngineConfig;
+use swarmloc::engine::schedule::{FixTimes, ScheduleConfig};
 use swarmloc::eval::{Recorder, input_stream, replay};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn export_replays_to_the_live_fixes() {
-    let s = TestServer::start(|_| {}).await;
+    export_replays(FixTimes::Grid).await;
+}
+
+/// The same with a fix at each UAV's broadcasts (`--fix-times broadcast`).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn export_replays_to_the_live_broadcast_fixes() {
+    export_replays(FixTimes::Broadcast).await;
+}
+
+async fn export_replays(fix_times: FixTimes) {
+    let s = TestServer::start(|c| c.schedule.fix_times = fix_times).await;
     let tr = flight(2, 30.0, 11);
     declare_nodes(&s, &tr).await;
     for (path, body) in bodies(&tr, 0.5) {
@@ -39,7 +50,7 @@ async fn export_replays_to_the_live_fixes() {
         &back,
         &stream,
         &EngineConfig::default(),
-        &swarmloc::engine::schedule::ScheduleConfig::default(),
+        &ScheduleConfig { fix_times, ..ScheduleConfig::default() },
         &mut rec,
         &|_| {},
     )
@@ -63,6 +74,13 @@ async fn export_replays_to_the_live_fixes() {
     .unwrap();
     assert!(live.len() > 2 * 20 * 10, "live fixes stored: {}", live.len());
     assert_eq!(live.len(), replayed.len(), "same number of fixes live and in the replay");
+    // The flight's broadcasts are shifted off the 10 Hz grid: with broadcast fixes, most fix
+    // times are not grid times.
+    let on_grid = live.iter().filter(|l| ((l.1 * 10.0) - (l.1 * 10.0).round()).abs() < 1e-6).count();
+    match fix_times {
+        FixTimes::Grid => assert_eq!(on_grid, live.len()),
+        FixTimes::Broadcast => assert!(on_grid * 4 < live.len(), "{on_grid} of {} on the grid", live.len()),
+    }
     for (l, r) in live.iter().zip(&replayed) {
         assert_eq!(l.0, r.0);
         assert_eq!(l.1, r.1, "same fix times");

@@ -8,7 +8,7 @@ use std::path::PathBuf;
 use anyhow::Context as _;
 use clap::Args;
 
-use crate::engine::schedule::ScheduleConfig;
+use crate::engine::schedule::{FixTimes, ScheduleConfig};
 use crate::engine::{EngineConfig, GammaMode, MethodKind};
 use crate::estimation::params::NoiseParams;
 use crate::model::Origin;
@@ -229,6 +229,11 @@ pub struct EngineArgs {
     /// Fixes per second per UAV, on the clock-aligned grid t = k / rate.
     #[arg(long, default_value_t = ScheduleConfig::default().fix_rate_hz, value_name = "HZ")]
     pub fix_rate_hz: f64,
+    /// When fixes are made: `grid` (every UAV at every grid time) or `broadcast` (each UAV as
+    /// soon as its broadcast's reports are in, and at a grid time when it had none in the period
+    /// before; at most 2 × the fix rate). README "Scheduling".
+    #[arg(long, default_value_t = ScheduleConfig::default().fix_times, value_name = "grid|broadcast")]
+    pub fix_times: FixTimes,
     /// Extra hold (s) behind the slowest source before inputs are applied. Each node's and UAV's
     /// inputs are applied as soon as every active source has passed them (README "Scheduling");
     /// raise this only when one node's reports reach the server out of time order (several
@@ -277,6 +282,7 @@ impl EngineArgs {
     pub fn schedule(&self) -> anyhow::Result<ScheduleConfig> {
         let s = ScheduleConfig {
             fix_rate_hz: self.fix_rate_hz,
+            fix_times: self.fix_times,
             reorder_window_s: self.reorder_window_s,
             min_hold_s: self.min_hold_s,
             max_hold_s: self.max_hold_s,
@@ -450,6 +456,7 @@ fn log_effective(c: &crate::server::ServerConfig) {
         q_d = n.q_d,
         min_links = e.min_links,
         fix_rate_hz = s.fix_rate_hz,
+        fix_times = %s.fix_times,
         max_hold_s = s.max_hold_s,
         reorder_window_s = s.reorder_window_s,
         sync = ?c.sync,

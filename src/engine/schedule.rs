@@ -44,7 +44,7 @@
 //! The arrival clock is the caller's: wall-clock seconds in the server, the input's own time in a
 //! replay (one [`Source::Ordered`] stream, where nothing is ever late).
 //!
-//! # Fix grid
+//! # Fix times
 //! Grid times `g_k = k / fix_rate_hz` (k integer: aligned to the clock). `Engine::fix(uav, g_k)`
 //! is requested for every tracked UAV after every input with `t ≤ g_k` and before any with
 //! `t > g_k`: once an input with `t > g_k` is applied, or the release point passes `g_k`. So a fix
@@ -52,6 +52,15 @@
 //! or at [`Scheduler::start_grid`]. A UAV is tracked from its first applied input until
 //! `uav_silence_s` without one (so an idle UAV costs nothing), or always when
 //! [`Scheduler::track_uav`] pinned it (a replay asks every UAV of the trace at every grid time).
+//!
+//! With [`FixTimes::Broadcast`] a UAV also gets a fix at the time of each of its broadcasts
+//! (the time of an applied RSSI report of it), requested by the same rule — after every input
+//! at that time, before any later one — unless its previous broadcast fix is less than half a
+//! grid period before; and a grid time asks it only when it had no fix in the grid period before (no
+//! broadcast heard: the IMU carries it). So a report is in a fix as soon as the release point
+//! passes it, instead of waiting for the next grid time (up to `1 / fix_rate_hz`); a UAV whose
+//! broadcasts stop still gets a fix per grid period; and no UAV gets more than `2 ×
+//! fix_rate_hz` fixes a second, whatever its broadcast rate.
 
 use std::cmp::{Ordering, Reverse};
 use std::collections::{BinaryHeap, VecDeque};
@@ -107,12 +116,49 @@ pub const FIRST_HOLD_S: f64 = 0.5;
 /// A source is silent after this many of its mean gaps without a delivery.
 pub const HOLD_FACTOR: f64 = 4.0;
 
+/// When fixes are requested (module docs, "Fix times").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum FixTimes {
+    /// Every tracked UAV at every grid time `k / fix_rate_hz`.
+    #[default]
+    Grid,
+    /// Each UAV at its own broadcasts, and at a grid time when it had no fix in the period before.
+    Broadcast,
+}
+
+impl FixTimes {
+    pub const NAMES: [&'static str; 2] = ["grid", "broadcast"];
+}
+
+impl std::str::FromStr for FixTimes {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "grid" => Ok(FixTimes::Grid),
+            "broadcast" => Ok(FixTimes::Broadcast),
+            _ => Err(format!("unknown fix times {s:?}; expected {}", FixTimes::NAMES.join(" or "))),
+        }
+    }
+}
+
+impl std::fmt::Display for FixTimes {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            FixTimes::Grid => "grid",
+            FixTimes::Broadcast => "broadcast",
+        })
+    }
+}
+
 /// How the scheduler releases inputs and requests fixes.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct ScheduleConfig {
     /// Fixes per second per UAV, on the grid `k / fix_rate_hz`.
     pub fix_rate_hz: f64,
+    /// Fixes at grid times only, or at each UAV's broadcasts too.
+    pub fix_times: FixTimes,
     /// Extra hold (s) behind the release point, for sources whose own stream is not in time
     /// order (several gateways relaying one node). 0 by default.
     pub reorder_window_s: f64,
@@ -132,6 +178,7 @@ impl Default for ScheduleConfig {
     fn default() -> Self {
         Self {
             fix_rate_hz: 10.0,
+            fix_times: FixTimes::Grid,
             reorder_window_s: 0.0,
             min_hold_s: 0.1,
             max_hold_s: 2.0,
@@ -228,7 +275,7 @@ pub struct ScheduleStats {
     pub refused: u64,
     /// Range estimates produced.
     pub range_estimates: u64,
-    /// Fix requests (grid time × tracked UAV).
+    /// Fix requests (grid time × tracked UAV, and broadcasts).
     pub fix_requests: u64,
     /// Fix requests that gave no fix (too few links, not initialised, ...).
     pub no_fix: u64,
@@ -292,6 +339,12 @@ pub struct Scheduler {
     pinned: Vec<bool>,
     /// Newest input time offered per UAV index (NaN: none), applied or still buffered.
     offered_t: Vec<f64>,
+    /// Time of the latest fix requested per UAV index, and of its latest broadcast fix (NaN: none).
+    last_fix: Vec<f64>,
+    last_broadcast_fix: Vec<f64>,
+    /// Broadcast fixes due, in time order ([`FixTimes::Broadcast`]), and which UAVs have one.
+    due: VecDeque<(f64, UavIx)>,
+    has_due: Vec<bool>,
     pub stats: ScheduleStats,
 }
 
@@ -315,6 +368,10 @@ impl Scheduler {
             last_t: Vec::new(),
             pinned: Vec::new(),
             offered_t: Vec::new(),
+            last_fix: Vec::new(),
+            last_broadcast_fix: Vec::new(),
+            due: VecDeque::new(),
+            has_due: Vec::new(),
             stats: ScheduleStats::default(),
         }
     }
@@ -360,6 +417,9 @@ impl Scheduler {
             self.last_t.resize(n, f64::NAN);
             self.pinned.resize(n, false);
             self.offered_t.resize(n, f64::NAN);
+            self.last_fix.resize(n, f64::NAN);
+            self.last_broadcast_fix.resize(n, f64::NAN);
+            self.has_due.resize(n, false);
         }
     }
 
@@ -385,6 +445,9 @@ impl Scheduler {
             let Some(name) = self.engine.evict_uav(u as UavIx) else { continue };
             self.last_t[u] = f64::NAN;
             self.offered_t[u] = f64::NAN;
+            self.last_fix[u] = f64::NAN;
+            self.last_broadcast_fix[u] = f64::NAN;
+            self.has_due[u] = false;
             if let Some(s) = self.sources.get_mut(slot)
                 && s.take().is_some()
             {
@@ -590,29 +653,67 @@ impl Scheduler {
         }
         if let Input::Rssi { t, uav, .. } | Input::Imu { t, uav, .. } | Input::Gps { t, uav, .. } = input {
             self.grow_uavs(uav);
-            self.last_t[uav as usize] = t;
+            let u = uav as usize;
+            self.last_t[u] = t;
+            // Inputs are applied in time order, so the broadcast fixes are due in time order.
+            if self.config.fix_times == FixTimes::Broadcast
+                && matches!(input, Input::Rssi { .. })
+                && !self.has_due[u]
+                // NaN (no broadcast fix yet) passes.
+                && (t - self.last_broadcast_fix[u] >= 0.5 / self.config.fix_rate_hz || self.last_broadcast_fix[u].is_nan())
+            {
+                debug_assert!(self.due.back().is_none_or(|&(b, _)| b <= t));
+                self.due.push_back((t, uav));
+                self.has_due[u] = true;
+            }
         }
     }
 
-    /// Request every grid time `g_k < limit` (`≤` when `inclusive`) not yet requested.
+    /// Request the fix of `uav` at `t`.
+    fn request(&mut self, t: f64, uav: UavIx, sink: &mut dyn ScheduleSink) {
+        let r = self.engine.fix(uav, t);
+        self.stats.fix_requests += 1;
+        if r.is_err() {
+            self.stats.no_fix += 1;
+        }
+        self.last_fix[uav as usize] = t;
+        sink.fix(t, uav, &r);
+    }
+
+    /// Request every fix due before `limit` (at `limit` too when `inclusive`) not yet requested:
+    /// broadcast fixes and grid times, in time order (a broadcast first at a tie).
     fn emit(&mut self, limit: f64, inclusive: bool, sink: &mut dyn ScheduleSink) {
-        let Some(mut k) = self.next_k else { return };
+        if limit.is_nan() {
+            return;
+        }
+        let within = |t: f64| t < limit || (inclusive && t == limit);
         let rate = self.config.fix_rate_hz;
+        let broadcast = self.config.fix_times == FixTimes::Broadcast;
         loop {
-            let g = k as f64 / rate;
-            if limit.is_nan() || g > limit || (g == limit && !inclusive) {
-                break;
+            let grid = self.next_k.map(|k| (k, k as f64 / rate)).filter(|&(_, g)| within(g));
+            if let Some(&(b, uav)) = self.due.front()
+                && within(b)
+                && grid.is_none_or(|(_, g)| b <= g)
+            {
+                self.due.pop_front();
+                // A UAV evicted since its broadcast was applied has no fix due (see `evict_idle`).
+                if std::mem::take(&mut self.has_due[uav as usize]) {
+                    self.last_broadcast_fix[uav as usize] = b;
+                    self.request(b, uav, sink);
+                }
+                continue;
             }
+            let Some((mut k, g)) = grid else { break };
+            // With broadcast fixes, a UAV that had one in the period before this grid time has
+            // nothing to add here.
+            let period_start = (k - 1) as f64 / rate;
             let mut any = false;
             for u in 0..self.last_t.len() {
                 if self.pinned[u] || g - self.last_t[u] <= self.config.uav_silence_s {
                     any = true;
-                    let r = self.engine.fix(u as UavIx, g);
-                    self.stats.fix_requests += 1;
-                    if r.is_err() {
-                        self.stats.no_fix += 1;
+                    if !(broadcast && self.last_fix[u] > period_start) {
+                        self.request(g, u as UavIx, sink);
                     }
-                    sink.fix(g, u as UavIx, &r);
                 }
             }
             k += 1;
@@ -620,8 +721,8 @@ impl Scheduler {
                 // No UAV is listened to now, and none is before the next input: skip to `limit`.
                 k = k.max((limit * rate).floor() as i64);
             }
+            self.next_k = Some(k);
         }
-        self.next_k = Some(k);
     }
 }
 
@@ -802,6 +903,109 @@ mod tests {
         let times: Vec<f64> = log.fixes.iter().map(|f| f.0).collect();
         assert_eq!(times, vec![9.0, 9.5, 10.0]);
         assert_eq!(s.stats.fix_requests, 3);
+    }
+
+    fn broadcast(rate: f64) -> ScheduleConfig {
+        ScheduleConfig { fix_rate_hz: rate, fix_times: FixTimes::Broadcast, ..ScheduleConfig::default() }
+    }
+
+    /// Nodes a and b hear u's broadcasts at `times`, each node's report a delivery of its own
+    /// (arrival clock = data time − 100 s); u's IMU comes every 10 ms until `imu_until`.
+    fn broadcasts(s: &mut Scheduler, times: &[f64], imu_until: f64, end: f64) -> Log {
+        let mut log = Log::default();
+        let mut b = times.iter().copied().peekable();
+        for i in 0.. {
+            let t = 100.0 + 0.01 * f64::from(i);
+            if t > end {
+                break;
+            }
+            while let Some(tb) = b.next_if(|&tb| tb <= t) {
+                for node in 0..2 {
+                    assert!(s.offer(rep(tb, node), Source::Node(node), tb - 100.0));
+                }
+            }
+            if t <= imu_until {
+                let imu = Input::Imu { t, uav: 0, vel: nalgebra::Vector3::zeros(), alt: None };
+                assert!(s.offer(imu, Source::Uav(0), t - 100.0));
+            }
+            // The nodes' batches say how far they have heard (`until`), reports or not.
+            s.mark(Source::Node(0), t, t - 100.0);
+            s.mark(Source::Node(1), t, t - 100.0);
+            s.advance(t - 100.0, &mut log);
+        }
+        s.flush(&mut log);
+        log
+    }
+
+    #[test]
+    fn broadcast_fixes_come_at_each_broadcast_and_replace_the_grid() {
+        let mut s = sched(broadcast(10.0));
+        let times: Vec<f64> = (0..10).map(|i| 100.53 + 0.1 * f64::from(i)).collect();
+        let log = broadcasts(&mut s, &times, 102.0, 101.75);
+        let got: Vec<f64> = log.fixes.iter().map(|f| f.0).collect();
+        // The grid starts at the first input (100.0 s, IMU): grid fixes until the broadcasts
+        // begin, then one at each broadcast and none at the grid times between them; when the
+        // broadcasts stop (after 101.43 s) the grid times come back from the first period
+        // without a fix on (not at 101.5 s: 101.43 is in (101.4, 101.5]).
+        let mut want: Vec<f64> = (0..6).map(|k| f64::from(1000 + k) / 10.0).collect();
+        want.extend(&times);
+        want.extend([101.6, 101.7]);
+        assert_eq!(got.len(), want.len(), "{got:?}");
+        for (g, w) in got.iter().zip(&want) {
+            assert!((g - w).abs() < 1e-9, "{got:?}");
+        }
+        // The same inputs on the grid: every grid time, nothing else.
+        let mut s = sched(ScheduleConfig { fix_rate_hz: 10.0, ..ScheduleConfig::default() });
+        let log = broadcasts(&mut s, &times, 102.0, 101.75);
+        assert_eq!(log.fixes.len(), 18);
+        assert!(log.fixes.iter().all(|f| (f.0 * 10.0 - (f.0 * 10.0).round()).abs() < 1e-9));
+    }
+
+    #[test]
+    fn a_broadcast_fix_waits_for_every_node_and_sees_all_its_reports() {
+        // Each node holds the other for 1 s of silence.
+        let mut s = sched(ScheduleConfig { min_hold_s: 1.0, ..broadcast(10.0) });
+        let mut log = Log::default();
+        for node in 0..2 {
+            s.offer(rep(99.0, node), Source::Node(node), 0.0);
+        }
+        s.advance(0.6, &mut log);
+        log.fixes.clear();
+        s.offer(rep(100.0, 0), Source::Node(0), 0.7);
+        s.mark(Source::Node(0), 100.02, 0.71);
+        s.advance(0.71, &mut log);
+        assert!(log.fixes.iter().all(|f| f.0 < 100.0), "node b may still report at 100 s: {:?}", log.fixes);
+        s.offer(rep(100.0, 1), Source::Node(1), 0.72);
+        s.advance(0.72, &mut log);
+        assert!(log.fixes.iter().all(|f| f.0 < 100.0), "b is at 100 s, not past it: {:?}", log.fixes);
+        s.mark(Source::Node(1), 100.01, 0.73);
+        s.advance(0.73, &mut log);
+        assert_eq!(log.fixes.last().map(|f| f.0), Some(100.0));
+        let applied = s.stats.applied;
+        assert_eq!(applied, 4, "both reports at 100 s were applied before the fix");
+    }
+
+    #[test]
+    fn fast_broadcasts_are_thinned_to_twice_the_fix_rate() {
+        let mut s = sched(broadcast(10.0));
+        // 50 broadcasts a second: fixes at most every half grid period (50 ms), at least every
+        // grid period.
+        let times: Vec<f64> = (0..100).map(|i| 100.5 + 0.02 * f64::from(i)).collect();
+        let log = broadcasts(&mut s, &times, 0.0, 102.5);
+        let fixes: Vec<f64> = log.fixes.iter().map(|f| f.0).filter(|t| (100.5..=102.48).contains(t)).collect();
+        for w in fixes.windows(2) {
+            let gap = w[1] - w[0];
+            assert!((0.05 - 1e-9..=0.1 + 1e-9).contains(&gap), "{fixes:?}");
+        }
+        assert!(fixes.len() >= 30, "{}", fixes.len());
+    }
+
+    #[test]
+    fn fix_times_parse_and_print() {
+        for name in FixTimes::NAMES {
+            assert_eq!(name.parse::<FixTimes>().unwrap().to_string(), name);
+        }
+        assert!("sometimes".parse::<FixTimes>().unwrap_err().contains("grid or broadcast"));
     }
 
     #[test]

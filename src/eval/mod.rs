@@ -109,6 +109,7 @@ pub struct Evaluation {
     pub t_start: f64,
     pub calibrate_until: f64,
     pub fix_rate_hz: f64,
+    pub fix_times: crate::engine::schedule::FixTimes,
     /// In the order of `EvalOptions::methods`.
     pub methods: Vec<MethodResult>,
 }
@@ -166,6 +167,7 @@ pub fn evaluate_stream(
         t_start: stream.t_start,
         calibrate_until: stream.calibrate_until,
         fix_rate_hz: opts.schedule.fix_rate_hz,
+        fix_times: opts.schedule.fix_times,
         methods,
     })
 }

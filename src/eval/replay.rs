@@ -16,6 +16,8 @@
 //! `g_k` — after every input with `t ≤ g_k` and before the first input with `t > g_k` — and the
 //! remaining grid times `≤ t_end` after the last input. So a fix at `g` sees exactly the data
 //! with `t ≤ g` — causal — and the live server, which runs the same scheduler, reproduces them.
+//! With `FixTimes::Broadcast` the scheduler also requests each UAV's fixes at its broadcasts, by
+//! the same rule (`crate::engine::schedule`, "Fix times").
 
 use std::time::Instant;
 
@@ -123,7 +125,7 @@ pub struct ReplayStats {
 }
 
 /// Replay `stream` (built from `trace`) through one fresh engine with `config`, requesting fixes
-/// by the fix-time rule at `schedule.fix_rate_hz`. `progress(n)` is called with the number of
+/// by the fix-time rule of `schedule`. `progress(n)` is called with the number of
 /// inputs pushed since its last call. Deterministic: the same inputs give the same outputs.
 pub fn replay(
     trace: &Trace,

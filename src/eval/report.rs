@@ -75,6 +75,7 @@ pub fn to_json(ev: &Evaluation) -> Value {
         "t_start": ev.t_start,
         "calibrate_until": ev.calibrate_until,
         "fix_rate_hz": ev.fix_rate_hz,
+        "fix_times": ev.fix_times.to_string(),
     })
 }
 
@@ -85,8 +86,11 @@ fn cell(v: Option<f64>) -> String {
 /// A readable table of every method.
 pub fn table(ev: &Evaluation) -> String {
     let mut s = String::new();
-    writeln!(s, "trace {}  (scored from t = {:.3} s, fixes at {} Hz)", ev.trace, ev.calibrate_until, ev.fix_rate_hz)
-        .ok();
+    let times = match ev.fix_times {
+        crate::engine::schedule::FixTimes::Grid => format!("fixes at {} Hz", ev.fix_rate_hz),
+        crate::engine::schedule::FixTimes::Broadcast => format!("fixes at broadcasts, grid {} Hz", ev.fix_rate_hz),
+    };
+    writeln!(s, "trace {}  (scored from t = {:.3} s, {times})", ev.trace, ev.calibrate_until).ok();
     writeln!(
         s,
         "{:<16} {:>7} {:>7} {:>7} {:>7} {:>8} | {:>7} {:>7} {:>7} {:>7} {:>7} {:>6} {:>6} {:>6} | {:>10}",

@@ -3,9 +3,10 @@
 //! - Range error: `|d̂ − ‖u(t) − r_j(t)‖|` for every range estimate at report time `t`, with the
 //!   UAV's truth interpolated to `t` (where truth covers `t`, see [`super::truth`]) and the node at
 //!   its position at `t`.
-//! - Position error: `‖p̂ − u(g)‖` for every fix at its grid time `g`, where truth covers `g`.
-//! - Availability: the share of grid points `g` (per UAV, where truth covers `g`) with a fix at
-//!   some grid time in `[g − 1 s, g]`.
+//! - Position error: `‖p̂ − u(g)‖` for every fix at its time `g` (a grid time, or a broadcast
+//!   with `--fix-times broadcast`), where truth covers `g`.
+//! - Availability: the share of fix requests `g` (per UAV, where truth covers `g`) with a fix at
+//!   some request in `[g − 1 s, g]`.
 //! - NEES of position: `eᵀ P⁻¹ e` per fix (≈ 3 on average for a consistent 3-D covariance).
 //!
 //! Only times `≥ calibrate_until` count. Quantiles interpolate linearly between order statistics.

@@ -1,10 +1,11 @@
 //! Report-to-live-fix latency: the generator records when each report batch left (per UAV, the
 //! time of its oldest report in the batch), a subscriber on `/api/v1/live` receives fixes, and a
 //! fix of UAV u at time t is matched to the newest batch of u sent before it that holds a report
-//! with time ≤ t. The latency is the fix's arrival minus that batch's departure: it includes the
-//! wait for the next grid time (up to `1 / fix rate`), since a report is first in the fix at the
-//! next grid time at or after it. The *due-to-fix* latency leaves that wait out: the fix's
-//! arrival minus its grid time `t` on the wall clock (the swarm's times are the wall clock; the
+//! with time ≤ t. The latency is the fix's arrival minus that batch's departure: on the fix grid
+//! it includes the wait for the next grid time (up to `1 / fix rate`), since a report is first in
+//! the fix at the next grid time at or after it; with `serve --fix-times broadcast` a report's
+//! broadcast has a fix of its own. The *due-to-fix* latency leaves that wait out: the fix's
+//! arrival minus its time `t` on the wall clock (the swarm's times are the wall clock; the
 //! generator and the server share it), i.e. from the moment the fix's data could all have been
 //! sent to the fix on the subscriber's socket.
 
@@ -57,7 +58,7 @@ pub struct LiveStats {
     pub fixes: u64,
     pub unmatched: u64,
     pub latency: Samples,
-    /// Fix arrival minus its grid time (ms).
+    /// Fix arrival minus its time (ms).
     pub due_latency: Samples,
     pub last_fix: Option<Instant>,
 }
