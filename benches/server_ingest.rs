@@ -39,7 +39,7 @@ fn bench_variant(c: &mut Criterion, name: &str, sync: SyncMode, method: MethodKi
     let rt = tokio::runtime::Builder::new_multi_thread().enable_all().build().unwrap();
     let dir = tempfile::tempdir().unwrap();
     let config = ServerConfig {
-        db: dir.path().join("bench.db"),
+        db: dir.path().join("bench.db").into(),
         sync,
         engine: EngineConfig { method, ..EngineConfig::default() },
         ..ServerConfig::default()

@@ -1,5 +1,7 @@
 //! `export` of an ingested flight gives a loadable trace, and replaying it with `evaluate`'s
-//! replay (same method, parameters and fix rate) reproduces the fixes the live server stored.
+//! replay (same method, parameters and fix rate) reproduces the fixes the live server stored —
+//! from SQLite, and from PostgreSQL (a real server started by the test, see
+//! `server_support::postgres`).
 
 mod server_support;
 
@@ -8,30 +10,46 @@ use swarmloc::cli::export::{ExportArgs, load};
 use swarmloc::engine::EngineConfig;
 use swarmloc::engine::schedule::{FixTimes, ScheduleConfig};
 use swarmloc::eval::{Recorder, input_stream, replay};
+use swarmloc::storage::DbLocation;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn export_replays_to_the_live_fixes() {
-    export_replays(FixTimes::Grid).await;
+    export_replays(None, FixTimes::Grid).await;
+}
+
+/// The same from PostgreSQL.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn export_from_postgres_replays_to_the_live_fixes() {
+    let Some(pg) = server_support::postgres::Postgres::start("export_from_postgres_replays_to_the_live_fixes") else {
+        return;
+    };
+    let url = pg.create_db("export").await;
+    export_replays(Some(&url), FixTimes::Grid).await;
 }
 
 /// The same with a fix at each UAV's broadcasts (`--fix-times broadcast`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn export_replays_to_the_live_broadcast_fixes() {
-    export_replays(FixTimes::Broadcast).await;
+    export_replays(None, FixTimes::Broadcast).await;
 }
 
-async fn export_replays(fix_times: FixTimes) {
-    let s = TestServer::start(|c| c.schedule.fix_times = fix_times).await;
+/// Ingest a flight into a server on `pg` (a PostgreSQL URL; `None`: a SQLite file), export it,
+/// replay the export, and compare with the fixes the server stored.
+async fn export_replays(pg: Option<&str>, fix_times: FixTimes) {
+    let s = TestServer::start_on(pg, |c| c.schedule.fix_times = fix_times).await;
     let tr = flight(2, 30.0, 11);
     declare_nodes(&s, &tr).await;
     for (path, body) in bodies(&tr, 0.5) {
         let (st, b) = s.post(&path, &body).await;
         assert_eq!(st, 200, "{b}");
     }
-    let db = s.db.clone();
+    let db: DbLocation = match pg {
+        Some(url) => DbLocation::Postgres(url.to_owned()),
+        None => s.db.clone().into(),
+    };
     // Graceful stop: the window is flushed and the last fixes stored.
+    assert_eq!(s.db_scalar("SELECT COUNT(*) FROM rssi").await, tr.rssi.len() as i64);
     let dir = s.stop().await;
-    assert_eq!(db_scalar(&db, "SELECT COUNT(*) FROM rssi").await, tr.rssi.len() as i64);
 
     let out = dir.path().join("exported");
     let args = ExportArgs { db: db.clone(), out_dir: out.clone(), from: None, to: None };
@@ -64,14 +82,20 @@ async fn export_replays(fix_times: FixTimes) {
         .collect();
     replayed.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
 
+    const LIVE: &str =
+        "SELECT u.name, f.t, f.x, f.y, f.z FROM fixes f JOIN uavs u ON u.id = f.uav_id ORDER BY u.name, f.t";
     use sqlx::ConnectOptions;
-    let mut c = sqlx::sqlite::SqliteConnectOptions::new().filename(&db).read_only(true).connect().await.unwrap();
-    let live: Vec<(String, f64, f64, f64, f64)> = sqlx::query_as(
-        "SELECT u.name, f.t, f.x, f.y, f.z FROM fixes f JOIN uavs u ON u.id = f.uav_id ORDER BY u.name, f.t",
-    )
-    .fetch_all(&mut c)
-    .await
-    .unwrap();
+    let live: Vec<(String, f64, f64, f64, f64)> = match &db {
+        DbLocation::Sqlite(path) => {
+            let mut c =
+                sqlx::sqlite::SqliteConnectOptions::new().filename(path).read_only(true).connect().await.unwrap();
+            sqlx::query_as(LIVE).fetch_all(&mut c).await.unwrap()
+        }
+        DbLocation::Postgres(url) => {
+            let mut c = url.parse::<sqlx::postgres::PgConnectOptions>().unwrap().connect().await.unwrap();
+            sqlx::query_as(LIVE).fetch_all(&mut c).await.unwrap()
+        }
+    };
     assert!(live.len() > 2 * 20 * 10, "live fixes stored: {}", live.len());
     assert_eq!(live.len(), replayed.len(), "same number of fixes live and in the replay");
     // The flight's broadcasts are shifted off the 10 Hz grid: with broadcast fixes, most fix

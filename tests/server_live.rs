@@ -45,15 +45,18 @@ async fn a_lagging_client_is_told_and_resynced_and_never_stalls_the_others() {
     }
     let t_end = tr.rssi.iter().map(|r| r.t).fold(f64::MIN, f64::max);
     let mut frames: Vec<Value> = Vec::new();
-    let mut last_t = 0.0f64;
-    while last_t < t_end - 1.5 {
+    // Read until every UAV's fixes are near the end of the flight: the UAVs may be on different
+    // engine shards, which do not keep pace with each other.
+    let mut last_t: std::collections::HashMap<String, f64> = tr.uavs.iter().map(|u| (u.clone(), 0.0)).collect();
+    while last_t.values().any(|&t| t < t_end - 1.5) {
         let v = next_json(&mut reader).await;
         match v["type"].as_str() {
             Some("lagged") => assert!(v["missed"].as_u64().unwrap() > 0, "{v}"),
             Some("fix") => {
                 assert!(v["lat"].as_f64().is_some_and(|l| (l - origin.lat).abs() < 0.01), "WGS84 with an origin: {v}");
                 assert!(v["lon"].as_f64().is_some() && v["alt"].as_f64().is_some());
-                last_t = last_t.max(v["t"].as_f64().unwrap());
+                let t = last_t.get_mut(v["uav"].as_str().unwrap()).unwrap();
+                *t = t.max(v["t"].as_f64().unwrap());
             }
             _ => panic!("unexpected frame {v}"),
         }
@@ -124,7 +127,21 @@ async fn fix_retention_deletes_old_fixes_and_keeps_the_raw_rows() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn retention_deletes_old_raw_rows_and_keeps_fixes() {
-    let s = TestServer::start(|c| c.retention_s = 2.0).await;
+    retention_deletes_old_raw_rows(None).await;
+}
+
+/// The same on PostgreSQL (a real server started by the test).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn retention_deletes_old_raw_rows_on_postgres() {
+    let Some(pg) = server_support::postgres::Postgres::start("retention_deletes_old_raw_rows_on_postgres") else {
+        return;
+    };
+    let url = pg.create_db("retention").await;
+    retention_deletes_old_raw_rows(Some(&url)).await;
+}
+
+async fn retention_deletes_old_raw_rows(pg: Option<&str>) {
+    let s = TestServer::start_on(pg, |c| c.retention_s = 2.0).await;
     let (st, _) = s.put_node("gs-a", &json!({"x": 0, "y": 0, "z": 1})).await;
     assert_eq!(st, 200);
     let t = now() - 1.0;

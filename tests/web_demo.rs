@@ -141,7 +141,7 @@ async fn load_measures_report_to_fix_latency_on_the_real_server() {
     let dir = tempfile::tempdir().unwrap();
     let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
     let addr = listener.local_addr().unwrap();
-    let config = ServerConfig { bind: addr, db: dir.path().join("s.db"), ..ServerConfig::default() };
+    let config = ServerConfig { bind: addr, db: dir.path().join("s.db").into(), ..ServerConfig::default() };
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(server::run(config, listener, async move {
         let _ = stopped.await;

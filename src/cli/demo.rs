@@ -135,7 +135,7 @@ async fn run_async(args: DemoArgs) -> anyhow::Result<()> {
     let (stop_server, server_stopped) = tokio::sync::oneshot::channel::<()>();
     let config = ServerConfig {
         bind: addr,
-        db: db.clone(),
+        db: db.clone().into(),
         origin,
         mavlink,
         auth,

@@ -16,9 +16,9 @@ use crate::trace::{ImuRow, PosRow, RssiRow, Trace};
 /// Options of `swarmloc export`.
 #[derive(Debug, Args)]
 pub struct ExportArgs {
-    /// The server's SQLite database.
-    #[arg(long, env = "SWARMLOC_EXPORT_DB", default_value = "./swarmloc.db")]
-    pub db: PathBuf,
+    /// The server's database: its SQLite file or its PostgreSQL URL (`postgres://...`).
+    #[arg(long, env = "SWARMLOC_EXPORT_DB", default_value = "./swarmloc.db", value_name = "FILE|URL")]
+    pub db: crate::storage::DbLocation,
     /// Folder to write the trace into (created if missing).
     pub out_dir: PathBuf,
     /// Earliest time to export (Unix s); default: everything retained.
@@ -30,8 +30,10 @@ pub struct ExportArgs {
 }
 
 pub fn run(args: ExportArgs) -> anyhow::Result<()> {
-    if !args.db.exists() {
-        bail!("database {} does not exist", args.db.display());
+    if let Some(path) = args.db.sqlite_path()
+        && !path.exists()
+    {
+        bail!("database {} does not exist", path.display());
     }
     let rt = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
     let trace = rt.block_on(load(&args))?;
@@ -56,8 +58,7 @@ pub async fn load(args: &ExportArgs) -> anyhow::Result<Trace> {
         bail!("--from must be a time before --to");
     }
     // Read-only: nothing is written, so a file the user may only read is exported too.
-    let store =
-        Store::open_read_only(&args.db).await.with_context(|| format!("opening database {}", args.db.display()))?;
+    let store = Store::open_read_only_at(&args.db).await.with_context(|| format!("opening database {}", args.db))?;
     let nodes: Vec<_> = store.nodes().await?.iter().map(|n| n.spec()).collect();
     let raw = store.raw_rows(from, to).await?;
     store.close().await;
@@ -93,7 +94,7 @@ pub async fn load(args: &ExportArgs) -> anyhow::Result<Trace> {
     }
     let meta = serde_json::json!({
         "source": "swarmloc export",
-        "database": args.db.display().to_string(),
+        "database": args.db.to_string(),
         "from": args.from,
         "to": args.to,
     });

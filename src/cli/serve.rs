@@ -23,9 +23,11 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_BIND", default_value = "127.0.0.1:8080")]
     pub bind: SocketAddr,
 
-    /// SQLite database file; created and migrated at start-up.
-    #[arg(long, env = "SWARMLOC_DB", default_value = "./swarmloc.db")]
-    pub db: PathBuf,
+    /// The database: a SQLite file (created if missing), or a PostgreSQL server as
+    /// `postgres://user:password@host:port/dbname` (the database must exist); migrated at
+    /// start-up either way.
+    #[arg(long, env = "SWARMLOC_DB", default_value = "./swarmloc.db", value_name = "FILE|URL")]
+    pub db: crate::storage::DbLocation,
 
     /// Durability of each commit: `full` fsyncs every group commit (survives power loss);
     /// `normal` (WAL) survives a crash of the process but not of the machine.

@@ -91,6 +91,13 @@ pub enum Rejection {
     StorageFull,
     #[error("the database cannot take writes: {0}; nothing of this batch was stored")]
     StorageGone(String),
+    /// The database server does not answer (PostgreSQL down or restarting; HTTP 503,
+    /// `Retry-After: 1`). The commit may or may not have reached it: a retry under the same
+    /// batch id is stored once either way.
+    #[error(
+        "the database server cannot be reached ({0}): this batch may not have been stored; retry it in 1 s (with its batch id, a retry is stored once)"
+    )]
+    DatabaseUnreachable(String),
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -101,6 +108,7 @@ impl From<StorageError> for Rejection {
             StorageError::WriterGone => Rejection::Unavailable,
             e if e.is_full() => Rejection::StorageFull,
             StorageError::FileGone(p) => Rejection::StorageGone(p),
+            e if e.is_unreachable() => Rejection::DatabaseUnreachable(e.to_string()),
             e => Rejection::Internal(e.to_string()),
         }
     }
@@ -135,7 +143,7 @@ impl Rejection {
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
             Rejection::StorageFull => Some(STORAGE_FULL_RETRY_AFTER_S),
-            Rejection::Starting => Some(1),
+            Rejection::Starting | Rejection::DatabaseUnreachable(_) => Some(1),
             Rejection::TooManyUavs { retry_after_s, .. } => Some(*retry_after_s),
             _ => None,
         }
@@ -153,6 +161,7 @@ impl Rejection {
             Rejection::Starting => "starting",
             Rejection::StorageFull => "storage_full",
             Rejection::StorageGone(_) => "storage_gone",
+            Rejection::DatabaseUnreachable(_) => "database_unreachable",
             Rejection::Internal(_) => "internal",
         }
     }

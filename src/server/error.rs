@@ -81,9 +81,11 @@ pub(crate) fn status_of(r: &Rejection) -> StatusCode {
         Rejection::TooManyUavs { .. } => StatusCode::TOO_MANY_REQUESTS,
         Rejection::TooLarge => StatusCode::PAYLOAD_TOO_LARGE,
         Rejection::UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-        Rejection::Unavailable | Rejection::Starting | Rejection::StorageFull | Rejection::StorageGone(_) => {
-            StatusCode::SERVICE_UNAVAILABLE
-        }
+        Rejection::Unavailable
+        | Rejection::Starting
+        | Rejection::StorageFull
+        | Rejection::StorageGone(_)
+        | Rejection::DatabaseUnreachable(_) => StatusCode::SERVICE_UNAVAILABLE,
         Rejection::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }

@@ -64,8 +64,8 @@ use crate::storage::{NodeRecord, Store, SyncMode, WriterHandle};
 pub struct ServerConfig {
     /// Address to listen on (`serve` only; `run` takes a listener).
     pub bind: SocketAddr,
-    /// SQLite database file (created and migrated at start-up).
-    pub db: PathBuf,
+    /// The database: a SQLite file or a PostgreSQL URL (created or migrated at start-up).
+    pub db: crate::storage::DbLocation,
     pub engine: EngineConfig,
     pub auth: auth::Auth,
     /// Allow a non-loopback bind without tokens.
@@ -139,7 +139,7 @@ impl Default for ServerConfig {
     fn default() -> Self {
         Self {
             bind: SocketAddr::from(([127, 0, 0, 1], 8080)),
-            db: PathBuf::from("./swarmloc.db"),
+            db: PathBuf::from("./swarmloc.db").into(),
             engine: EngineConfig::default(),
             auth: auth::Auth::disabled(),
             insecure: false,
@@ -410,9 +410,9 @@ pub async fn run(
     config.bind = addr;
     check_bind(&config, addr)?;
     check_config(&config)?;
-    let store = Store::open(&config.db, config.sync)
+    let store = Store::open_at(&config.db, config.sync)
         .await
-        .with_context(|| format!("opening database {}", config.db.display()))?
+        .with_context(|| format!("opening database {}", config.db))?
         .with_max_bytes(config.max_db_bytes)
         .await?;
     let metrics = Metrics::default();
@@ -558,7 +558,7 @@ pub async fn run(
         }
         _ => None,
     };
-    tracing::info!(%addr, db = %state.config.db.display(), "swarmloc server listening");
+    tracing::info!(%addr, db = %state.config.db, "swarmloc server listening");
     let c = cancel.clone();
     tokio::spawn(async move {
         shutdown.await;

@@ -194,6 +194,7 @@ async fn handle(client: &AsyncClient, ingest: &Ingest, p: Publish) {
             | Rejection::Starting
             | Rejection::StorageFull
             | Rejection::StorageGone(_)
+            | Rejection::DatabaseUnreachable(_)
             | Rejection::Internal(_),
         ) => {
             metrics.mqtt_message("retried");

@@ -110,7 +110,7 @@ pub(super) async fn maintenance(
             _ = cancel.cancelled() => break,
             _ = iv.tick() => {}
         }
-        metrics.database_bytes(store.disk_bytes());
+        metrics.database_bytes(store.size_bytes().await.unwrap_or(0));
         if !shortest.is_finite() {
             continue;
         }

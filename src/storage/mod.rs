@@ -1,20 +1,28 @@
-//! SQLite storage through sqlx: the one narrow interface the server uses.
+//! Storage through sqlx: the one narrow interface the server uses, over two backends.
 //!
 //! - [`Store`] opens (creating and migrating) the database and answers the read queries
 //!   ([`queries`]).
 //! - [`writer`] is the single writer task: it gathers every batch waiting into one transaction
 //!   (group commit), commits, and only then acknowledges each batch.
+//! - Backends ([`DbLocation`]): SQLite, a file (the default, embedded), and PostgreSQL
+//!   (`--db postgres://…`), each with its own migrations (`migrations/`, `migrations/postgres/`).
+//!   The queries are written once, in SQLite's dialect, and translated for PostgreSQL
+//!   ([`dialect`]); what each backend does inside a group commit is its [`writer::WriteTx`].
 //!
-//! Durability choice: WAL journal with `synchronous=FULL` by default. In WAL mode, `NORMAL`
-//! already survives a crash of the *process* (`kill -9`): a committed transaction is in the WAL
-//! file in the OS page cache, and the OS writes it out. It can lose the last transactions on a
-//! power cut or kernel crash, because the WAL is then only fsynced at checkpoints. `FULL` fsyncs
-//! the WAL at every commit, so an acknowledged batch survives a power cut as well; group commit
-//! amortises that fsync over every batch waiting, so the cost in throughput is small.
-//! `--sync normal` trades the power-cut guarantee for latency.
+//! Durability choice (SQLite): WAL journal with `synchronous=FULL` by default. In WAL mode,
+//! `NORMAL` already survives a crash of the *process* (`kill -9`): a committed transaction is in
+//! the WAL file in the OS page cache, and the OS writes it out. It can lose the last transactions
+//! on a power cut or kernel crash, because the WAL is then only fsynced at checkpoints. `FULL`
+//! fsyncs the WAL at every commit, so an acknowledged batch survives a power cut as well; group
+//! commit amortises that fsync over every batch waiting, so the cost in throughput is small.
+//! `--sync normal` trades the power-cut guarantee for latency. PostgreSQL's durability is its
+//! own configuration's (`synchronous_commit`, on by default: a commit is flushed to its WAL).
 
+pub mod dialect;
 mod insert;
+mod postgres;
 pub mod queries;
+mod sqlite;
 pub mod writer;
 
 use std::path::{Path, PathBuf};
@@ -22,6 +30,7 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use serde::Serialize;
+use sqlx::postgres::PgPool;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
 use thiserror::Error;
 
@@ -41,19 +50,42 @@ pub enum StorageError {
     WriterGone,
     #[error("unknown node {0:?} (not in the node table)")]
     UnknownNode(String),
+    /// The database server could not be reached for this batch's group (see
+    /// [`StorageError::is_unreachable`]).
+    #[error("{0}")]
+    Unreachable(String),
     /// The database file was deleted or replaced: a commit would go to a file nobody will open again.
     #[error("{0}")]
     FileGone(String),
 }
 
 impl StorageError {
+    /// The database server cannot be reached or is shutting down (PostgreSQL): connection
+    /// errors, an exhausted pool, SQLSTATE classes 08 (connection exception) and 57P
+    /// (operator intervention: shutdown, restart). Worth retrying.
+    pub fn is_unreachable(&self) -> bool {
+        match self {
+            StorageError::Db(
+                sqlx::Error::Io(_) | sqlx::Error::PoolTimedOut | sqlx::Error::PoolClosed | sqlx::Error::Protocol(_),
+            ) => true,
+            StorageError::Unreachable(_) => true,
+            StorageError::Db(sqlx::Error::Database(e)) => e
+                .try_downcast_ref::<sqlx::postgres::PgDatabaseError>()
+                .is_some_and(|pg| pg.code().starts_with("08") || pg.code().starts_with("57P")),
+            _ => false,
+        }
+    }
+
     /// SQLite refused the write because the database or its disk is full (`SQLITE_FULL`,
     /// also what `--max-db-bytes` gives).
     pub fn is_full(&self) -> bool {
         match self {
-            StorageError::Db(sqlx::Error::Database(e)) => {
-                e.code().and_then(|c| c.parse::<i32>().ok()).is_some_and(|c| c & 0xff == 13)
-            }
+            StorageError::Db(sqlx::Error::Database(e)) => match e.try_downcast_ref::<sqlx::postgres::PgDatabaseError>()
+            {
+                // PostgreSQL: SQLSTATE 53100 disk_full.
+                Some(pg) => pg.code() == "53100",
+                None => e.code().and_then(|c| c.parse::<i32>().ok()).is_some_and(|c| c & 0xff == 13),
+            },
             _ => false,
         }
     }
@@ -77,6 +109,53 @@ impl FromStr for SyncMode {
             "full" => Ok(SyncMode::Full),
             "normal" => Ok(SyncMode::Normal),
             _ => Err(format!("unknown sync mode {s:?}; expected full or normal")),
+        }
+    }
+}
+
+/// Where the database is: a SQLite file, or a PostgreSQL server (`postgres://` or
+/// `postgresql://` URL, in libpq's form: `postgres://user:password@host:port/dbname?options`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum DbLocation {
+    Sqlite(PathBuf),
+    Postgres(String),
+}
+
+impl DbLocation {
+    /// The SQLite file, if that is the backend.
+    pub fn sqlite_path(&self) -> Option<&Path> {
+        match self {
+            DbLocation::Sqlite(p) => Some(p),
+            DbLocation::Postgres(_) => None,
+        }
+    }
+}
+
+impl FromStr for DbLocation {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s.starts_with("postgres://") || s.starts_with("postgresql://") {
+            Ok(DbLocation::Postgres(s.to_owned()))
+        } else if s.is_empty() {
+            Err("the database must be a file path or a postgres:// URL, not empty".into())
+        } else {
+            Ok(DbLocation::Sqlite(PathBuf::from(s)))
+        }
+    }
+}
+
+impl From<PathBuf> for DbLocation {
+    fn from(p: PathBuf) -> Self {
+        DbLocation::Sqlite(p)
+    }
+}
+
+/// The file path, or the URL with its password replaced by `***` (for logs and errors).
+impl std::fmt::Display for DbLocation {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DbLocation::Sqlite(p) => write!(f, "{}", p.display()),
+            DbLocation::Postgres(url) => f.write_str(&dialect::redact_url(url)),
         }
     }
 }
@@ -132,9 +211,20 @@ pub struct FixRecord {
     pub vel_cov: Option<[f64; 6]>,
 }
 
-/// The database: a small read pool plus the options the writer connects with.
+/// The database: a small read pool plus what the writer connects with.
 #[derive(Debug, Clone)]
 pub struct Store {
+    db: Db,
+}
+
+#[derive(Debug, Clone)]
+enum Db {
+    Sqlite(Box<SqliteDb>),
+    Postgres(postgres::PgDb),
+}
+
+#[derive(Debug, Clone)]
+pub(crate) struct SqliteDb {
     pool: SqlitePool,
     options: SqliteConnectOptions,
     path: PathBuf,
@@ -206,7 +296,28 @@ impl Store {
             .foreign_keys(true);
         let pool = SqlitePoolOptions::new().max_connections(4).connect_with(options.clone()).await?;
         sqlx::migrate!().run(&pool).await?;
-        Ok(Self { pool, options, path: path.to_owned(), max_pages: None, file_id: file_id(path) })
+        Ok(Self::sqlite(SqliteDb { pool, options, path: path.to_owned(), max_pages: None, file_id: file_id(path) }))
+    }
+
+    fn sqlite(db: SqliteDb) -> Self {
+        Self { db: Db::Sqlite(Box::new(db)) }
+    }
+
+    /// Open (migrating) the database at `location`: a SQLite file (with `sync`) or PostgreSQL.
+    pub async fn open_at(location: &DbLocation, sync: SyncMode) -> Result<Self, StorageError> {
+        match location {
+            DbLocation::Sqlite(path) => Self::open(path, sync).await,
+            DbLocation::Postgres(url) => Ok(Self { db: Db::Postgres(postgres::PgDb::open(url, true).await?) }),
+        }
+    }
+
+    /// [`Store::open_read_only`] at `location` (PostgreSQL: connect, check the schema, migrate
+    /// nothing).
+    pub async fn open_read_only_at(location: &DbLocation) -> Result<Self, StorageError> {
+        match location {
+            DbLocation::Sqlite(path) => Self::open_read_only(path).await,
+            DbLocation::Postgres(url) => Ok(Self { db: Db::Postgres(postgres::PgDb::open(url, false).await?) }),
+        }
     }
 
     /// Open an existing database for reading only (`export`): no migration, no journal-mode
@@ -239,59 +350,109 @@ impl Store {
                 m.description
             )));
         }
-        Ok(Self { pool, options, path: path.to_owned(), max_pages: None, file_id: file_id(path) })
+        Ok(Self::sqlite(SqliteDb { pool, options, path: path.to_owned(), max_pages: None, file_id: file_id(path) }))
     }
 
     /// Cap the database at about `bytes` (the writer's `PRAGMA max_page_count`): writes beyond
-    /// fail like on a full disk. `0` = no cap.
+    /// fail like on a full disk. `0` = no cap. SQLite only: PostgreSQL's size is its server's
+    /// to limit, and a cap asked of it is an error.
     pub async fn with_max_bytes(mut self, bytes: u64) -> Result<Self, StorageError> {
-        if bytes > 0 {
-            let page: i64 = sqlx::query_scalar("PRAGMA page_size").fetch_one(&self.pool).await?;
-            self.max_pages = Some((bytes / page.max(512) as u64).max(1));
+        if bytes == 0 {
+            return Ok(self);
         }
-        Ok(self)
+        match &mut self.db {
+            Db::Sqlite(d) => {
+                let page: i64 = sqlx::query_scalar("PRAGMA page_size").fetch_one(&d.pool).await?;
+                d.max_pages = Some((bytes / page.max(512) as u64).max(1));
+                Ok(self)
+            }
+            Db::Postgres(_) => Err(StorageError::Schema(
+                "--max-db-bytes caps a SQLite file; limit a PostgreSQL database on its server".into(),
+            )),
+        }
     }
 
     /// Whether the database file is still the one opened: `Some(problem)` when it was deleted or
     /// replaced (SQLite would go on writing to the deleted file, and lose everything at exit).
     pub fn file_problem(&self) -> Option<String> {
-        let opened = self.file_id?;
-        match file_id(&self.path) {
-            None => Some(format!("the database file {} was deleted", self.path.display())),
+        let Db::Sqlite(d) = &self.db else { return None };
+        let opened = d.file_id?;
+        match file_id(&d.path) {
+            None => Some(format!("the database file {} was deleted", d.path.display())),
             Some(now) if now != opened => {
-                Some(format!("the database file {} was replaced by another file", self.path.display()))
+                Some(format!("the database file {} was replaced by another file", d.path.display()))
             }
             Some(_) => None,
         }
     }
 
-    pub fn pool(&self) -> &SqlitePool {
-        &self.pool
+    /// The SQLite database, if that is the backend.
+    pub(crate) fn sqlite_db(&self) -> Option<&SqliteDb> {
+        match &self.db {
+            Db::Sqlite(d) => Some(d),
+            Db::Postgres(_) => None,
+        }
     }
 
-    pub fn path(&self) -> &Path {
-        &self.path
+    /// The SQLite read pool, if that is the backend.
+    pub fn sqlite_pool(&self) -> Option<&SqlitePool> {
+        self.sqlite_db().map(|d| &d.pool)
+    }
+
+    pub(crate) fn pg_pool(&self) -> Option<&PgPool> {
+        match &self.db {
+            Db::Sqlite(_) => None,
+            Db::Postgres(d) => Some(&d.pool),
+        }
+    }
+
+    /// The backend's name, for logs and metrics: `sqlite` or `postgres`.
+    pub fn backend(&self) -> &'static str {
+        match self.db {
+            Db::Sqlite(_) => "sqlite",
+            Db::Postgres(_) => "postgres",
+        }
     }
 
     /// A liveness check of the database (`/healthz`).
     pub async fn check(&self) -> Result<(), StorageError> {
-        sqlx::query("SELECT 1").execute(&self.pool).await?;
+        match &self.db {
+            Db::Sqlite(d) => {
+                sqlx::query("SELECT 1").execute(&d.pool).await?;
+            }
+            Db::Postgres(d) => {
+                sqlx::query("SELECT 1").execute(&d.pool).await?;
+            }
+        }
         Ok(())
     }
 
-    /// Size on disk of the database with its WAL (bytes).
-    pub fn disk_bytes(&self) -> u64 {
-        let mut total = 0;
-        for suffix in ["", "-wal", "-shm"] {
-            let mut p = self.path.clone().into_os_string();
-            p.push(suffix);
-            total += std::fs::metadata(PathBuf::from(p)).map(|m| m.len()).unwrap_or(0);
+    /// Size of the database (bytes): the SQLite file with its WAL, or PostgreSQL's
+    /// `pg_database_size`.
+    pub async fn size_bytes(&self) -> Result<u64, StorageError> {
+        match &self.db {
+            Db::Sqlite(d) => {
+                let mut total = 0;
+                for suffix in ["", "-wal", "-shm"] {
+                    let mut p = d.path.clone().into_os_string();
+                    p.push(suffix);
+                    total += std::fs::metadata(PathBuf::from(p)).map(|m| m.len()).unwrap_or(0);
+                }
+                Ok(total)
+            }
+            Db::Postgres(d) => {
+                let n: i64 =
+                    sqlx::query_scalar("SELECT pg_database_size(current_database())").fetch_one(&d.pool).await?;
+                Ok(n.max(0) as u64)
+            }
         }
-        total
     }
 
     /// Close the read pool (the writer closes its own connection).
     pub async fn close(&self) {
-        self.pool.close().await;
+        match &self.db {
+            Db::Sqlite(d) => d.pool.close().await,
+            Db::Postgres(d) => d.pool.close().await,
+        }
     }
 }

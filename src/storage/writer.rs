@@ -25,11 +25,11 @@ use std::sync::{Arc, Mutex, PoisonError};
 use std::time::{Duration, Instant};
 
 use sqlx::Connection;
+use sqlx::postgres::PgPool;
 use sqlx::sqlite::SqliteConnection;
 use tokio::sync::{mpsc, oneshot};
 use tokio_util::sync::CancellationToken;
 
-use super::insert::{insert_chunked, insert_chunked_returning, sql};
 use super::{FixRecord, NodeRecord, StorageError, Store};
 use crate::model::{GpsFix, ImuSample, NodePosition, NodeSpec, RssiReport};
 
@@ -41,11 +41,101 @@ pub const RETAIN_STEP_ROWS: i64 = 50_000;
 /// What one retention step deletes: rows older than each cutoff (a time, s), `None` keeps them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Retention {
-    /// Raw inputs: reports, IMU samples, node positions.
+    /// Raw inputs: reports, IMU samples, node positions, GPS.
     pub raw_before: Option<f64>,
     /// Stored fixes (the tracks).
     pub fixes_before: Option<f64>,
 }
+/// A report row: (t, UAV id, node id, RSSI).
+pub(crate) type RssiRow = (f64, i64, i64, f64);
+/// An IMU row: (t, UAV id, vx, vy, vz, altitude).
+pub(crate) type ImuRow = (f64, i64, f64, f64, f64, Option<f64>);
+/// A position row of [`XyzTable`]: (t, UAV or node id, x, y, z).
+pub(crate) type XyzRow = (f64, i64, f64, f64, f64);
+
+/// The tables of (t, id, x, y, z) rows.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum XyzTable {
+    Gps,
+    NodePositions,
+}
+
+/// What the writer does in the database, per backend (`storage::sqlite`, `storage::postgres`):
+/// each call runs on a connection, inside the group's transaction where there is one. The
+/// writer's logic (grouping, batch ids, duplicates, fix rounds) is the same for both.
+pub(crate) trait WriteTx {
+    /// The answer stored for batch id `key`, unless older than `retention_s`.
+    async fn lookup(&mut self, key: &str, retention_s: f64) -> Result<Option<StoredAnswer>, StorageError>;
+    /// Declare (or re-declare) a node; its id.
+    async fn upsert_node(&mut self, r: &NodeRecord) -> Result<i64, StorageError>;
+    /// Register a UAV; its id.
+    async fn insert_uav(&mut self, name: &str) -> Result<i64, StorageError>;
+    /// Set (or with `None` remove) a UAV's MAVLink system id.
+    async fn set_sysid(&mut self, uav: i64, sysid: Option<u8>) -> Result<(), StorageError>;
+    /// Insert reports, in order, ignoring those already stored; (t, UAV, node) of those inserted.
+    async fn insert_rssi(&mut self, rows: &[RssiRow]) -> Result<Vec<(f64, i64, i64)>, StorageError>;
+    async fn insert_imu(&mut self, rows: &[ImuRow]) -> Result<(), StorageError>;
+    async fn insert_xyz(&mut self, table: XyzTable, rows: &[XyzRow]) -> Result<(), StorageError>;
+    /// Insert fixes (UAV id, fix), ignoring any already stored for that UAV and time.
+    async fn insert_fixes(&mut self, rows: &[(i64, &FixRecord)]) -> Result<(), StorageError>;
+    async fn insert_batch_id(
+        &mut self,
+        key: &str,
+        fingerprint: &str,
+        accepted: i64,
+        duplicates: i64,
+    ) -> Result<(), StorageError>;
+    async fn prune_batch_ids(&mut self, older_than_s: f64) -> Result<(), StorageError>;
+    /// One retention step: delete at most about `step` rows per table older than the cutoffs.
+    async fn retain(&mut self, r: Retention, step: i64) -> Result<u64, StorageError>;
+}
+
+/// The writer's connection: SQLite's own, or a pool of one to PostgreSQL (which reconnects
+/// after the server restarts).
+enum WriterConn {
+    Sqlite(SqliteConnection),
+    Postgres(PgPool),
+}
+
+/// Run `$body` with `$tx` bound to a connection inside a transaction of `$conn`, and commit.
+macro_rules! in_tx {
+    ($conn:expr, $tx:ident => $body:expr) => {
+        match $conn {
+            WriterConn::Sqlite(c) => {
+                let mut t = c.begin().await?;
+                let $tx: &mut SqliteConnection = &mut *t;
+                let r = $body;
+                t.commit().await?;
+                r
+            }
+            WriterConn::Postgres(p) => {
+                let mut t = p.begin().await?;
+                let $tx: &mut sqlx::PgConnection = &mut *t;
+                let r = $body;
+                t.commit().await?;
+                r
+            }
+        }
+    };
+}
+
+/// Run `$body` with `$c` bound to a connection of `$conn`, outside a transaction.
+macro_rules! on_conn {
+    ($conn:expr, $c:ident => $body:expr) => {
+        match $conn {
+            WriterConn::Sqlite(conn) => {
+                let $c: &mut SqliteConnection = conn;
+                $body
+            }
+            WriterConn::Postgres(p) => {
+                let mut conn = p.acquire().await?;
+                let $c: &mut sqlx::PgConnection = &mut *conn;
+                $body
+            }
+        }
+    };
+}
+
 /// How long the answer of a batch with a batch id is kept (`batch_ids`, migration 0003): a
 /// retry within this time gets the first answer and stores nothing again.
 pub const BATCH_ID_RETENTION_S: f64 = 86_400.0;
@@ -57,6 +147,8 @@ pub const FIX_WRITE_EVERY: Duration = Duration::from_millis(250);
 pub const FIX_ROWS_PER_GROUP: usize = 64;
 /// Most fixes in one transaction of fixes alone.
 const FIX_ROWS_ALONE: usize = 4_096;
+/// How long the writer waits for its PostgreSQL connection before the group fails (503).
+const PG_ACQUIRE_TIMEOUT: Duration = Duration::from_secs(2);
 /// How often [`checkpoint`] copies the WAL into the database file.
 pub const CHECKPOINT_EVERY: Duration = Duration::from_millis(500);
 /// The writer's own automatic checkpoint, a backstop for when [`checkpoint`] falls behind:
@@ -290,7 +382,7 @@ impl FixSink {
 
 /// The writer task's state.
 pub struct Writer {
-    conn: SqliteConnection,
+    conn: WriterConn,
     jobs: mpsc::Receiver<Job>,
     fixes: mpsc::UnboundedReceiver<Vec<FixRecord>>,
     committed: mpsc::Sender<Committed>,
@@ -316,25 +408,38 @@ impl Writer {
         committed: mpsc::Sender<Committed>,
     ) -> Result<(Self, WriterHandle, FixSink), StorageError> {
         use sqlx::ConnectOptions;
-        let mut conn = store.options.connect().await?;
-        if let Some(pages) = store.max_pages {
-            // The cap of `--max-db-bytes`: beyond it SQLite refuses writes with SQLITE_FULL.
-            sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA max_page_count = {pages}"))).execute(&mut conn).await?;
-        }
-        // Checkpoints run beside the writer ([`checkpoint`]), not inside its commits.
-        sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA wal_autocheckpoint = {WRITER_AUTOCHECKPOINT_PAGES}")))
-            .execute(&mut conn)
-            .await?;
-        let uav_ids = sqlx::query_as::<_, (String, i64)>("SELECT name, id FROM uavs")
-            .fetch_all(&mut conn)
-            .await?
-            .into_iter()
-            .collect();
-        let node_ids = sqlx::query_as::<_, (String, i64)>("SELECT name, id FROM nodes")
-            .fetch_all(&mut conn)
-            .await?
-            .into_iter()
-            .collect();
+        let mut conn = match (store.sqlite_db(), store.pg_pool()) {
+            (Some(db), _) => {
+                let mut conn = db.options.connect().await?;
+                if let Some(pages) = db.max_pages {
+                    // The cap of `--max-db-bytes`: beyond it SQLite refuses writes with SQLITE_FULL.
+                    sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA max_page_count = {pages}")))
+                        .execute(&mut conn)
+                        .await?;
+                }
+                // Checkpoints run beside the writer ([`checkpoint`]), not inside its commits.
+                sqlx::query(sqlx::AssertSqlSafe(format!("PRAGMA wal_autocheckpoint = {WRITER_AUTOCHECKPOINT_PAGES}")))
+                    .execute(&mut conn)
+                    .await?;
+                WriterConn::Sqlite(conn)
+            }
+            (None, Some(pool)) => {
+                // One connection, so that commits are in the writer's order (and `seq` with them).
+                let options = pool.connect_options().as_ref().clone();
+                let pool = sqlx::postgres::PgPoolOptions::new()
+                    .max_connections(1)
+                    .acquire_timeout(PG_ACQUIRE_TIMEOUT)
+                    .connect_with(options)
+                    .await?;
+                WriterConn::Postgres(pool)
+            }
+            (None, None) => unreachable!("a store has one backend"),
+        };
+        let (uav_ids, node_ids) = on_conn!(&mut conn, c => {
+            let uavs: Vec<(String, i64)> = sqlx::query_as("SELECT name, id FROM uavs").fetch_all(&mut *c).await?;
+            let nodes: Vec<(String, i64)> = sqlx::query_as("SELECT name, id FROM nodes").fetch_all(&mut *c).await?;
+            (uavs.into_iter().collect(), nodes.into_iter().collect())
+        });
         let (jobs_tx, jobs) = mpsc::channel(queue.max(1));
         let (fix_tx, fixes) = mpsc::unbounded_channel();
         let health = Arc::new(WriterHealth::default());
@@ -391,8 +496,13 @@ impl Writer {
         for chunk in last.chunks(FIX_ROWS_ALONE) {
             self.store_fixes(chunk).await;
         }
-        let _ = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&mut self.conn).await;
-        let _ = self.conn.close().await;
+        match self.conn {
+            WriterConn::Sqlite(mut c) => {
+                let _ = sqlx::query("PRAGMA wal_checkpoint(TRUNCATE)").execute(&mut c).await;
+                let _ = c.close().await;
+            }
+            WriterConn::Postgres(p) => p.close().await,
+        }
     }
 
     fn gather(&mut self, jobs: &mut Vec<Job>) {
@@ -427,7 +537,7 @@ impl Writer {
                     let _ = ack.send(r);
                 }
                 Job::Lookup(key, ack) => {
-                    let _ = ack.send(lookup(&mut self.conn, &key).await);
+                    let _ = ack.send(self.lookup(&key).await);
                 }
             }
         }
@@ -460,6 +570,14 @@ impl Writer {
                 }
                 let rows = done.iter().map(|b| b.rows() as u64).sum();
                 let _ = self.committed.send(Committed { batches: done, rows, seconds }).await;
+            }
+            Err(e) if e.is_unreachable() => {
+                // The database is down: a retry of each batch would wait as long again.
+                tracing::error!(error = %e, batches = writes.len(), "group commit failed: the database cannot be reached");
+                let why = e.to_string();
+                for (_, _, ack) in writes {
+                    let _ = ack.send(Err(StorageError::Unreachable(why.clone())));
+                }
             }
             Err(e) => {
                 // One bad batch must not fail the others: retry each on its own.
@@ -501,164 +619,22 @@ impl Writer {
         if let Some(problem) = self.store.file_problem() {
             return Err(StorageError::FileGone(problem));
         }
-        let mut tx = self.conn.begin().await?;
-        let mut new_uavs: HashMap<String, i64> = HashMap::new();
-        let mut new_nodes: HashMap<String, i64> = HashMap::new();
-        let mut results: Vec<Written> = vec![Written::default(); batches.len()];
-        // Batch ids of this group: key → index of the batch that writes it.
-        let mut group_keys: HashMap<&str, usize> = HashMap::new();
-        // The rows of every batch of the group, per table, in batch order: each table then takes
-        // a few large multi-row INSERTs for the whole group instead of a tail of small ones per
-        // batch (a 500-report batch alone needed 1 × 256 + 3 × 64 + 3 × 16 + 1 × 4 statements).
-        let mut rssi = Vec::new();
-        // (batch index, report index) of each row of `rssi`.
-        let mut rssi_of = Vec::new();
-        let mut imu = Vec::new();
-        let mut pos = Vec::new();
-        let mut gps = Vec::new();
-        for (i, (b, key)) in batches.iter().enumerate() {
-            if let Some(k) = key {
-                if let Some(&j) = group_keys.get(k.key.as_str()) {
-                    results[i].replay_of = Some(ReplayOf::Group(j));
-                    continue;
-                }
-                if let Some(a) = lookup(&mut tx, &k.key).await? {
-                    results[i].replay_of = Some(ReplayOf::Stored(a));
-                    continue;
-                }
-                group_keys.insert(k.key.as_str(), i);
-            }
-            match b {
-                Batch::Node(spec) => {
-                    let r = NodeRecord::from_spec(spec);
-                    let id: i64 = sqlx::query_scalar(
-                        "INSERT INTO nodes (name, x, y, z, moving, p0_dbm, gamma, updated_at)
-                         VALUES (?, ?, ?, ?, ?, ?, ?, unixepoch('subsec'))
-                         ON CONFLICT (name) DO UPDATE SET x = excluded.x, y = excluded.y, z = excluded.z,
-                           moving = excluded.moving, p0_dbm = excluded.p0_dbm, gamma = excluded.gamma,
-                           updated_at = excluded.updated_at
-                         RETURNING id",
-                    )
-                    .bind(&r.node)
-                    .bind(r.x)
-                    .bind(r.y)
-                    .bind(r.z)
-                    .bind(r.moving)
-                    .bind(r.p0_dbm)
-                    .bind(r.gamma)
-                    .fetch_one(&mut *tx)
-                    .await?;
-                    new_nodes.insert(r.node, id);
-                }
-                Batch::Until { .. } => {}
-                Batch::UavMavlink { uav, sysid } => {
-                    let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, uav).await?;
-                    match sysid {
-                        Some(s) => {
-                            sqlx::query(
-                                "INSERT INTO uav_mavlink (uav_id, sysid, updated_at) VALUES (?, ?, unixepoch('subsec'))
-                                 ON CONFLICT (uav_id) DO UPDATE SET sysid = excluded.sysid, updated_at = excluded.updated_at",
-                            )
-                            .bind(u)
-                            .bind(i64::from(*s))
-                            .execute(&mut *tx)
-                            .await?;
-                        }
-                        None => {
-                            sqlx::query("DELETE FROM uav_mavlink WHERE uav_id = ?").bind(u).execute(&mut *tx).await?;
-                        }
-                    }
-                }
-                Batch::Reports(v) => {
-                    rssi.reserve(v.len());
-                    for (k, r) in v.iter().enumerate() {
-                        let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, &r.uav).await?;
-                        let n = node_id(&self.node_ids, &new_nodes, &r.node)?;
-                        rssi.push((r.t, u, n, r.rssi_dbm));
-                        rssi_of.push((i, k));
-                    }
-                }
-                Batch::Imu(v) => {
-                    imu.reserve(v.len());
-                    for s in v {
-                        let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, &s.uav).await?;
-                        imu.push((s.t, u, s.vx, s.vy, s.vz, s.alt));
-                    }
-                }
-                Batch::Gps(v) => {
-                    for s in v {
-                        let u = uav_id(&mut tx, &self.uav_ids, &mut new_uavs, &s.uav).await?;
-                        gps.push((s.t, u, s.x, s.y, s.z));
-                    }
-                }
-                Batch::NodePositions(v) => {
-                    for p in v {
-                        pos.push((p.t, node_id(&self.node_ids, &new_nodes, &p.node)?, p.x, p.y, p.z));
-                    }
-                }
-            }
-        }
-        // Reports: INSERT OR IGNORE ... RETURNING gives the rows actually inserted; every other
-        // row was already stored (before, or earlier in this group) and is a duplicate.
-        let inserted =
-            insert_chunked_returning(&mut tx, &sql::RSSI, &rssi, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3))
-                .await?;
-        if inserted.len() < rssi.len() {
-            let mut fresh: HashSet<(u64, i64, i64)> =
-                inserted.into_iter().map(|(t, u, n)| (t.to_bits(), u, n)).collect();
-            for (r, &(i, k)) in rssi.iter().zip(&rssi_of) {
-                if !fresh.remove(&(r.0.to_bits(), r.1, r.2)) {
-                    results[i].duplicate.push(k);
-                }
-            }
-        }
-        insert_chunked(&mut tx, &sql::IMU, &imu, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4).bind(r.5))
-            .await?;
-        insert_chunked(&mut tx, &sql::NODE_POS, &pos, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4))
-            .await?;
-        insert_chunked(&mut tx, &sql::GPS, &gps, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3).bind(r.4)).await?;
-        insert_fixes(&mut tx, &self.uav_ids, &mut new_uavs, fixes).await?;
-        // The answers of the batch ids written now, in the same transaction as their rows.
-        for (key, &i) in &group_keys {
-            let (b, k) = batches[i];
-            let fingerprint = k.map_or("", |k| k.fingerprint.as_str());
-            sqlx::query(
-                "INSERT INTO batch_ids (key, fingerprint, accepted, duplicates, created_at)
-                 VALUES (?, ?, ?, ?, unixepoch('subsec'))",
-            )
-            .bind(*key)
-            .bind(fingerprint)
-            .bind(b.rows() as i64)
-            .bind(results[i].duplicate.len() as i64)
-            .execute(&mut *tx)
-            .await?;
-        }
-        // Replays of a batch id first written in this group answer as that batch.
-        for i in 0..results.len() {
-            if let Some(ReplayOf::Group(j)) = results[i].replay_of {
-                let (b, k) = batches[j];
-                let a = StoredAnswer {
-                    fingerprint: k.map_or(String::new(), |k| k.fingerprint.clone()),
-                    accepted: b.rows(),
-                    duplicates: results[j].duplicate.len(),
-                };
-                results[i].replay_of = Some(ReplayOf::Stored(a));
-            }
-        }
-        let prune = !group_keys.is_empty() && self.pruned.is_none_or(|p| p.elapsed() >= BATCH_ID_PRUNE_EVERY);
-        if prune {
-            sqlx::query("DELETE FROM batch_ids WHERE created_at < unixepoch('subsec') - ?")
-                .bind(BATCH_ID_RETENTION_S)
-                .execute(&mut *tx)
-                .await?;
-        }
-        tx.commit().await?;
-        if prune {
+        let prune = self.pruned.is_none_or(|p| p.elapsed() >= BATCH_ID_PRUNE_EVERY);
+        let (known_uavs, known_nodes) = (&self.uav_ids, &self.node_ids);
+        let (results, new_uavs, new_nodes, pruned) = in_tx!(&mut self.conn, tx => {
+            fill_group(tx, known_uavs, known_nodes, batches, fixes, prune).await?
+        });
+        if pruned {
             self.pruned = Some(Instant::now());
         }
         self.uav_ids.extend(new_uavs);
         self.node_ids.extend(new_nodes);
         Ok(results)
+    }
+
+    /// The answer stored for batch id `key` (expired ones excluded).
+    async fn lookup(&mut self, key: &str) -> Result<Option<StoredAnswer>, StorageError> {
+        on_conn!(&mut self.conn, c => c.lookup(key, BATCH_ID_RETENTION_S).await)
     }
 
     /// Start a round of fixes when one is due and the last is written: every fix received
@@ -705,10 +681,9 @@ impl Writer {
         self.health.start();
         let start = Instant::now();
         let r: Result<(), StorageError> = async {
-            let mut tx = self.conn.begin().await?;
+            let known = &self.uav_ids;
             let mut new_uavs = HashMap::new();
-            insert_fixes(&mut tx, &self.uav_ids, &mut new_uavs, fixes).await?;
-            tx.commit().await?;
+            in_tx!(&mut self.conn, tx => insert_fixes(tx, known, &mut new_uavs, fixes).await?);
             self.uav_ids.extend(new_uavs);
             Ok(())
         }
@@ -722,35 +697,7 @@ impl Writer {
     }
 
     async fn retain(&mut self, r: Retention) -> Result<u64, StorageError> {
-        let mut deleted = 0;
-        if let Some(cutoff) = r.raw_before {
-            for q in [
-                "DELETE FROM rssi WHERE rowid IN (SELECT rowid FROM rssi WHERE t < ? LIMIT ?)",
-                "DELETE FROM imu WHERE rowid IN (SELECT rowid FROM imu WHERE t < ? LIMIT ?)",
-                "DELETE FROM node_positions WHERE rowid IN (SELECT rowid FROM node_positions WHERE t < ? LIMIT ?)",
-            ] {
-                deleted +=
-                    sqlx::query(q).bind(cutoff).bind(RETAIN_STEP_ROWS).execute(&mut self.conn).await?.rows_affected();
-            }
-        }
-        if let Some(cutoff) = r.fixes_before {
-            // `fixes` is keyed (uav, t) without a rowid: delete per UAV along its key, at most
-            // RETAIN_STEP_ROWS per UAV and step (the bound is the t of the row that many in).
-            let uavs: Vec<i64> = sqlx::query_scalar("SELECT id FROM uavs").fetch_all(&mut self.conn).await?;
-            for uav in uavs {
-                deleted += sqlx::query(
-                    "DELETE FROM fixes WHERE uav_id = ?1 AND t < min(?2, coalesce(
-                         (SELECT t FROM fixes WHERE uav_id = ?1 ORDER BY t LIMIT 1 OFFSET ?3), ?2))",
-                )
-                .bind(uav)
-                .bind(cutoff)
-                .bind(RETAIN_STEP_ROWS)
-                .execute(&mut self.conn)
-                .await?
-                .rows_affected();
-            }
-        }
-        Ok(deleted)
+        on_conn!(&mut self.conn, c => c.retain(r, RETAIN_STEP_ROWS).await)
     }
 }
 
@@ -765,6 +712,7 @@ impl Writer {
 /// and restarted: it grows to the backstop, whose checkpoint inside a commit then has only the
 /// last frames left to copy, and restarts it (the file stays at that size, about 64 MiB).
 pub async fn checkpoint(store: Store, stop: CancellationToken) {
+    let Some(pool) = store.sqlite_pool().cloned() else { return };
     let mut iv = tokio::time::interval(CHECKPOINT_EVERY);
     iv.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
@@ -772,7 +720,7 @@ pub async fn checkpoint(store: Store, stop: CancellationToken) {
             _ = stop.cancelled() => break,
             _ = iv.tick() => {}
         }
-        if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)").execute(store.pool()).await {
+        if let Err(e) = sqlx::query("PRAGMA wal_checkpoint(PASSIVE)").execute(&pool).await {
             tracing::warn!(error = %e, "WAL checkpoint failed");
         }
     }
@@ -831,52 +779,141 @@ impl Written {
     }
 }
 
-/// The answer stored for batch id `key` (expired ones excluded).
-async fn lookup(conn: &mut SqliteConnection, key: &str) -> Result<Option<StoredAnswer>, StorageError> {
-    let row: Option<(String, i64, i64)> = sqlx::query_as(
-        "SELECT fingerprint, accepted, duplicates FROM batch_ids WHERE key = ? AND created_at >= unixepoch('subsec') - ?",
-    )
-    .bind(key)
-    .bind(BATCH_ID_RETENTION_S)
-    .fetch_optional(conn)
-    .await?;
-    Ok(row.map(|(fingerprint, a, d)| StoredAnswer {
-        fingerprint,
-        accepted: usize::try_from(a).unwrap_or(0),
-        duplicates: usize::try_from(d).unwrap_or(0),
-    }))
+/// What [`fill_group`] did: per batch, the UAVs and nodes it added, whether it pruned.
+type Group = (Vec<Written>, HashMap<String, i64>, HashMap<String, i64>, bool);
+
+/// The inside of a group commit, on `tx` (see [`Writer::write_group`]): the results per batch,
+/// the UAVs and nodes it added, and whether expired batch ids were pruned (when `prune`).
+async fn fill_group<T: WriteTx>(
+    tx: &mut T,
+    known_uavs: &HashMap<String, i64>,
+    known_nodes: &HashMap<String, i64>,
+    batches: &[(&Batch, Option<&BatchKey>)],
+    fixes: &[FixRecord],
+    prune: bool,
+) -> Result<Group, StorageError> {
+    let mut new_uavs: HashMap<String, i64> = HashMap::new();
+    let mut new_nodes: HashMap<String, i64> = HashMap::new();
+    let mut results: Vec<Written> = vec![Written::default(); batches.len()];
+    // Batch ids of this group: key → index of the batch that writes it.
+    let mut group_keys: HashMap<&str, usize> = HashMap::new();
+    // The rows of every batch of the group, per table, in batch order: each table then takes
+    // a few large multi-row INSERTs for the whole group instead of a tail of small ones per
+    // batch (a 500-report batch alone needed 1 × 256 + 3 × 64 + 3 × 16 + 1 × 4 statements).
+    let mut rssi = Vec::new();
+    // (batch index, report index) of each row of `rssi`.
+    let mut rssi_of = Vec::new();
+    let mut imu = Vec::new();
+    let mut pos = Vec::new();
+    let mut gps = Vec::new();
+    for (i, (b, key)) in batches.iter().enumerate() {
+        if let Some(k) = key {
+            if let Some(&j) = group_keys.get(k.key.as_str()) {
+                results[i].replay_of = Some(ReplayOf::Group(j));
+                continue;
+            }
+            if let Some(a) = tx.lookup(&k.key, BATCH_ID_RETENTION_S).await? {
+                results[i].replay_of = Some(ReplayOf::Stored(a));
+                continue;
+            }
+            group_keys.insert(k.key.as_str(), i);
+        }
+        match b {
+            Batch::Node(spec) => {
+                let r = NodeRecord::from_spec(spec);
+                let id = tx.upsert_node(&r).await?;
+                new_nodes.insert(r.node, id);
+            }
+            Batch::Until { .. } => {}
+            Batch::UavMavlink { uav, sysid } => {
+                let u = uav_id(tx, known_uavs, &mut new_uavs, uav).await?;
+                tx.set_sysid(u, *sysid).await?;
+            }
+            Batch::Reports(v) => {
+                rssi.reserve(v.len());
+                for (k, r) in v.iter().enumerate() {
+                    let u = uav_id(tx, known_uavs, &mut new_uavs, &r.uav).await?;
+                    let n = node_id(known_nodes, &new_nodes, &r.node)?;
+                    rssi.push((r.t, u, n, r.rssi_dbm));
+                    rssi_of.push((i, k));
+                }
+            }
+            Batch::Imu(v) => {
+                imu.reserve(v.len());
+                for s in v {
+                    let u = uav_id(tx, known_uavs, &mut new_uavs, &s.uav).await?;
+                    imu.push((s.t, u, s.vx, s.vy, s.vz, s.alt));
+                }
+            }
+            Batch::Gps(v) => {
+                for s in v {
+                    let u = uav_id(tx, known_uavs, &mut new_uavs, &s.uav).await?;
+                    gps.push((s.t, u, s.x, s.y, s.z));
+                }
+            }
+            Batch::NodePositions(v) => {
+                for p in v {
+                    pos.push((p.t, node_id(known_nodes, &new_nodes, &p.node)?, p.x, p.y, p.z));
+                }
+            }
+        }
+    }
+    // Reports: INSERT OR IGNORE ... RETURNING gives the rows actually inserted; every other
+    // row was already stored (before, or earlier in this group) and is a duplicate.
+    let inserted = tx.insert_rssi(&rssi).await?;
+    if inserted.len() < rssi.len() {
+        let mut fresh: HashSet<(u64, i64, i64)> = inserted.into_iter().map(|(t, u, n)| (t.to_bits(), u, n)).collect();
+        for (r, &(i, k)) in rssi.iter().zip(&rssi_of) {
+            if !fresh.remove(&(r.0.to_bits(), r.1, r.2)) {
+                results[i].duplicate.push(k);
+            }
+        }
+    }
+    tx.insert_imu(&imu).await?;
+    tx.insert_xyz(XyzTable::NodePositions, &pos).await?;
+    tx.insert_xyz(XyzTable::Gps, &gps).await?;
+    insert_fixes(tx, known_uavs, &mut new_uavs, fixes).await?;
+    // The answers of the batch ids written now, in the same transaction as their rows.
+    for (key, &i) in &group_keys {
+        let (b, k) = batches[i];
+        let fingerprint = k.map_or("", |k| k.fingerprint.as_str());
+        tx.insert_batch_id(key, fingerprint, b.rows() as i64, results[i].duplicate.len() as i64).await?;
+    }
+    // Replays of a batch id first written in this group answer as that batch.
+    for i in 0..results.len() {
+        if let Some(ReplayOf::Group(j)) = results[i].replay_of {
+            let (b, k) = batches[j];
+            let a = StoredAnswer {
+                fingerprint: k.map_or(String::new(), |k| k.fingerprint.clone()),
+                accepted: b.rows(),
+                duplicates: results[j].duplicate.len(),
+            };
+            results[i].replay_of = Some(ReplayOf::Stored(a));
+        }
+    }
+    let prune = prune && !group_keys.is_empty();
+    if prune {
+        tx.prune_batch_ids(BATCH_ID_RETENTION_S).await?;
+    }
+    Ok((results, new_uavs, new_nodes, prune))
 }
 
 /// Insert `fixes` (ids of UAVs not yet in `known` are added to `new`).
-async fn insert_fixes(
-    conn: &mut SqliteConnection,
+async fn insert_fixes<T: WriteTx>(
+    tx: &mut T,
     known: &HashMap<String, i64>,
     new: &mut HashMap<String, i64>,
     fixes: &[FixRecord],
 ) -> Result<(), StorageError> {
     let mut rows = Vec::with_capacity(fixes.len());
     for f in fixes {
-        rows.push((uav_id(conn, known, new, &f.uav).await?, f));
+        rows.push((uav_id(tx, known, new, &f.uav).await?, f));
     }
-    insert_chunked(conn, &sql::FIX, &rows, |mut q, (u, f)| {
-        q = q.bind(*u).bind(f.t).bind(f.pos[0]).bind(f.pos[1]).bind(f.pos[2]);
-        for c in f.cov {
-            q = q.bind(c);
-        }
-        q = q.bind(f.method.clone()).bind(f.links as i64).bind(f.gdop);
-        for k in 0..3 {
-            q = q.bind(f.vel.map(|v| v[k]));
-        }
-        for k in 0..6 {
-            q = q.bind(f.vel_cov.map(|c| c[k]));
-        }
-        q
-    })
-    .await
+    tx.insert_fixes(&rows).await
 }
 
-async fn uav_id(
-    conn: &mut SqliteConnection,
+async fn uav_id<T: WriteTx>(
+    tx: &mut T,
     known: &HashMap<String, i64>,
     new: &mut HashMap<String, i64>,
     name: &str,
@@ -884,8 +921,7 @@ async fn uav_id(
     if let Some(&id) = known.get(name).or_else(|| new.get(name)) {
         return Ok(id);
     }
-    let id: i64 =
-        sqlx::query_scalar("INSERT INTO uavs (name) VALUES (?) RETURNING id").bind(name).fetch_one(conn).await?;
+    let id = tx.insert_uav(name).await?;
     new.insert(name.to_owned(), id);
     Ok(id)
 }
@@ -909,7 +945,8 @@ mod tests {
     async fn sqlite_memory_statistics_are_kept() {
         let dir = tempfile::tempdir().unwrap();
         let store = Store::open(&dir.path().join("m.db"), SyncMode::Normal).await.unwrap();
-        let _: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rssi").fetch_one(store.pool()).await.unwrap();
+        let _: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM rssi").fetch_one(store.sqlite_pool().unwrap()).await.unwrap();
         let m = crate::storage::sqlite_memory();
         assert!(m.used > 0, "{m:?}: SQLite was built without memory statistics");
         assert!(m.highwater >= m.used, "{m:?}");
@@ -955,7 +992,8 @@ mod tests {
         drop(h);
         drop(_fixes);
         task.await.unwrap();
-        let n: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM rssi").fetch_one(store.pool()).await.unwrap();
+        let n: i64 =
+            sqlx::query_scalar("SELECT COUNT(*) FROM rssi").fetch_one(store.sqlite_pool().unwrap()).await.unwrap();
         assert_eq!(n, 4);
     }
 
@@ -974,7 +1012,7 @@ mod tests {
     }
 
     async fn count(store: &Store, sql: &str) -> i64 {
-        sqlx::query_scalar(sqlx::AssertSqlSafe(sql.to_owned())).fetch_one(store.pool()).await.unwrap()
+        sqlx::query_scalar(sqlx::AssertSqlSafe(sql.to_owned())).fetch_one(store.sqlite_pool().unwrap()).await.unwrap()
     }
 
     /// Fixes are stored in rounds: with batches coming, at most FIX_ROWS_PER_GROUP of a round

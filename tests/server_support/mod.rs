@@ -3,6 +3,8 @@
 //! polling with a timeout instead of sleeps.
 #![allow(dead_code)]
 
+pub mod postgres;
+
 use std::future::Future;
 use std::net::SocketAddr;
 use std::path::PathBuf;
@@ -19,6 +21,8 @@ pub struct TestServer {
     pub addr: SocketAddr,
     pub base: String,
     pub db: PathBuf,
+    /// The PostgreSQL database's URL when the server runs on one ([`TestServer::start_on`]).
+    pub pg: Option<String>,
     pub dir: tempfile::TempDir,
     pub client: reqwest::Client,
     stop: Option<oneshot::Sender<()>>,
@@ -40,7 +44,7 @@ pub fn now() -> f64 {
 /// which no healthy deployment's commit takes, and no report is late.
 pub fn test_config(db: PathBuf) -> ServerConfig {
     let schedule = ScheduleConfig { min_hold_s: 1.0, max_hold_s: 5.0, ..ScheduleConfig::default() };
-    ServerConfig { db, shards: 2, schedule, ..ServerConfig::default() }
+    ServerConfig { db: db.into(), shards: 2, schedule, ..ServerConfig::default() }
 }
 
 impl TestServer {
@@ -49,6 +53,27 @@ impl TestServer {
         let dir = tempfile::tempdir().unwrap();
         let db = dir.path().join("test.db");
         Self::start_in(dir, db, tweak).await
+    }
+
+    /// Start a server on `db`: a fresh temporary SQLite file (`None`) or the PostgreSQL database
+    /// of this URL.
+    pub async fn start_on(db: Option<&str>, tweak: impl FnOnce(&mut ServerConfig)) -> Self {
+        match db {
+            None => Self::start(tweak).await,
+            Some(url) => {
+                let dir = tempfile::tempdir().unwrap();
+                let path = dir.path().join("unused.db");
+                let url = url.to_owned();
+                let u = url.clone();
+                let mut s = Self::start_in(dir, path, move |c| {
+                    c.db = swarmloc::storage::DbLocation::Postgres(u);
+                    tweak(c);
+                })
+                .await;
+                s.pg = Some(url);
+                s
+            }
+        }
     }
 
     pub async fn start_in(dir: tempfile::TempDir, db: PathBuf, tweak: impl FnOnce(&mut ServerConfig)) -> Self {
@@ -71,6 +96,7 @@ impl TestServer {
             addr,
             base: format!("http://{addr}"),
             db,
+            pg: None,
             dir,
             client: reqwest::Client::new(),
             stop: Some(tx),
@@ -142,7 +168,10 @@ impl TestServer {
 
     /// A scalar query on the server's database (read-only connection).
     pub async fn db_scalar(&self, sql: &str) -> i64 {
-        db_scalar(&self.db, sql).await
+        match &self.pg {
+            Some(url) => postgres::pg_scalar(url, sql).await,
+            None => db_scalar(&self.db, sql).await,
+        }
     }
 
     /// The value of one sample of `/metrics` (`name` with its labels as printed), 0 when absent.

@@ -1,0 +1,271 @@
+//! The PostgreSQL backend: connection, migrations (`migrations/postgres/`), and what the
+//! writer does inside a group commit ([`super::writer::WriteTx`] for [`PgConnection`]): bulk
+//! inserts as one `INSERT ... SELECT FROM UNNEST(...)` per table (one statement of a few arrays,
+//! whatever the number of rows), conflicts by `ON CONFLICT`.
+
+use std::time::Duration;
+
+use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions};
+
+use super::writer::StoredAnswer;
+use super::writer::{ImuRow, RssiRow, WriteTx, XyzRow, XyzTable};
+use super::{FixRecord, NodeRecord, StorageError};
+
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/postgres");
+
+#[derive(Debug, Clone)]
+pub(crate) struct PgDb {
+    pub(crate) pool: PgPool,
+}
+
+impl PgDb {
+    /// Connect to `url`; with `migrate`, apply the migrations, else check they all were.
+    pub(crate) async fn open(url: &str, migrate: bool) -> Result<Self, StorageError> {
+        let options: PgConnectOptions = url.parse()?;
+        let pool = PgPoolOptions::new()
+            .max_connections(4)
+            .acquire_timeout(Duration::from_secs(2))
+            .connect_with(options)
+            .await?;
+        if migrate {
+            MIGRATOR.run(&pool).await?;
+        } else {
+            let applied: Vec<i64> =
+                match sqlx::query_scalar("SELECT version FROM _sqlx_migrations WHERE success").fetch_all(&pool).await {
+                    Ok(v) => v,
+                    Err(sqlx::Error::Database(e)) if e.code().as_deref() == Some("42P01") => Vec::new(),
+                    Err(e) => return Err(e.into()),
+                };
+            if let Some(m) = MIGRATOR.iter().find(|m| !applied.contains(&m.version)) {
+                pool.close().await;
+                return Err(StorageError::Schema(format!(
+                    "{} has not been migrated to this version's schema (migration {} {} is missing): run `swarmloc serve` on it once",
+                    super::dialect::redact_url(url),
+                    m.version,
+                    m.description
+                )));
+            }
+        }
+        Ok(Self { pool })
+    }
+}
+
+impl WriteTx for PgConnection {
+    async fn lookup(&mut self, key: &str, retention_s: f64) -> Result<Option<StoredAnswer>, StorageError> {
+        let row: Option<(String, i64, i64)> = sqlx::query_as(
+            "SELECT fingerprint, accepted, duplicates FROM batch_ids
+             WHERE key = $1 AND created_at >= extract(epoch from now())::float8 - $2",
+        )
+        .bind(key)
+        .bind(retention_s)
+        .fetch_optional(&mut *self)
+        .await?;
+        Ok(row.map(|(fingerprint, a, d)| StoredAnswer {
+            fingerprint,
+            accepted: usize::try_from(a).unwrap_or(0),
+            duplicates: usize::try_from(d).unwrap_or(0),
+        }))
+    }
+
+    async fn upsert_node(&mut self, r: &NodeRecord) -> Result<i64, StorageError> {
+        Ok(sqlx::query_scalar(
+            "INSERT INTO nodes (name, x, y, z, moving, p0_dbm, gamma, updated_at)
+             VALUES ($1, $2, $3, $4, $5, $6, $7, extract(epoch from now())::float8)
+             ON CONFLICT (name) DO UPDATE SET x = excluded.x, y = excluded.y, z = excluded.z,
+               moving = excluded.moving, p0_dbm = excluded.p0_dbm, gamma = excluded.gamma,
+               updated_at = excluded.updated_at
+             RETURNING id",
+        )
+        .bind(&r.node)
+        .bind(r.x)
+        .bind(r.y)
+        .bind(r.z)
+        .bind(r.moving)
+        .bind(r.p0_dbm)
+        .bind(r.gamma)
+        .fetch_one(&mut *self)
+        .await?)
+    }
+
+    async fn insert_uav(&mut self, name: &str) -> Result<i64, StorageError> {
+        Ok(sqlx::query_scalar("INSERT INTO uavs (name) VALUES ($1) RETURNING id")
+            .bind(name)
+            .fetch_one(&mut *self)
+            .await?)
+    }
+
+    async fn set_sysid(&mut self, uav: i64, sysid: Option<u8>) -> Result<(), StorageError> {
+        match sysid {
+            Some(s) => sqlx::query(
+                "INSERT INTO uav_mavlink (uav_id, sysid, updated_at) VALUES ($1, $2, extract(epoch from now())::float8)
+                 ON CONFLICT (uav_id) DO UPDATE SET sysid = excluded.sysid, updated_at = excluded.updated_at",
+            )
+            .bind(uav)
+            .bind(i64::from(s))
+            .execute(&mut *self)
+            .await?,
+            None => sqlx::query("DELETE FROM uav_mavlink WHERE uav_id = $1").bind(uav).execute(&mut *self).await?,
+        };
+        Ok(())
+    }
+
+    async fn insert_rssi(&mut self, rows: &[RssiRow]) -> Result<Vec<(f64, i64, i64)>, StorageError> {
+        if rows.is_empty() {
+            return Ok(Vec::new());
+        }
+        // WITH ORDINALITY keeps the rows' order, so `seq` follows it.
+        let inserted: Vec<(f64, i64, i64)> = sqlx::query_as(
+            "INSERT INTO rssi (t, uav_id, node_id, rssi_dbm)
+             SELECT t, u, n, r FROM UNNEST($1::float8[], $2::int8[], $3::int8[], $4::float8[])
+               WITH ORDINALITY AS x(t, u, n, r, o) ORDER BY o
+             ON CONFLICT DO NOTHING RETURNING t, uav_id, node_id",
+        )
+        .bind(rows.iter().map(|r| r.0).collect::<Vec<_>>())
+        .bind(rows.iter().map(|r| r.1).collect::<Vec<_>>())
+        .bind(rows.iter().map(|r| r.2).collect::<Vec<_>>())
+        .bind(rows.iter().map(|r| r.3).collect::<Vec<_>>())
+        .fetch_all(&mut *self)
+        .await?;
+        Ok(inserted)
+    }
+
+    async fn insert_imu(&mut self, rows: &[ImuRow]) -> Result<(), StorageError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        sqlx::query(
+            "INSERT INTO imu (t, uav_id, vx, vy, vz, alt)
+             SELECT t, u, vx, vy, vz, alt
+               FROM UNNEST($1::float8[], $2::int8[], $3::float8[], $4::float8[], $5::float8[], $6::float8[])
+               WITH ORDINALITY AS x(t, u, vx, vy, vz, alt, o) ORDER BY o",
+        )
+        .bind(rows.iter().map(|r| r.0).collect::<Vec<_>>())
+        .bind(rows.iter().map(|r| r.1).collect::<Vec<_>>())
+        .bind(rows.iter().map(|r| r.2).collect::<Vec<_>>())
+        .bind(rows.iter().map(|r| r.3).collect::<Vec<_>>())
+        .bind(rows.iter().map(|r| r.4).collect::<Vec<_>>())
+        .bind(rows.iter().map(|r| r.5).collect::<Vec<_>>())
+        .execute(&mut *self)
+        .await?;
+        Ok(())
+    }
+
+    async fn insert_xyz(&mut self, table: XyzTable, rows: &[XyzRow]) -> Result<(), StorageError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let sql = match table {
+            XyzTable::Gps => {
+                "INSERT INTO gps (t, uav_id, x, y, z) SELECT t, i, x, y, z
+                   FROM UNNEST($1::float8[], $2::int8[], $3::float8[], $4::float8[], $5::float8[])
+                   WITH ORDINALITY AS r(t, i, x, y, z, o) ORDER BY o"
+            }
+            XyzTable::NodePositions => {
+                "INSERT INTO node_positions (t, node_id, x, y, z) SELECT t, i, x, y, z
+                   FROM UNNEST($1::float8[], $2::int8[], $3::float8[], $4::float8[], $5::float8[])
+                   WITH ORDINALITY AS r(t, i, x, y, z, o) ORDER BY o"
+            }
+        };
+        sqlx::query(sql)
+            .bind(rows.iter().map(|r| r.0).collect::<Vec<_>>())
+            .bind(rows.iter().map(|r| r.1).collect::<Vec<_>>())
+            .bind(rows.iter().map(|r| r.2).collect::<Vec<_>>())
+            .bind(rows.iter().map(|r| r.3).collect::<Vec<_>>())
+            .bind(rows.iter().map(|r| r.4).collect::<Vec<_>>())
+            .execute(&mut *self)
+            .await?;
+        Ok(())
+    }
+
+    async fn insert_fixes(&mut self, rows: &[(i64, &FixRecord)]) -> Result<(), StorageError> {
+        if rows.is_empty() {
+            return Ok(());
+        }
+        let col = |f: &dyn Fn(&FixRecord) -> f64| rows.iter().map(|(_, r)| f(r)).collect::<Vec<f64>>();
+        let opt = |f: &dyn Fn(&FixRecord) -> Option<f64>| rows.iter().map(|(_, r)| f(r)).collect::<Vec<Option<f64>>>();
+        let mut q = sqlx::query(
+            "INSERT INTO fixes (uav_id, t, x, y, z, sxx, syy, szz, sxy, sxz, syz, method, links, gdop,
+                                vx, vy, vz, svxx, svyy, svzz, svxy, svxz, svyz)
+             SELECT * FROM UNNEST($1::int8[], $2::float8[], $3::float8[], $4::float8[], $5::float8[],
+                    $6::float8[], $7::float8[], $8::float8[], $9::float8[], $10::float8[], $11::float8[],
+                    $12::text[], $13::int8[], $14::float8[],
+                    $15::float8[], $16::float8[], $17::float8[], $18::float8[], $19::float8[], $20::float8[],
+                    $21::float8[], $22::float8[], $23::float8[])
+             ON CONFLICT DO NOTHING",
+        )
+        .bind(rows.iter().map(|(u, _)| *u).collect::<Vec<i64>>())
+        .bind(col(&|f| f.t));
+        for k in 0..3 {
+            q = q.bind(col(&|f| f.pos[k]));
+        }
+        for k in 0..6 {
+            q = q.bind(col(&|f| f.cov[k]));
+        }
+        q = q
+            .bind(rows.iter().map(|(_, f)| f.method.clone()).collect::<Vec<String>>())
+            .bind(rows.iter().map(|(_, f)| i64::from(f.links)).collect::<Vec<i64>>())
+            .bind(col(&|f| f.gdop));
+        for k in 0..3 {
+            q = q.bind(opt(&|f| f.vel.map(|v| v[k])));
+        }
+        for k in 0..6 {
+            q = q.bind(opt(&|f| f.vel_cov.map(|c| c[k])));
+        }
+        q.execute(&mut *self).await?;
+        Ok(())
+    }
+
+    async fn insert_batch_id(
+        &mut self,
+        key: &str,
+        fingerprint: &str,
+        accepted: i64,
+        duplicates: i64,
+    ) -> Result<(), StorageError> {
+        sqlx::query(
+            "INSERT INTO batch_ids (key, fingerprint, accepted, duplicates, created_at)
+             VALUES ($1, $2, $3, $4, extract(epoch from now())::float8)",
+        )
+        .bind(key)
+        .bind(fingerprint)
+        .bind(accepted)
+        .bind(duplicates)
+        .execute(&mut *self)
+        .await?;
+        Ok(())
+    }
+
+    async fn prune_batch_ids(&mut self, older_than_s: f64) -> Result<(), StorageError> {
+        sqlx::query("DELETE FROM batch_ids WHERE created_at < extract(epoch from now())::float8 - $1")
+            .bind(older_than_s)
+            .execute(&mut *self)
+            .await?;
+        Ok(())
+    }
+
+    async fn retain(&mut self, r: super::writer::Retention, step: i64) -> Result<u64, StorageError> {
+        let mut deleted = 0;
+        if let Some(cutoff) = r.raw_before {
+            for table in ["rssi", "imu", "node_positions", "gps"] {
+                let sql = format!("DELETE FROM {table} WHERE seq IN (SELECT seq FROM {table} WHERE t < $1 LIMIT $2)");
+                deleted += sqlx::query(sqlx::AssertSqlSafe(sql))
+                    .bind(cutoff)
+                    .bind(step)
+                    .execute(&mut *self)
+                    .await?
+                    .rows_affected();
+            }
+        }
+        if let Some(cutoff) = r.fixes_before {
+            deleted += sqlx::query(
+                "DELETE FROM fixes WHERE (uav_id, t) IN (SELECT uav_id, t FROM fixes WHERE t < $1 LIMIT $2)",
+            )
+            .bind(cutoff)
+            .bind(step)
+            .execute(&mut *self)
+            .await?
+            .rows_affected();
+        }
+        Ok(deleted)
+    }
+}
