@@ -3,12 +3,14 @@
 //! inserts as one `INSERT ... SELECT FROM UNNEST(...)` per table (one statement of a few arrays,
 //! whatever the number of rows), conflicts by `ON CONFLICT`.
 
+use std::sync::LazyLock;
 use std::time::Duration;
 
 use sqlx::postgres::{PgConnectOptions, PgConnection, PgPool, PgPoolOptions};
 
+use super::dialect::pg;
 use super::writer::StoredAnswer;
-use super::writer::{ImuRow, RssiRow, WriteTx, XyzRow, XyzTable};
+use super::writer::{ImuRow, RssiRow, WriteTx, XyzRow, XyzTable, shared_write_tx, stmt};
 use super::{FixRecord, NodeRecord, StorageError};
 
 static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("./migrations/postgres");
@@ -50,64 +52,16 @@ impl PgDb {
     }
 }
 
+/// `stmt::NAME` in PostgreSQL's dialect, translated once.
+macro_rules! pg_sql {
+    ($name:ident) => {{
+        static TEXT: LazyLock<String> = LazyLock::new(|| pg(stmt::$name));
+        sqlx::AssertSqlSafe(TEXT.as_str())
+    }};
+}
+
 impl WriteTx for PgConnection {
-    async fn lookup(&mut self, key: &str, retention_s: f64) -> Result<Option<StoredAnswer>, StorageError> {
-        let row: Option<(String, i64, i64)> = sqlx::query_as(
-            "SELECT fingerprint, accepted, duplicates FROM batch_ids
-             WHERE key = $1 AND created_at >= extract(epoch from now())::float8 - $2",
-        )
-        .bind(key)
-        .bind(retention_s)
-        .fetch_optional(&mut *self)
-        .await?;
-        Ok(row.map(|(fingerprint, a, d)| StoredAnswer {
-            fingerprint,
-            accepted: usize::try_from(a).unwrap_or(0),
-            duplicates: usize::try_from(d).unwrap_or(0),
-        }))
-    }
-
-    async fn upsert_node(&mut self, r: &NodeRecord) -> Result<i64, StorageError> {
-        Ok(sqlx::query_scalar(
-            "INSERT INTO nodes (name, x, y, z, moving, p0_dbm, gamma, updated_at)
-             VALUES ($1, $2, $3, $4, $5, $6, $7, extract(epoch from now())::float8)
-             ON CONFLICT (name) DO UPDATE SET x = excluded.x, y = excluded.y, z = excluded.z,
-               moving = excluded.moving, p0_dbm = excluded.p0_dbm, gamma = excluded.gamma,
-               updated_at = excluded.updated_at
-             RETURNING id",
-        )
-        .bind(&r.node)
-        .bind(r.x)
-        .bind(r.y)
-        .bind(r.z)
-        .bind(r.moving)
-        .bind(r.p0_dbm)
-        .bind(r.gamma)
-        .fetch_one(&mut *self)
-        .await?)
-    }
-
-    async fn insert_uav(&mut self, name: &str) -> Result<i64, StorageError> {
-        Ok(sqlx::query_scalar("INSERT INTO uavs (name) VALUES ($1) RETURNING id")
-            .bind(name)
-            .fetch_one(&mut *self)
-            .await?)
-    }
-
-    async fn set_sysid(&mut self, uav: i64, sysid: Option<u8>) -> Result<(), StorageError> {
-        match sysid {
-            Some(s) => sqlx::query(
-                "INSERT INTO uav_mavlink (uav_id, sysid, updated_at) VALUES ($1, $2, extract(epoch from now())::float8)
-                 ON CONFLICT (uav_id) DO UPDATE SET sysid = excluded.sysid, updated_at = excluded.updated_at",
-            )
-            .bind(uav)
-            .bind(i64::from(s))
-            .execute(&mut *self)
-            .await?,
-            None => sqlx::query("DELETE FROM uav_mavlink WHERE uav_id = $1").bind(uav).execute(&mut *self).await?,
-        };
-        Ok(())
-    }
+    shared_write_tx!(pg_sql);
 
     async fn insert_rssi(&mut self, rows: &[RssiRow]) -> Result<Vec<(f64, i64, i64)>, StorageError> {
         if rows.is_empty() {
@@ -212,34 +166,6 @@ impl WriteTx for PgConnection {
             q = q.bind(opt(&|f| f.vel_cov.map(|c| c[k])));
         }
         q.execute(&mut *self).await?;
-        Ok(())
-    }
-
-    async fn insert_batch_id(
-        &mut self,
-        key: &str,
-        fingerprint: &str,
-        accepted: i64,
-        duplicates: i64,
-    ) -> Result<(), StorageError> {
-        sqlx::query(
-            "INSERT INTO batch_ids (key, fingerprint, accepted, duplicates, created_at)
-             VALUES ($1, $2, $3, $4, extract(epoch from now())::float8)",
-        )
-        .bind(key)
-        .bind(fingerprint)
-        .bind(accepted)
-        .bind(duplicates)
-        .execute(&mut *self)
-        .await?;
-        Ok(())
-    }
-
-    async fn prune_batch_ids(&mut self, older_than_s: f64) -> Result<(), StorageError> {
-        sqlx::query("DELETE FROM batch_ids WHERE created_at < extract(epoch from now())::float8 - $1")
-            .bind(older_than_s)
-            .execute(&mut *self)
-            .await?;
         Ok(())
     }
 

@@ -6,68 +6,18 @@ use sqlx::sqlite::SqliteConnection;
 
 use super::insert::{insert_chunked, insert_chunked_returning, sql};
 use super::writer::StoredAnswer;
-use super::writer::{ImuRow, Retention, RssiRow, WriteTx, XyzRow, XyzTable};
+use super::writer::{ImuRow, Retention, RssiRow, WriteTx, XyzRow, XyzTable, shared_write_tx, stmt};
 use super::{FixRecord, NodeRecord, StorageError};
 
+/// `stmt::NAME` as it is: the statements are written in SQLite's dialect.
+macro_rules! sqlite_sql {
+    ($name:ident) => {
+        stmt::$name
+    };
+}
+
 impl WriteTx for SqliteConnection {
-    async fn lookup(&mut self, key: &str, retention_s: f64) -> Result<Option<StoredAnswer>, StorageError> {
-        let row: Option<(String, i64, i64)> = sqlx::query_as(
-            "SELECT fingerprint, accepted, duplicates FROM batch_ids WHERE key = ? AND created_at >= unixepoch('subsec') - ?",
-        )
-        .bind(key)
-        .bind(retention_s)
-        .fetch_optional(&mut *self)
-        .await?;
-        Ok(row.map(|(fingerprint, a, d)| StoredAnswer {
-            fingerprint,
-            accepted: usize::try_from(a).unwrap_or(0),
-            duplicates: usize::try_from(d).unwrap_or(0),
-        }))
-    }
-
-    async fn upsert_node(&mut self, r: &NodeRecord) -> Result<i64, StorageError> {
-        Ok(sqlx::query_scalar(
-            "INSERT INTO nodes (name, x, y, z, moving, p0_dbm, gamma, updated_at)
-             VALUES (?, ?, ?, ?, ?, ?, ?, unixepoch('subsec'))
-             ON CONFLICT (name) DO UPDATE SET x = excluded.x, y = excluded.y, z = excluded.z,
-               moving = excluded.moving, p0_dbm = excluded.p0_dbm, gamma = excluded.gamma,
-               updated_at = excluded.updated_at
-             RETURNING id",
-        )
-        .bind(&r.node)
-        .bind(r.x)
-        .bind(r.y)
-        .bind(r.z)
-        .bind(r.moving)
-        .bind(r.p0_dbm)
-        .bind(r.gamma)
-        .fetch_one(&mut *self)
-        .await?)
-    }
-
-    async fn insert_uav(&mut self, name: &str) -> Result<i64, StorageError> {
-        Ok(sqlx::query_scalar("INSERT INTO uavs (name) VALUES (?) RETURNING id")
-            .bind(name)
-            .fetch_one(&mut *self)
-            .await?)
-    }
-
-    async fn set_sysid(&mut self, uav: i64, sysid: Option<u8>) -> Result<(), StorageError> {
-        match sysid {
-            Some(s) => {
-                sqlx::query(
-                    "INSERT INTO uav_mavlink (uav_id, sysid, updated_at) VALUES (?, ?, unixepoch('subsec'))
-                 ON CONFLICT (uav_id) DO UPDATE SET sysid = excluded.sysid, updated_at = excluded.updated_at",
-                )
-                .bind(uav)
-                .bind(i64::from(s))
-                .execute(&mut *self)
-                .await?
-            }
-            None => sqlx::query("DELETE FROM uav_mavlink WHERE uav_id = ?").bind(uav).execute(&mut *self).await?,
-        };
-        Ok(())
-    }
+    shared_write_tx!(sqlite_sql);
 
     async fn insert_rssi(&mut self, rows: &[RssiRow]) -> Result<Vec<(f64, i64, i64)>, StorageError> {
         insert_chunked_returning(self, &sql::RSSI, rows, |q, r| q.bind(r.0).bind(r.1).bind(r.2).bind(r.3)).await
@@ -102,34 +52,6 @@ impl WriteTx for SqliteConnection {
             q
         })
         .await
-    }
-
-    async fn insert_batch_id(
-        &mut self,
-        key: &str,
-        fingerprint: &str,
-        accepted: i64,
-        duplicates: i64,
-    ) -> Result<(), StorageError> {
-        sqlx::query(
-            "INSERT INTO batch_ids (key, fingerprint, accepted, duplicates, created_at)
-             VALUES (?, ?, ?, ?, unixepoch('subsec'))",
-        )
-        .bind(key)
-        .bind(fingerprint)
-        .bind(accepted)
-        .bind(duplicates)
-        .execute(&mut *self)
-        .await?;
-        Ok(())
-    }
-
-    async fn prune_batch_ids(&mut self, older_than_s: f64) -> Result<(), StorageError> {
-        sqlx::query("DELETE FROM batch_ids WHERE created_at < unixepoch('subsec') - ?")
-            .bind(older_than_s)
-            .execute(&mut *self)
-            .await?;
-        Ok(())
     }
 
     async fn retain(&mut self, r: Retention, step: i64) -> Result<u64, StorageError> {

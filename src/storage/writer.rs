@@ -90,6 +90,92 @@ pub(crate) trait WriteTx {
     async fn retain(&mut self, r: Retention, step: i64) -> Result<u64, StorageError>;
 }
 
+/// The statements both backends run alike, in SQLite's dialect (PostgreSQL's impl translates
+/// them once with [`super::dialect::pg`]).
+pub(crate) mod stmt {
+    pub(crate) const LOOKUP: &str = "SELECT fingerprint, accepted, duplicates FROM batch_ids
+         WHERE key = ? AND created_at >= unixepoch('subsec') - ?";
+    pub(crate) const UPSERT_NODE: &str = "INSERT INTO nodes (name, x, y, z, moving, p0_dbm, gamma, updated_at)
+         VALUES (?, ?, ?, ?, ?, ?, ?, unixepoch('subsec'))
+         ON CONFLICT (name) DO UPDATE SET x = excluded.x, y = excluded.y, z = excluded.z,
+           moving = excluded.moving, p0_dbm = excluded.p0_dbm, gamma = excluded.gamma,
+           updated_at = excluded.updated_at
+         RETURNING id";
+    pub(crate) const INSERT_UAV: &str = "INSERT INTO uavs (name) VALUES (?) RETURNING id";
+    pub(crate) const SET_SYSID: &str =
+        "INSERT INTO uav_mavlink (uav_id, sysid, updated_at) VALUES (?, ?, unixepoch('subsec'))
+         ON CONFLICT (uav_id) DO UPDATE SET sysid = excluded.sysid, updated_at = excluded.updated_at";
+    pub(crate) const DELETE_SYSID: &str = "DELETE FROM uav_mavlink WHERE uav_id = ?";
+    pub(crate) const INSERT_BATCH_ID: &str =
+        "INSERT INTO batch_ids (key, fingerprint, accepted, duplicates, created_at)
+         VALUES (?, ?, ?, ?, unixepoch('subsec'))";
+    pub(crate) const PRUNE_BATCH_IDS: &str = "DELETE FROM batch_ids WHERE created_at < unixepoch('subsec') - ?";
+}
+
+/// The [`WriteTx`] methods both backends implement alike, over the statements of [`stmt`]:
+/// `$sql!(NAME)` gives the backend's text of `stmt::NAME`.
+macro_rules! shared_write_tx {
+    ($sql:ident) => {
+        async fn lookup(&mut self, key: &str, retention_s: f64) -> Result<Option<StoredAnswer>, StorageError> {
+            let row: Option<(String, i64, i64)> =
+                sqlx::query_as($sql!(LOOKUP)).bind(key).bind(retention_s).fetch_optional(&mut *self).await?;
+            Ok(row.map(|(fingerprint, a, d)| StoredAnswer {
+                fingerprint,
+                accepted: usize::try_from(a).unwrap_or(0),
+                duplicates: usize::try_from(d).unwrap_or(0),
+            }))
+        }
+
+        async fn upsert_node(&mut self, r: &NodeRecord) -> Result<i64, StorageError> {
+            Ok(sqlx::query_scalar($sql!(UPSERT_NODE))
+                .bind(&r.node)
+                .bind(r.x)
+                .bind(r.y)
+                .bind(r.z)
+                .bind(r.moving)
+                .bind(r.p0_dbm)
+                .bind(r.gamma)
+                .fetch_one(&mut *self)
+                .await?)
+        }
+
+        async fn insert_uav(&mut self, name: &str) -> Result<i64, StorageError> {
+            Ok(sqlx::query_scalar($sql!(INSERT_UAV)).bind(name).fetch_one(&mut *self).await?)
+        }
+
+        async fn set_sysid(&mut self, uav: i64, sysid: Option<u8>) -> Result<(), StorageError> {
+            match sysid {
+                Some(s) => sqlx::query($sql!(SET_SYSID)).bind(uav).bind(i64::from(s)).execute(&mut *self).await?,
+                None => sqlx::query($sql!(DELETE_SYSID)).bind(uav).execute(&mut *self).await?,
+            };
+            Ok(())
+        }
+
+        async fn insert_batch_id(
+            &mut self,
+            key: &str,
+            fingerprint: &str,
+            accepted: i64,
+            duplicates: i64,
+        ) -> Result<(), StorageError> {
+            sqlx::query($sql!(INSERT_BATCH_ID))
+                .bind(key)
+                .bind(fingerprint)
+                .bind(accepted)
+                .bind(duplicates)
+                .execute(&mut *self)
+                .await?;
+            Ok(())
+        }
+
+        async fn prune_batch_ids(&mut self, older_than_s: f64) -> Result<(), StorageError> {
+            sqlx::query($sql!(PRUNE_BATCH_IDS)).bind(older_than_s).execute(&mut *self).await?;
+            Ok(())
+        }
+    };
+}
+pub(crate) use shared_write_tx;
+
 /// The writer's connection: SQLite's own, or a pool of one to PostgreSQL (which reconnects
 /// after the server restarts).
 enum WriterConn {
