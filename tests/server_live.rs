@@ -49,7 +49,9 @@ async fn a_lagging_client_is_told_and_resynced_and_never_stalls_the_others() {
     // engine shards, which do not keep pace with each other.
     let mut last_t: std::collections::HashMap<String, f64> = tr.uavs.iter().map(|u| (u.clone(), 0.0)).collect();
     while last_t.values().any(|&t| t < t_end - 1.5) {
-        let v = next_json(&mut reader).await;
+        let v = tokio::time::timeout(Duration::from_secs(20), next_json(&mut reader))
+            .await
+            .unwrap_or_else(|_| panic!("no live frame for 20 s; latest fix per UAV {last_t:?}, data end {t_end}"));
         match v["type"].as_str() {
             Some("lagged") => assert!(v["missed"].as_u64().unwrap() > 0, "{v}"),
             Some("fix") => {
@@ -72,13 +74,16 @@ async fn a_lagging_client_is_told_and_resynced_and_never_stalls_the_others() {
             && frames[i + 1]["uav"] != frames[i + 2]["uav"]
     });
     assert!(full_resync, "a lagged notice followed by the latest fix of both UAVs");
-    // The filtered client only ever sees its UAV.
-    for _ in 0..5 {
-        let v = next_json(&mut filtered).await;
+    // The filtered client only ever sees its UAV: everything it was sent, read until it has
+    // been quiet for 2 s (it lagged too, so it may hold a notice and one resynced fix only).
+    let mut seen = 0;
+    while let Ok(v) = tokio::time::timeout(Duration::from_secs(2), next_json(&mut filtered)).await {
         if v["type"] == "fix" {
             assert_eq!(v["uav"], only.as_str());
+            seen += 1;
         }
     }
+    assert!(seen > 0, "the filtered client got no fix of {only}");
     // Shutdown closes live sockets with 1001 (going away).
     s.stop().await;
     let close = loop {

@@ -5,6 +5,12 @@
 -- ENU frame. Names are interned into integer ids (`nodes`, `uavs`) so the raw tables stay narrow.
 -- SQLite keeps commit order in its rowid; here every raw table has an explicit `seq` (a
 -- sequence, in commit order of the single writer), which resume and export order by.
+--
+-- The high-volume tables (rssi, imu, node_positions, gps, fixes) declare no foreign keys: their
+-- ids come from the writer itself, which creates the `uavs` / `nodes` row in the same
+-- transaction, and neither table ever loses a row. PostgreSQL checks a foreign key with a
+-- trigger per inserted row: with them, the server took 31 849 / 35 014 reports/s in the
+-- capacity run, without them 58 401 / 54 398 (README "On PostgreSQL").
 
 CREATE TABLE nodes (
     id         BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
@@ -31,8 +37,8 @@ CREATE TABLE uavs (
 CREATE TABLE rssi (
     seq      BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
     t        DOUBLE PRECISION NOT NULL,
-    uav_id   BIGINT NOT NULL REFERENCES uavs (id),
-    node_id  BIGINT NOT NULL REFERENCES nodes (id),
+    uav_id   BIGINT NOT NULL,
+    node_id  BIGINT NOT NULL,
     rssi_dbm DOUBLE PRECISION NOT NULL
 );
 CREATE UNIQUE INDEX rssi_once ON rssi (t, uav_id, node_id);
@@ -40,7 +46,7 @@ CREATE UNIQUE INDEX rssi_once ON rssi (t, uav_id, node_id);
 CREATE TABLE imu (
     seq    BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
     t      DOUBLE PRECISION NOT NULL,
-    uav_id BIGINT NOT NULL REFERENCES uavs (id),
+    uav_id BIGINT NOT NULL,
     vx     DOUBLE PRECISION NOT NULL,
     vy     DOUBLE PRECISION NOT NULL,
     vz     DOUBLE PRECISION NOT NULL,
@@ -51,7 +57,7 @@ CREATE INDEX imu_t ON imu (t);
 CREATE TABLE node_positions (
     seq     BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
     t       DOUBLE PRECISION NOT NULL,
-    node_id BIGINT NOT NULL REFERENCES nodes (id),
+    node_id BIGINT NOT NULL,
     x       DOUBLE PRECISION NOT NULL,
     y       DOUBLE PRECISION NOT NULL,
     z       DOUBLE PRECISION NOT NULL
@@ -62,7 +68,7 @@ CREATE INDEX node_positions_node ON node_positions (node_id, t);
 CREATE TABLE gps (
     seq    BIGINT GENERATED ALWAYS AS IDENTITY PRIMARY KEY,
     t      DOUBLE PRECISION NOT NULL,
-    uav_id BIGINT NOT NULL REFERENCES uavs (id),
+    uav_id BIGINT NOT NULL,
     x      DOUBLE PRECISION NOT NULL,
     y      DOUBLE PRECISION NOT NULL,
     z      DOUBLE PRECISION NOT NULL
@@ -71,7 +77,7 @@ CREATE INDEX gps_t ON gps (t);
 
 -- Position fixes; one per UAV and time (a recomputed fix after a restart is ignored).
 CREATE TABLE fixes (
-    uav_id BIGINT NOT NULL REFERENCES uavs (id),
+    uav_id BIGINT NOT NULL,
     t      DOUBLE PRECISION NOT NULL,
     x      DOUBLE PRECISION NOT NULL,
     y      DOUBLE PRECISION NOT NULL,
