@@ -128,26 +128,30 @@ pub enum FixTimes {
 }
 
 impl FixTimes {
-    pub const NAMES: [&'static str; 2] = ["grid", "broadcast"];
+    pub const ALL: [FixTimes; 2] = [FixTimes::Grid, FixTimes::Broadcast];
+
+    /// The name on the command line, in configuration files and in `evaluate --json`.
+    pub fn name(self) -> &'static str {
+        match self {
+            FixTimes::Grid => "grid",
+            FixTimes::Broadcast => "broadcast",
+        }
+    }
 }
 
 impl std::str::FromStr for FixTimes {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s {
-            "grid" => Ok(FixTimes::Grid),
-            "broadcast" => Ok(FixTimes::Broadcast),
-            _ => Err(format!("unknown fix times {s:?}; expected {}", FixTimes::NAMES.join(" or "))),
-        }
+        Self::ALL.into_iter().find(|f| f.name() == s).ok_or_else(|| {
+            let names: Vec<&str> = Self::ALL.iter().map(|f| f.name()).collect();
+            format!("unknown fix times {s:?}; expected {}", names.join(" or "))
+        })
     }
 }
 
 impl std::fmt::Display for FixTimes {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            FixTimes::Grid => "grid",
-            FixTimes::Broadcast => "broadcast",
-        })
+        f.write_str(self.name())
     }
 }
 
@@ -339,8 +343,7 @@ pub struct Scheduler {
     pinned: Vec<bool>,
     /// Newest input time offered per UAV index (NaN: none), applied or still buffered.
     offered_t: Vec<f64>,
-    /// Time of the latest fix requested per UAV index, and of its latest broadcast fix (NaN: none).
-    last_fix: Vec<f64>,
+    /// Time of the latest broadcast fix requested per UAV index (NaN: none).
     last_broadcast_fix: Vec<f64>,
     /// Broadcast fixes due, in time order ([`FixTimes::Broadcast`]), and which UAVs have one.
     due: VecDeque<(f64, UavIx)>,
@@ -368,7 +371,6 @@ impl Scheduler {
             last_t: Vec::new(),
             pinned: Vec::new(),
             offered_t: Vec::new(),
-            last_fix: Vec::new(),
             last_broadcast_fix: Vec::new(),
             due: VecDeque::new(),
             has_due: Vec::new(),
@@ -417,7 +419,6 @@ impl Scheduler {
             self.last_t.resize(n, f64::NAN);
             self.pinned.resize(n, false);
             self.offered_t.resize(n, f64::NAN);
-            self.last_fix.resize(n, f64::NAN);
             self.last_broadcast_fix.resize(n, f64::NAN);
             self.has_due.resize(n, false);
         }
@@ -445,7 +446,6 @@ impl Scheduler {
             let Some(name) = self.engine.evict_uav(u as UavIx) else { continue };
             self.last_t[u] = f64::NAN;
             self.offered_t[u] = f64::NAN;
-            self.last_fix[u] = f64::NAN;
             self.last_broadcast_fix[u] = f64::NAN;
             self.has_due[u] = false;
             if let Some(s) = self.sources.get_mut(slot)
@@ -676,7 +676,6 @@ impl Scheduler {
         if r.is_err() {
             self.stats.no_fix += 1;
         }
-        self.last_fix[uav as usize] = t;
         sink.fix(t, uav, &r);
     }
 
@@ -705,13 +704,13 @@ impl Scheduler {
             }
             let Some((mut k, g)) = grid else { break };
             // With broadcast fixes, a UAV that had one in the period before this grid time has
-            // nothing to add here.
+            // nothing to add here (its previous grid fix, if any, is at the period's start).
             let period_start = (k - 1) as f64 / rate;
             let mut any = false;
             for u in 0..self.last_t.len() {
                 if self.pinned[u] || g - self.last_t[u] <= self.config.uav_silence_s {
                     any = true;
-                    if !(broadcast && self.last_fix[u] > period_start) {
+                    if !(broadcast && self.last_broadcast_fix[u] > period_start) {
                         self.request(g, u as UavIx, sink);
                     }
                 }
@@ -1002,8 +1001,9 @@ mod tests {
 
     #[test]
     fn fix_times_parse_and_print() {
-        for name in FixTimes::NAMES {
-            assert_eq!(name.parse::<FixTimes>().unwrap().to_string(), name);
+        for f in FixTimes::ALL {
+            assert_eq!(f.name().parse::<FixTimes>(), Ok(f));
+            assert_eq!(f.to_string(), f.name());
         }
         assert!("sometimes".parse::<FixTimes>().unwrap_err().contains("grid or broadcast"));
     }
