@@ -46,11 +46,8 @@ fn install_pymavlink() -> Option<PathBuf> {
                 Ok(o) => String::from_utf8_lossy(&o.stderr).into_owned(),
                 Err(e) => e.to_string(),
             };
-            assert!(
-                std::env::var_os("SWARMLOC_REQUIRE_PYMAVLINK").is_none(),
-                "pymavlink is required (SWARMLOC_REQUIRE_PYMAVLINK) but could not be installed: {why}"
-            );
-            eprintln!("SKIPPED: pymavlink could not be installed ({why}); the MAVLink peer test did not run");
+            let missing = format!("pymavlink could not be installed ({why})");
+            skip("the MAVLink peer test", "SWARMLOC_REQUIRE_PYMAVLINK", &missing);
             None
         }
     }

@@ -30,11 +30,7 @@ fn mosquitto_binary() -> Option<PathBuf> {
 /// The broker, or `None` (and a line saying the test is skipped) when Mosquitto is missing.
 fn broker_or_skip(test: &str) -> Option<Broker> {
     let Some(bin) = mosquitto_binary() else {
-        assert!(
-            std::env::var_os("SWARMLOC_REQUIRE_MOSQUITTO").is_none(),
-            "SWARMLOC_REQUIRE_MOSQUITTO is set but no mosquitto binary was found"
-        );
-        eprintln!("SKIPPED {test}: no mosquitto binary (apt-get install mosquitto, or run .ci/run)");
+        skip(test, "SWARMLOC_REQUIRE_MOSQUITTO", "no mosquitto binary (apt-get install mosquitto, or run .ci/run)");
         return None;
     };
     let dir = tempfile::tempdir().unwrap();

@@ -30,7 +30,6 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use serde::Serialize;
-use sqlx::postgres::PgPool;
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePool, SqlitePoolOptions, SqliteSynchronous};
 use thiserror::Error;
 
@@ -386,31 +385,11 @@ impl Store {
         }
     }
 
-    /// The SQLite database, if that is the backend.
-    pub(crate) fn sqlite_db(&self) -> Option<&SqliteDb> {
-        match &self.db {
-            Db::Sqlite(d) => Some(d),
-            Db::Postgres(_) => None,
-        }
-    }
-
     /// The SQLite read pool, if that is the backend.
-    pub fn sqlite_pool(&self) -> Option<&SqlitePool> {
-        self.sqlite_db().map(|d| &d.pool)
-    }
-
-    pub(crate) fn pg_pool(&self) -> Option<&PgPool> {
+    pub(crate) fn sqlite_pool(&self) -> Option<&SqlitePool> {
         match &self.db {
-            Db::Sqlite(_) => None,
-            Db::Postgres(d) => Some(&d.pool),
-        }
-    }
-
-    /// The backend's name, for logs and metrics: `sqlite` or `postgres`.
-    pub fn backend(&self) -> &'static str {
-        match self.db {
-            Db::Sqlite(_) => "sqlite",
-            Db::Postgres(_) => "postgres",
+            Db::Sqlite(d) => Some(&d.pool),
+            Db::Postgres(_) => None,
         }
     }
 

@@ -169,29 +169,12 @@ impl WriteTx for PgConnection {
         Ok(())
     }
 
-    async fn retain(&mut self, r: super::writer::Retention, step: i64) -> Result<u64, StorageError> {
-        let mut deleted = 0;
-        if let Some(cutoff) = r.raw_before {
-            for table in ["rssi", "imu", "node_positions", "gps"] {
-                let sql = format!("DELETE FROM {table} WHERE seq IN (SELECT seq FROM {table} WHERE t < $1 LIMIT $2)");
-                deleted += sqlx::query(sqlx::AssertSqlSafe(sql))
-                    .bind(cutoff)
-                    .bind(step)
-                    .execute(&mut *self)
-                    .await?
-                    .rows_affected();
-            }
-        }
-        if let Some(cutoff) = r.fixes_before {
-            deleted += sqlx::query(
-                "DELETE FROM fixes WHERE (uav_id, t) IN (SELECT uav_id, t FROM fixes WHERE t < $1 LIMIT $2)",
-            )
+    async fn retain_fixes(&mut self, cutoff: f64, step: i64) -> Result<u64, StorageError> {
+        Ok(sqlx::query("DELETE FROM fixes WHERE (uav_id, t) IN (SELECT uav_id, t FROM fixes WHERE t < $1 LIMIT $2)")
             .bind(cutoff)
             .bind(step)
             .execute(&mut *self)
             .await?
-            .rows_affected();
-        }
-        Ok(deleted)
+            .rows_affected())
     }
 }

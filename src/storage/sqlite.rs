@@ -1,12 +1,12 @@
 //! The SQLite backend's part of a group commit ([`WriteTx`] for [`SqliteConnection`]): multi-row
 //! `INSERT`s of a few fixed sizes ([`super::insert`]), `INSERT OR IGNORE` against the unique
-//! indexes, retention along the rowid.
+//! indexes, fix retention along each UAV's key.
 
 use sqlx::sqlite::SqliteConnection;
 
 use super::insert::{insert_chunked, insert_chunked_returning, sql};
 use super::writer::StoredAnswer;
-use super::writer::{ImuRow, Retention, RssiRow, WriteTx, XyzRow, XyzTable, shared_write_tx, stmt};
+use super::writer::{ImuRow, RssiRow, WriteTx, XyzRow, XyzTable, shared_write_tx, stmt};
 use super::{FixRecord, NodeRecord, StorageError};
 
 /// `stmt::NAME` as it is: the statements are written in SQLite's dialect.
@@ -54,34 +54,22 @@ impl WriteTx for SqliteConnection {
         .await
     }
 
-    async fn retain(&mut self, r: Retention, step: i64) -> Result<u64, StorageError> {
+    async fn retain_fixes(&mut self, cutoff: f64, step: i64) -> Result<u64, StorageError> {
+        // `fixes` is keyed (uav, t) without a rowid: delete per UAV along its key, at most
+        // `step` per UAV and step (the bound is the t of the row that many in).
         let mut deleted = 0;
-        if let Some(cutoff) = r.raw_before {
-            for q in [
-                "DELETE FROM rssi WHERE rowid IN (SELECT rowid FROM rssi WHERE t < ? LIMIT ?)",
-                "DELETE FROM imu WHERE rowid IN (SELECT rowid FROM imu WHERE t < ? LIMIT ?)",
-                "DELETE FROM node_positions WHERE rowid IN (SELECT rowid FROM node_positions WHERE t < ? LIMIT ?)",
-                "DELETE FROM gps WHERE rowid IN (SELECT rowid FROM gps WHERE t < ? LIMIT ?)",
-            ] {
-                deleted += sqlx::query(q).bind(cutoff).bind(step).execute(&mut *self).await?.rows_affected();
-            }
-        }
-        if let Some(cutoff) = r.fixes_before {
-            // `fixes` is keyed (uav, t) without a rowid: delete per UAV along its key, at most
-            // `step` per UAV and step (the bound is the t of the row that many in).
-            let uavs: Vec<i64> = sqlx::query_scalar("SELECT id FROM uavs").fetch_all(&mut *self).await?;
-            for uav in uavs {
-                deleted += sqlx::query(
-                    "DELETE FROM fixes WHERE uav_id = ?1 AND t < min(?2, coalesce(
-                         (SELECT t FROM fixes WHERE uav_id = ?1 ORDER BY t LIMIT 1 OFFSET ?3), ?2))",
-                )
-                .bind(uav)
-                .bind(cutoff)
-                .bind(step)
-                .execute(&mut *self)
-                .await?
-                .rows_affected();
-            }
+        let uavs: Vec<i64> = sqlx::query_scalar("SELECT id FROM uavs").fetch_all(&mut *self).await?;
+        for uav in uavs {
+            deleted += sqlx::query(
+                "DELETE FROM fixes WHERE uav_id = ?1 AND t < min(?2, coalesce(
+                     (SELECT t FROM fixes WHERE uav_id = ?1 ORDER BY t LIMIT 1 OFFSET ?3), ?2))",
+            )
+            .bind(uav)
+            .bind(cutoff)
+            .bind(step)
+            .execute(&mut *self)
+            .await?
+            .rows_affected();
         }
         Ok(deleted)
     }

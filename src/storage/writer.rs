@@ -86,8 +86,10 @@ pub(crate) trait WriteTx {
         duplicates: i64,
     ) -> Result<(), StorageError>;
     async fn prune_batch_ids(&mut self, older_than_s: f64) -> Result<(), StorageError>;
-    /// One retention step: delete at most about `step` rows per table older than the cutoffs.
-    async fn retain(&mut self, r: Retention, step: i64) -> Result<u64, StorageError>;
+    /// One retention step of the raw tables: at most `step` rows of each older than `cutoff`.
+    async fn retain_raw(&mut self, cutoff: f64, step: i64) -> Result<u64, StorageError>;
+    /// One retention step of `fixes`: at most about `step` rows older than `cutoff`.
+    async fn retain_fixes(&mut self, cutoff: f64, step: i64) -> Result<u64, StorageError>;
 }
 
 /// The statements both backends run alike, in SQLite's dialect (PostgreSQL's impl translates
@@ -110,6 +112,12 @@ pub(crate) mod stmt {
         "INSERT INTO batch_ids (key, fingerprint, accepted, duplicates, created_at)
          VALUES (?, ?, ?, ?, unixepoch('subsec'))";
     pub(crate) const PRUNE_BATCH_IDS: &str = "DELETE FROM batch_ids WHERE created_at < unixepoch('subsec') - ?";
+    /// One retention step of each raw table, along its commit order.
+    pub(crate) const RETAIN_RSSI: &str = "DELETE FROM rssi WHERE rowid IN (SELECT rowid FROM rssi WHERE t < ? LIMIT ?)";
+    pub(crate) const RETAIN_IMU: &str = "DELETE FROM imu WHERE rowid IN (SELECT rowid FROM imu WHERE t < ? LIMIT ?)";
+    pub(crate) const RETAIN_NODE_POSITIONS: &str =
+        "DELETE FROM node_positions WHERE rowid IN (SELECT rowid FROM node_positions WHERE t < ? LIMIT ?)";
+    pub(crate) const RETAIN_GPS: &str = "DELETE FROM gps WHERE rowid IN (SELECT rowid FROM gps WHERE t < ? LIMIT ?)";
 }
 
 /// The [`WriteTx`] methods both backends implement alike, over the statements of [`stmt`]:
@@ -171,6 +179,14 @@ macro_rules! shared_write_tx {
         async fn prune_batch_ids(&mut self, older_than_s: f64) -> Result<(), StorageError> {
             sqlx::query($sql!(PRUNE_BATCH_IDS)).bind(older_than_s).execute(&mut *self).await?;
             Ok(())
+        }
+
+        async fn retain_raw(&mut self, cutoff: f64, step: i64) -> Result<u64, StorageError> {
+            let mut deleted = 0;
+            for q in [$sql!(RETAIN_RSSI), $sql!(RETAIN_IMU), $sql!(RETAIN_NODE_POSITIONS), $sql!(RETAIN_GPS)] {
+                deleted += sqlx::query(q).bind(cutoff).bind(step).execute(&mut *self).await?.rows_affected();
+            }
+            Ok(deleted)
         }
     };
 }
@@ -494,8 +510,8 @@ impl Writer {
         committed: mpsc::Sender<Committed>,
     ) -> Result<(Self, WriterHandle, FixSink), StorageError> {
         use sqlx::ConnectOptions;
-        let mut conn = match (store.sqlite_db(), store.pg_pool()) {
-            (Some(db), _) => {
+        let mut conn = match &store.db {
+            super::Db::Sqlite(db) => {
                 let mut conn = db.options.connect().await?;
                 if let Some(pages) = db.max_pages {
                     // The cap of `--max-db-bytes`: beyond it SQLite refuses writes with SQLITE_FULL.
@@ -509,9 +525,9 @@ impl Writer {
                     .await?;
                 WriterConn::Sqlite(conn)
             }
-            (None, Some(pool)) => {
+            super::Db::Postgres(pg) => {
                 // One connection, so that commits are in the writer's order (and `seq` with them).
-                let options = pool.connect_options().as_ref().clone();
+                let options = pg.pool.connect_options().as_ref().clone();
                 let pool = sqlx::postgres::PgPoolOptions::new()
                     .max_connections(1)
                     .acquire_timeout(PG_ACQUIRE_TIMEOUT)
@@ -519,7 +535,6 @@ impl Writer {
                     .await?;
                 WriterConn::Postgres(pool)
             }
-            (None, None) => unreachable!("a store has one backend"),
         };
         let (uav_ids, node_ids) = on_conn!(&mut conn, c => {
             let uavs: Vec<(String, i64)> = sqlx::query_as("SELECT name, id FROM uavs").fetch_all(&mut *c).await?;
@@ -783,7 +798,16 @@ impl Writer {
     }
 
     async fn retain(&mut self, r: Retention) -> Result<u64, StorageError> {
-        on_conn!(&mut self.conn, c => c.retain(r, RETAIN_STEP_ROWS).await)
+        on_conn!(&mut self.conn, c => {
+            let mut deleted = 0;
+            if let Some(cutoff) = r.raw_before {
+                deleted += c.retain_raw(cutoff, RETAIN_STEP_ROWS).await?;
+            }
+            if let Some(cutoff) = r.fixes_before {
+                deleted += c.retain_fixes(cutoff, RETAIN_STEP_ROWS).await?;
+            }
+            Ok(deleted)
+        })
     }
 }
 

@@ -29,6 +29,13 @@ pub struct TestServer {
     task: Option<tokio::task::JoinHandle<anyhow::Result<()>>>,
 }
 
+/// Say that `test` is skipped because `missing` (with what to do about it) — or, when the
+/// environment variable `require` is set (as `.ci/run` sets it), fail instead.
+pub fn skip(test: &str, require: &str, missing: &str) {
+    assert!(std::env::var_os(require).is_none(), "{require} is set but {test} cannot run: {missing}");
+    eprintln!("SKIPPED {test}: {missing}");
+}
+
 /// A port that was free a moment ago (for servers the tests start themselves).
 pub fn free_port() -> u16 {
     std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port()

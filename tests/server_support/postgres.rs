@@ -4,7 +4,7 @@
 //! refuses to run as root. Without the binaries, [`Postgres::start`] says what is skipped and
 //! gives `None` — unless `SWARMLOC_REQUIRE_POSTGRES` is set (CI), then it panics.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::process::Command;
 
 pub struct Postgres {
@@ -61,11 +61,8 @@ impl Postgres {
     /// A fresh PostgreSQL server, or `None` (saying that `test` is skipped) without its binaries.
     pub fn start(test: &str) -> Option<Self> {
         let Some(bin) = pg_bin() else {
-            assert!(
-                std::env::var_os("SWARMLOC_REQUIRE_POSTGRES").is_none(),
-                "SWARMLOC_REQUIRE_POSTGRES is set but no PostgreSQL binaries were found"
-            );
-            eprintln!("SKIPPED {test}: no PostgreSQL server binaries (apt-get install postgresql, or run .ci/run)");
+            let missing = "no PostgreSQL server binaries (apt-get install postgresql, or run .ci/run)";
+            super::skip(test, "SWARMLOC_REQUIRE_POSTGRES", missing);
             return None;
         };
         let dir = tempfile::tempdir().unwrap();
@@ -121,12 +118,6 @@ impl Postgres {
         assert!(out.status.success(), "pg_ctl start failed: {}\n{}", String::from_utf8_lossy(&out.stderr), self.log());
     }
 
-    /// Stop the server the way a crash would (`immediate`: no checkpoint) and start it again.
-    pub fn restart(&self) {
-        self.stop("immediate");
-        self.start_server();
-    }
-
     /// Stop the server (`fast` or `immediate`).
     pub fn stop(&self, mode: &str) {
         let out = self.command("pg_ctl").arg("-D").arg(self.data()).args(["-m", mode, "-w", "stop"]).output().unwrap();
@@ -154,10 +145,6 @@ impl Postgres {
 
     pub fn log(&self) -> String {
         std::fs::read_to_string(self.dir.path().join("server.log")).unwrap_or_default()
-    }
-
-    pub fn dir(&self) -> &Path {
-        self.dir.path()
     }
 }
 
