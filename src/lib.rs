@@ -6,7 +6,8 @@
 //!   cli ──────────────┐            (clap commands: serve, demo, simulate, evaluate, ...)
 //!   server            │            (the edges: axum HTTP/WebSocket, MQTT; engine shards, live hub)
 //!      │              │
-//!   ingest ── storage │            (submit → accepted | rejection; SQLite through one interface)
+//!   ingest ── storage │            (submit → accepted | rejection; SQLite or PostgreSQL through one interface)
+//!   cluster           │            (cluster mode: the ingest stream, leases and buckets on NATS JetStream)
 //!   metrics           │            (counters, per-node statistics, Prometheus text)
 //!      │              │
 //!   eval ─────────────┤            (replay a trace through the engine, score against truth)
@@ -24,6 +25,7 @@
 //! add a range filter or a transport.
 
 pub mod cli;
+pub mod cluster;
 pub(crate) mod config;
 pub mod engine;
 pub mod estimation;

@@ -10,6 +10,7 @@
 //! | `swarmloc_batch_replays_total` | counter | [`Metrics::batch_replayed`]: retries of a batch id answered with the first answer |
 //! | `swarmloc_batch_commit_seconds`, `swarmloc_batch_items` | histogram | [`Metrics::batch_committed`] |
 //! | `swarmloc_engine_queue_depth` | gauge (set) | [`Metrics::engine_queue_depth`] |
+//! | `swarmloc_cluster_partitions_owned` | gauge (set) | [`Metrics::partitions_owned`]: a cluster worker's partitions |
 //! | `swarmloc_fixes_emitted_total` | counter | [`Metrics::fixes_emitted`] |
 //! | `swarmloc_live_subscribers` | gauge (add delta) | [`Metrics::live_subscribers`] |
 //! | `swarmloc_live_dropped_total` | counter | [`Metrics::live_dropped`] |
@@ -53,6 +54,7 @@ struct Inner {
     commit_seconds: Histogram,
     batch_items: Histogram,
     queue_depth: AtomicI64,
+    partitions: AtomicI64,
     fixes: AtomicU64,
     subscribers: AtomicI64,
     dropped: AtomicU64,
@@ -78,6 +80,7 @@ impl Default for Inner {
             commit_seconds: Histogram::new(COMMIT_SECONDS),
             batch_items: Histogram::new(BATCH_ITEMS),
             queue_depth: AtomicI64::new(0),
+            partitions: AtomicI64::new(0),
             fixes: AtomicU64::new(0),
             subscribers: AtomicI64::new(0),
             dropped: AtomicU64::new(0),
@@ -129,6 +132,10 @@ impl Metrics {
     /// Sets the number of reports waiting for the engine.
     pub fn engine_queue_depth(&self, depth: i64) {
         self.inner.queue_depth.store(depth, Relaxed);
+    }
+    /// Partitions of the ingest stream this cluster worker owns now (`server::cluster`).
+    pub fn partitions_owned(&self, n: usize) {
+        self.inner.partitions.store(n as i64, Relaxed);
     }
     /// A fix was due for a UAV and none could be given, for `reason` (`NoFix::code`).
     pub fn no_fix(&self, reason: &'static str, n: u64) {
@@ -243,6 +250,13 @@ impl Metrics {
             "Reports waiting for the engine.",
             "gauge",
             m.queue_depth.load(Relaxed),
+        );
+        single(
+            &mut out,
+            "swarmloc_cluster_partitions_owned",
+            "Partitions of the cluster's ingest stream this worker owns.",
+            "gauge",
+            m.partitions.load(Relaxed),
         );
         single(&mut out, "swarmloc_fixes_emitted_total", "Position fixes emitted.", "counter", m.fixes.load(Relaxed));
         single(

@@ -178,6 +178,35 @@ pub struct ServeArgs {
     #[arg(long, env = "SWARMLOC_RATE_BURST", default_value_t = RateLimit::default().burst)]
     pub rate_burst: u32,
 
+    /// Cluster mode: NATS servers of the JetStream ingest bus, comma-separated
+    /// (`nats://host:4222,nats://host2:4222`); needs --db postgres://… (README "Cluster").
+    #[arg(long, env = "SWARMLOC_NATS", value_name = "URL[,URL…]", value_delimiter = ',')]
+    pub nats: Vec<String>,
+
+    /// With --nats: what this instance does: `frontend` (the API; publishes to the stream),
+    /// `worker` (the engine over the partitions it owns) or `all` (both; the default).
+    #[arg(long, env = "SWARMLOC_ROLE", value_enum)]
+    pub role: Option<crate::cluster::Role>,
+
+    /// With --nats: partitions of the ingest stream (UAVs are split by a stable hash of their id);
+    /// every instance of a cluster must give the same.
+    #[arg(long, env = "SWARMLOC_NATS_PARTITIONS", default_value_t = 16)]
+    pub nats_partitions: u32,
+
+    /// With --nats: replicas of the streams and buckets (3 on a three-node NATS cluster: an
+    /// acknowledged batch is then on a quorum).
+    #[arg(long, env = "SWARMLOC_NATS_REPLICAS", default_value_t = 1)]
+    pub nats_replicas: usize,
+
+    /// With --nats: a worker that has not renewed its lease on a partition for this long (s)
+    /// loses it to another worker.
+    #[arg(long, env = "SWARMLOC_NATS_LEASE_S", default_value_t = 3.0)]
+    pub nats_lease_s: f64,
+
+    /// With --nats: this instance's name in the cluster (default: host name and process id).
+    #[arg(long, env = "SWARMLOC_NATS_INSTANCE")]
+    pub nats_instance: Option<String>,
+
     /// Failed authentications (401) from one client address within a minute after which its
     /// requests are refused (429) until the minute ends: a bound on guessing tokens.
     #[arg(long, env = "SWARMLOC_AUTH_FAILURES_PER_MIN", default_value_t = RateLimit::default().auth_failures_per_min)]
@@ -433,8 +462,30 @@ impl ServeArgs {
             },
             mavlink: self.mavlink.config()?,
             mavlink_in: self.mavlink_in,
+            cluster: self.cluster()?,
             resume_gate: None,
         })
+    }
+}
+
+impl ServeArgs {
+    fn cluster(&self) -> anyhow::Result<Option<crate::cluster::ClusterConfig>> {
+        if self.nats.is_empty() {
+            if let Some(r) = self.role {
+                anyhow::bail!("--role {} needs --nats URL: roles are for a cluster", r.name());
+            }
+            return Ok(None);
+        }
+        let c = crate::cluster::ClusterConfig {
+            servers: self.nats.clone(),
+            role: self.role.unwrap_or(crate::cluster::Role::All),
+            partitions: self.nats_partitions,
+            replicas: self.nats_replicas,
+            lease_s: self.nats_lease_s,
+            instance: self.nats_instance.clone().unwrap_or_else(crate::cluster::default_instance),
+        };
+        c.validate()?;
+        Ok(Some(c))
     }
 }
 

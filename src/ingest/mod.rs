@@ -188,13 +188,7 @@ impl BatchId {
 /// A stable fingerprint of a submission's content (FNV-1a 64 of its debug text, which writes
 /// every f64 exactly): the same batch sent again has the same one.
 fn fingerprint(s: &Submission) -> String {
-    let text = format!("{s:?}");
-    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-    for b in text.bytes() {
-        h ^= u64::from(b);
-        h = h.wrapping_mul(0x0000_0100_0000_01b3);
-    }
-    format!("{h:016x}")
+    format!("{:016x}", crate::cluster::fnv1a64(format!("{s:?}").as_bytes()))
 }
 
 /// The ingest service (cheap to clone): validation rules, the writer, the node registry, the
@@ -202,6 +196,9 @@ fn fingerprint(s: &Submission) -> String {
 #[derive(Clone)]
 pub struct Ingest {
     writer: WriterHandle,
+    /// Cluster mode: batches go to the workers over NATS JetStream instead of to `writer`
+    /// (which then writes only node declarations and UAV settings).
+    bus: Option<crate::cluster::Bus>,
     registry: Registry,
     metrics: Metrics,
     future_margin_s: f64,
@@ -232,6 +229,7 @@ impl Ingest {
         let live_uavs = LiveUavs::new(0, DEFAULT_UAV_IDLE_S);
         Self {
             writer,
+            bus: None,
             registry,
             metrics,
             future_margin_s,
@@ -241,6 +239,13 @@ impl Ingest {
             live_uavs,
             ready: Arc::new(AtomicBool::new(true)),
         }
+    }
+
+    /// Cluster mode: accepted batches are published to the workers' partitions over `bus` and
+    /// acknowledged once JetStream has them (`crate::cluster`).
+    pub fn with_bus(mut self, bus: crate::cluster::Bus) -> Self {
+        self.bus = Some(bus);
+        self
     }
 
     /// Refuse every submission ([`Rejection::Starting`]) until `ready` is set.
@@ -316,7 +321,11 @@ impl Ingest {
                 None => None,
                 Some(id) => {
                     let key = BatchKey { key: id.key(), fingerprint: fingerprint(&s) };
-                    if let Some(a) = self.writer.lookup(&key.key).await? {
+                    let found = match &self.bus {
+                        Some(bus) => bus.lookup(&key.key).await?,
+                        None => self.writer.lookup(&key.key).await?,
+                    };
+                    if let Some(a) = found {
                         return self.replay(id, &key, a);
                     }
                     Some(key)
@@ -401,6 +410,9 @@ impl Ingest {
         let r = async {
             validate::node(&spec, partial, &self.site(Some(&spec.node)))?;
             self.writer.commit(Batch::Node(spec.clone())).await?;
+            if let Some(bus) = &self.bus {
+                bus.declare_node(&spec).await?;
+            }
             self.registry.upsert(NodeRecord::from_spec(&spec));
             Ok(())
         }
@@ -452,6 +464,11 @@ impl Ingest {
     ) -> Result<(Accepted, Option<StoredAnswer>), Rejection> {
         let n = batch.rows();
         let mut duplicates = 0;
+        if let Some(bus) = &self.bus {
+            let a = bus.commit_then(batch, key.as_ref(), mark).await?;
+            self.metrics.reports_accepted(n as u64);
+            return Ok((a, None));
+        }
         if n > 0 {
             match self.writer.commit_then(batch, key, mark).await? {
                 Outcome::Stored { duplicates: d } => duplicates = d,

@@ -98,8 +98,24 @@ pub enum Rejection {
         "the database server cannot be reached ({0}): this batch may not have been stored; retry it in 1 s (with its batch id, a retry is stored once)"
     )]
     DatabaseUnreachable(String),
+    /// Cluster mode: the NATS JetStream ingest bus did not acknowledge the batch (no quorum, no
+    /// server; HTTP 503, `Retry-After: 1`). It may have reached the stream: a retry under the
+    /// same batch id is stored once.
+    #[error(
+        "the ingest bus (NATS JetStream) did not take the batch ({0}): it may not have been stored; retry it in 1 s (with its batch id, a retry is stored once)"
+    )]
+    BusUnavailable(String),
     #[error("internal error: {0}")]
     Internal(String),
+}
+
+impl From<crate::cluster::bus::BusError> for Rejection {
+    fn from(e: crate::cluster::bus::BusError) -> Self {
+        match e {
+            crate::cluster::bus::BusError::Unavailable(e) => Rejection::BusUnavailable(e),
+            crate::cluster::bus::BusError::Encode(e) => Rejection::Internal(e),
+        }
+    }
 }
 
 impl From<StorageError> for Rejection {
@@ -143,7 +159,7 @@ impl Rejection {
     pub fn retry_after_s(&self) -> Option<u64> {
         match self {
             Rejection::StorageFull => Some(STORAGE_FULL_RETRY_AFTER_S),
-            Rejection::Starting | Rejection::DatabaseUnreachable(_) => Some(1),
+            Rejection::Starting | Rejection::DatabaseUnreachable(_) | Rejection::BusUnavailable(_) => Some(1),
             Rejection::TooManyUavs { retry_after_s, .. } => Some(*retry_after_s),
             _ => None,
         }
@@ -162,6 +178,7 @@ impl Rejection {
             Rejection::StorageFull => "storage_full",
             Rejection::StorageGone(_) => "storage_gone",
             Rejection::DatabaseUnreachable(_) => "database_unreachable",
+            Rejection::BusUnavailable(_) => "bus_unavailable",
             Rejection::Internal(_) => "internal",
         }
     }

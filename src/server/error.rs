@@ -85,7 +85,8 @@ pub(crate) fn status_of(r: &Rejection) -> StatusCode {
         | Rejection::Starting
         | Rejection::StorageFull
         | Rejection::StorageGone(_)
-        | Rejection::DatabaseUnreachable(_) => StatusCode::SERVICE_UNAVAILABLE,
+        | Rejection::DatabaseUnreachable(_)
+        | Rejection::BusUnavailable(_) => StatusCode::SERVICE_UNAVAILABLE,
         Rejection::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
 }

@@ -126,6 +126,8 @@ pub struct LiveHub {
     capacity: usize,
     latest: Arc<Mutex<BTreeMap<String, Arc<LiveFix>>>>,
     origin: Option<Origin>,
+    /// Cluster mode: every fix published here is also sent on (to NATS, `server::cluster`).
+    tap: Option<mpsc::UnboundedSender<FixRecord>>,
 }
 
 #[derive(Debug)]
@@ -178,7 +180,13 @@ impl Subscription {
 impl LiveHub {
     /// `capacity`: fixes queued per subscriber before it misses some.
     pub fn new(capacity: usize, origin: Option<Origin>) -> Self {
-        Self { subscribers: Arc::default(), capacity: capacity.max(1), latest: Arc::default(), origin }
+        Self { subscribers: Arc::default(), capacity: capacity.max(1), latest: Arc::default(), origin, tap: None }
+    }
+
+    /// Also hand every fix [`LiveHub::publish`]ed to `tap` (not those of [`LiveHub::relay`]).
+    pub(crate) fn with_tap(mut self, tap: mpsc::UnboundedSender<FixRecord>) -> Self {
+        self.tap = Some(tap);
+        self
     }
 
     /// Subscribe to the fixes of `filter`'s UAVs (`None`: every UAV).
@@ -196,6 +204,16 @@ impl LiveHub {
     /// Publish a fix: it becomes the UAV's latest and goes to the subscriptions that follow its
     /// UAV.
     pub fn publish(&self, f: &FixRecord) {
+        if let Some(tap) = &self.tap {
+            // A closed tap (shutdown) needs nothing more.
+            let _ = tap.send(f.clone());
+        }
+        self.relay(f);
+    }
+
+    /// [`LiveHub::publish`] a fix computed elsewhere (another instance of a cluster): it is not
+    /// handed to the tap again.
+    pub(crate) fn relay(&self, f: &FixRecord) {
         let fix = FixOut::new(f, self.origin.as_ref());
         let frame = serde_json::to_string(&LiveFrame::Fix(Box::new(fix.clone()))).unwrap_or_default();
         let live = Arc::new(LiveFix { fix, frame });

@@ -15,6 +15,7 @@
 //! everything queued, flush the engine's window and store the last fixes, checkpoint the WAL.
 
 pub mod auth;
+pub(crate) mod cluster;
 pub(crate) mod error;
 pub(crate) mod guard;
 pub(crate) mod http;
@@ -129,6 +130,9 @@ pub struct ServerConfig {
     /// Without tokens, web origins besides the server's own that may post and open WebSockets
     /// (`guard.rs`; `*` = any).
     pub allowed_origins: Vec<String>,
+    /// Cluster mode (`--nats`): front end, worker or both over NATS JetStream; `None`: the
+    /// single process.
+    pub cluster: Option<crate::cluster::ClusterConfig>,
     /// Tests only: the resume of the engine waits for this before it starts, so that a test
     /// can see the server while it is starting. `None` in every real configuration.
     #[doc(hidden)]
@@ -170,6 +174,7 @@ impl Default for ServerConfig {
             mavlink_in: None,
             allowed_hosts: Vec::new(),
             allowed_origins: Vec::new(),
+            cluster: None,
             resume_gate: None,
         }
     }
@@ -194,6 +199,26 @@ pub struct AppState {
     pub cancel: CancellationToken,
     /// WebSocket tasks, awaited at shutdown.
     pub tracker: TaskTracker,
+}
+
+/// The routes of a cluster worker (`--role worker`): its health and metrics; the API is on the
+/// front ends.
+fn worker_app(state: AppState) -> Router {
+    let metrics =
+        metrics_router(state.metrics.clone()).route_layer(from_fn_with_state(state.auth.clone(), auth::require_read));
+    Router::new().route("/healthz", get(read::healthz)).with_state(state).merge(metrics).fallback(worker_no_route)
+}
+
+async fn worker_no_route(uri: axum::http::Uri) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let body = serde_json::json!({
+        "error": format!(
+            "no route {}: this instance is a cluster worker (--role worker), which serves /healthz and /metrics only; the API is on the front ends (--role frontend or all)",
+            uri.path()
+        ),
+        "details": [],
+    });
+    (StatusCode::NOT_FOUND, axum::Json(body)).into_response()
 }
 
 /// The one router factory: every route with its auth middleware, plus web, OpenAPI and metrics.
@@ -410,6 +435,16 @@ pub async fn run(
     config.bind = addr;
     check_bind(&config, addr)?;
     check_config(&config)?;
+    let cluster = match &config.cluster {
+        None => None,
+        Some(c) => {
+            if !matches!(config.db, crate::storage::DbLocation::Postgres(_)) {
+                bail!("--nats needs --db postgres://…: every instance of a cluster shares one PostgreSQL database");
+            }
+            Some(crate::cluster::Cluster::connect(c.clone()).await?)
+        }
+    };
+    let role = cluster.as_ref().map(|c| c.config.role);
     let store = Store::open_at(&config.db, config.sync)
         .await
         .with_context(|| format!("opening database {}", config.db))?
@@ -446,9 +481,15 @@ pub async fn run(
     for (node, t, pos) in store.latest_node_positions().await? {
         registry.moved(&node, t, pos);
     }
-    let live = LiveHub::new(config.live_buffer, config.origin);
+    let mut live = LiveHub::new(config.live_buffer, config.origin);
     for f in store.latest_fixes().await? {
         live.publish(&f);
+    }
+    if let Some(c) = cluster.as_ref().filter(|c| c.config.role.runs_engine()) {
+        // This instance's fixes go to every front end of the cluster.
+        let (tx, rx) = mpsc::unbounded_channel();
+        live = live.with_tap(tx);
+        tokio::spawn(cluster::publish_fixes(c.clone(), rx));
     }
     // The nodes' median moves when nodes are declared again: past start-up the engine's own
     // guard keeps to what cannot move (the origin's site, or the absolute bound).
@@ -460,9 +501,6 @@ pub async fn run(
         site: engine_site,
         uav_idle_s: config.uav_idle_s,
     };
-    let pipeline =
-        Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
-    let engine_stats = pipeline.stats.clone();
     let sysids = mavlink::SysidMap::new(store.uav_mavlink().await?);
 
     let cancel = CancellationToken::new();
@@ -473,52 +511,93 @@ pub async fn run(
     // start once it is done. Then committed batches flow to the engine.
     let ready = Arc::new(std::sync::atomic::AtomicBool::new(false));
     let (ready_tx, ready_rx) = tokio::sync::watch::channel(false);
-    let dispatcher = {
-        let (store, metrics, ready, cancel) = (store.clone(), metrics.clone(), ready.clone(), cancel.clone());
-        let (resume_s, gate) = (config.resume_s, config.resume_gate.clone());
-        tokio::spawn(async move {
-            let started = std::time::Instant::now();
-            let resumed = tokio::select! {
-                r = async {
-                    if let Some(g) = gate {
-                        g.notified().await;
+    let mut worker_task = None;
+    let (engine_stats, dispatcher) = if let Some(c) = &cluster {
+        // Cluster mode: batches go to the stream, the workers' partitions run the engine.
+        if c.config.role.runs_engine() {
+            let ctx = Arc::new(cluster::WorkerCtx {
+                store: store.clone(),
+                pipeline: PipelineConfig { shards: 1, ..pcfg },
+                live: live.clone(),
+                metrics: metrics.clone(),
+                resume_s: config.resume_s,
+            });
+            worker_task = Some(tokio::spawn(cluster::run_worker(c.clone(), ctx, cancel.clone())));
+        }
+        if c.config.role.serves_api() {
+            tokio::spawn(cluster::follow_nodes(c.clone(), registry.clone(), cancel.clone()));
+            tokio::spawn(cluster::relay_fixes(c.clone(), live.clone(), cancel.clone()));
+        }
+        ready.store(true, std::sync::atomic::Ordering::Release);
+        let _ = ready_tx.send(true);
+        // This instance's own writer commits node declarations and UAV settings only; the
+        // workers apply them from the stream.
+        let mut committed = committed_rx;
+        drop(sink);
+        let drain = tokio::spawn(async move {
+            while committed.recv().await.is_some() {}
+            Ok(())
+        });
+        (Arc::new(PipelineStats::default()), drain)
+    } else {
+        let pipeline =
+            Pipeline::start(&pcfg, &specs, sink, live.clone(), metrics.clone()).context("starting the engine")?;
+        let engine_stats = pipeline.stats.clone();
+        let dispatcher = {
+            let (store, metrics, ready, cancel) = (store.clone(), metrics.clone(), ready.clone(), cancel.clone());
+            let (resume_s, gate) = (config.resume_s, config.resume_gate.clone());
+            tokio::spawn(async move {
+                let started = std::time::Instant::now();
+                let resumed = tokio::select! {
+                    r = async {
+                        if let Some(g) = gate {
+                            g.notified().await;
+                        }
+                        tasks::resume(&store, resume_s, &metrics, &pipeline, |_| true).await
+                    } => Some(r),
+                    _ = cancel.cancelled() => None,
+                };
+                let result = match resumed {
+                    Some(Err(e)) => {
+                        tracing::error!(error = %format!("{e:#}"), "resuming the engine failed; stopping");
+                        cancel.cancel();
+                        Err(e)
                     }
-                    tasks::resume(&store, resume_s, &metrics, &pipeline).await
-                } => Some(r),
-                _ = cancel.cancelled() => None,
-            };
-            let result = match resumed {
-                Some(Err(e)) => {
-                    tracing::error!(error = %format!("{e:#}"), "resuming the engine failed; stopping");
-                    cancel.cancel();
-                    Err(e)
-                }
-                Some(Ok(())) => {
-                    ready.store(true, std::sync::atomic::Ordering::Release);
-                    let _ = ready_tx.send(true);
-                    tracing::info!(seconds = started.elapsed().as_secs_f64(), "engine resumed; ingestion open");
-                    Ok(())
-                }
-                None => Ok(()),
-            };
-            tasks::dispatch(committed_rx, pipeline, metrics).await;
-            result
-        })
+                    Some(Ok(())) => {
+                        ready.store(true, std::sync::atomic::Ordering::Release);
+                        let _ = ready_tx.send(true);
+                        tracing::info!(seconds = started.elapsed().as_secs_f64(), "engine resumed; ingestion open");
+                        Ok(())
+                    }
+                    None => Ok(()),
+                };
+                tasks::dispatch(committed_rx, pipeline, metrics).await;
+                result
+            })
+        };
+        (engine_stats, dispatcher)
     };
-    let maint = tokio::spawn(tasks::maintenance(
-        writer_handle.clone(),
-        store.clone(),
-        metrics.clone(),
-        config.retention_s,
-        config.fix_retention_s,
-        cancel.clone(),
-    ));
+    // Retention: by the instances that write inputs (a cluster's workers).
+    let maint = role.is_none_or(crate::cluster::Role::runs_engine).then(|| {
+        tokio::spawn(tasks::maintenance(
+            writer_handle.clone(),
+            store.clone(),
+            metrics.clone(),
+            config.retention_s,
+            config.fix_retention_s,
+            cancel.clone(),
+        ))
+    });
     let auth = config.auth.clone();
     let ingest =
         Ingest::new(writer_handle.clone(), registry.clone(), metrics.clone(), config.future_margin_s, config.max_age_s)
             .with_site(config.site_radius_m, config.origin.is_some())
             .with_uav_cap(config.max_uavs, config.uav_idle_s)
             .with_ready(ready);
+    let ingest = match &cluster {
+        Some(c) => ingest.with_bus(crate::cluster::Bus::new(c.clone())),
+        None => ingest,
+    };
     let state = AppState {
         config: Arc::new(config),
         store: store.clone(),
@@ -558,7 +637,7 @@ pub async fn run(
         }
         _ => None,
     };
-    tracing::info!(%addr, db = %state.config.db, "swarmloc server listening");
+    tracing::info!(%addr, db = %state.config.db, role = role.map_or("single", crate::cluster::Role::name), "swarmloc server listening");
     let c = cancel.clone();
     tokio::spawn(async move {
         shutdown.await;
@@ -570,7 +649,9 @@ pub async fn run(
         max_connections: state.config.max_connections,
     };
     // Returns once `cancel` is cancelled and the connections have drained (at most `HTTP_DRAIN`).
-    http::serve(listener, app(state.clone()), limits, state.metrics.clone(), cancel.clone(), HTTP_DRAIN).await;
+    let router =
+        if role == Some(crate::cluster::Role::Worker) { worker_app(state.clone()) } else { app(state.clone()) };
+    http::serve(listener, router, limits, state.metrics.clone(), cancel.clone(), HTTP_DRAIN).await;
     cancel.cancel();
     tracker.close();
     tracker.wait().await;
@@ -583,7 +664,12 @@ pub async fn run(
     if let Some(t) = mavlink_in_task {
         let _ = t.await;
     }
-    let _ = maint.await;
+    if let Some(t) = maint {
+        let _ = t.await;
+    }
+    if let Some(t) = worker_task {
+        let _ = t.await;
+    }
     drop(state);
     writer_stop.cancel();
     let _ = writer_task.await;

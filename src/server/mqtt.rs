@@ -195,6 +195,7 @@ async fn handle(client: &AsyncClient, ingest: &Ingest, p: Publish) {
             | Rejection::StorageFull
             | Rejection::StorageGone(_)
             | Rejection::DatabaseUnreachable(_)
+            | Rejection::BusUnavailable(_)
             | Rejection::Internal(_),
         ) => {
             metrics.mqtt_message("retried");

@@ -28,6 +28,7 @@ use nalgebra::Vector3;
 
 use super::live::LiveHub;
 use super::metrics::Metrics;
+use crate::cluster::shard_of;
 use crate::engine::schedule::{ScheduleConfig, ScheduleSink, Scheduler, Source};
 use crate::engine::{ChannelObs, ChannelSummary, Engine, EngineConfig, EngineError, Fix, Input, NoFix, UavIx};
 use crate::estimation::tight::InnovationStats;
@@ -224,18 +225,6 @@ fn status_entry<'a>(
         map.insert(name.to_owned(), UavStatus::blank(t));
     }
     map.get_mut(name).expect("inserted above")
-}
-
-/// Shard of a UAV name: its FNV-1a hash modulo the shard count. The hash is fixed by its
-/// definition (not by a library's version, as std's `DefaultHasher` is), so a UAV stays on the
-/// same shard — and, for a cluster, the same partition — across builds and machines.
-pub(crate) fn shard_of(uav: &str, shards: usize) -> usize {
-    (fnv1a64(uav.as_bytes()) % shards.max(1) as u64) as usize
-}
-
-/// The 64-bit FNV-1a hash of `bytes`.
-pub(crate) fn fnv1a64(bytes: &[u8]) -> u64 {
-    bytes.iter().fold(0xcbf2_9ce4_8422_2325, |h, &b| (h ^ u64::from(b)).wrapping_mul(0x0000_0100_0000_01b3))
 }
 
 impl Pipeline {
@@ -609,21 +598,5 @@ impl Shard {
             self.live.publish(r);
         }
         self.sink.store(records);
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn shards_come_from_a_fixed_hash() {
-        // FNV-1a's published test values: the shard of a name cannot change with a build.
-        assert_eq!(fnv1a64(b""), 0xcbf2_9ce4_8422_2325);
-        assert_eq!(fnv1a64(b"a"), 0xaf63_dc4c_8601_ec8c);
-        assert_eq!(fnv1a64(b"foobar"), 0x8594_4171_f739_67e8);
-        assert_eq!(shard_of("foobar", 4), (0x8594_4171_f739_67e8_u64 % 4) as usize);
-        assert_eq!(shard_of("anything", 1), 0);
-        assert_eq!(shard_of("anything", 0), 0, "no shards counts as one");
     }
 }

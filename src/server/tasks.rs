@@ -13,8 +13,15 @@ use crate::metrics::Metrics;
 use crate::storage::writer::{Committed, RETAIN_STEP_ROWS, Retention};
 use crate::storage::{Batch, Store, WriterHandle};
 
-/// Replay the last `resume_s` seconds of stored inputs into the fresh engine.
-pub(super) async fn resume(store: &Store, resume_s: f64, metrics: &Metrics, pipeline: &Pipeline) -> anyhow::Result<()> {
+/// Replay the last `resume_s` seconds of stored inputs into the fresh engine: of the UAVs that
+/// `keep` names (a cluster worker's partition; all in a single process), and every node position.
+pub(crate) async fn resume(
+    store: &Store,
+    resume_s: f64,
+    metrics: &Metrics,
+    pipeline: &Pipeline,
+    keep: impl Fn(&str) -> bool,
+) -> anyhow::Result<()> {
     let Some(tmax) = store.latest_report_t().await? else { return Ok(()) };
     let from = tmax - resume_s;
     for (node, t) in store.last_heard_since(from).await? {
@@ -27,9 +34,9 @@ pub(super) async fn resume(store: &Store, resume_s: f64, metrics: &Metrics, pipe
     let mut items: Vec<Item> =
         Vec::with_capacity(raw.rssi.len() + raw.imu.len() + raw.gps.len() + raw.node_positions.len());
     items.extend(raw.node_positions.into_iter().map(Item::NodePos));
-    items.extend(raw.imu.into_iter().map(Item::Imu));
-    items.extend(raw.gps.into_iter().map(Item::Gps));
-    items.extend(raw.rssi.into_iter().map(Item::Rssi));
+    items.extend(raw.imu.into_iter().filter(|s| keep(&s.uav)).map(Item::Imu));
+    items.extend(raw.gps.into_iter().filter(|s| keep(&s.uav)).map(Item::Gps));
+    items.extend(raw.rssi.into_iter().filter(|r| keep(&r.uav)).map(Item::Rssi));
     items.sort_by(|a, b| a.t().total_cmp(&b.t()));
     tracing::info!(inputs = items.len(), from, "resuming the engine from stored inputs");
     for chunk in items.chunks(10_000) {
@@ -42,7 +49,7 @@ pub(super) async fn resume(store: &Store, resume_s: f64, metrics: &Metrics, pipe
 pub(super) const TICK: Duration = Duration::from_millis(20);
 
 /// Forward committed batches to the engine in commit order; tick the shards; flush at the end.
-pub(super) async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, metrics: Metrics) {
+pub(crate) async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeline, metrics: Metrics) {
     // Ticks let a shard notice a silent source (its hold is ≥ 50 ms) without waiting for input.
     let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);

@@ -195,7 +195,7 @@ impl NodeRecord {
 }
 
 /// A stored position fix (ENU metres, covariance in docs/API.md's order).
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct FixRecord {
     pub uav: String,
     pub t: f64,

@@ -68,8 +68,10 @@ pub(crate) trait WriteTx {
     async fn lookup(&mut self, key: &str, retention_s: f64) -> Result<Option<StoredAnswer>, StorageError>;
     /// Declare (or re-declare) a node; its id.
     async fn upsert_node(&mut self, r: &NodeRecord) -> Result<i64, StorageError>;
-    /// Register a UAV; its id.
+    /// Register a UAV (or find it, when another writer registered it first); its id.
     async fn insert_uav(&mut self, name: &str) -> Result<i64, StorageError>;
+    /// The id of a node another writer declared (`None`: not declared).
+    async fn node_id(&mut self, name: &str) -> Result<Option<i64>, StorageError>;
     /// Set (or with `None` remove) a UAV's MAVLink system id.
     async fn set_sysid(&mut self, uav: i64, sysid: Option<u8>) -> Result<(), StorageError>;
     /// Insert reports, in order, ignoring those already stored; (t, UAV, node) of those inserted.
@@ -103,7 +105,11 @@ pub(crate) mod stmt {
            moving = excluded.moving, p0_dbm = excluded.p0_dbm, gamma = excluded.gamma,
            updated_at = excluded.updated_at
          RETURNING id";
-    pub(crate) const INSERT_UAV: &str = "INSERT INTO uavs (name) VALUES (?) RETURNING id";
+    /// Several writers may share one database (the cluster's workers on PostgreSQL): a UAV
+    /// another one registered first is found, not an error.
+    pub(crate) const INSERT_UAV: &str =
+        "INSERT INTO uavs (name) VALUES (?) ON CONFLICT (name) DO UPDATE SET name = excluded.name RETURNING id";
+    pub(crate) const NODE_ID: &str = "SELECT id FROM nodes WHERE name = ?";
     pub(crate) const SET_SYSID: &str =
         "INSERT INTO uav_mavlink (uav_id, sysid, updated_at) VALUES (?, ?, unixepoch('subsec'))
          ON CONFLICT (uav_id) DO UPDATE SET sysid = excluded.sysid, updated_at = excluded.updated_at";
@@ -149,6 +155,10 @@ macro_rules! shared_write_tx {
 
         async fn insert_uav(&mut self, name: &str) -> Result<i64, StorageError> {
             Ok(sqlx::query_scalar($sql!(INSERT_UAV)).bind(name).fetch_one(&mut *self).await?)
+        }
+
+        async fn node_id(&mut self, name: &str) -> Result<Option<i64>, StorageError> {
+            Ok(sqlx::query_scalar($sql!(NODE_ID)).bind(name).fetch_optional(&mut *self).await?)
         }
 
         async fn set_sysid(&mut self, uav: i64, sysid: Option<u8>) -> Result<(), StorageError> {
@@ -266,7 +276,7 @@ pub struct BatchKey {
 }
 
 /// The answer stored for a batch id.
-#[derive(Debug, Clone, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub struct StoredAnswer {
     pub fingerprint: String,
     pub accepted: usize,
@@ -283,8 +293,10 @@ pub enum Outcome {
     Replay(StoredAnswer),
 }
 
-/// One validated ingestion batch.
-#[derive(Debug, Clone, PartialEq)]
+/// One validated ingestion batch (serialisable: the cluster's front ends publish it to the
+/// workers, `server::cluster`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(tag = "kind", content = "data", rename_all = "snake_case")]
 pub enum Batch {
     Reports(Vec<RssiReport>),
     Imu(Vec<ImuSample>),
@@ -434,13 +446,25 @@ impl WriterHandle {
         key: Option<BatchKey>,
         then: Option<Batch>,
     ) -> Result<Outcome, StorageError> {
+        self.enqueue(batch, key, then).await?.await.map_err(|_| StorageError::WriterGone)?
+    }
+
+    /// [`WriterHandle::commit_then`] without waiting for the commit: once this returns, `batch`
+    /// is queued behind everything enqueued before it (so a caller that enqueues in order is
+    /// committed in order); the receiver gets its outcome.
+    pub async fn enqueue(
+        &self,
+        batch: Batch,
+        key: Option<BatchKey>,
+        then: Option<Batch>,
+    ) -> Result<oneshot::Receiver<Result<Outcome, StorageError>>, StorageError> {
         let (tx, rx) = oneshot::channel();
         self.jobs.send(Job::Write(batch, key, tx)).await.map_err(|_| StorageError::WriterGone)?;
         if let Some(b) = then {
             let (tx2, _) = oneshot::channel();
             self.jobs.send(Job::Write(b, None, tx2)).await.map_err(|_| StorageError::WriterGone)?;
         }
-        rx.await.map_err(|_| StorageError::WriterGone)?
+        Ok(rx)
     }
 
     /// The answer stored for batch id `key`, if it was committed within [`BATCH_ID_RETENTION_S`].
@@ -943,7 +967,7 @@ async fn fill_group<T: WriteTx>(
                 rssi.reserve(v.len());
                 for (k, r) in v.iter().enumerate() {
                     let u = uav_id(tx, known_uavs, &mut new_uavs, &r.uav).await?;
-                    let n = node_id(known_nodes, &new_nodes, &r.node)?;
+                    let n = node_id(tx, known_nodes, &mut new_nodes, &r.node).await?;
                     rssi.push((r.t, u, n, r.rssi_dbm));
                     rssi_of.push((i, k));
                 }
@@ -963,7 +987,7 @@ async fn fill_group<T: WriteTx>(
             }
             Batch::NodePositions(v) => {
                 for p in v {
-                    pos.push((p.t, node_id(known_nodes, &new_nodes, &p.node)?, p.x, p.y, p.z));
+                    pos.push((p.t, node_id(tx, known_nodes, &mut new_nodes, &p.node).await?, p.x, p.y, p.z));
                 }
             }
         }
@@ -1036,8 +1060,20 @@ async fn uav_id<T: WriteTx>(
     Ok(id)
 }
 
-fn node_id(known: &HashMap<String, i64>, new: &HashMap<String, i64>, name: &str) -> Result<i64, StorageError> {
-    known.get(name).or_else(|| new.get(name)).copied().ok_or_else(|| StorageError::UnknownNode(name.to_owned()))
+/// The id of node `name`: known to this writer, or declared since by another writer sharing the
+/// database (a cluster's front end, or another worker).
+async fn node_id<T: WriteTx>(
+    tx: &mut T,
+    known: &HashMap<String, i64>,
+    new: &mut HashMap<String, i64>,
+    name: &str,
+) -> Result<i64, StorageError> {
+    if let Some(&id) = known.get(name).or_else(|| new.get(name)) {
+        return Ok(id);
+    }
+    let id = tx.node_id(name).await?.ok_or_else(|| StorageError::UnknownNode(name.to_owned()))?;
+    new.insert(name.to_owned(), id);
+    Ok(id)
 }
 
 #[cfg(test)]

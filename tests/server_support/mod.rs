@@ -3,6 +3,7 @@
 //! polling with a timeout instead of sleeps.
 #![allow(dead_code)]
 
+pub mod nats;
 pub mod postgres;
 
 use std::future::Future;
