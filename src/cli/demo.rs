@@ -174,7 +174,8 @@ async fn run_async(args: DemoArgs) -> anyhow::Result<()> {
         println!("open {}", page_url(addr));
     }
 
-    let target = Target { base, token: own_token, transport: Transport::Http, concurrency: 2, ws_window: 1 };
+    let target =
+        Target { base, others: Vec::new(), token: own_token, transport: Transport::Http, concurrency: 2, ws_window: 1 };
     let shared = Shared {
         stats: Arc::new(Mutex::new(SendStats::default())),
         departures: Arc::new(Mutex::new(Departures::new(trace.uavs.len()))),

@@ -27,7 +27,9 @@ use swarm::{Swarm, unix_now};
 /// Options of `swarmloc load`.
 #[derive(Debug, Clone, Args)]
 pub struct LoadArgs {
-    /// Base URL of the server to drive, e.g. `http://127.0.0.1:8080`. May be left out with `--bare`.
+    /// Base URL of the server to drive, e.g. `http://127.0.0.1:8080`; several, comma-separated,
+    /// for the front ends of a cluster (streams spread over them in turn; nodes, the live stream
+    /// and the memory figures from the first). May be left out with `--bare`.
     #[arg(long, env = "SWARMLOC_LOAD_URL")]
     pub url: Option<String>,
     /// Number of simulated UAVs.
@@ -140,7 +142,7 @@ async fn run_async(args: LoadArgs) -> anyhow::Result<()> {
     };
     let trace = tokio::task::spawn_blocking(move || sim::simulated_trace(&spec)).await??;
     let server = match &args.url {
-        Some(url) => Some(measure(url.trim_end_matches('/'), trace.clone(), &args, args.server_pid).await?),
+        Some(url) => Some(measure(url, trace.clone(), &args, args.server_pid).await?),
         None => None,
     };
     let bare = if args.bare {
@@ -206,16 +208,20 @@ pub async fn register_nodes(
 /// One run of the generator against `base` (the server must be up): register the nodes,
 /// subscribe to the live stream, drive for `--duration`, and collect the report.
 pub async fn measure(
-    base: &str,
+    urls: &str,
     trace: crate::trace::Trace,
     args: &LoadArgs,
     pid: Option<u32>,
 ) -> anyhow::Result<Report> {
+    let mut bases = urls.split(',').map(|u| u.trim().trim_end_matches('/').to_string());
+    let base = bases.next().unwrap_or_default();
+    let base = base.as_str();
     let client = reqwest::Client::new();
     let token = args.token.as_deref();
     register_nodes(&client, base, token, &trace).await?;
     let target = Target {
         base: base.to_string(),
+        others: bases.collect(),
         token: args.token.clone(),
         transport: args.transport,
         concurrency: args.concurrency.max(1),

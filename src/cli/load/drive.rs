@@ -38,6 +38,8 @@ pub enum Transport {
 pub struct Target {
     /// `http://host:port` (no trailing slash).
     pub base: String,
+    /// Further servers (a cluster's other front ends): streams go to `base` and these in turn.
+    pub others: Vec<String>,
     pub token: Option<String>,
     pub transport: Transport,
     pub concurrency: usize,
@@ -48,6 +50,15 @@ pub struct Target {
 }
 
 impl Target {
+    /// The target of the `i`-th stream.
+    fn for_stream(&self, i: usize) -> Target {
+        let n = 1 + self.others.len();
+        match i % n {
+            0 => self.clone(),
+            k => Target { base: self.others[k - 1].clone(), others: Vec::new(), ..self.clone() },
+        }
+    }
+
     pub fn ws_url(&self, path: &str) -> String {
         let base = self.base.replacen("https://", "wss://", 1).replacen("http://", "ws://", 1);
         match &self.token {
@@ -122,7 +133,7 @@ pub async fn drive(
     let mut handles = Vec::new();
     let mut spawn_worker = |stream: &str| {
         let (tx, rx) = mpsc::unbounded_channel::<Job>();
-        let (shared, target, client) = (shared.clone(), target.clone(), client.clone());
+        let (shared, target, client) = (shared.clone(), target.for_stream(handles.len()), client.clone());
         let gate = Gate { slots: slots.clone(), over: over.clone() };
         handles.push(tokio::spawn(async move {
             match target.transport {
