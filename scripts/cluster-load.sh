@@ -8,6 +8,7 @@
 #   cargo build --release
 #   scripts/cluster-load.sh [FRONTENDS] [WORKERS] -- [swarmloc load options]
 #   scripts/cluster-load.sh 2 2 -- --uavs 250 --nodes 8 --rate 10 --duration 15 --max-wait-ms 10 --concurrency 16
+# PARTITIONS (default 16) sets --nats-partitions.
 #
 # CPU per report: each process's user + system time over the run (/proc/PID/stat) divided by the
 # reports the generator had accepted. Without `--`, the load options are those of the example.
@@ -64,7 +65,7 @@ URLS=()
 start() { # name role
   local p; p=$(port)
   RUST_LOG=warn "$BIN" serve --bind "127.0.0.1:$p" --db "$DB" --nats "nats://127.0.0.1:$NATSPORT" \
-    --role "$2" --nats-instance "$1" --rate-limit-per-s inf >"$DIR/$1.log" 2>&1 &
+    --role "$2" --nats-instance "$1" --nats-partitions "${PARTITIONS:-16}" --rate-limit-per-s inf >"$DIR/$1.log" 2>&1 &
   PIDS+=($!)
   ROLE_OF[$!]=$2
   for _ in $(seq 100); do curl -fsS "http://127.0.0.1:$p/healthz" >/dev/null 2>&1 && break; sleep 0.1; done
@@ -78,11 +79,13 @@ sleep 3 # the workers share out the partitions
 cpu() { awk '{print $14 + $15}' "/proc/$1/stat"; }
 declare -A CPU0
 for p in "${PIDS[@]}"; do CPU0[$p]=$(cpu "$p"); done
-PGCPU0=$(ps -o cputimes= -u postgres 2>/dev/null | awk '{s+=$1} END {print s+0}')
+# PostgreSQL's processes (the postmaster and its backends), in clock ticks.
+pgcpu() { for p in $(pgrep -u postgres); do awk '{print $14 + $15}' "/proc/$p/stat" 2>/dev/null; done | awk '{s+=$1} END {print s+0}'; }
+PGCPU0=$(pgcpu)
 URL_LIST=$(IFS=,; echo "${URLS[*]}")
 "$BIN" load --url "$URL_LIST" --json "${LOAD_ARGS[@]}" >"$DIR/load.json"
 TICKS=$(getconf CLK_TCK)
-PGCPU1=$(ps -o cputimes= -u postgres 2>/dev/null | awk '{s+=$1} END {print s+0}')
+PGCPU1=$(pgcpu)
 python3 - "$DIR/load.json" <<'PY'
 import json, sys
 r = json.load(open(sys.argv[1]))
@@ -98,4 +101,4 @@ for p in "${PIDS[@]}"; do
   python3 -c "import sys; print(f'  {sys.argv[1]:<12} {(int(sys.argv[3])-int(sys.argv[2]))/int(sys.argv[5])*1e6/max(int(sys.argv[4]),1):8.2f}')" \
     "$name" "${CPU0[$p]}" "$c1" "$ACCEPTED" "$TICKS"
 done
-python3 -c "import sys; print(f'  {\"postgresql\":<12} {(float(sys.argv[2])-float(sys.argv[1]))*1e6/max(int(sys.argv[3]),1):8.2f}')" "$PGCPU0" "$PGCPU1" "$ACCEPTED"
+python3 -c "import sys; print(f'  {\"postgresql\":<12} {(int(sys.argv[2])-int(sys.argv[1]))/int(sys.argv[4])*1e6/max(int(sys.argv[3]),1):8.2f}')" "$PGCPU0" "$PGCPU1" "$ACCEPTED" "$TICKS"

@@ -183,6 +183,12 @@ fn reports_in(body: &Value) -> u64 {
     body["reports"].as_array().map_or(0, |a| a.len() as u64)
 }
 
+/// The rows a flight's bodies write besides reports: IMU samples and node positions.
+fn side_rows(bodies: &[(String, Value)]) -> (u64, u64) {
+    let n = |k: &str| bodies.iter().map(|(_, b)| b[k].as_array().map_or(0, |a| a.len() as u64)).sum();
+    (n("imu"), n("positions"))
+}
+
 /// Post `body` under `id` to the front ends, starting with `first`, until one acknowledges it
 /// (a front end that is down, or answers 503, is retried with the same batch id).
 async fn post_until_acked(c: &Cluster, alive: &[usize], first: usize, path: &str, id: &str, body: &Value) -> Value {
@@ -206,8 +212,9 @@ async fn post_until_acked(c: &Cluster, alive: &[usize], first: usize, path: &str
     }
 }
 
-/// Every report stored once: as many rows as reports acknowledged, and no two alike.
-async fn assert_stored_once(c: &Cluster, acked: u64) {
+/// Every report stored once: as many rows as reports acknowledged, and no two alike; the IMU
+/// samples and node positions of `bodies` once each.
+async fn assert_stored_once(c: &Cluster, acked: u64, bodies: &[(String, Value)]) {
     wait_for("every acknowledged report stored", Duration::from_secs(120), || async {
         (c.scalar("SELECT COUNT(*) FROM rssi").await as u64 >= acked).then_some(())
     })
@@ -218,6 +225,13 @@ async fn assert_stored_once(c: &Cluster, acked: u64) {
     let distinct = c.scalar("SELECT COUNT(*) FROM (SELECT DISTINCT uav_id, node_id, t FROM rssi) d").await as u64;
     assert_eq!(rows, acked, "every acknowledged report stored, once");
     assert_eq!(distinct, rows, "no report stored twice");
+    let (imu, positions) = side_rows(bodies);
+    assert_eq!(c.scalar("SELECT COUNT(*) FROM imu").await as u64, imu, "every IMU sample stored once");
+    assert_eq!(
+        c.scalar("SELECT COUNT(*) FROM node_positions").await as u64,
+        positions,
+        "every node position stored once"
+    );
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -229,7 +243,8 @@ async fn two_front_ends_two_workers_every_report_once_and_fixes_on_both_live_end
     let live = [follow_live(c.front[0].port), follow_live(c.front[1].port)];
     let mut acked = 0;
     let mut last_reports = None;
-    for (i, (path, body)) in bodies(&tr, 0.5).into_iter().enumerate() {
+    let all = bodies(&tr, 0.5);
+    for (i, (path, body)) in all.clone().into_iter().enumerate() {
         let a = post_until_acked(&c, &[0, 1], i, &path, &format!("b{i}"), &body).await;
         assert!(a["accepted"].as_u64().is_some(), "{a}");
         acked += reports_in(&body);
@@ -244,7 +259,7 @@ async fn two_front_ends_two_workers_every_report_once_and_fixes_on_both_live_end
         c.client.post(other.url(&path)).header("Idempotency-Key", format!("b{i}")).json(&body).send().await.unwrap();
     assert_eq!(r.status(), 200);
     assert_eq!(r.json::<Value>().await.unwrap()["accepted"].as_u64(), Some(reports_in(&body)));
-    assert_stored_once(&c, acked).await;
+    assert_stored_once(&c, acked, &all).await;
 
     // Both workers took partitions; every UAV has stored fixes, and both front ends stream them.
     let uavs = tr.uavs.len();
@@ -264,8 +279,10 @@ async fn two_front_ends_two_workers_every_report_once_and_fixes_on_both_live_end
         assert_eq!(m, 2.0, "{} owns two partitions", w.name);
     }
     let stored = c.scalar("SELECT COUNT(*) FROM fixes").await;
+    let (imu, positions) = side_rows(&all);
+    assert!(imu > 0 && positions > 0, "the flight has IMU samples and a moving node");
     eprintln!(
-        "cluster: {acked} reports stored once, {stored} fixes, live fixes seen {} / {}",
+        "cluster: {acked} reports, {imu} IMU samples, {positions} node positions stored once, {stored} fixes, live fixes seen {} / {}",
         live[0].fixes.load(Ordering::Relaxed),
         live[1].fixes.load(Ordering::Relaxed)
     );
@@ -318,7 +335,7 @@ async fn sigkill_of_a_worker_a_front_end_and_a_nats_server_loses_no_acknowledged
         // About real time: the flight's 0.5 s slices at one per 0.15 s.
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    assert_stored_once(&c, acked).await;
+    assert_stored_once(&c, acked, &all).await;
 
     // After w1's death, w2 owns every partition: every UAV gets fixes of data after it.
     let (killed, t_kill) = killed_worker_at.unwrap();
@@ -366,5 +383,5 @@ async fn postgres_restart_loses_nothing_acknowledged_through_the_stream() {
         acked += reports_in(body);
         tokio::time::sleep(Duration::from_millis(300)).await;
     }
-    assert_stored_once(&c, acked).await;
+    assert_stored_once(&c, acked, &all).await;
 }

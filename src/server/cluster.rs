@@ -326,6 +326,9 @@ async fn consume(
                 continue;
             }
         };
+        // A message delivered again (its worker died between commit and acknowledgement), or a
+        // node's positions reaching every partition, is stored once: every raw table has a
+        // unique key (migrations/postgres/0002) and the writer skips what it already holds.
         let mut outcomes = Vec::with_capacity(1 + parsed.then.len());
         for b in std::iter::once(parsed.batch).chain(parsed.then) {
             outcomes.push(writer.enqueue(b, None, None).await?);

@@ -91,7 +91,8 @@ impl WriteTx for PgConnection {
             "INSERT INTO imu (t, uav_id, vx, vy, vz, alt)
              SELECT t, u, vx, vy, vz, alt
                FROM UNNEST($1::float8[], $2::int8[], $3::float8[], $4::float8[], $5::float8[], $6::float8[])
-               WITH ORDINALITY AS x(t, u, vx, vy, vz, alt, o) ORDER BY o",
+               WITH ORDINALITY AS x(t, u, vx, vy, vz, alt, o) ORDER BY o
+             ON CONFLICT DO NOTHING",
         )
         .bind(rows.iter().map(|r| r.0).collect::<Vec<_>>())
         .bind(rows.iter().map(|r| r.1).collect::<Vec<_>>())
@@ -112,12 +113,14 @@ impl WriteTx for PgConnection {
             XyzTable::Gps => {
                 "INSERT INTO gps (t, uav_id, x, y, z) SELECT t, i, x, y, z
                    FROM UNNEST($1::float8[], $2::int8[], $3::float8[], $4::float8[], $5::float8[])
-                   WITH ORDINALITY AS r(t, i, x, y, z, o) ORDER BY o"
+                   WITH ORDINALITY AS r(t, i, x, y, z, o) ORDER BY o
+                 ON CONFLICT DO NOTHING"
             }
             XyzTable::NodePositions => {
                 "INSERT INTO node_positions (t, node_id, x, y, z) SELECT t, i, x, y, z
                    FROM UNNEST($1::float8[], $2::int8[], $3::float8[], $4::float8[], $5::float8[])
-                   WITH ORDINALITY AS r(t, i, x, y, z, o) ORDER BY o"
+                   WITH ORDINALITY AS r(t, i, x, y, z, o) ORDER BY o
+                 ON CONFLICT DO NOTHING"
             }
         };
         sqlx::query(sql)
