@@ -1,11 +1,20 @@
 //! The front end's side of the ingest stream: an accepted batch, split by partition, published
 //! to JetStream and acknowledged once JetStream has every part.
+//!
+//! Publication is grouped per partition as the writer groups commits: each partition has one
+//! publisher task with one message in flight; the parts that arrive while it waits for
+//! JetStream's acknowledgement go together in the next message (at most [`MAX_MESSAGE_BYTES`]).
+//! At a few batches per second each part is a message of its own; under load a message carries
+//! the parts of many batches, so JetStream's cost per report falls as the load grows instead of
+//! growing with partitions × batches.
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use async_nats::HeaderMap;
 use async_nats::jetstream::context::PublishAckFuture;
 use serde::{Deserialize, Serialize};
+use tokio::sync::{mpsc, oneshot};
 
 use super::{Cluster, partition_of, subject_in, subject_node_decl, subject_node_pos};
 use crate::ingest::Accepted;
@@ -49,15 +58,42 @@ fn encode<T: Serialize>(what: &str, v: &T) -> Result<Vec<u8>, BusError> {
     serde_json::to_vec(v).map_err(|e| BusError::Encode(format!("encoding {what}: {e}")))
 }
 
+/// Largest message of the ingest stream (NATS refuses payloads above its `max_payload`, 1 MiB by
+/// default; the client's is used when smaller).
+const MAX_MESSAGE_BYTES: usize = 512 * 1024;
+
+/// One part waiting for its partition's publisher, and who waits for its acknowledgement.
+struct Part {
+    body: Vec<u8>,
+    done: oneshot::Sender<Result<(), BusError>>,
+}
+
 /// The publishing side of the cluster (cheap to clone).
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct Bus {
     cluster: Cluster,
+    parts: Arc<Vec<mpsc::Sender<Part>>>,
+    max_bytes: usize,
+}
+
+impl std::fmt::Debug for Bus {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Bus").field("cluster", &self.cluster).finish_non_exhaustive()
+    }
 }
 
 impl Bus {
+    /// The bus, with one publisher task per partition (they end when the last clone is dropped).
     pub fn new(cluster: Cluster) -> Self {
-        Self { cluster }
+        let max_bytes = MAX_MESSAGE_BYTES.min(cluster.client.server_info().max_payload.max(64 * 1024) - 1024);
+        let parts = (0..cluster.config.partitions)
+            .map(|k| {
+                let (tx, rx) = mpsc::channel(4096);
+                tokio::spawn(publisher(cluster.js.clone(), k, rx, max_bytes));
+                tx
+            })
+            .collect();
+        Self { cluster, parts: Arc::new(parts), max_bytes }
     }
 
     fn partitions(&self) -> u32 {
@@ -86,7 +122,7 @@ impl Bus {
             _ => Vec::new(),
         };
         let parts = split(batch, then, self.partitions());
-        self.publish_parts(parts, key.map(|k| k.key.as_str())).await?;
+        self.publish_parts(parts).await?;
         // The newest position of a moving node, for every front end's node table.
         for p in newest {
             let body = encode("a position", &p)?;
@@ -108,7 +144,7 @@ impl Bus {
     /// to `SWARMLOC_NODES` (every front end's node table).
     pub async fn declare_node(&self, spec: &NodeSpec) -> Result<(), BusError> {
         let parts = (0..self.partitions()).map(|k| (k, InMsg { batch: Batch::Node(spec.clone()), then: Vec::new() }));
-        self.publish_parts(parts.collect(), None).await?;
+        self.publish_parts(parts.collect()).await?;
         let body = encode("a node", spec)?;
         self.publish_ack(subject_node_decl(&spec.node), HeaderMap::new(), body)
             .await?
@@ -117,19 +153,23 @@ impl Bus {
         Ok(())
     }
 
-    async fn publish_parts(&self, parts: Vec<(u32, InMsg)>, key: Option<&str>) -> Result<(), BusError> {
-        let mut acks = Vec::with_capacity(parts.len());
-        for (i, (k, msg)) in parts.into_iter().enumerate() {
-            let body = encode("a batch", &msg)?;
-            let mut headers = HeaderMap::new();
-            if let Some(key) = key {
-                // A retry racing its first try publishes the same ids: JetStream keeps one.
-                headers.insert(async_nats::header::NATS_MESSAGE_ID, format!("{}#{i}", kv_key(key)).as_str());
+    /// Hand every part to its partition's publisher and wait for all their acknowledgements.
+    /// (A part published twice — a retry whose first try did reach the stream — is stored once:
+    /// every raw table has a unique key, and node declarations and watermarks are idempotent.)
+    async fn publish_parts(&self, parts: Vec<(u32, InMsg)>) -> Result<(), BusError> {
+        let mut waits = Vec::with_capacity(parts.len());
+        for (k, msg) in parts {
+            for body in encoded(msg, self.max_bytes)? {
+                let (done, wait) = oneshot::channel();
+                self.parts[k as usize]
+                    .send(Part { body, done })
+                    .await
+                    .map_err(|_| err("publishing", "the partition's publisher stopped"))?;
+                waits.push(wait);
             }
-            acks.push(self.publish_ack(subject_in(k), headers, body).await?);
         }
-        for a in acks {
-            a.await.map_err(|e| err("JetStream did not acknowledge a part of the batch", e))?;
+        for w in waits {
+            w.await.map_err(|_| err("publishing", "the partition's publisher stopped"))??;
         }
         Ok(())
     }
@@ -145,6 +185,93 @@ impl Bus {
             .publish_with_headers(subject, headers, body.into())
             .await
             .map_err(|e| err("publishing to JetStream", e))
+    }
+}
+
+/// Publish the parts of partition `k` as they come: one message in flight, the parts that
+/// arrive meanwhile together in the next (a JSON array of [`InMsg`]).
+async fn publisher(js: async_nats::jetstream::Context, k: u32, mut rx: mpsc::Receiver<Part>, max_bytes: usize) {
+    let subject = subject_in(k);
+    while let Some(first) = rx.recv().await {
+        let mut size = first.body.len();
+        let mut group = vec![first];
+        while size < max_bytes {
+            match rx.try_recv() {
+                Ok(p) if size + p.body.len() < max_bytes => {
+                    size += p.body.len();
+                    group.push(p);
+                }
+                Ok(p) => {
+                    // Too large to join: it leads the next message.
+                    let r = publish_group(&js, &subject, &group).await;
+                    for g in group.drain(..) {
+                        let _ = g.done.send(r.clone());
+                    }
+                    size = p.body.len();
+                    group.push(p);
+                }
+                Err(_) => break,
+            }
+        }
+        let r = publish_group(&js, &subject, &group).await;
+        for g in group {
+            // A caller that gave up (its request timed out) needs no answer.
+            let _ = g.done.send(r.clone());
+        }
+    }
+}
+
+async fn publish_group(js: &async_nats::jetstream::Context, subject: &str, group: &[Part]) -> Result<(), BusError> {
+    let mut body = Vec::with_capacity(group.iter().map(|p| p.body.len() + 1).sum::<usize>() + 1);
+    body.push(b'[');
+    for (i, p) in group.iter().enumerate() {
+        if i > 0 {
+            body.push(b',');
+        }
+        body.extend_from_slice(&p.body);
+    }
+    body.push(b']');
+    js.publish(subject.to_owned(), body.into())
+        .await
+        .map_err(|e| err("publishing to JetStream", e))?
+        .await
+        .map_err(|e| err("JetStream did not acknowledge a part of the batch", e))?;
+    Ok(())
+}
+
+/// `msg` encoded, in as many messages as it takes to keep each under `max_bytes` (a batch's
+/// items split in halves; its watermarks go with the last).
+fn encoded(msg: InMsg, max_bytes: usize) -> Result<Vec<Vec<u8>>, BusError> {
+    let body = encode("a batch", &msg)?;
+    if body.len() <= max_bytes {
+        return Ok(vec![body]);
+    }
+    let Some((a, b)) = halves(msg.batch) else {
+        return Err(BusError::Encode(format!("one item encodes to {} bytes, over {max_bytes}", body.len())));
+    };
+    let mut out = encoded(InMsg { batch: a, then: Vec::new() }, max_bytes)?;
+    out.extend(encoded(InMsg { batch: b, then: msg.then }, max_bytes)?);
+    Ok(out)
+}
+
+/// The two halves of a batch of two items or more (`None` otherwise).
+fn halves(b: Batch) -> Option<(Batch, Batch)> {
+    macro_rules! cut {
+        ($v:expr, $variant:ident) => {{
+            let mut a = $v;
+            if a.len() < 2 {
+                return None;
+            }
+            let b = a.split_off(a.len() / 2);
+            Some((Batch::$variant(a), Batch::$variant(b)))
+        }};
+    }
+    match b {
+        Batch::Reports(v) => cut!(v, Reports),
+        Batch::Imu(v) => cut!(v, Imu),
+        Batch::Gps(v) => cut!(v, Gps),
+        Batch::NodePositions(v) => cut!(v, NodePositions),
+        Batch::Node(_) | Batch::UavMavlink { .. } | Batch::Until { .. } => None,
     }
 }
 
@@ -274,6 +401,30 @@ mod tests {
             assert_eq!((nodes.as_slice(), *t), (&["gs-a".to_string()][..], 5.0));
             assert_eq!(uavs.is_empty(), *k != home, "a UAV's watermark only to its own partition");
         }
+    }
+
+    #[test]
+    fn a_part_too_large_for_one_message_is_cut_in_order_with_its_watermark_last() {
+        let items: Vec<_> = (0..5000).map(|i| report("u1", i as f64)).collect();
+        let then = vec![Batch::Until { nodes: vec!["gs-a".into()], uavs: vec![], t: 9e9 }];
+        let bodies = encoded(InMsg { batch: Batch::Reports(items.clone()), then: then.clone() }, 64 * 1024).unwrap();
+        assert!(bodies.len() > 1, "{} bytes in one", bodies[0].len());
+        let msgs: Vec<InMsg> = bodies.iter().map(|b| serde_json::from_slice(b).unwrap()).collect();
+        assert!(bodies.iter().all(|b| b.len() <= 64 * 1024));
+        let back: Vec<_> = msgs
+            .iter()
+            .flat_map(|m| match &m.batch {
+                Batch::Reports(v) => v.clone(),
+                b => panic!("{b:?}"),
+            })
+            .collect();
+        assert_eq!(back, items, "every report once, in order");
+        assert!(msgs[..msgs.len() - 1].iter().all(|m| m.then.is_empty()));
+        assert_eq!(msgs.last().unwrap().then, then);
+        // A group of parts is one JSON array of them (what a worker reads).
+        let group: Vec<InMsg> =
+            serde_json::from_slice(&[b"[", &bodies[0][..], b",", &bodies[1][..], b"]"].concat()).unwrap();
+        assert_eq!(group, msgs[..2]);
     }
 
     #[test]

@@ -317,7 +317,7 @@ async fn consume(
             }
             Some(Ok(m)) => m,
         };
-        let parsed: InMsg = match serde_json::from_slice(&msg.payload) {
+        let parsed: Vec<InMsg> = match serde_json::from_slice(&msg.payload) {
             Ok(m) => m,
             Err(e) => {
                 // A front end of another version: said loudly, and taken off the stream.
@@ -329,8 +329,8 @@ async fn consume(
         // A message delivered again (its worker died between commit and acknowledgement), or a
         // node's positions reaching every partition, is stored once: every raw table has a
         // unique key (migrations/postgres/0002) and the writer skips what it already holds.
-        let mut outcomes = Vec::with_capacity(1 + parsed.then.len());
-        for b in std::iter::once(parsed.batch).chain(parsed.then) {
+        let mut outcomes = Vec::with_capacity(parsed.len());
+        for b in parsed.into_iter().flat_map(|m| std::iter::once(m.batch).chain(m.then)) {
             outcomes.push(writer.enqueue(b, None, None).await?);
         }
         if inflight_tx.send((msg, outcomes)).await.is_err() {
