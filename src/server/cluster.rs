@@ -7,10 +7,11 @@
 //! ⌈partitions / live workers⌉, takes free partitions up to that share and gives back the ones
 //! above it, so that partitions spread over the workers and a dead worker's partitions are free
 //! again `--nats-lease-s` after its last renewal. An owned partition runs as a single server
-//! runs its engine (`run_partition`): its own group-commit writer to the shared PostgreSQL
-//! database and a one-shard pipeline over the engine, resumed from the stored inputs of the
-//! partition's UAVs of the last `--resume-s`, then fed in stream order from the partition's
-//! durable consumer. A message is acknowledged once every batch of it is committed; a worker
+//! runs its engine (`run_partition`): a one-shard pipeline over the engine, resumed from the
+//! stored inputs of the partition's UAVs of the last `--resume-s`, then fed in stream order from
+//! the partition's durable consumer through the worker's one group-commit writer (shared by its
+//! partitions, so that a commit carries whatever all of them have waiting; each committed batch
+//! goes back to its partition's engine by the tag it was enqueued with). A message is acknowledged once every batch of it is committed; a worker
 //! that dies before that leaves it to JetStream, which delivers it again to the next owner after
 //! the ack wait (the lease time), and that owner waits as long before it starts consuming, so
 //! that the old owner's unfinished messages come first, in order.
@@ -34,7 +35,8 @@ use crate::cluster::{Cluster, SUBJECT_FIXES, SUBJECT_NODES, partition_of, subjec
 use crate::ingest::Registry;
 use crate::metrics::Metrics;
 use crate::model::NodeSpec;
-use crate::storage::writer::Writer;
+use crate::storage::Batch;
+use crate::storage::writer::{Committed, Writer};
 use crate::storage::{FixRecord, NodeRecord, Store};
 
 /// The header naming the instance that computed a fix (a front end in role `all` skips its own).
@@ -79,6 +81,24 @@ pub(crate) async fn run_worker(cluster: Cluster, ctx: Arc<WorkerCtx>, cancel: Ca
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     // Where this worker starts looking for free partitions: spread over the workers.
     let first = (crate::cluster::fnv1a64(me.as_bytes()) % u64::from(partitions)) as u32;
+    let (committed_tx, committed_rx) = mpsc::channel(64);
+    let (writer, handle, sink) = loop {
+        match Writer::connect(&ctx.store, 4096, committed_tx.clone()).await {
+            Ok(w) => break w,
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot connect the worker's writer; again in 1 s");
+                tokio::select! {
+                    _ = cancel.cancelled() => return,
+                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                }
+            }
+        }
+    };
+    drop(committed_tx);
+    let writer_stop = CancellationToken::new();
+    let writer_task = tokio::spawn(writer.run(writer_stop.clone()));
+    let w = Arc::new(WorkerWriter { handle, sink, routes: Default::default() });
+    let router = tokio::spawn(route_committed(committed_rx, w.clone()));
     tracing::info!(instance = %me, partitions, "cluster worker started");
     loop {
         tokio::select! {
@@ -141,7 +161,8 @@ pub(crate) async fn run_worker(cluster: Cluster, ctx: Arc<WorkerCtx>, cancel: Ca
                     Ok(revision) => {
                         tracing::info!(partition = k, "partition taken");
                         let stop = CancellationToken::new();
-                        let task = tokio::spawn(partition_loop(cluster.clone(), ctx.clone(), k, stop.clone()));
+                        let task =
+                            tokio::spawn(partition_loop(cluster.clone(), ctx.clone(), w.clone(), k, stop.clone()));
                         owned.insert(k, Owned { revision, renewed: Instant::now(), stop, task });
                     }
                     Err(e) if e.kind() == kv::CreateErrorKind::AlreadyExists => {}
@@ -165,6 +186,11 @@ pub(crate) async fn run_worker(cluster: Cluster, ctx: Arc<WorkerCtx>, cancel: Ca
     }
     ctx.metrics.partitions_owned(0);
     let _ = cluster.workers.delete(&me).await;
+    // The writer commits what it holds, then the router ends.
+    drop(w);
+    writer_stop.cancel();
+    let _ = writer_task.await;
+    let _ = router.await;
     tracing::info!(instance = %me, "cluster worker stopped");
 }
 
@@ -190,10 +216,10 @@ async fn live_workers(workers: &kv::Store) -> anyhow::Result<usize> {
 
 /// Run partition `k` until `stop`; after a failure (the database unreachable, the stream gone)
 /// start it again from stored data, as a restarted server does.
-async fn partition_loop(cluster: Cluster, ctx: Arc<WorkerCtx>, k: u32, stop: CancellationToken) {
+async fn partition_loop(cluster: Cluster, ctx: Arc<WorkerCtx>, w: Arc<WorkerWriter>, k: u32, stop: CancellationToken) {
     loop {
         let started = Instant::now();
-        match run_partition(&cluster, &ctx, k, &stop).await {
+        match run_partition(&cluster, &ctx, &w, k, &stop).await {
             Ok(()) => return,
             Err(e) => {
                 tracing::error!(partition = k, error = %format!("{e:#}"), after_s = started.elapsed().as_secs_f64(),
@@ -207,47 +233,64 @@ async fn partition_loop(cluster: Cluster, ctx: Arc<WorkerCtx>, k: u32, stop: Can
     }
 }
 
-async fn run_partition(cluster: &Cluster, ctx: &WorkerCtx, k: u32, stop: &CancellationToken) -> anyhow::Result<()> {
+async fn run_partition(
+    cluster: &Cluster,
+    ctx: &WorkerCtx,
+    w: &WorkerWriter,
+    k: u32,
+    stop: &CancellationToken,
+) -> anyhow::Result<()> {
     let partitions = cluster.config.partitions;
-    let (committed_tx, committed_rx) = mpsc::channel(64);
-    let (writer, handle, sink) =
-        Writer::connect(&ctx.store, 4096, committed_tx).await.context("connecting the writer")?;
-    let writer_stop = CancellationToken::new();
-    let writer_task = tokio::spawn(writer.run(writer_stop.clone()));
-    let result = async {
-        let specs: Vec<NodeSpec> = ctx.store.nodes().await?.iter().map(NodeRecord::spec).collect();
-        let pipeline = Pipeline::start(&ctx.pipeline, &specs, sink, ctx.live.clone(), ctx.metrics.clone())
-            .context("starting the partition's engine")?;
-        // The previous owner's unacknowledged messages are delivered again once their ack wait
-        // has passed: wait as long, so that they come before the newer ones.
-        tokio::select! {
-            _ = stop.cancelled() => {
-                pipeline.finish().await;
-                return Ok(None);
-            }
-            _ = tokio::time::sleep(cluster.config.ack_wait()) => {}
+    let specs: Vec<NodeSpec> = ctx.store.nodes().await?.iter().map(NodeRecord::spec).collect();
+    let pipeline = Pipeline::start(&ctx.pipeline, &specs, w.sink.clone(), ctx.live.clone(), ctx.metrics.clone())
+        .context("starting the partition's engine")?;
+    // The previous owner's unacknowledged messages are delivered again once their ack wait has
+    // passed: wait as long, so that they come before the newer ones.
+    tokio::select! {
+        _ = stop.cancelled() => {
+            pipeline.finish().await;
+            return Ok(());
         }
-        let t0 = Instant::now();
-        tasks::resume(&ctx.store, ctx.resume_s, &ctx.metrics, &pipeline, |uav| partition_of(uav, partitions) == k)
-            .await
-            .context("resuming the partition from stored inputs")?;
-        tracing::info!(partition = k, seconds = t0.elapsed().as_secs_f64(), "partition resumed; consuming");
-        let dispatcher = tokio::spawn(tasks::dispatch(committed_rx, pipeline, ctx.metrics.clone()));
-        let r = consume(cluster, k, &handle, stop).await;
-        Ok::<_, anyhow::Error>(Some((r, dispatcher)))
+        _ = tokio::time::sleep(cluster.config.ack_wait()) => {}
     }
-    .await;
-    // The writer commits what it holds and closes `committed`: the dispatcher then flushes the
-    // engine.
-    writer_stop.cancel();
-    let _ = writer_task.await;
-    match result {
-        Ok(Some((r, dispatcher))) => {
-            let _ = dispatcher.await;
-            r
+    let t0 = Instant::now();
+    tasks::resume(&ctx.store, ctx.resume_s, &ctx.metrics, &pipeline, |uav| partition_of(uav, partitions) == k)
+        .await
+        .context("resuming the partition from stored inputs")?;
+    tracing::info!(partition = k, seconds = t0.elapsed().as_secs_f64(), "partition resumed; consuming");
+    let (tx, rx) = mpsc::channel(64);
+    w.routes.lock().unwrap_or_else(std::sync::PoisonError::into_inner).insert(k, tx);
+    let dispatcher = tokio::spawn(tasks::dispatch(rx, pipeline, ctx.metrics.clone()));
+    let r = consume(cluster, k, &w.handle, stop).await;
+    // Its committed batches go nowhere from now on (they are stored): the engine flushes.
+    w.routes.lock().unwrap_or_else(std::sync::PoisonError::into_inner).remove(&k);
+    let _ = dispatcher.await;
+    r
+}
+
+/// The group-commit writer a worker's partitions share (one transaction for whatever all of
+/// them have waiting, as in a single server), and where each partition's committed batches go.
+struct WorkerWriter {
+    handle: crate::storage::WriterHandle,
+    sink: crate::storage::writer::FixSink,
+    routes: std::sync::Mutex<std::collections::HashMap<u32, mpsc::Sender<Committed>>>,
+}
+
+/// Hand each committed batch to the engine of the partition it was enqueued for (its tag).
+async fn route_committed(mut rx: mpsc::Receiver<Committed>, w: Arc<WorkerWriter>) {
+    while let Some(c) = rx.recv().await {
+        let mut per: BTreeMap<u32, Vec<Batch>> = BTreeMap::new();
+        for (b, tag) in c.batches.into_iter().zip(c.tags) {
+            per.entry(tag).or_default().push(b);
         }
-        Ok(None) => Ok(()),
-        Err(e) => Err(e),
+        for (k, batches) in per {
+            let tx = w.routes.lock().unwrap_or_else(std::sync::PoisonError::into_inner).get(&k).cloned();
+            if let Some(tx) = tx {
+                let rows = batches.iter().map(|b| b.rows() as u64).sum();
+                let tags = vec![k; batches.len()];
+                let _ = tx.send(Committed { batches, tags, rows, seconds: c.seconds }).await;
+            }
+        }
     }
 }
 
@@ -331,7 +374,7 @@ async fn consume(
         // unique key (migrations/postgres/0002) and the writer skips what it already holds.
         let mut outcomes = Vec::with_capacity(parsed.len());
         for b in parsed.into_iter().flat_map(|m| std::iter::once(m.batch).chain(m.then)) {
-            outcomes.push(writer.enqueue(b, None, None).await?);
+            outcomes.push(writer.enqueue_tagged(b, None, None, k).await?);
         }
         if inflight_tx.send((msg, outcomes)).await.is_err() {
             break Err(anyhow!("the acknowledger stopped"));

@@ -336,6 +336,8 @@ impl Batch {
 #[derive(Debug)]
 pub struct Committed {
     pub batches: Vec<Batch>,
+    /// The tag each batch was enqueued with ([`WriterHandle::enqueue_tagged`]; 0 otherwise).
+    pub tags: Vec<u32>,
     pub rows: u64,
     pub seconds: f64,
 }
@@ -343,7 +345,7 @@ pub struct Committed {
 type Ack = oneshot::Sender<Result<Outcome, StorageError>>;
 
 enum Job {
-    Write(Batch, Option<BatchKey>, Ack),
+    Write(Batch, Option<BatchKey>, Ack, u32),
     Retain(Retention, oneshot::Sender<Result<u64, StorageError>>),
     Lookup(String, oneshot::Sender<Result<Option<StoredAnswer>, StorageError>>),
 }
@@ -458,11 +460,23 @@ impl WriterHandle {
         key: Option<BatchKey>,
         then: Option<Batch>,
     ) -> Result<oneshot::Receiver<Result<Outcome, StorageError>>, StorageError> {
+        self.enqueue_tagged(batch, key, then, 0).await
+    }
+
+    /// [`WriterHandle::enqueue`] with a tag that [`Committed::tags`] gives back with the batch
+    /// (a cluster worker's partition, so that one writer serves every partition it owns).
+    pub async fn enqueue_tagged(
+        &self,
+        batch: Batch,
+        key: Option<BatchKey>,
+        then: Option<Batch>,
+        tag: u32,
+    ) -> Result<oneshot::Receiver<Result<Outcome, StorageError>>, StorageError> {
         let (tx, rx) = oneshot::channel();
-        self.jobs.send(Job::Write(batch, key, tx)).await.map_err(|_| StorageError::WriterGone)?;
+        self.jobs.send(Job::Write(batch, key, tx, tag)).await.map_err(|_| StorageError::WriterGone)?;
         if let Some(b) = then {
             let (tx2, _) = oneshot::channel();
-            self.jobs.send(Job::Write(b, None, tx2)).await.map_err(|_| StorageError::WriterGone)?;
+            self.jobs.send(Job::Write(b, None, tx2, tag)).await.map_err(|_| StorageError::WriterGone)?;
         }
         Ok(rx)
     }
@@ -655,7 +669,7 @@ impl Writer {
         let mut writes = Vec::with_capacity(jobs.len());
         for j in jobs {
             match j {
-                Job::Write(b, key, ack) => writes.push((b, key, ack)),
+                Job::Write(b, key, ack, tag) => writes.push((b, key, ack, tag)),
                 Job::Retain(cutoff, ack) => {
                     let r = self.retain(cutoff).await;
                     self.health.record(r.as_ref().map(|_| ()));
@@ -670,7 +684,7 @@ impl Writer {
             return;
         }
         let start = Instant::now();
-        let batches: Vec<(&Batch, Option<&BatchKey>)> = writes.iter().map(|(b, k, _)| (b, k.as_ref())).collect();
+        let batches: Vec<(&Batch, Option<&BatchKey>)> = writes.iter().map(|(b, k, _, _)| (b, k.as_ref())).collect();
         let nothing_to_write = batches.iter().all(|(b, _)| matches!(b, Batch::Until { .. }));
         let written = if nothing_to_write {
             Ok(batches.iter().map(|_| Written::default()).collect())
@@ -688,26 +702,30 @@ impl Writer {
             Ok(results) => {
                 let seconds = start.elapsed().as_secs_f64();
                 let mut done = Vec::with_capacity(writes.len());
-                for ((b, _, ack), w) in writes.into_iter().zip(results) {
+                let mut tags = Vec::with_capacity(writes.len());
+                for ((b, _, ack, tag), w) in writes.into_iter().zip(results) {
                     let (outcome, fwd) = w.apply(b);
                     let _ = ack.send(Ok(outcome));
-                    done.extend(fwd);
+                    if let Some(f) = fwd {
+                        done.push(f);
+                        tags.push(tag);
+                    }
                 }
                 let rows = done.iter().map(|b| b.rows() as u64).sum();
-                let _ = self.committed.send(Committed { batches: done, rows, seconds }).await;
+                let _ = self.committed.send(Committed { batches: done, tags, rows, seconds }).await;
             }
             Err(e) if e.is_unreachable() => {
                 // The database is down: a retry of each batch would wait as long again.
                 tracing::error!(error = %e, batches = writes.len(), "group commit failed: the database cannot be reached");
                 let why = e.to_string();
-                for (_, _, ack) in writes {
+                for (_, _, ack, _) in writes {
                     let _ = ack.send(Err(StorageError::Unreachable(why.clone())));
                 }
             }
             Err(e) => {
                 // One bad batch must not fail the others: retry each on its own.
                 tracing::warn!(error = %e, "group commit failed; retrying batch by batch");
-                for (b, key, ack) in writes {
+                for (b, key, ack, tag) in writes {
                     let start = Instant::now();
                     let w = self.write_group(&[(&b, key.as_ref())], &[]).await;
                     self.health.record(w.as_ref().map(|_| ()));
@@ -717,7 +735,8 @@ impl Writer {
                             let _ = ack.send(Ok(outcome));
                             let batches: Vec<Batch> = fwd.into_iter().collect();
                             let rows = batches.iter().map(|b| b.rows() as u64).sum();
-                            let c = Committed { rows, batches, seconds: elapsed(start) };
+                            let c =
+                                Committed { rows, tags: vec![tag; batches.len()], batches, seconds: elapsed(start) };
                             let _ = self.committed.send(c).await;
                         }
                         Err(e) => {
