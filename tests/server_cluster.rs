@@ -55,6 +55,16 @@ impl Instance {
         format!("http://127.0.0.1:{}{path}", self.port)
     }
 
+    /// SIGTERM, and wait until the process has stopped (a graceful stop: a worker flushes its
+    /// partitions' engines and stores their last fixes).
+    fn terminate(&mut self) {
+        if let Some(mut c) = self.child.take() {
+            let _ = Command::new("kill").args(["-TERM", &c.id().to_string()]).status();
+            let status = c.wait().unwrap();
+            assert!(status.success(), "{} stopped with {status}", self.name);
+        }
+    }
+
     fn kill(&mut self) {
         if let Some(mut c) = self.child.take() {
             let _ = c.kill();
@@ -384,4 +394,68 @@ async fn postgres_restart_loses_nothing_acknowledged_through_the_stream() {
         tokio::time::sleep(Duration::from_millis(300)).await;
     }
     assert_stored_once(&c, acked, &all).await;
+}
+
+/// `export` from the cluster's PostgreSQL, replayed as `evaluate` replays it, gives the fixes the
+/// workers stored live — as it does from a single server (`server_export.rs`): each partition's
+/// engine sees its UAVs' inputs in the same order as the replay.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn export_from_the_cluster_replays_to_the_live_fixes() {
+    use swarmloc::cli::export::{ExportArgs, load};
+    use swarmloc::engine::EngineConfig;
+    use swarmloc::engine::schedule::ScheduleConfig;
+    use swarmloc::eval::{Recorder, input_stream, replay};
+    let _one = ONE_AT_A_TIME.lock().await;
+    let Some(mut c) = Cluster::start("export_from_the_cluster", 1).await else { return };
+    let tr = flight(3, 30.0, 21);
+    c.declare_nodes(&tr).await;
+    let all = bodies(&tr, 0.5);
+    let mut acked = 0;
+    for (i, (path, body)) in all.iter().enumerate() {
+        post_until_acked(&c, &[0, 1], i, path, &format!("e{i}"), body).await;
+        acked += reports_in(body);
+    }
+    assert_stored_once(&c, acked, &all).await;
+    for w in &mut c.workers {
+        w.terminate();
+    }
+
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("exported");
+    let args = ExportArgs {
+        db: swarmloc::storage::DbLocation::Postgres(c.db.clone()),
+        out_dir: out.clone(),
+        from: None,
+        to: None,
+    };
+    let exported = load(&args).await.unwrap();
+    swarmloc::trace::write(&out, &exported).unwrap();
+    let back = swarmloc::trace::load(&out).unwrap();
+    assert_eq!(back.rssi.len(), tr.rssi.len());
+    assert_eq!(back.node_track.len(), tr.node_track.len());
+    let stream = input_stream(&back, 0.0).unwrap();
+    let mut rec = Recorder::default();
+    replay(&back, &stream, &EngineConfig::default(), &ScheduleConfig::default(), &mut rec, &|_| {}).unwrap();
+    let mut replayed: Vec<(String, f64, [f64; 3])> = rec
+        .fixes
+        .iter()
+        .filter_map(|(t, u, r)| {
+            r.as_ref().ok().map(|f| (back.uavs[*u as usize].clone(), *t, [f.pos.x, f.pos.y, f.pos.z]))
+        })
+        .collect();
+    replayed.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    use sqlx::ConnectOptions;
+    let mut conn = c.db.parse::<sqlx::postgres::PgConnectOptions>().unwrap().connect().await.unwrap();
+    let live: Vec<(String, f64, f64, f64, f64)> = sqlx::query_as(
+        "SELECT u.name, f.t, f.x, f.y, f.z FROM fixes f JOIN uavs u ON u.id = f.uav_id ORDER BY u.name, f.t",
+    )
+    .fetch_all(&mut conn)
+    .await
+    .unwrap();
+    assert!(live.len() > 3 * 20 * 10, "live fixes stored: {}", live.len());
+    assert_eq!(live.len(), replayed.len(), "same number of fixes live and in the replay");
+    for (l, r) in live.iter().zip(&replayed) {
+        assert_eq!((&l.0, l.1), (&r.0, r.1), "same fix times");
+        assert_eq!([l.2, l.3, l.4], r.2, "same position at {} for {}", l.1, l.0);
+    }
 }
