@@ -402,9 +402,6 @@ async fn postgres_restart_loses_nothing_acknowledged_through_the_stream() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn export_from_the_cluster_replays_to_the_live_fixes() {
     use swarmloc::cli::export::{ExportArgs, load};
-    use swarmloc::engine::EngineConfig;
-    use swarmloc::engine::schedule::ScheduleConfig;
-    use swarmloc::eval::{Recorder, input_stream, replay};
     let _one = ONE_AT_A_TIME.lock().await;
     let Some(mut c) = Cluster::start("export_from_the_cluster", 1).await else { return };
     let tr = flight(3, 30.0, 21);
@@ -433,25 +430,8 @@ async fn export_from_the_cluster_replays_to_the_live_fixes() {
     let back = swarmloc::trace::load(&out).unwrap();
     assert_eq!(back.rssi.len(), tr.rssi.len());
     assert_eq!(back.node_track.len(), tr.node_track.len());
-    let stream = input_stream(&back, 0.0).unwrap();
-    let mut rec = Recorder::default();
-    replay(&back, &stream, &EngineConfig::default(), &ScheduleConfig::default(), &mut rec, &|_| {}).unwrap();
-    let mut replayed: Vec<(String, f64, [f64; 3])> = rec
-        .fixes
-        .iter()
-        .filter_map(|(t, u, r)| {
-            r.as_ref().ok().map(|f| (back.uavs[*u as usize].clone(), *t, [f.pos.x, f.pos.y, f.pos.z]))
-        })
-        .collect();
-    replayed.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
-    use sqlx::ConnectOptions;
-    let mut conn = c.db.parse::<sqlx::postgres::PgConnectOptions>().unwrap().connect().await.unwrap();
-    let live: Vec<(String, f64, f64, f64, f64)> = sqlx::query_as(
-        "SELECT u.name, f.t, f.x, f.y, f.z FROM fixes f JOIN uavs u ON u.id = f.uav_id ORDER BY u.name, f.t",
-    )
-    .fetch_all(&mut conn)
-    .await
-    .unwrap();
+    let replayed = server_support::replayed_fixes(&back, swarmloc::engine::schedule::FixTimes::Grid);
+    let live = server_support::stored_fixes(&args.db).await;
     assert!(live.len() > 3 * 20 * 10, "live fixes stored: {}", live.len());
     assert_eq!(live.len(), replayed.len(), "same number of fixes live and in the replay");
     for (l, r) in live.iter().zip(&replayed) {

@@ -7,9 +7,7 @@ mod server_support;
 
 use server_support::*;
 use swarmloc::cli::export::{ExportArgs, load};
-use swarmloc::engine::EngineConfig;
-use swarmloc::engine::schedule::{FixTimes, ScheduleConfig};
-use swarmloc::eval::{Recorder, input_stream, replay};
+use swarmloc::engine::schedule::FixTimes;
 use swarmloc::storage::DbLocation;
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -62,40 +60,8 @@ async fn export_replays(pg: Option<&str>, fix_times: FixTimes) {
     assert_eq!(back.nodes, tr.nodes, "nodes.csv keeps positions and calibration");
 
     // The replay of the exported trace, as `swarmloc evaluate --methods tight` runs it.
-    let stream = input_stream(&back, 0.0).unwrap();
-    let mut rec = Recorder::default();
-    replay(
-        &back,
-        &stream,
-        &EngineConfig::default(),
-        &ScheduleConfig { fix_times, ..ScheduleConfig::default() },
-        &mut rec,
-        &|_| {},
-    )
-    .unwrap();
-    let mut replayed: Vec<(String, f64, [f64; 3])> = rec
-        .fixes
-        .iter()
-        .filter_map(|(t, u, r)| {
-            r.as_ref().ok().map(|f| (back.uavs[*u as usize].clone(), *t, [f.pos.x, f.pos.y, f.pos.z]))
-        })
-        .collect();
-    replayed.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
-
-    const LIVE: &str =
-        "SELECT u.name, f.t, f.x, f.y, f.z FROM fixes f JOIN uavs u ON u.id = f.uav_id ORDER BY u.name, f.t";
-    use sqlx::ConnectOptions;
-    let live: Vec<(String, f64, f64, f64, f64)> = match &db {
-        DbLocation::Sqlite(path) => {
-            let mut c =
-                sqlx::sqlite::SqliteConnectOptions::new().filename(path).read_only(true).connect().await.unwrap();
-            sqlx::query_as(LIVE).fetch_all(&mut c).await.unwrap()
-        }
-        DbLocation::Postgres(url) => {
-            let mut c = url.parse::<sqlx::postgres::PgConnectOptions>().unwrap().connect().await.unwrap();
-            sqlx::query_as(LIVE).fetch_all(&mut c).await.unwrap()
-        }
-    };
+    let replayed = replayed_fixes(&back, fix_times);
+    let live = stored_fixes(&db).await;
     assert!(live.len() > 2 * 20 * 10, "live fixes stored: {}", live.len());
     assert_eq!(live.len(), replayed.len(), "same number of fixes live and in the replay");
     // The flight's broadcasts are shifted off the 10 Hz grid: with broadcast fixes, most fix

@@ -210,15 +210,16 @@ fn worker_app(state: AppState) -> Router {
 }
 
 async fn worker_no_route(uri: axum::http::Uri) -> axum::response::Response {
+    not_found(format!(
+        "no route {}: this instance is a cluster worker (--role worker), which serves /healthz and /metrics only; the API is on the front ends (--role frontend or all)",
+        uri.path()
+    ))
+}
+
+/// `404` with the JSON error shape.
+fn not_found(error: String) -> axum::response::Response {
     use axum::response::IntoResponse;
-    let body = serde_json::json!({
-        "error": format!(
-            "no route {}: this instance is a cluster worker (--role worker), which serves /healthz and /metrics only; the API is on the front ends (--role frontend or all)",
-            uri.path()
-        ),
-        "details": [],
-    });
-    (StatusCode::NOT_FOUND, axum::Json(body)).into_response()
+    (StatusCode::NOT_FOUND, axum::Json(serde_json::json!({ "error": error, "details": [] }))).into_response()
 }
 
 /// The one router factory: every route with its auth middleware, plus web, OpenAPI and metrics.
@@ -306,15 +307,10 @@ async fn request_timeout(
 
 /// An unknown path: `404` with the JSON error shape, saying where the API is.
 async fn no_route(method: axum::http::Method, uri: axum::http::Uri) -> axum::response::Response {
-    use axum::response::IntoResponse;
-    let body = serde_json::json!({
-        "error": format!(
-            "no route {method} {}: the API is under /api/v1 (GET /api/v1/openapi.json lists every route; docs/API.md)",
-            uri.path()
-        ),
-        "details": [],
-    });
-    (StatusCode::NOT_FOUND, axum::Json(body)).into_response()
+    not_found(format!(
+        "no route {method} {}: the API is under /api/v1 (GET /api/v1/openapi.json lists every route; docs/API.md)",
+        uri.path()
+    ))
 }
 
 /// A known path with a method it does not take: `405` with the JSON error shape (axum keeps the

@@ -1065,18 +1065,29 @@ async fn insert_fixes<T: WriteTx>(
     tx.insert_fixes(&rows).await
 }
 
+/// The id of `name` from the writer's ids (`known`, and `new` of this group), else `fetch`ed
+/// from the database and added to `new`.
+async fn interned(
+    known: &HashMap<String, i64>,
+    new: &mut HashMap<String, i64>,
+    name: &str,
+    fetch: impl AsyncFnOnce() -> Result<i64, StorageError>,
+) -> Result<i64, StorageError> {
+    if let Some(&id) = known.get(name).or_else(|| new.get(name)) {
+        return Ok(id);
+    }
+    let id = fetch().await?;
+    new.insert(name.to_owned(), id);
+    Ok(id)
+}
+
 async fn uav_id<T: WriteTx>(
     tx: &mut T,
     known: &HashMap<String, i64>,
     new: &mut HashMap<String, i64>,
     name: &str,
 ) -> Result<i64, StorageError> {
-    if let Some(&id) = known.get(name).or_else(|| new.get(name)) {
-        return Ok(id);
-    }
-    let id = tx.insert_uav(name).await?;
-    new.insert(name.to_owned(), id);
-    Ok(id)
+    interned(known, new, name, async || tx.insert_uav(name).await).await
 }
 
 /// The id of node `name`: known to this writer, or declared since by another writer sharing the
@@ -1087,12 +1098,10 @@ async fn node_id<T: WriteTx>(
     new: &mut HashMap<String, i64>,
     name: &str,
 ) -> Result<i64, StorageError> {
-    if let Some(&id) = known.get(name).or_else(|| new.get(name)) {
-        return Ok(id);
-    }
-    let id = tx.node_id(name).await?.ok_or_else(|| StorageError::UnknownNode(name.to_owned()))?;
-    new.insert(name.to_owned(), id);
-    Ok(id)
+    interned(known, new, name, async || {
+        tx.node_id(name).await?.ok_or_else(|| StorageError::UnknownNode(name.to_owned()))
+    })
+    .await
 }
 
 #[cfg(test)]

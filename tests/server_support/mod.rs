@@ -304,3 +304,40 @@ pub fn bodies(tr: &Trace, slice_s: f64) -> Vec<(String, Value)> {
     }
     out
 }
+
+/// The fixes of `trace` replayed as `swarmloc evaluate --methods tight` replays it (default
+/// engine, `fix_times`): (UAV, t, position), by UAV then time.
+pub fn replayed_fixes(trace: &Trace, fix_times: swarmloc::engine::schedule::FixTimes) -> Vec<(String, f64, [f64; 3])> {
+    use swarmloc::eval::{Recorder, input_stream, replay};
+    let stream = input_stream(trace, 0.0).unwrap();
+    let mut rec = Recorder::default();
+    let schedule = ScheduleConfig { fix_times, ..ScheduleConfig::default() };
+    replay(trace, &stream, &swarmloc::engine::EngineConfig::default(), &schedule, &mut rec, &|_| {}).unwrap();
+    let mut out: Vec<(String, f64, [f64; 3])> = rec
+        .fixes
+        .iter()
+        .filter_map(|(t, u, r)| {
+            r.as_ref().ok().map(|f| (trace.uavs[*u as usize].clone(), *t, [f.pos.x, f.pos.y, f.pos.z]))
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0).then(a.1.total_cmp(&b.1)));
+    out
+}
+
+/// The fixes stored in `db` (UAV, t, x, y, z), by UAV then time.
+pub async fn stored_fixes(db: &swarmloc::storage::DbLocation) -> Vec<(String, f64, f64, f64, f64)> {
+    use sqlx::ConnectOptions;
+    const LIVE: &str =
+        "SELECT u.name, f.t, f.x, f.y, f.z FROM fixes f JOIN uavs u ON u.id = f.uav_id ORDER BY u.name, f.t";
+    match db {
+        swarmloc::storage::DbLocation::Sqlite(path) => {
+            let mut c =
+                sqlx::sqlite::SqliteConnectOptions::new().filename(path).read_only(true).connect().await.unwrap();
+            sqlx::query_as(LIVE).fetch_all(&mut c).await.unwrap()
+        }
+        swarmloc::storage::DbLocation::Postgres(url) => {
+            let mut c = url.parse::<sqlx::postgres::PgConnectOptions>().unwrap().connect().await.unwrap();
+            sqlx::query_as(LIVE).fetch_all(&mut c).await.unwrap()
+        }
+    }
+}
