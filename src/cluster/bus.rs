@@ -143,8 +143,7 @@ impl Bus {
     /// Declare a node: to every partition (each engine applies it in order with its inputs) and
     /// to `SWARMLOC_NODES` (every front end's node table).
     pub async fn declare_node(&self, spec: &NodeSpec) -> Result<(), BusError> {
-        let parts = (0..self.partitions()).map(|k| (k, InMsg { batch: Batch::Node(spec.clone()), then: Vec::new() }));
-        self.publish_parts(parts.collect()).await?;
+        self.publish_parts(split(Batch::Node(spec.clone()), None, self.partitions())).await?;
         let body = encode("a node", spec)?;
         self.publish_ack(subject_node_decl(&spec.node), HeaderMap::new(), body)
             .await?
@@ -271,7 +270,7 @@ fn halves(b: Batch) -> Option<(Batch, Batch)> {
         Batch::Imu(v) => cut!(v, Imu),
         Batch::Gps(v) => cut!(v, Gps),
         Batch::NodePositions(v) => cut!(v, NodePositions),
-        Batch::Node(_) | Batch::UavMavlink { .. } | Batch::Until { .. } => None,
+        Batch::Node(_) | Batch::UavMavlink { .. } | Batch::Until { .. } | Batch::EngineOnly(_) => None,
     }
 }
 
@@ -331,13 +330,21 @@ pub(crate) fn split(batch: Batch, then: Option<Batch>, partitions: u32) -> Vec<(
         Batch::Reports(v) => by_uav!(v, Reports),
         Batch::Imu(v) => by_uav!(v, Imu),
         Batch::Gps(v) => by_uav!(v, Gps),
-        b @ (Batch::NodePositions(_) | Batch::Node(_)) => {
-            if b.rows() > 0 {
-                for d in data.iter_mut() {
-                    *d = Some(b.clone());
-                }
+        // The front end stores a declaration itself (`Ingest::declare_node`): every engine
+        // gets it. A node's positions are stored by partition 0's copy.
+        b @ Batch::Node(_) => {
+            for d in data.iter_mut() {
+                *d = Some(Batch::EngineOnly(Box::new(b.clone())));
             }
         }
+        Batch::NodePositions(v) if !v.is_empty() => {
+            let b = Batch::NodePositions(v);
+            for d in data.iter_mut().skip(1) {
+                *d = Some(Batch::EngineOnly(Box::new(b.clone())));
+            }
+            data[0] = Some(b);
+        }
+        Batch::NodePositions(_) | Batch::EngineOnly(_) => {}
         b @ Batch::Until { .. } => until(b, &mut marks),
         // Written by the front end itself (`PUT /api/v1/uavs/{uav}`), never published.
         Batch::UavMavlink { .. } => {}
@@ -390,7 +397,13 @@ mod tests {
         let spec = NodeSpec { node: "gs-a".into(), pos: Some([0.0; 3]), p0_dbm: None, gamma: None };
         let parts = split(Batch::Node(spec.clone()), None, 3);
         assert_eq!(parts.len(), 3);
-        assert!(parts.iter().all(|(_, m)| m.batch == Batch::Node(spec.clone())));
+        let engine_only = Batch::EngineOnly(Box::new(Batch::Node(spec.clone())));
+        assert!(parts.iter().all(|(_, m)| m.batch == engine_only), "stored by the front end, applied by all");
+        let pos = NodePosition { t: 3.0, node: "gs-a".into(), x: 1.0, y: 2.0, z: 3.0 };
+        let parts = split(Batch::NodePositions(vec![pos.clone()]), None, 3);
+        let stored: Vec<_> = parts.iter().filter(|(_, m)| matches!(m.batch, Batch::NodePositions(_))).collect();
+        assert_eq!((stored.len(), stored[0].0), (1, 0), "positions stored by partition 0's copy only");
+        assert_eq!(parts.len(), 3);
         let mark = Batch::Until { nodes: vec!["gs-a".into()], uavs: vec!["u1".into()], t: 5.0 };
         let parts = split(Batch::Reports(vec![report("u1", 4.0)]), Some(mark), 3);
         assert_eq!(parts.len(), 3, "the node's watermark goes to every partition");
@@ -437,7 +450,8 @@ mod tests {
         assert_eq!(back, m);
         let spec = NodeSpec { node: "relay".into(), pos: None, p0_dbm: Some(-45.0), gamma: None };
         let pos = NodePosition { t: 3.0, node: "relay".into(), x: 1.0, y: 2.0, z: 3.0 };
-        for batch in [Batch::Node(spec), Batch::NodePositions(vec![pos])] {
+        let engine_only = Batch::EngineOnly(Box::new(Batch::Node(spec.clone())));
+        for batch in [Batch::Node(spec), Batch::NodePositions(vec![pos]), engine_only] {
             let m = InMsg { batch, then: Vec::new() };
             let back: InMsg = serde_json::from_slice(&serde_json::to_vec(&m).unwrap()).unwrap();
             assert_eq!(back, m);

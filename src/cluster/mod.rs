@@ -7,11 +7,13 @@
 //!   part on `swarmloc.in.<k>` of the stream `SWARMLOC_IN` ([`Bus`]). The client's answer waits
 //!   for JetStream's publish acknowledgement of every part: with `--nats-replicas 3`, a quorum of
 //!   the NATS servers has stored it. Batch ids are kept in the bucket `swarmloc_batch_ids` for
-//!   24 h, as the single server keeps them; each part carries a message id, so that JetStream
-//!   drops a part published twice (a retry racing its first try).
+//!   24 h, as the single server keeps them. A part published twice (a retry whose first try
+//!   did reach the stream) is stored once: every raw table has a unique key.
 //! - Node declarations and moving-node positions go to every partition (each partition's engine
-//!   needs them, in order with its reports) and to `SWARMLOC_NODES` (the last of each node),
-//!   which every front end follows to validate against the same node table.
+//!   needs them, in order with its reports; the front end stores a declaration itself and
+//!   partition 0's copy stores the positions, the other copies are for the engines only) and to
+//!   `SWARMLOC_NODES` (the last of each node), which every front end follows to validate against
+//!   the same node table.
 //! - **Workers** own partitions through leases in the bucket `swarmloc_leases`
 //!   (`server::cluster`): one owner at a time, renewed every second, lost after
 //!   `--nats-lease-s` without renewal, taken over by another worker then. A worker runs each

@@ -18,6 +18,7 @@
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, anyhow};
@@ -61,9 +62,57 @@ pub(crate) struct WorkerCtx {
 
 struct Owned {
     revision: u64,
-    renewed: Instant,
+    /// When the last renewal that succeeded was sent (ms since the Unix epoch).
+    confirmed: Arc<AtomicU64>,
     stop: CancellationToken,
     task: tokio::task::JoinHandle<()>,
+}
+
+impl Owned {
+    fn age(&self) -> Duration {
+        Duration::from_millis(now_ms().saturating_sub(self.confirmed.load(Ordering::Acquire)))
+    }
+}
+
+/// What a partition checks before each message: that its lease was confirmed recently enough
+/// that no other worker can have taken it. Renewals come every third of a lease; a partition
+/// whose lease is older than three quarters of it pauses (pulls nothing) until a renewal
+/// confirms it or the worker stops it. Another worker takes a lapsed lease only a full lease
+/// after its last renewal, and consumes only an ack wait after that.
+#[derive(Clone)]
+struct Fence {
+    confirmed: Arc<AtomicU64>,
+    lease: Duration,
+}
+
+impl Fence {
+    fn holds(&self) -> bool {
+        let age = now_ms().saturating_sub(self.confirmed.load(Ordering::Acquire));
+        u128::from(age) * 4 < self.lease.as_millis() * 3
+    }
+}
+
+fn now_ms() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
+}
+
+/// Renew lease `k`: its new revision, `None` when another worker holds it.
+async fn renew(leases: &kv::Store, k: u32, me: &str, revision: u64) -> anyhow::Result<Option<u64>> {
+    match leases.update(lease_key(k), me.to_owned().into(), revision).await {
+        Ok(rev) => Ok(Some(rev)),
+        Err(e) if e.kind() == kv::UpdateErrorKind::WrongLastRevision => {
+            // An update that took effect but whose answer was lost (a NATS server failing
+            // over) leaves this worker with an old revision: the lease is still its own if the
+            // entry names it.
+            match leases.entry(lease_key(k)).await? {
+                Some(e) if e.value.as_ref() == me.as_bytes() && e.operation == kv::Operation::Put => {
+                    Ok(Some(e.revision))
+                }
+                _ => Ok(None),
+            }
+        }
+        Err(e) => Err(e.into()),
+    }
 }
 
 fn lease_key(k: u32) -> String {
@@ -108,41 +157,41 @@ pub(crate) async fn run_worker(cluster: Cluster, ctx: Arc<WorkerCtx>, cancel: Ca
         if let Err(e) = cluster.workers.put(&me, bytes::Bytes::from_static(b"1")).await {
             tracing::warn!(error = %e, "cannot announce this worker");
         }
+        // Every lease at once, each within half a lease: one slow answer must not hold up the
+        // others. A lease counts from the moment its renewal was sent, not answered.
+        let sent = now_ms();
+        let renewals = futures_util::future::join_all(owned.iter().map(|(k, o)| {
+            let (leases, me, k, revision) = (&cluster.leases, me.as_str(), *k, o.revision);
+            async move { (k, tokio::time::timeout(lease / 2, renew(leases, k, me, revision)).await) }
+        }))
+        .await;
         let mut lost = Vec::new();
-        for (k, o) in owned.iter_mut() {
-            match cluster.leases.update(lease_key(*k), me.clone().into(), o.revision).await {
-                Ok(rev) => {
-                    o.revision = rev;
-                    o.renewed = Instant::now();
+        for (k, r) in renewals {
+            let Some(o) = owned.get_mut(&k) else { continue };
+            match r {
+                Ok(Ok(Some(revision))) => {
+                    o.revision = revision;
+                    o.confirmed.store(sent, Ordering::Release);
                 }
-                Err(e) if e.kind() == kv::UpdateErrorKind::WrongLastRevision => {
-                    // An update that took effect but whose answer was lost (a NATS server
-                    // failing over) leaves this worker with an old revision: the lease is
-                    // still its own if the entry names it.
-                    match cluster.leases.entry(lease_key(*k)).await {
-                        Ok(Some(e)) if e.value.as_ref() == me.as_bytes() && e.operation == kv::Operation::Put => {
-                            o.revision = e.revision;
-                            o.renewed = Instant::now();
-                        }
-                        Ok(_) => lost.push(*k),
-                        Err(e) if o.renewed.elapsed() >= lease => {
-                            tracing::warn!(partition = k, error = %e, "lease not renewed in time");
-                            lost.push(*k);
-                        }
-                        Err(e) => tracing::warn!(partition = k, error = %e, "cannot read a lease; retrying"),
-                    }
-                }
-                Err(e) if o.renewed.elapsed() >= lease => {
+                Ok(Ok(None)) => lost.push(k),
+                Ok(Err(e)) if o.age() >= lease => {
                     tracing::warn!(partition = k, error = %e, "lease not renewed in time");
-                    lost.push(*k);
+                    lost.push(k);
                 }
-                Err(e) => tracing::warn!(partition = k, error = %e, "cannot renew a lease; retrying"),
+                Ok(Err(e)) => tracing::warn!(partition = k, error = %e, "cannot renew a lease; retrying"),
+                Err(_) if o.age() >= lease => {
+                    tracing::warn!(partition = k, "lease not renewed in time (no answer)");
+                    lost.push(k);
+                }
+                Err(_) => tracing::warn!(partition = k, "a lease renewal got no answer in time; retrying"),
             }
         }
         for k in lost {
             tracing::warn!(partition = k, "lease lost: stopping the partition (another worker takes it)");
             if let Some(o) = owned.remove(&k) {
-                stop_part(o).await;
+                // Stopped at once; its in-flight commits finish beside the renewals.
+                o.stop.cancel();
+                tokio::spawn(o.task);
             }
         }
         ctx.metrics.partitions_owned(owned.len());
@@ -157,13 +206,22 @@ pub(crate) async fn run_worker(cluster: Cluster, ctx: Arc<WorkerCtx>, cancel: Ca
                 if owned.contains_key(&k) {
                     continue;
                 }
+                let sent = now_ms();
                 match cluster.leases.create(lease_key(k), me.clone().into()).await {
                     Ok(revision) => {
                         tracing::info!(partition = k, "partition taken");
                         let stop = CancellationToken::new();
-                        let task =
-                            tokio::spawn(partition_loop(cluster.clone(), ctx.clone(), w.clone(), k, stop.clone()));
-                        owned.insert(k, Owned { revision, renewed: Instant::now(), stop, task });
+                        let confirmed = Arc::new(AtomicU64::new(sent));
+                        let fence = Fence { confirmed: confirmed.clone(), lease };
+                        let task = tokio::spawn(partition_loop(
+                            cluster.clone(),
+                            ctx.clone(),
+                            w.clone(),
+                            k,
+                            fence,
+                            stop.clone(),
+                        ));
+                        owned.insert(k, Owned { revision, confirmed, stop, task });
                     }
                     Err(e) if e.kind() == kv::CreateErrorKind::AlreadyExists => {}
                     Err(e) => tracing::warn!(partition = k, error = %e, "cannot take a lease"),
@@ -175,11 +233,15 @@ pub(crate) async fn run_worker(cluster: Cluster, ctx: Arc<WorkerCtx>, cancel: Ca
             for k in extra {
                 if let Some(o) = owned.remove(&k) {
                     tracing::info!(partition = k, live_workers = live, "partition given back");
-                    release(&cluster, k, o).await;
+                    let cluster = cluster.clone();
+                    tokio::spawn(async move { release(&cluster, k, o).await });
                 }
             }
         }
         ctx.metrics.partitions_owned(owned.len());
+    }
+    for o in owned.values() {
+        o.stop.cancel();
     }
     for (k, o) in std::mem::take(&mut owned) {
         release(&cluster, k, o).await;
@@ -216,10 +278,17 @@ async fn live_workers(workers: &kv::Store) -> anyhow::Result<usize> {
 
 /// Run partition `k` until `stop`; after a failure (the database unreachable, the stream gone)
 /// start it again from stored data, as a restarted server does.
-async fn partition_loop(cluster: Cluster, ctx: Arc<WorkerCtx>, w: Arc<WorkerWriter>, k: u32, stop: CancellationToken) {
+async fn partition_loop(
+    cluster: Cluster,
+    ctx: Arc<WorkerCtx>,
+    w: Arc<WorkerWriter>,
+    k: u32,
+    fence: Fence,
+    stop: CancellationToken,
+) {
     loop {
         let started = Instant::now();
-        match run_partition(&cluster, &ctx, &w, k, &stop).await {
+        match run_partition(&cluster, &ctx, &w, k, &fence, &stop).await {
             Ok(()) => return,
             Err(e) => {
                 tracing::error!(partition = k, error = %format!("{e:#}"), after_s = started.elapsed().as_secs_f64(),
@@ -238,6 +307,7 @@ async fn run_partition(
     ctx: &WorkerCtx,
     w: &WorkerWriter,
     k: u32,
+    fence: &Fence,
     stop: &CancellationToken,
 ) -> anyhow::Result<()> {
     let partitions = cluster.config.partitions;
@@ -261,7 +331,7 @@ async fn run_partition(
     let (tx, rx) = mpsc::channel(64);
     w.routes.lock().unwrap_or_else(std::sync::PoisonError::into_inner).insert(k, tx);
     let dispatcher = tokio::spawn(tasks::dispatch(rx, pipeline, ctx.metrics.clone()));
-    let r = consume(cluster, k, &w.handle, stop).await;
+    let r = consume(cluster, k, &w.handle, fence, stop).await;
     // Its committed batches go nowhere from now on (they are stored): the engine flushes.
     w.routes.lock().unwrap_or_else(std::sync::PoisonError::into_inner).remove(&k);
     let _ = dispatcher.await;
@@ -299,6 +369,7 @@ async fn consume(
     cluster: &Cluster,
     k: u32,
     writer: &crate::storage::WriterHandle,
+    fence: &Fence,
     stop: &CancellationToken,
 ) -> anyhow::Result<()> {
     let name = format!("part-{k}");
@@ -318,7 +389,16 @@ async fn consume(
         )
         .await
         .with_context(|| format!("creating consumer {name}"))?;
-    let mut messages = consumer.messages().await.with_context(|| format!("consuming {name}"))?;
+    // Pulls that expire within seconds: after a NATS server fails, the next pull finds the
+    // consumer's new leader (a pull's default life is 30 s).
+    let mut messages = consumer
+        .stream()
+        .max_messages_per_batch(256)
+        .expires(Duration::from_secs(5))
+        .heartbeat(Duration::from_secs(1))
+        .messages()
+        .await
+        .with_context(|| format!("consuming {name}"))?;
     type Pending = (
         jetstream::Message,
         Vec<tokio::sync::oneshot::Receiver<Result<crate::storage::writer::Outcome, crate::storage::StorageError>>>,
@@ -341,6 +421,10 @@ async fn consume(
         Ok(())
     });
     let fed = loop {
+        // Nothing is taken while the lease is not confirmed (see `Fence`).
+        while !fence.holds() && !stop.is_cancelled() {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
         let next = tokio::select! {
             _ = stop.cancelled() => break Ok(()),
             r = &mut acker => {
@@ -363,9 +447,11 @@ async fn consume(
         let parsed: Vec<InMsg> = match serde_json::from_slice(&msg.payload) {
             Ok(m) => m,
             Err(e) => {
-                // A front end of another version: said loudly, and taken off the stream.
-                tracing::error!(partition = k, error = %e, subject = %msg.subject, "undecodable message dropped from the stream");
-                let _ = msg.ack_with(jetstream::AckKind::Term).await;
+                // A front end of another version (a rolling upgrade): its batches were
+                // acknowledged, so the message stays on the stream for a worker that reads it.
+                tracing::error!(partition = k, error = %e, subject = %msg.subject,
+                    "undecodable message left on the stream (delivered again in 30 s)");
+                let _ = msg.ack_with(jetstream::AckKind::Nak(Some(Duration::from_secs(30)))).await;
                 continue;
             }
         };

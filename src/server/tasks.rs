@@ -62,6 +62,10 @@ pub(crate) async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeli
         let mut items = Vec::new();
         let mut heard: HashMap<String, (u64, f64)> = HashMap::new();
         for b in c.batches {
+            let b = match b {
+                Batch::EngineOnly(b) => *b,
+                b => b,
+            };
             match b {
                 Batch::Node(spec) => {
                     pipeline.items(std::mem::take(&mut items)).await;
@@ -87,6 +91,8 @@ pub(crate) async fn dispatch(mut rx: mpsc::Receiver<Committed>, pipeline: Pipeli
                 Batch::Until { nodes, uavs, t } => items.push(Item::Until { nodes, uavs, t }),
                 // Read by the MAVLink sender from `server::mavlink::SysidMap`, not the engine.
                 Batch::UavMavlink { .. } => {}
+                // Unwrapped above (never nested).
+                Batch::EngineOnly(_) => {}
             }
         }
         pipeline.items(items).await;

@@ -316,6 +316,10 @@ pub enum Batch {
         uavs: Vec<String>,
         t: f64,
     },
+    /// No rows: a batch stored by someone else, for the engine only — forwarded in commit order,
+    /// not written. A cluster's front end stores a node declaration itself and the first
+    /// partition's copy of a node's positions stores them; every partition's engine needs both.
+    EngineOnly(Box<Batch>),
 }
 
 impl Batch {
@@ -327,7 +331,7 @@ impl Batch {
             Batch::Gps(v) => v.len(),
             Batch::NodePositions(v) => v.len(),
             Batch::Node(_) | Batch::UavMavlink { .. } => 1,
-            Batch::Until { .. } => 0,
+            Batch::Until { .. } | Batch::EngineOnly(_) => 0,
         }
     }
 }
@@ -685,7 +689,7 @@ impl Writer {
         }
         let start = Instant::now();
         let batches: Vec<(&Batch, Option<&BatchKey>)> = writes.iter().map(|(b, k, _, _)| (b, k.as_ref())).collect();
-        let nothing_to_write = batches.iter().all(|(b, _)| matches!(b, Batch::Until { .. }));
+        let nothing_to_write = batches.iter().all(|(b, _)| matches!(b, Batch::Until { .. } | Batch::EngineOnly(_)));
         let written = if nothing_to_write {
             Ok(batches.iter().map(|_| Written::default()).collect())
         } else {
@@ -977,7 +981,7 @@ async fn fill_group<T: WriteTx>(
                 let id = tx.upsert_node(&r).await?;
                 new_nodes.insert(r.node, id);
             }
-            Batch::Until { .. } => {}
+            Batch::Until { .. } | Batch::EngineOnly(_) => {}
             Batch::UavMavlink { uav, sysid } => {
                 let u = uav_id(tx, known_uavs, &mut new_uavs, uav).await?;
                 tx.set_sysid(u, *sysid).await?;
