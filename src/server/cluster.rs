@@ -96,6 +96,14 @@ fn now_ms() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_millis() as u64)
 }
 
+/// Wait a second before trying again: `false` when `cancel` came first (give up).
+async fn retry_after_1s(cancel: &CancellationToken) -> bool {
+    tokio::select! {
+        _ = cancel.cancelled() => false,
+        _ = tokio::time::sleep(Duration::from_secs(1)) => true,
+    }
+}
+
 /// Renew lease `k`: its new revision, `None` when another worker holds it.
 async fn renew(leases: &kv::Store, k: u32, me: &str, revision: u64) -> anyhow::Result<Option<u64>> {
     match leases.update(lease_key(k), me.to_owned().into(), revision).await {
@@ -136,9 +144,8 @@ pub(crate) async fn run_worker(cluster: Cluster, ctx: Arc<WorkerCtx>, cancel: Ca
             Ok(w) => break w,
             Err(e) => {
                 tracing::warn!(error = %e, "cannot connect the worker's writer; again in 1 s");
-                tokio::select! {
-                    _ = cancel.cancelled() => return,
-                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                if !retry_after_1s(&cancel).await {
+                    return;
                 }
             }
         }
@@ -293,9 +300,8 @@ async fn partition_loop(
             Err(e) => {
                 tracing::error!(partition = k, error = %format!("{e:#}"), after_s = started.elapsed().as_secs_f64(),
                     "partition failed; starting it again from stored data");
-                tokio::select! {
-                    _ = stop.cancelled() => return,
-                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                if !retry_after_1s(&stop).await {
+                    return;
                 }
             }
         }
@@ -503,9 +509,8 @@ pub(crate) async fn follow_nodes(cluster: Cluster, registry: Registry, cancel: C
                 }
             }
         }
-        tokio::select! {
-            _ = cancel.cancelled() => return,
-            _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+        if !retry_after_1s(&cancel).await {
+            return;
         }
     }
 }
@@ -554,9 +559,8 @@ pub(crate) async fn relay_fixes(cluster: Cluster, live: LiveHub, cancel: Cancell
             Ok(s) => break s,
             Err(e) => {
                 tracing::warn!(error = %e, "cannot subscribe to the cluster's fixes; again in 1 s");
-                tokio::select! {
-                    _ = cancel.cancelled() => return,
-                    _ = tokio::time::sleep(Duration::from_secs(1)) => {}
+                if !retry_after_1s(&cancel).await {
+                    return;
                 }
             }
         }
