@@ -137,3 +137,24 @@ fn imu_bias_does_not_make_it_walk_away() {
         assert!(p80 < p80_naive, "modelling the bias should help: {p80} vs {p80_naive}");
     }
 }
+
+/// An IMU without a barometer (a UAV whose autopilot sends its velocity but no altitude), 10–20 m
+/// above a ring of nodes 100 m out, so that it sees them at elevations under 13° (the nodes'
+/// layer, where the height anchor would apply): the IMU's vertical velocity carries the height,
+/// so the anchor stays off. Anchored to the height of its initialisation (1 s of reports, which
+/// say little about the height), the UAV was held near it while it climbed and descended, and its
+/// covariance was far too small.
+#[test]
+fn an_imu_without_a_barometer_keeps_the_height_honest() {
+    let mut sum = 0.0;
+    for seed in 1..=3 {
+        let cfg = SimCfg { baro_offset: None, ring_m: 100.0, ..paper_like(seed, 6, true) };
+        let sim = simulate(cfg);
+        let (p80, nees, avail) = score(&run(&sim, config(&sim.cfg), &sim.inputs), 10.0);
+        println!("seed {seed}: p80 {p80:.2} m, mean NEES {nees:.2}, availability {avail:.3}");
+        assert!(avail > 0.99);
+        sum += nees;
+    }
+    let mean = sum / 3.0;
+    assert!((1.0..=6.0).contains(&mean), "mean position NEES {mean} (3 = consistent)");
+}

@@ -448,7 +448,12 @@ impl UavFilter for TightUav {
             }
         }
         let every = if self.params.consistency_check_s > 0.0 { self.params.consistency_check_s } else { 1.0 };
-        if let (Some(sig), Some(z), None) = (self.params.height_anchor_sigma_m, self.anchor_z, self.baro)
+        // Neither with a barometer nor with an inertial velocity: the IMU's vertical velocity
+        // carries the height from then on, and the anchor would hold a climbing UAV at the
+        // height it had at the initialisation or the last GPS fix (`TightParams::
+        // height_anchor_sigma_m`).
+        if let (Some(sig), Some(z), None, false) =
+            (self.params.height_anchor_sigma_m, self.anchor_z, self.baro, self.imu_seen)
             && t - self.last_anchor_t >= every
             && self.anchor_geometry_weak(nodes, t, z)
         {

@@ -34,8 +34,10 @@ pub struct SimCfg {
     pub imu_bias0: Vector3<f64>,
     /// Barometric altitude offset (m), None = no baro.
     pub baro_offset: Option<f64>,
-    /// Node layout: "ring" (ground ring of radius 35 m, heights 0–3 m) or "line" (collinear).
+    /// Node layout: "ring" (ground ring of radius `ring_m`, heights 0–3 m) or "line" (collinear).
     pub layout: &'static str,
+    /// Radius of the "ring" layout (m). Default 35.
+    pub ring_m: f64,
     pub speed_scale: f64,
 }
 
@@ -60,6 +62,7 @@ impl Default for SimCfg {
             imu_bias0: Vector3::zeros(),
             baro_offset: None,
             layout: "ring",
+            ring_m: 35.0,
             speed_scale: 1.0,
         }
     }
@@ -99,7 +102,7 @@ pub fn simulate(cfg: SimCfg) -> Sim {
             "line" => [-30.0 + 60.0 * j as f64 / (cfg.nodes.max(2) - 1) as f64, 5.0, 1.0],
             _ => {
                 let a = std::f64::consts::TAU * j as f64 / cfg.nodes as f64 + rng.random_range(-0.2..0.2);
-                [35.0 * a.cos(), 35.0 * a.sin(), rng.random_range(0.0..3.0)]
+                [cfg.ring_m * a.cos(), cfg.ring_m * a.sin(), rng.random_range(0.0..3.0)]
             }
         };
         specs.push(NodeSpec {

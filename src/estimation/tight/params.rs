@@ -110,7 +110,12 @@ pub struct TightParams {
     /// height toward the last trusted one `z_ref` (a GPS fix's; without GPS, the
     /// initialisation's) once per `consistency_check_s` (every 1 s when that is 0) so it cannot
     /// drift with the vertical process noise. `None` = off. Never applied once a barometric
-    /// altitude has been seen, and only while the target is in the nodes' layer
+    /// altitude or an inertial velocity has been seen (the IMU's vertical velocity carries the
+    /// height: anchored, a UAV with an IMU but no barometer was held at the height its
+    /// initialisation or last GPS fix gave while it climbed — `simulate --no-baro` seeds 1–3,
+    /// position p80 22.4 / 29.1 / 26.4 m, coverage95 0.77 / 0.57 / 0.74 anchored against 19.4 /
+    /// 29.1 / 23.5 m, 0.92 / 0.73 / 0.77 without; with ground nodes only, NEES 471 against 2.1),
+    /// and only while the target is in the nodes' layer
     /// (`engine::tight::VERTICAL_SHARE_WEAK`): a UAV above the nodes is not pulled down. Default
     /// `Some(3.0)` m: a weak pull against metres of vertical drift. Measured (README
     /// "Self-calibration"): other references did not hold up — the mean height of the heard
