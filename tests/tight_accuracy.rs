@@ -158,3 +158,22 @@ fn an_imu_without_a_barometer_keeps_the_height_honest() {
     let mean = sum / 3.0;
     assert!((1.0..=6.0).contains(&mean), "mean position NEES {mean} (3 = consistent)");
 }
+
+/// Neither IMU nor barometer, 10–20 m above a ring of nodes 100 m out (the nodes' layer): one
+/// report of the nearest node resolves the range to about 40 m there, so the height anchor pulls
+/// no tighter than that. Held by a 3 m anchor to the height of its initialisation instead, the
+/// filter took a height it never measured for known.
+#[test]
+fn a_far_uav_without_imu_or_barometer_keeps_the_height_honest() {
+    let mut sum = 0.0;
+    for seed in 1..=3 {
+        let cfg = SimCfg { ring_m: 100.0, ..paper_like(seed, 6, false) };
+        let sim = simulate(cfg);
+        let (p80, nees, avail) = score(&run(&sim, config(&sim.cfg), &sim.inputs), 10.0);
+        println!("seed {seed}: p80 {p80:.2} m, mean NEES {nees:.2}, availability {avail:.3}");
+        assert!(avail > 0.99);
+        sum += nees;
+    }
+    let mean = sum / 3.0;
+    assert!((1.0..=6.0).contains(&mean), "mean position NEES {mean} (3 = consistent)");
+}

@@ -290,6 +290,25 @@ impl TightUav {
         self.vertical_share(nodes, t, pos) < VERTICAL_SHARE_WEAK
     }
 
+    /// σ (m) of the range one report of the nearest fresh link resolves at the filter's position,
+    /// `d·ln10·√(σv² + σφ²)/(10γ)`: the height anchor never holds the height tighter than that
+    /// (`TightParams::height_anchor_sigma_m`). A UAV 100 m from its nodes is resolved to tens of
+    /// metres, and a 3 m pull to a height it had earlier would claim knowledge nobody has.
+    fn nearest_range_sigma(&self, nodes: &NodeTable, t: f64) -> Option<f64> {
+        let pos = self.filter.as_ref()?.position();
+        let rss_sigma = (self.noise.sigma_v_db.powi(2) + self.noise.sigma_phi_db.powi(2)).sqrt();
+        self.slots
+            .iter()
+            .filter(|s| self.is_fresh(s, t))
+            .filter_map(|s| {
+                let node = s.node?;
+                let d = (pos - nodes.position_at(node, t)?).norm().max(self.params.min_distance_m);
+                let gamma = nodes.get(node)?.estimate.channel().gamma;
+                (gamma > 0.0).then(|| d * LN10 * rss_sigma / (10.0 * gamma))
+            })
+            .min_by(f64::total_cmp)
+    }
+
     /// Whether slot `s`'s last report is at most `link_timeout_s` old at `t` (and not after `t`).
     fn is_fresh(&self, s: &Slot, t: f64) -> bool {
         t - s.last_t <= self.link_timeout_s && s.last_t <= t
@@ -458,6 +477,7 @@ impl UavFilter for TightUav {
             && self.anchor_geometry_weak(nodes, t, z)
         {
             self.last_anchor_t = t;
+            let sig = sig.max(self.nearest_range_sigma(nodes, t).unwrap_or(0.0));
             let f = self.filter.as_mut()?;
             if let Err(e) = f.update_height_anchor(z, sig) {
                 self.drop_filter(Some(e.to_string()));

@@ -109,15 +109,21 @@ pub struct TightParams {
     /// plane, or a ground ring): a pseudo-measurement `z = z_ref + n`, n ~ N(0, σ²), pulls the
     /// height toward the last trusted one `z_ref` (a GPS fix's; without GPS, the
     /// initialisation's) once per `consistency_check_s` (every 1 s when that is 0) so it cannot
-    /// drift with the vertical process noise. `None` = off. Never applied once a barometric
-    /// altitude or an inertial velocity has been seen (the IMU's vertical velocity carries the
-    /// height: anchored, a UAV with an IMU but no barometer was held at the height its
-    /// initialisation or last GPS fix gave while it climbed — `simulate --no-baro` seeds 1–3,
-    /// position p80 22.4 / 29.1 / 26.4 m, coverage95 0.77 / 0.57 / 0.74 anchored against 19.4 /
-    /// 29.1 / 23.5 m, 0.92 / 0.73 / 0.77 without; with ground nodes only, NEES 471 against 2.1),
-    /// and only while the target is in the nodes' layer
-    /// (`engine::tight::VERTICAL_SHARE_WEAK`): a UAV above the nodes is not pulled down. Default
-    /// `Some(3.0)` m: a weak pull against metres of vertical drift. Measured (README
+    /// drift with the vertical process noise (docs/METHOD.md "Height without a barometer").
+    /// `None` = off. Applied only while the target is in the nodes' layer
+    /// (`engine::tight::VERTICAL_SHARE_WEAK`): a UAV above the nodes is not pulled down.
+    /// - σ is this value or, when larger, the range one report of the nearest node resolves
+    ///   (`d·ln10·√(σv² + σφ²)/(10γ)`): tens of metres for a UAV far from its nodes, which the
+    ///   anchor must not hold at a height it never measured (`simulate --no-imu` seeds 1–3:
+    ///   coverage95 0.75 / 0.66 / 0.70 with 3 m, 0.84 / 0.78 / 0.75 with the bound).
+    /// - Never applied once a barometric altitude or an inertial velocity has been seen: the IMU's
+    ///   vertical velocity carries the height. Anchored, a UAV with an IMU but no barometer was
+    ///   held at the height of its initialisation or last GPS fix while it climbed
+    ///   (`simulate --no-baro` seeds 1–3: position p80 22.4 / 29.1 / 26.4 m, coverage95
+    ///   0.77 / 0.57 / 0.74 anchored, 19.4 / 29.1 / 23.5 m, 0.92 / 0.73 / 0.77 not; among ground
+    ///   nodes only, mean NEES 471 against 2.1).
+    ///
+    /// Default `Some(3.0)` m: a weak pull against metres of vertical drift. Measured (README
     /// "Self-calibration"): other references did not hold up — the mean height of the heard
     /// nodes helped the indoor traces but made UAVs flying without a barometer far overconfident
     /// (NEES 10–27 → 47–99).
