@@ -154,6 +154,7 @@ SCENARIOS=(
     "unknown-channel-gps60|--uncalibrated --p0-spread-db 1.5 --path-loss-exponent 2.5 --gamma-spread 0.25|60"
     "no-relay|--no-moving-node|0"
     "no-imu|--no-imu|0"
+    "no-baro|--no-baro|0"
     "three-nodes-baro|--nodes 3 --no-moving-node|0"
     "deep-fades-5pct|--fade-prob 0.05|0"
     "clock-jitter-30ms|--clock-jitter-s 0.03|0"
