@@ -618,6 +618,13 @@ impl TightFilter {
         let ppb = self.P.fixed_view::<3, 1>(IP, b);
         let r_cfg = r_db2;
         let r_white = self.rssi_variance(r_cfg);
+        let g = self
+            .params
+            .slope_spread
+            .and_then(|cap| {
+                statistical_slope(&ppp, &(self.position() - node), ch.gamma, self.params.min_distance_m, cap)
+            })
+            .unwrap_or(g);
         let r_db2 = if self.params.second_order {
             // Capped at the white variance: uncapped, a large P inflates R until the reports no
             // longer correct anything and P grows further (measured on short indoor ranges).
@@ -981,6 +988,50 @@ fn gm_step(dt: f64, tau: f64, sigma: f64) -> (f64, f64) {
 /// small against the distance (near a node, a fresh filter) and keeps the EKF from taking the
 /// curvature of the log-distance law for information. (The matching mean shift `½ tr(∇²h·P)` is
 /// left out: on the in-test simulator it made the errors larger, see the `tight` report.)
+/// The slope of the RSS model in the position by statistical linear regression (the unscented
+/// transform's six points `±√3·Lᵢ`, `L Lᵀ` the position covariance), instead of the gradient at
+/// the estimate; `None` (use the gradient) when the position's spread `√tr P` is under a tenth of
+/// the range `d`, where the two agree. The points' covariance is the position's, shrunk as a
+/// whole to a spread of at most `cap·d`, so that no point comes nearer the node than
+/// `(1 − √3·cap)·d`: uncapped, in a small room the points reached the nodes, the averaged slope
+/// flattened, the reports corrected less, the covariance grew further (README "The scenario
+/// grid"). Far from the nodes with the height uncertain, the gradient at a wrong height takes the
+/// height for observed; the regression slope is the one the covariance's spread sees.
+fn statistical_slope(
+    ppp: &Matrix3<f64>,
+    diff: &Vector3<f64>,
+    gamma: f64,
+    min_d: f64,
+    cap: f64,
+) -> Option<Vector3<f64>> {
+    let d = diff.norm().max(min_d);
+    if ppp.trace().sqrt() < 0.1 * d {
+        return None;
+    }
+    let scale = (cap * d / ppp.trace().sqrt()).min(1.0);
+    let pc = ppp * (scale * scale);
+    let l = pc.cholesky()?.l();
+    let k = 10.0 * gamma;
+    let h = |p: Vector3<f64>| -k * p.norm().max(min_d).log10();
+    let mut pxy = Vector3::zeros();
+    let mut ys = [0.0; 6];
+    let mut dxs = [Vector3::zeros(); 6];
+    for i in 0..3 {
+        let c = l.column(i) * 3f64.sqrt();
+        dxs[2 * i] = c;
+        dxs[2 * i + 1] = -c;
+    }
+    let mut ybar = 0.0;
+    for (dx, y) in dxs.iter().zip(ys.iter_mut()) {
+        *y = h(diff + dx);
+        ybar += *y / 6.0;
+    }
+    for (dx, y) in dxs.iter().zip(ys.iter()) {
+        pxy += dx * ((y - ybar) / 6.0);
+    }
+    pc.cholesky().map(|c| c.solve(&pxy))
+}
+
 fn second_order_variance(ppp: &Matrix3<f64>, diff: &Vector3<f64>, gamma: f64, min_d: f64) -> f64 {
     let d = diff.norm().max(min_d);
     let u = diff / d;
@@ -996,6 +1047,30 @@ mod tests {
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use rand_distr::{Distribution, Normal};
+
+    /// A target 40 m too high in its estimate, 100 m from a node, with σz 27 m: the gradient at
+    /// the estimate sees the height through a steep line of sight; the regression over the
+    /// covariance sees the flatter slope the heights it spans give. Near agreement when the
+    /// position is well known, and the plain gradient below a spread of d/10.
+    #[test]
+    fn statistical_slope_follows_the_spread_not_the_estimate() {
+        use super::statistical_slope;
+        use nalgebra::{Matrix3, Vector3};
+        let k = 10.0 * 2.0 / std::f64::consts::LN_10;
+        let grad = |diff: Vector3<f64>| diff * (-k / diff.norm_squared());
+        let diff = Vector3::new(100.0, 0.0, 53.0);
+        let p = Matrix3::from_diagonal(&Vector3::new(18.0f64.powi(2), 14.0f64.powi(2), 27.0f64.powi(2)));
+        let s = statistical_slope(&p, &diff, 2.0, 0.5, 0.3).unwrap();
+        let g = grad(diff);
+        assert!(s.z.abs() < 0.9 * g.z.abs(), "slope z {} against gradient z {}", s.z, g.z);
+        assert!((s.x - g.x).abs() < 0.2 * g.x.abs(), "slope x {} against gradient x {}", s.x, g.x);
+        // A spread of 5 % of the range: the gradient itself.
+        assert!(statistical_slope(&(p * 0.001), &diff, 2.0, 0.5, 0.3).is_none());
+        // Capped: a spread larger than the range is shrunk, and the slope stays finite and of the
+        // gradient's sign along the line of sight.
+        let s = statistical_slope(&(p * 100.0), &diff, 2.0, 0.5, 0.3).unwrap();
+        assert!(s.iter().all(|v| v.is_finite()) && s.dot(&diff) < 0.0, "slope {s}");
+    }
 
     /// An AR(1) sequence of coefficient a has lag-one correlation a; white noise has none.
     #[test]

@@ -105,6 +105,17 @@ pub struct TightParams {
     /// kolakowski-robot-calibration); capped, p80 4.70 m there and 6.87 m on danis-static
     /// (off: 4.76 / 6.97).
     pub second_order: bool,
+    /// The RSS model's slope in the position by statistical linear regression over the position's
+    /// covariance (six sigma points) instead of its gradient at the estimate, whenever the
+    /// position's spread exceeds a tenth of the range; the points' spread is capped at this
+    /// fraction of the range (`estimation::tight::statistical_slope`). `None` = the gradient (the
+    /// plain EKF). Default `Some(0.3)`: no point nearer the node than half the range. Far from
+    /// the nodes, the gradient at a wrong height took the height for observed. Measured on the
+    /// grid (README "The scenario grid"): NEES lower on 22 of 23 rows (the other equal), p80
+    /// −2.9…+1.6 % (`no-baro` +1.6 %), kolakowski-robot-test calibrated 3.43 → 3.33 m; 0.45 was
+    /// also tried, better on `no-imu` and worse on danis-rectangular (4.10 → 4.28 m); uncapped,
+    /// kolakowski-robot-test 3.43 → 4.94 m.
+    pub slope_spread: Option<f64>,
     /// Without a barometer, the height is the weakly observed axis (nodes and target near one
     /// plane, or a ground ring): a pseudo-measurement `z = z_ref + n`, n ~ N(0, σ²), pulls the
     /// height toward the last trusted one `z_ref` (a GPS fix's; without GPS, the
@@ -205,6 +216,7 @@ impl Default for TightParams {
             silence_s: 3.0,
             min_distance_m: 0.5,
             second_order: true,
+            slope_spread: Some(0.3),
             height_anchor_sigma_m: Some(3.0),
             ground_z_m: Some(0.0),
             adaptive_r: true,
