@@ -33,20 +33,25 @@ fn converges_on_a_noiseless_flight() {
     assert!(p95 < 1.0, "noiseless flight: p95 error {p95} m");
 }
 
+/// Mean over seeds 1–3 of the position NEES of the flights `cfg(seed)` (scored after 10 s), each
+/// with every fix available; asserted within a factor 2 of 3 (consistent) either way.
+fn assert_mean_nees_sane(what: &str, cfg: impl Fn(u64) -> SimCfg) {
+    let mut sum = 0.0;
+    for seed in 1..=3 {
+        let sim = simulate(cfg(seed));
+        let (p80, nees, avail) = score(&run(&sim, config(&sim.cfg), &sim.inputs), 10.0);
+        println!("{what} seed {seed}: p80 {p80:.2} m, mean NEES {nees:.2}, availability {avail:.3}");
+        assert!(avail > 0.99);
+        sum += nees;
+    }
+    let mean = sum / 3.0;
+    assert!((1.0..=6.0).contains(&mean), "{what}: mean position NEES {mean} (3 = consistent)");
+}
+
 #[test]
 fn nees_is_sane_on_noisy_flights() {
     for imu in [false, true] {
-        let mut sum = 0.0;
-        for seed in 1..=3 {
-            let sim = simulate(paper_like(seed, 6, imu));
-            let (p80, nees, avail) = score(&run(&sim, config(&sim.cfg), &sim.inputs), 10.0);
-            println!("imu {imu} seed {seed}: p80 {p80:.2} m, mean NEES {nees:.2}, availability {avail:.3}");
-            assert!(avail > 0.99);
-            sum += nees;
-        }
-        let mean = sum / 3.0;
-        // 3 = consistent; within a factor 2 either way for both cases.
-        assert!((1.0..=6.0).contains(&mean), "imu {imu}: mean position NEES {mean} (3 = consistent)");
+        assert_mean_nees_sane(&format!("imu {imu}"), |seed| paper_like(seed, 6, imu));
     }
 }
 
@@ -146,17 +151,11 @@ fn imu_bias_does_not_make_it_walk_away() {
 /// covariance was far too small.
 #[test]
 fn an_imu_without_a_barometer_keeps_the_height_honest() {
-    let mut sum = 0.0;
-    for seed in 1..=3 {
-        let cfg = SimCfg { baro_offset: None, ring_m: 100.0, ..paper_like(seed, 6, true) };
-        let sim = simulate(cfg);
-        let (p80, nees, avail) = score(&run(&sim, config(&sim.cfg), &sim.inputs), 10.0);
-        println!("seed {seed}: p80 {p80:.2} m, mean NEES {nees:.2}, availability {avail:.3}");
-        assert!(avail > 0.99);
-        sum += nees;
-    }
-    let mean = sum / 3.0;
-    assert!((1.0..=6.0).contains(&mean), "mean position NEES {mean} (3 = consistent)");
+    assert_mean_nees_sane("imu, no baro", |seed| SimCfg {
+        baro_offset: None,
+        ring_m: 100.0,
+        ..paper_like(seed, 6, true)
+    });
 }
 
 /// Neither IMU nor barometer, 10–20 m above a ring of nodes 100 m out (the nodes' layer): one
@@ -165,15 +164,5 @@ fn an_imu_without_a_barometer_keeps_the_height_honest() {
 /// filter took a height it never measured for known.
 #[test]
 fn a_far_uav_without_imu_or_barometer_keeps_the_height_honest() {
-    let mut sum = 0.0;
-    for seed in 1..=3 {
-        let cfg = SimCfg { ring_m: 100.0, ..paper_like(seed, 6, false) };
-        let sim = simulate(cfg);
-        let (p80, nees, avail) = score(&run(&sim, config(&sim.cfg), &sim.inputs), 10.0);
-        println!("seed {seed}: p80 {p80:.2} m, mean NEES {nees:.2}, availability {avail:.3}");
-        assert!(avail > 0.99);
-        sum += nees;
-    }
-    let mean = sum / 3.0;
-    assert!((1.0..=6.0).contains(&mean), "mean position NEES {mean} (3 = consistent)");
+    assert_mean_nees_sane("no imu, no baro", |seed| SimCfg { ring_m: 100.0, ..paper_like(seed, 6, false) });
 }
