@@ -982,12 +982,6 @@ fn gm_step(dt: f64, tau: f64, sigma: f64) -> (f64, f64) {
     (a, sigma * sigma * (1.0 - a * a))
 }
 
-/// Second-order variance of the RSS model in p (the variance term of the Gaussian second-order
-/// filter): with `h = −k·ln d`, `k = 10γ/ln10`, the Hessian is `−k·(I − 2uuᵀ)/d²` and the
-/// predicted RSS has the extra variance `½ tr(∇²h·P·∇²h·P)`. It matters when the position σ is not
-/// small against the distance (near a node, a fresh filter) and keeps the EKF from taking the
-/// curvature of the log-distance law for information. (The matching mean shift `½ tr(∇²h·P)` is
-/// left out: on the in-test simulator it made the errors larger, see the `tight` report.)
 /// The slope of the RSS model in the position by statistical linear regression (the unscented
 /// transform's six points `±√3·Lᵢ`, `L Lᵀ` the position covariance), instead of the gradient at
 /// the estimate; `None` (use the gradient) when the position's spread `√tr P` is under a tenth of
@@ -1005,33 +999,30 @@ fn statistical_slope(
     cap: f64,
 ) -> Option<Vector3<f64>> {
     let d = diff.norm().max(min_d);
-    if ppp.trace().sqrt() < 0.1 * d {
+    let spread = ppp.trace().sqrt();
+    if spread < 0.1 * d {
         return None;
     }
-    let scale = (cap * d / ppp.trace().sqrt()).min(1.0);
-    let pc = ppp * (scale * scale);
-    let l = pc.cholesky()?.l();
-    let k = 10.0 * gamma;
-    let h = |p: Vector3<f64>| -k * p.norm().max(min_d).log10();
+    let scale = (cap * d / spread).min(1.0);
+    let chol = (ppp * (scale * scale)).cholesky()?;
+    let h = |p: Vector3<f64>| -10.0 * gamma * p.norm().max(min_d).log10();
+    // The points come in pairs ±c about the estimate, so Σ wᵢ(Xᵢ − p̂) = 0 and the mean ȳ drops
+    // out of P_xy = Σ wᵢ (Xᵢ − p̂)(h(Xᵢ) − ȳ).
+    let l = chol.l();
     let mut pxy = Vector3::zeros();
-    let mut ys = [0.0; 6];
-    let mut dxs = [Vector3::zeros(); 6];
     for i in 0..3 {
         let c = l.column(i) * 3f64.sqrt();
-        dxs[2 * i] = c;
-        dxs[2 * i + 1] = -c;
+        pxy += c * ((h(diff + c) - h(diff - c)) / 6.0);
     }
-    let mut ybar = 0.0;
-    for (dx, y) in dxs.iter().zip(ys.iter_mut()) {
-        *y = h(diff + dx);
-        ybar += *y / 6.0;
-    }
-    for (dx, y) in dxs.iter().zip(ys.iter()) {
-        pxy += dx * ((y - ybar) / 6.0);
-    }
-    pc.cholesky().map(|c| c.solve(&pxy))
+    Some(chol.solve(&pxy))
 }
 
+/// Second-order variance of the RSS model in p (the variance term of the Gaussian second-order
+/// filter): with `h = −k·ln d`, `k = 10γ/ln10`, the Hessian is `−k·(I − 2uuᵀ)/d²` and the
+/// predicted RSS has the extra variance `½ tr(∇²h·P·∇²h·P)`. It matters when the position σ is not
+/// small against the distance (near a node, a fresh filter) and keeps the EKF from taking the
+/// curvature of the log-distance law for information. (The matching mean shift `½ tr(∇²h·P)` is
+/// left out: on the in-test simulator it made the errors larger, see the `tight` report.)
 fn second_order_variance(ppp: &Matrix3<f64>, diff: &Vector3<f64>, gamma: f64, min_d: f64) -> f64 {
     let d = diff.norm().max(min_d);
     let u = diff / d;
