@@ -158,6 +158,21 @@ fn an_imu_without_a_barometer_keeps_the_height_honest() {
     });
 }
 
+/// An IMU without a barometer, 10–20 m above a ring of nodes 100 m out and 30–40 m under a node
+/// at 50 m over the ring's centre (a relay): the high node hears the UAV alike from its mirror
+/// image 30–40 m above it, and the first second of reports leaves the height open across the
+/// relay's plane. One filter that slid to the wrong side held a wrong height as known; the two
+/// hypotheses on either side of the plane stay honest until the reports decide.
+#[test]
+fn a_uav_under_a_high_node_keeps_the_height_honest() {
+    assert_mean_nees_sane("imu, no baro, relay at 50 m", |seed| SimCfg {
+        baro_offset: None,
+        ring_m: 100.0,
+        relay_z: Some(50.0),
+        ..paper_like(seed, 6, true)
+    });
+}
+
 /// Neither IMU nor barometer, 10–20 m above a ring of nodes 100 m out (the nodes' layer): one
 /// report of the nearest node resolves the range to about 40 m there, so the height anchor pulls
 /// no tighter than that. Held by a 3 m anchor to the height of its initialisation instead, the

@@ -14,8 +14,8 @@ use crate::estimation::channel::{Channel, LN10};
 use crate::estimation::channel_est::correlated_variance;
 use crate::estimation::params::NoiseParams;
 use crate::estimation::tight::{
-    CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, Gate, InitLink, InnovationStats, MAX_LINKS, TightModes,
-    TightParams, multilaterate,
+    CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, Gate, InitLink, InnovationStats, MAX_LINKS, Settled,
+    TightHypotheses, TightModes, TightParams, cut_at_height, multilaterate,
 };
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
@@ -26,6 +26,11 @@ pub(crate) const GDOP_CAP: f64 = 1e6;
 /// is in the nodes' layer and the reports say almost nothing about its height. A UAV above the
 /// nodes sees them at larger elevations and keeps its height from the reports alone.
 pub(crate) const VERTICAL_SHARE_WEAK: f64 = 0.05;
+
+/// Height above the ground (m) from which a node's plane can cut the initial position in two
+/// hypotheses (see `TightUav::fold_node`): twice a ground node's height in the simulator and the
+/// real traces (≤ 3 m), well under a relay UAV's.
+pub(crate) const FOLD_MIN_HEIGHT_M: f64 = 6.0;
 
 #[derive(Debug, Clone, Copy)]
 struct Slot {
@@ -55,7 +60,7 @@ pub(crate) struct TightUav {
     noise: NoiseParams,
     link_timeout_s: f64,
     min_links: usize,
-    filter: Option<Box<TightModes>>,
+    filter: Option<Box<TightHypotheses>>,
     /// Whether an inertial velocity has been seen: from then on the filter has one motion model.
     imu_seen: bool,
     slots: [Slot; MAX_LINKS],
@@ -78,6 +83,8 @@ pub(crate) struct TightUav {
     anchor_from_gps: bool,
     /// Time of the last GPS position.
     last_gps_t: f64,
+    /// The node whose plane the two position hypotheses keep to either side of, while both run.
+    fold: Option<NodeIx>,
     /// Evidence about a node's channel from the last report, for the engine to apply.
     pending: Option<ChannelObs>,
     /// The site epoch (`NodeTable::site_epoch`) at which the covariances between the links'
@@ -109,6 +116,7 @@ impl TightUav {
             last_anchor_t: f64::NEG_INFINITY,
             anchor_from_gps: false,
             last_gps_t: f64::NEG_INFINITY,
+            fold: None,
             pending: None,
             cross_epoch: None,
             innovations_done: InnovationStats::default(),
@@ -243,22 +251,95 @@ impl TightUav {
                 for i in 0..3 {
                     cov[(i, i)] = cov[(i, i)].max(floor);
                 }
-                let mut f = TightModes::new(t, sol.pos, cov, self.params, self.noise, self.imu_seen);
-                if let Some(a) = baro
-                    && let Err(e) = f.update_altitude(a)
-                {
-                    self.drop_filter(Some(e.to_string()));
-                    return;
-                }
+                let bank = |pos: Vector3<f64>, cov: Matrix3<f64>| -> Result<TightModes, String> {
+                    let mut f = TightModes::new(t, pos, cov, self.params, self.noise, self.imu_seen);
+                    if let Some(a) = baro {
+                        // Already in the multilateration: not evidence for either hypothesis.
+                        f.update_altitude(a).map_err(|e| e.to_string())?;
+                        f.take_evidence();
+                    }
+                    Ok(f)
+                };
+                // A node's plane through the initial position: one hypothesis on each side of it
+                // (`TightHypotheses`), the likelier the main one.
+                let ground = self.params.ground_z_m.unwrap_or(f64::NEG_INFINITY);
+                let cut = self.params.rival_max_odds.and_then(|k| {
+                    let (node, plane) = self.fold_node(nodes, t, &sol.pos, &cov)?;
+                    Some((node, k, cut_at_height(&sol.pos, &cov, plane, ground)?))
+                });
+                self.fold = cut.map(|(node, ..)| node);
+                let made = match cut {
+                    Some((_, k, (up, down, ln_below))) => {
+                        let ((m, mc), (r, rc), log_odds, main_above) =
+                            if ln_below <= 0.0 { (up, down, ln_below, true) } else { (down, up, -ln_below, false) };
+                        bank(m, mc).and_then(|main| {
+                            let rival = bank(r, rc)?;
+                            Ok((TightHypotheses::with_rival(main, rival, log_odds, r.z, k, main_above), m.z))
+                        })
+                    }
+                    None => bank(sol.pos, cov).map(|main| (TightHypotheses::single(main), sol.pos.z)),
+                };
+                let (f, anchor_z) = match made {
+                    Ok(f) => f,
+                    Err(e) => {
+                        self.drop_filter(Some(e));
+                        return;
+                    }
+                };
                 self.filter = Some(Box::new(f));
                 self.failure = None;
                 self.clear_window();
                 self.last_check_t = t;
-                self.anchor_z = Some(sol.pos.z);
+                self.anchor_z = Some(anchor_z);
                 self.anchor_from_gps = false;
                 self.last_anchor_t = t;
             }
             Err(e) => self.drop_filter(Some(format!("initialisation: {e}"))),
+        }
+    }
+
+    /// The node whose horizontal plane cuts the initial position `N(pos, cov)` in two
+    /// (`TightHypotheses`, docs/METHOD.md "Two places at once"), with that plane's height: a node
+    /// at least [`FOLD_MIN_HEIGHT_M`] above the ground (the ground constraint already removes the
+    /// mirror under nodes on the ground) whose height is within 2 σ of the position's, the
+    /// nearest such. `None` without one.
+    fn fold_node(&self, nodes: &NodeTable, t: f64, pos: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<(NodeIx, f64)> {
+        let sz = cov[(2, 2)].max(0.0).sqrt();
+        let ground = self.params.ground_z_m.unwrap_or(f64::NEG_INFINITY);
+        self.slots
+            .iter()
+            .filter(|s| s.n > 0)
+            .filter_map(|s| {
+                let node = s.node?;
+                let p = nodes.position_at(node, t)?;
+                (p.z - ground >= FOLD_MIN_HEIGHT_M && (p.z - pos.z).abs() < 2.0 * sz)
+                    .then(|| (node, p, (p - pos).norm()))
+            })
+            .min_by(|a, b| a.2.total_cmp(&b.2))
+            .map(|(node, p, _)| (node, p.z))
+    }
+
+    /// Keep the two hypotheses on their sides of the fold node's plane at `t`.
+    fn keep_sides(&mut self, nodes: &NodeTable, t: f64) {
+        let Some(f) = self.filter.as_mut() else { return };
+        if !f.has_rival() {
+            self.fold = None;
+            return;
+        }
+        let Some(plane) = self.fold.and_then(|n| nodes.position_at(n, t)).map(|p| p.z) else { return };
+        if let Err(e) = f.keep_sides(plane) {
+            self.drop_filter(Some(e.to_string()));
+        }
+    }
+
+    /// When the rival hypothesis has won, the height anchor holds its initialisation's height
+    /// (unless a GPS fix gave the anchor its height).
+    fn follow_swap(&mut self) {
+        if let Some(f) = self.filter.as_mut()
+            && let Settled::Swapped { anchor_z } = f.take_settled()
+            && !self.anchor_from_gps
+        {
+            self.anchor_z = Some(anchor_z);
         }
     }
 
@@ -466,6 +547,8 @@ impl UavFilter for TightUav {
                 return None;
             }
         }
+        self.keep_sides(nodes, t);
+        self.follow_swap();
         let every = if self.params.consistency_check_s > 0.0 { self.params.consistency_check_s } else { 1.0 };
         // Neither with a barometer nor with an inertial velocity: the IMU's vertical velocity
         // carries the height from then on, and the anchor would hold a climbing UAV at the
@@ -492,7 +575,7 @@ impl UavFilter for TightUav {
         Some(RangeEstimate { t, uav: self.uav, node, d_m: d, sigma_m: sigma })
     }
 
-    fn on_imu(&mut self, _nodes: &NodeTable, t: f64, vel: Vector3<f64>, alt: Option<f64>) {
+    fn on_imu(&mut self, nodes: &NodeTable, t: f64, vel: Vector3<f64>, alt: Option<f64>) {
         if let Some(a) = alt.filter(|a| a.is_finite())
             && t.is_finite()
         {
@@ -512,6 +595,8 @@ impl UavFilter for TightUav {
         if let Err(e) = res {
             self.drop_filter(Some(e.to_string()));
         }
+        self.keep_sides(nodes, t);
+        self.follow_swap();
     }
 
     fn on_gps(&mut self, _nodes: &NodeTable, t: f64, pos: Vector3<f64>) {
@@ -529,7 +614,8 @@ impl UavFilter for TightUav {
         match self.filter.as_mut() {
             None => {
                 let cov = Matrix3::identity() * self.params.gps_sigma_m.powi(2);
-                self.filter = Some(Box::new(TightModes::new(t, pos, cov, self.params, self.noise, self.imu_seen)));
+                let bank = TightModes::new(t, pos, cov, self.params, self.noise, self.imu_seen);
+                self.filter = Some(Box::new(TightHypotheses::single(bank)));
                 self.window_start = None;
                 self.failure = None;
             }

@@ -27,10 +27,12 @@
 //! they are used down-weighted to the gate); high innovations are Huber down-weighted, never
 //! rejected.
 
+mod hypotheses;
 mod imm;
 mod init;
 mod params;
 
+pub use hypotheses::{Settled, TightHypotheses, cut_at_height};
 pub use imm::TightModes;
 pub use init::{InitLink, InitSolution, multilaterate};
 pub use params::{CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, TightParams};
@@ -209,6 +211,10 @@ pub struct TightFilter {
     /// (Gaussian, with each update's innovation and its variance; a rejected fade counts at the
     /// gate): the evidence for this filter's motion model in a bank of them (`imm`).
     loglik: f64,
+    /// The same log-likelihood since the last [`TightFilter::take_evidence`]: the evidence for
+    /// this filter's position hypothesis against a rival's (`hypotheses`), kept apart from the
+    /// motion modes' cycle.
+    evidence: f64,
     /// Schmidt consider part (docs/METHOD.md "The channel as consider parameters"): the error of
     /// a link's channel estimate, δθ_j = θ̂_j − θ_j = [δP0, δγ], is a constant with covariance
     /// the block (j, j) of `theta_cov` (the node's estimate's), never updated by this filter; the
@@ -269,6 +275,7 @@ impl TightFilter {
             recent: [0.0; 4],
             recent_long: [[0.0; 2]; N_LONG_LAGS],
             loglik: 0.0,
+            evidence: 0.0,
             sens: Box::new(Sensitivity::zeros()),
             theta_cov: Box::new(ThetaCov::zeros()),
             consider: [false; MAX_LINKS],
@@ -285,6 +292,16 @@ impl TightFilter {
     /// The log-likelihood of the measurements since the last [`TightFilter::take_loglik`].
     pub fn loglik_so_far(&self) -> f64 {
         self.loglik
+    }
+
+    /// The log-likelihood of the measurements since the last call (see `evidence`), reset to 0.
+    pub fn take_evidence(&mut self) -> f64 {
+        std::mem::take(&mut self.evidence)
+    }
+
+    fn add_loglik(&mut self, ll: f64) {
+        self.loglik += ll;
+        self.evidence += ll;
     }
 
     /// Set the channel-uncertainty variance of link `slot` (see `link_extra`); with `reset`, also
@@ -704,7 +721,7 @@ impl TightFilter {
         if e < -low {
             if self.rejects[slot] < self.params.fade_max_consecutive {
                 self.rejects[slot] += 1;
-                self.loglik -= 0.5 * (low * low + (std::f64::consts::TAU * s).ln());
+                self.add_loglik(-0.5 * (low * low + (std::f64::consts::TAU * s).ln()));
                 return Ok(Gate::Rejected);
             }
             r = nu * nu / (low * low) - hph;
@@ -787,6 +804,20 @@ impl TightFilter {
         self.check("ground constraint")
     }
 
+    /// Keep the height at or below `ceiling` (see [`Self::constrain_above`]): one side of a
+    /// node's plane for a position hypothesis (`TightHypotheses`).
+    pub fn constrain_below(&mut self, ceiling: f64) -> Result<(), NumError> {
+        let z = self.x[IP + 2];
+        if !(ceiling.is_finite() && z > ceiling) {
+            return Ok(());
+        }
+        let pzz = self.P[(IP + 2, IP + 2)];
+        let u = self.P.column(IP + 2).into_owned();
+        self.x.axpy((ceiling - z) / pzz, &u, 1.0);
+        self.x[IP + 2] = ceiling;
+        self.check("ceiling constraint")
+    }
+
     /// Widen the position covariance by `add` (symmetric PSD) and the velocity variance by
     /// `vel_var` per axis: the response to a detected inconsistency (see the adapter's check),
     /// which lets the next reports move the estimate instead of being absorbed by the biases.
@@ -842,7 +873,7 @@ impl TightFilter {
         if self.sens_cols > 0 {
             self.update_sensitivity(&idx, &h, &u, s, None);
         }
-        self.loglik -= 0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln());
+        self.add_loglik(-0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln()));
         self.check("update")
     }
 
@@ -922,7 +953,7 @@ impl TightFilter {
         self.x.axpy(nu / s, &u, 1.0);
         self.P.ger(-1.0 / s, &u, &u, 1.0);
         self.update_sensitivity(&idx, &h, &u, s, Some((slot, ht)));
-        self.loglik -= 0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln());
+        self.add_loglik(-0.5 * (nu * nu / s + (std::f64::consts::TAU * s).ln()));
         self.check("update")
     }
 

@@ -38,6 +38,9 @@ pub struct SimCfg {
     pub layout: &'static str,
     /// Radius of the "ring" layout (m). Default 35.
     pub ring_m: f64,
+    /// One more node at this height over the ring's centre (a mast or a hovering relay), after
+    /// the others. Default none.
+    pub relay_z: Option<f64>,
     pub speed_scale: f64,
 }
 
@@ -63,6 +66,7 @@ impl Default for SimCfg {
             baro_offset: None,
             layout: "ring",
             ring_m: 35.0,
+            relay_z: None,
             speed_scale: 1.0,
         }
     }
@@ -112,9 +116,17 @@ pub fn simulate(cfg: SimCfg) -> Sim {
             gamma: Some(2.0 + rng.random_range(-0.2..0.2)),
         });
     }
+    if let Some(z) = cfg.relay_z {
+        specs.push(NodeSpec {
+            node: "relay".into(),
+            pos: Some([0.0, 0.0, z]),
+            p0_dbm: Some(-40.0 + rng.random_range(-3.0..3.0)),
+            gamma: Some(2.0 + rng.random_range(-0.2..0.2)),
+        });
+    }
     let dt = 1.0 / cfg.rate_hz;
     let (a, q) = ((-dt / cfg.tau_s).exp(), cfg.sigma_phi_db * (1.0 - (-2.0 * dt / cfg.tau_s).exp()).sqrt());
-    let mut phi: Vec<f64> = (0..cfg.nodes).map(|_| cfg.sigma_phi_db * std.sample(&mut rng)).collect();
+    let mut phi: Vec<f64> = (0..specs.len()).map(|_| cfg.sigma_phi_db * std.sample(&mut rng)).collect();
     let mut inputs = Vec::new();
     let steps = (cfg.duration_s * cfg.rate_hz) as usize;
     let imu_every = if cfg.imu_hz > 0.0 { (cfg.rate_hz / cfg.imu_hz).round().max(1.0) as usize } else { 0 };

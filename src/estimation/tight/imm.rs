@@ -58,6 +58,8 @@ pub struct TightModes {
     c_bar: [f64; 2],
     /// Time of the last mixing.
     mixed_t: f64,
+    /// Mode probabilities at the last [`TightModes::take_evidence`].
+    ev_mu: [f64; 2],
 }
 
 impl TightModes {
@@ -87,6 +89,7 @@ impl TightModes {
             mu: [1.0 - STEADY_SHARE, STEADY_SHARE],
             c_bar: [1.0 - STEADY_SHARE, STEADY_SHARE],
             mixed_t: t,
+            ev_mu: [1.0 - STEADY_SHARE, STEADY_SHARE],
         }
     }
 
@@ -172,6 +175,23 @@ impl TightModes {
         self.nominal.take_loglik();
         self.steady = None;
         self.mu = [1.0, 0.0];
+        self.ev_mu = [1.0, 0.0];
+    }
+
+    /// The log-likelihood of the measurements since the last call under the bank: each model's,
+    /// weighed by the model's probability when they began, `ln Σⱼ μⱼ e^{llⱼ}` (with one model,
+    /// its own). The evidence for this bank's position hypothesis against a rival's
+    /// (`super::TightHypotheses`).
+    pub fn take_evidence(&mut self) -> f64 {
+        let e0 = self.nominal.take_evidence();
+        let Some(e1) = self.steady.as_deref_mut().map(TightFilter::take_evidence) else { return e0 };
+        let top = e0.max(e1);
+        let w = self.ev_mu;
+        let sum = w[0] * (e0 - top).exp() + w[1] * (e1 - top).exp();
+        if let Some(s) = self.steady.as_deref() {
+            self.ev_mu = self.current_mu(s);
+        }
+        if top.is_finite() && sum > 0.0 { top + sum.ln() } else { e0 }
     }
 
     pub fn update_rssi(
@@ -209,6 +229,10 @@ impl TightModes {
 
     pub fn constrain_above(&mut self, floor: f64) -> Result<(), NumError> {
         self.each(|f| f.constrain_above(floor))
+    }
+
+    pub fn constrain_below(&mut self, ceiling: f64) -> Result<(), NumError> {
+        self.each(|f| f.constrain_below(ceiling))
     }
 
     pub fn inflate(&mut self, add: &Matrix3<f64>, vel_var: f64) -> Result<(), NumError> {
@@ -326,7 +350,7 @@ fn posterior(ll: [f64; 2], prior: [f64; 2], fallback: [f64; 2]) -> [f64; 2] {
 
 /// The moments of the mixture `w[0]·N(a, pa) + w[1]·N(b, pb)` (weights summing to 1): mean
 /// `m = Σ wᵢ xᵢ`, covariance `Σ wᵢ (Pᵢ + (xᵢ − m)(xᵢ − m)ᵀ)`, symmetrised.
-fn mixture<const N: usize>(
+pub(super) fn mixture<const N: usize>(
     a: &SVector<f64, N>,
     pa: &SMatrix<f64, N, N>,
     b: &SVector<f64, N>,

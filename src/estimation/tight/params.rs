@@ -116,6 +116,13 @@ pub struct TightParams {
     /// also tried, better on `no-imu` and worse on danis-rectangular (4.10 → 4.28 m); uncapped,
     /// kolakowski-robot-test 3.43 → 4.94 m.
     pub slope_spread: Option<f64>,
+    /// A second position hypothesis (`estimation::tight::TightHypotheses`): when the
+    /// initialisation's multilateration ends in two minima apart whose likelihoods are within this
+    /// factor, both are followed, weighed by the evidence of every later measurement, and the
+    /// fix is their mixture; the loser is dropped once the odds pass this factor. `None` = the
+    /// best minimum alone. Default `Some(1000)`: a hypothesis goes only when the reports make it a
+    /// thousand times less likely than the other (a cost 2 ln 1000 ≈ 13.8 higher, 3.7 σ).
+    pub rival_max_odds: Option<f64>,
     /// Without a barometer, the height is the weakly observed axis (nodes and target near one
     /// plane, or a ground ring): a pseudo-measurement `z = z_ref + n`, n ~ N(0, σ²), pulls the
     /// height toward the last trusted one `z_ref` (a GPS fix's; without GPS, the
@@ -217,6 +224,7 @@ impl Default for TightParams {
             min_distance_m: 0.5,
             second_order: true,
             slope_spread: Some(0.3),
+            rival_max_odds: Some(1000.0),
             height_anchor_sigma_m: Some(3.0),
             ground_z_m: Some(0.0),
             adaptive_r: true,
