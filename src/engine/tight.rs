@@ -15,7 +15,7 @@ use crate::estimation::channel_est::correlated_variance;
 use crate::estimation::params::NoiseParams;
 use crate::estimation::tight::{
     CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, Gate, InitLink, InnovationStats, MAX_LINKS, Settled,
-    TightHypotheses, TightModes, TightParams, cut_at_height, multilaterate,
+    TightHypotheses, TightModes, TightParams, multilaterate,
 };
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
@@ -251,64 +251,55 @@ impl TightUav {
                 for i in 0..3 {
                     cov[(i, i)] = cov[(i, i)].max(floor);
                 }
-                let bank = |pos: Vector3<f64>, cov: Matrix3<f64>| -> Result<TightModes, String> {
-                    let mut f = TightModes::new(t, pos, cov, self.params, self.noise, self.imu_seen);
-                    if let Some(a) = baro {
-                        // Already in the multilateration: not evidence for either hypothesis.
-                        f.update_altitude(a).map_err(|e| e.to_string())?;
-                        f.take_evidence();
-                    }
-                    Ok(f)
-                };
-                // A node's plane through the initial position: one hypothesis on each side of it
-                // (`TightHypotheses`), the likelier the main one.
-                let ground = self.params.ground_z_m.unwrap_or(f64::NEG_INFINITY);
-                let cut = self.params.rival_max_odds.and_then(|k| {
-                    let (node, plane) = self.fold_node(nodes, t, &sol.pos, &cov)?;
-                    Some((node, k, cut_at_height(&sol.pos, &cov, plane, ground)?))
-                });
-                self.fold = cut.map(|(node, ..)| node);
-                let made = match cut {
-                    Some((_, k, (up, down, ln_below))) => {
-                        let ((m, mc), (r, rc), log_odds, main_above) =
-                            if ln_below <= 0.0 { (up, down, ln_below, true) } else { (down, up, -ln_below, false) };
-                        bank(m, mc).and_then(|main| {
-                            let rival = bank(r, rc)?;
-                            Ok((TightHypotheses::with_rival(main, rival, log_odds, r.z, k, main_above), m.z))
-                        })
-                    }
-                    None => bank(sol.pos, cov).map(|main| (TightHypotheses::single(main), sol.pos.z)),
-                };
-                let (f, anchor_z) = match made {
-                    Ok(f) => f,
-                    Err(e) => {
-                        self.drop_filter(Some(e));
-                        return;
-                    }
-                };
+                let mut bank = TightModes::new(t, sol.pos, cov, self.params, self.noise, self.imu_seen);
+                if let Some(a) = baro
+                    && let Err(e) = bank.update_altitude(a)
+                {
+                    self.drop_filter(Some(e.to_string()));
+                    return;
+                }
+                let f = TightHypotheses::single(bank);
                 self.filter = Some(Box::new(f));
                 self.failure = None;
                 self.clear_window();
                 self.last_check_t = t;
-                self.anchor_z = Some(anchor_z);
+                self.anchor_z = Some(sol.pos.z);
                 self.anchor_from_gps = false;
                 self.last_anchor_t = t;
+                self.try_split(nodes, t);
             }
             Err(e) => self.drop_filter(Some(format!("initialisation: {e}"))),
         }
     }
 
-    /// The node whose horizontal plane cuts the initial position `N(pos, cov)` in two
-    /// (`TightHypotheses`, docs/METHOD.md "Two places at once"), with that plane's height: a node
-    /// at least [`FOLD_MIN_HEIGHT_M`] above the ground (the ground constraint already removes the
-    /// mirror under nodes on the ground) whose height is within 2 σ of the position's, the
-    /// nearest such. `None` without one.
+    /// Cut the new filter in two hypotheses at the plane of the fold node ([`Self::fold_node`]),
+    /// if there is one (`TightParams::rival_max_odds`). At the initialisation only: tried once a
+    /// second after it as well, a split late in a flight was decided the wrong way by reports
+    /// that looked decisive (README "The fold of a high node").
+    fn try_split(&mut self, nodes: &NodeTable, t: f64) {
+        let Some(k) = self.params.rival_max_odds else { return };
+        let Some(f) = self.filter.as_ref().filter(|f| !f.has_rival()) else { return };
+        let Some((node, plane)) = self.fold_node(nodes, t, &f.position(), &f.position_cov()) else { return };
+        let ground = self.params.ground_z_m.unwrap_or(f64::NEG_INFINITY);
+        let Some(f) = self.filter.as_mut() else { return };
+        match f.split(plane, ground, k) {
+            Ok(true) => self.fold = Some(node),
+            Ok(false) => {}
+            Err(e) => self.drop_filter(Some(e.to_string())),
+        }
+    }
+
+    /// The node whose horizontal plane cuts the position `N(pos, cov)` in two (`TightHypotheses`,
+    /// docs/METHOD.md "Two places at once"), with that plane's height: a fresh node at least
+    /// [`FOLD_MIN_HEIGHT_M`] above the ground (the ground constraint already removes the mirror
+    /// under nodes on the ground) whose height is within 2 σ of the position's, the nearest
+    /// such. `None` without one.
     fn fold_node(&self, nodes: &NodeTable, t: f64, pos: &Vector3<f64>, cov: &Matrix3<f64>) -> Option<(NodeIx, f64)> {
         let sz = cov[(2, 2)].max(0.0).sqrt();
         let ground = self.params.ground_z_m.unwrap_or(f64::NEG_INFINITY);
         self.slots
             .iter()
-            .filter(|s| s.n > 0)
+            .filter(|s| self.is_fresh(s, t))
             .filter_map(|s| {
                 let node = s.node?;
                 let p = nodes.position_at(node, t)?;

@@ -32,7 +32,7 @@ mod imm;
 mod init;
 mod params;
 
-pub use hypotheses::{Settled, TightHypotheses, cut_at_height};
+pub use hypotheses::{Settled, TightHypotheses, side_odds};
 pub use imm::TightModes;
 pub use init::{InitLink, InitSolution, multilaterate};
 pub use params::{CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, TightParams};
@@ -816,6 +816,27 @@ impl TightFilter {
         self.x.axpy((ceiling - z) / pzz, &u, 1.0);
         self.x[IP + 2] = ceiling;
         self.check("ceiling constraint")
+    }
+
+    /// Replace the state by the moments of its Gaussian truncated to heights in `[lo, hi]`, the
+    /// other states following the height through the covariance: one side of a node's plane for
+    /// a position hypothesis (`TightHypotheses::split`). Returns the mass that was inside.
+    pub fn truncate_height(&mut self, lo: f64, hi: f64) -> Result<f64, NumError> {
+        let pzz = self.P[(IP + 2, IP + 2)];
+        if !(pzz.is_finite() && pzz > 0.0) {
+            return Err(NumError::NotPositiveDefinite("height variance"));
+        }
+        let sz = pzz.sqrt();
+        let z = self.x[IP + 2];
+        let (mass, mean, var) = hypotheses::truncated_normal((lo - z) / sz, (hi - z) / sz);
+        if !(mass.is_finite() && mass > 0.0) {
+            return Err(NumError::NonFinite("height truncation"));
+        }
+        let gain = self.P.column(IP + 2).into_owned() / pzz;
+        self.x.axpy(sz * mean, &gain, 1.0);
+        self.P.ger(-pzz * (1.0 - var), &gain, &gain, 1.0);
+        self.check("height truncation")?;
+        Ok(mass)
     }
 
     /// Widen the position covariance by `add` (symmetric PSD) and the velocity variance by

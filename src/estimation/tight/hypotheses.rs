@@ -10,8 +10,9 @@
 //! linearises there, and holds that height with a σ of a few metres, right or 45 m wrong.
 //!
 //! So the initial Gaussian is cut at the plane of the nearest high node it straddles (the
-//! engine's `fold_node`, [`cut_at_height`]): one bank starts from its truncated moments above the
-//! plane, one from those between the ground and the plane, with prior odds the masses' ratio.
+//! engine's `fold_node`, [`TightHypotheses::split`]): one bank starts from its truncated moments
+//! above the plane, one from those between the ground and the plane, with prior odds the masses'
+//! ratio ([`side_odds`]).
 //! Both run on the same measurements, each kept on its side ([`TightHypotheses::keep_sides`],
 //! the plane moving with the node), so neither becomes the other. Each measurement multiplies the
 //! odds `rival : main` by the ratio of the likelihoods the two banks gave it before their update
@@ -88,6 +89,29 @@ impl TightHypotheses {
             main_above,
         });
         Self { main, rival, log_bound, settled: Settled::Unchanged }
+    }
+
+    /// Without a rival yet: cut the bank at the plane `z = plane` over the ground `floor`, one
+    /// bank on each side (each its Gaussian truncated to that side, [`TightModes::truncate_height`]), the likelier the main one, the
+    /// odds the masses' ratio; either is dropped once the odds pass `max_odds` either way. Whether
+    /// it was cut (not when a side would hold less than 10⁻³ of the mass).
+    pub fn split(&mut self, plane: f64, floor: f64, max_odds: f64) -> Result<bool, NumError> {
+        if self.rival.is_some() {
+            return Ok(false);
+        }
+        let sigma_z = self.main.position_cov()[(2, 2)].max(0.0).sqrt();
+        let Some(ln_below) = side_odds(self.main.position().z, sigma_z, plane, floor) else {
+            return Ok(false);
+        };
+        self.discard_evidence();
+        let (mut up, mut down) = (self.main.clone(), self.main.clone());
+        up.truncate_height(plane, f64::INFINITY)?;
+        down.truncate_height(floor, plane)?;
+        let (main, rival, log_odds, main_above) =
+            if ln_below <= 0.0 { (up, down, ln_below, true) } else { (down, up, -ln_below, false) };
+        let anchor_z = rival.position().z;
+        *self = Self::with_rival(main, rival, log_odds, anchor_z, max_odds, main_above);
+        Ok(self.rival.is_some())
     }
 
     /// Whether a rival runs.
@@ -324,47 +348,33 @@ impl TightHypotheses {
     }
 }
 
-/// A Gaussian's mean and covariance.
-pub type Part = (Vector3<f64>, Matrix3<f64>);
+/// `ln (mass below / mass above)` of the height `N(z, σz²)` cut by the plane `plane` over the
+/// ground `floor` (`-∞` for none): the part below is the one between the ground and the plane,
+/// the mass under the ground being the ground constraint's. `None` when either part holds less
+/// than 10⁻³ of the mass, or σz is not positive.
+pub fn side_odds(z: f64, sigma_z: f64, plane: f64, floor: f64) -> Option<f64> {
+    if !(sigma_z.is_finite() && sigma_z > 0.0 && plane.is_finite() && floor < plane) {
+        return None;
+    }
+    let alpha = (plane - z) / sigma_z;
+    let ground = if floor.is_finite() { (floor - z) / sigma_z } else { f64::NEG_INFINITY };
+    let (above, _, _) = truncated_normal(alpha, f64::INFINITY);
+    let (below, _, _) = truncated_normal(ground, alpha);
+    if above.is_nan() || below.is_nan() || above.min(below) < 1e-3 {
+        return None;
+    }
+    Some((below / above).ln())
+}
 
-/// `N(pos, cov)` cut by the horizontal plane `z = plane`, above the ground `floor` (`-∞` for
-/// none): the moments of its part above the plane and of its part between the ground and the
-/// plane (each the truncated Gaussian's mean and covariance, the other axes following the height
-/// through the covariance), and `ln (mass below / mass above)`; the mass under the ground is
-/// the ground constraint's and counts for neither. `None` when either part holds less than
-/// 10⁻³ of the mass or the height's variance is not positive.
-pub fn cut_at_height(
-    pos: &Vector3<f64>,
-    cov: &Matrix3<f64>,
-    plane: f64,
-    floor: f64,
-) -> Option<(Part, Part, f64)> {
-    let pzz = cov[(2, 2)];
-    if !(pzz.is_finite() && pzz > 0.0 && plane.is_finite() && floor < plane) {
-        return None;
-    }
-    let sz = pzz.sqrt();
-    let gain = cov.column(2) / pzz;
-    // The standard normal truncated to [a, b]: mass Z = Φ(b) − Φ(a), mean (φ(a) − φ(b))/Z,
-    // variance 1 + (aφ(a) − bφ(b))/Z − mean².
-    let part = |a: f64, b: f64| {
-        let z = 0.5 * (erfc(a / std::f64::consts::SQRT_2) - erfc(b / std::f64::consts::SQRT_2));
-        let (fa, fb) = (pdf(a), pdf(b));
-        let (afa, bfb) = (if a.is_finite() { a * fa } else { 0.0 }, if b.is_finite() { b * fb } else { 0.0 });
-        let mean_s = (fa - fb) / z;
-        let var_s = (1.0 + (afa - bfb) / z - mean_s * mean_s).clamp(0.0, 1.0);
-        let mean = pos + gain * (sz * mean_s);
-        let c = cov - gain * gain.transpose() * (pzz * (1.0 - var_s));
-        (z, mean, 0.5 * (c + c.transpose()))
-    };
-    let alpha = (plane - pos.z) / sz;
-    let ground = if floor.is_finite() { (floor - pos.z) / sz } else { f64::NEG_INFINITY };
-    let (za, ma, ca) = part(alpha, f64::INFINITY);
-    let (zb, mb, cb) = part(ground, alpha);
-    if za.is_nan() || zb.is_nan() || za.min(zb) < 1e-3 {
-        return None;
-    }
-    Some(((ma, ca), (mb, cb), (zb / za).ln()))
+/// The standard normal truncated to `[a, b]`: its mass `Z = Φ(b) − Φ(a)`, mean
+/// `(φ(a) − φ(b))/Z` and variance `1 + (aφ(a) − bφ(b))/Z − mean²` (within [0, 1]).
+pub(super) fn truncated_normal(a: f64, b: f64) -> (f64, f64, f64) {
+    let z = 0.5 * (erfc(a / std::f64::consts::SQRT_2) - erfc(b / std::f64::consts::SQRT_2));
+    let (fa, fb) = (pdf(a), pdf(b));
+    let (afa, bfb) = (if a.is_finite() { a * fa } else { 0.0 }, if b.is_finite() { b * fb } else { 0.0 });
+    let mean = (fa - fb) / z;
+    let var = (1.0 + (afa - bfb) / z - mean * mean).clamp(0.0, 1.0);
+    (z, mean, var)
 }
 
 /// The standard normal density (0 at ±∞).
@@ -407,35 +417,44 @@ mod tests {
         assert_eq!(erfc(f64::NEG_INFINITY), 2.0);
     }
 
-    /// Without a ground, the two parts weighed by their masses are the Gaussian again: same mean,
-    /// same covariance.
-    #[test]
-    fn the_two_parts_of_a_cut_make_up_the_gaussian() {
-        let pos = Vector3::new(3.0, -2.0, 40.0);
-        let cov = Matrix3::new(90.0, 10.0, 30.0, 10.0, 60.0, -20.0, 30.0, -20.0, 400.0);
-        let ((ma, ca), (mb, cb), ln_below) = cut_at_height(&pos, &cov, 50.0, f64::NEG_INFINITY).unwrap();
-        let wb = 1.0 / (1.0 + (-ln_below).exp());
-        let (m, c) = mixture(&ma, &ca, &mb, &cb, [1.0 - wb, wb]);
-        assert!((m - pos).norm() < 1e-5, "mean {m} against {pos}");
-        assert!((c - cov).norm() < 1e-3 * cov.norm(), "covariance {c} against {cov}");
-        assert!(ma.z > 50.0 && mb.z < 50.0, "each part's mean on its side: {} / {}", ma.z, mb.z);
-        // The plane is half a σ above the mean: P(z < 50) = Φ(0.5) = 0.691.
-        assert!((wb - 0.691_462).abs() < 1e-5, "mass below {wb}");
-    }
-
-    #[test]
-    fn the_part_below_stays_above_the_ground_and_a_thin_part_is_no_cut() {
-        let pos = Vector3::new(0.0, 0.0, 30.0);
-        let cov = Matrix3::from_diagonal(&Vector3::new(100.0, 100.0, 900.0));
-        let (_, (mb, _), _) = cut_at_height(&pos, &cov, 50.0, 0.0).unwrap();
-        assert!(mb.z > 0.0 && mb.z < 50.0, "mean of the part between ground and plane: {}", mb.z);
-        assert!(cut_at_height(&pos, &cov, 200.0, 0.0).is_none(), "a plane 5.7 σ away leaves nothing above");
-        assert!(cut_at_height(&pos, &Matrix3::zeros(), 50.0, 0.0).is_none());
-    }
-
     fn bank(z: f64) -> TightModes {
         let cov = Matrix3::from_diagonal(&Vector3::new(4.0, 4.0, 100.0));
         TightModes::new(0.0, Vector3::new(0.0, 0.0, z), cov, TightParams::default(), NoiseParams::default(), true)
+    }
+
+    /// Without a ground, the two halves of a split weighed by their odds are the Gaussian again:
+    /// same mean, same covariance (position and velocity, the velocity correlated with the height).
+    #[test]
+    fn the_two_halves_of_a_split_make_up_the_gaussian() {
+        let mut one = bank(45.0);
+        one.update_velocity(&Vector3::new(0.0, 0.0, 1.0)).unwrap();
+        one.predict(2.0).unwrap();
+        let (pos, cov) = (one.position(), one.position_cov());
+        let (vel, vel_cov) = one.velocity_at(2.0);
+        let mut h = TightHypotheses::single(one);
+        assert!(h.split(50.0, f64::NEG_INFINITY, 1000.0).unwrap());
+        // The plane is above the mean: the lower half is the likelier one, and the main one.
+        let (down, up) = (h.main.position(), h.rival.as_ref().unwrap().bank.position());
+        assert!(up.z > 50.0 && down.z < 50.0, "each half on its side: {} / {}", up.z, down.z);
+        assert!(h.rival_weight() < 0.5);
+        assert!((h.position() - pos).norm() < 1e-5, "mean {} against {pos}", h.position());
+        assert!((h.position_cov() - cov).norm() < 1e-3 * cov.norm(), "covariance {} against {cov}", h.position_cov());
+        let (v, vc) = h.velocity_at(2.0);
+        assert!((v - vel).norm() < 1e-5 && (vc - vel_cov).norm() < 1e-3 * vel_cov.norm(), "velocity {v} against {vel}");
+    }
+
+    #[test]
+    fn side_odds_count_the_ground_and_a_thin_side_is_no_cut() {
+        // Half a σ below the plane and no ground: P(below) = Φ(0.5) = 0.691.
+        let ln = side_odds(45.0, 10.0, 50.0, f64::NEG_INFINITY).unwrap();
+        assert!((1.0 / (1.0 + (-ln).exp()) - 0.691_462).abs() < 1e-5);
+        // A ground 4.5 σ under the mean takes almost nothing; one at the mean takes half the rest.
+        let with_ground = side_odds(45.0, 10.0, 50.0, 0.0).unwrap();
+        assert!((with_ground - ln).abs() < 1e-3);
+        let half = side_odds(45.0, 10.0, 50.0, 45.0).unwrap();
+        assert!(((half.exp()) - (0.691_462 - 0.5) / (1.0 - 0.691_462)).abs() < 1e-4);
+        assert!(side_odds(30.0, 30.0, 200.0, 0.0).is_none(), "a plane 5.7 σ away leaves nothing above");
+        assert!(side_odds(30.0, 0.0, 50.0, 0.0).is_none());
     }
 
     #[test]

@@ -235,6 +235,12 @@ impl TightModes {
         self.each(|f| f.constrain_below(ceiling))
     }
 
+    /// Truncate each model's Gaussian to heights in `[lo, hi]` (see
+    /// [`TightFilter::truncate_height`]).
+    pub fn truncate_height(&mut self, lo: f64, hi: f64) -> Result<(), NumError> {
+        self.each(|f| f.truncate_height(lo, hi).map(|_| ()))
+    }
+
     pub fn inflate(&mut self, add: &Matrix3<f64>, vel_var: f64) -> Result<(), NumError> {
         self.each(|f| f.inflate(add, vel_var))
     }
