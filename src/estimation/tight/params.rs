@@ -116,12 +116,15 @@ pub struct TightParams {
     /// also tried, better on `no-imu` and worse on danis-rectangular (4.10 → 4.28 m); uncapped,
     /// kolakowski-robot-test 3.43 → 4.94 m.
     pub slope_spread: Option<f64>,
-    /// A second position hypothesis (`estimation::tight::TightHypotheses`): when the
-    /// initialisation's multilateration ends in two minima apart whose likelihoods are within this
-    /// factor, both are followed, weighed by the evidence of every later measurement, and the
-    /// fix is their mixture; the loser is dropped once the odds pass this factor. `None` = the
-    /// best minimum alone. Default `Some(1000)`: a hypothesis goes only when the reports make it a
-    /// thousand times less likely than the other (a cost 2 ln 1000 ≈ 13.8 higher, 3.7 σ).
+    /// Two height hypotheses at a high node's plane (`estimation::tight::TightHypotheses`,
+    /// docs/METHOD.md "Two places at once"): a new filter whose height straddles the plane of a
+    /// node at least 6 m above the ground is cut there, one hypothesis on each side, both
+    /// followed and weighed by the likelihood of every later measurement, the fix their mixture;
+    /// the loser is dropped once the odds pass this factor. `None` = one filter. Default
+    /// `Some(1000)`: a hypothesis goes only when the reports make it a thousand times less likely
+    /// than the other (3.7 σ of evidence). Measured on the grid
+    /// (README "The fold of a high node"): `no-baro` p80 24.38 → 18.42 m, coverage95 0.81 → 0.94;
+    /// `no-imu` 36.10 → 34.62 m, 0.80 → 0.83; every other row unchanged.
     pub rival_max_odds: Option<f64>,
     /// Without a barometer, the height is the weakly observed axis (nodes and target near one
     /// plane, or a ground ring): a pseudo-measurement `z = z_ref + n`, n ~ N(0, σ²), pulls the
