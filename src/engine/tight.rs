@@ -283,8 +283,14 @@ impl TightUav {
         let ground = self.params.ground_z_m.unwrap_or(f64::NEG_INFINITY);
         let Some(f) = self.filter.as_mut() else { return };
         match f.split(plane, ground, k) {
-            Ok(true) => self.fold = Some(node),
-            Ok(false) => {}
+            Ok(Some(main_z)) => {
+                self.fold = Some(node);
+                // The height anchor holds each hypothesis on its own side.
+                if !self.anchor_from_gps {
+                    self.anchor_z = Some(main_z);
+                }
+            }
+            Ok(None) => {}
             Err(e) => self.drop_filter(Some(e.to_string())),
         }
     }
@@ -323,7 +329,7 @@ impl TightUav {
         }
     }
 
-    /// When the rival hypothesis has won, the height anchor holds its initialisation's height
+    /// When the rival hypothesis has won, the height anchor holds its height at the split
     /// (unless a GPS fix gave the anchor its height).
     fn follow_swap(&mut self) {
         if let Some(f) = self.filter.as_mut()

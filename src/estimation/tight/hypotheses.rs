@@ -37,7 +37,7 @@ struct Rival {
     log_odds: f64,
     /// Whether the main bank is the part above the node's plane (and the rival the part below).
     main_above: bool,
-    /// Height the rival's height anchor holds (its initialisation's).
+    /// Height the rival's height anchor holds (its own at the split).
     anchor_z: f64,
 }
 
@@ -93,15 +93,16 @@ impl TightHypotheses {
 
     /// Without a rival yet: cut the bank at the plane `z = plane` over the ground `floor`, one
     /// bank on each side (each its Gaussian truncated to that side, [`TightModes::truncate_height`]), the likelier the main one, the
-    /// odds the masses' ratio; either is dropped once the odds pass `max_odds` either way. Whether
-    /// it was cut (not when a side would hold less than 10⁻³ of the mass).
-    pub fn split(&mut self, plane: f64, floor: f64, max_odds: f64) -> Result<bool, NumError> {
+    /// odds the masses' ratio; either is dropped once the odds pass `max_odds` either way. The
+    /// main bank's height when it was cut (not when a side would hold less than 10⁻³ of the
+    /// mass); each bank's height anchor holds its own height at the cut.
+    pub fn split(&mut self, plane: f64, floor: f64, max_odds: f64) -> Result<Option<f64>, NumError> {
         if self.rival.is_some() {
-            return Ok(false);
+            return Ok(None);
         }
         let sigma_z = self.main.position_cov()[(2, 2)].max(0.0).sqrt();
         let Some(ln_below) = side_odds(self.main.position().z, sigma_z, plane, floor) else {
-            return Ok(false);
+            return Ok(None);
         };
         self.discard_evidence();
         let (mut up, mut down) = (self.main.clone(), self.main.clone());
@@ -109,9 +110,9 @@ impl TightHypotheses {
         down.truncate_height(floor, plane)?;
         let (main, rival, log_odds, main_above) =
             if ln_below <= 0.0 { (up, down, ln_below, true) } else { (down, up, -ln_below, false) };
-        let anchor_z = rival.position().z;
+        let (main_z, anchor_z) = (main.position().z, rival.position().z);
         *self = Self::with_rival(main, rival, log_odds, anchor_z, max_odds, main_above);
-        Ok(self.rival.is_some())
+        Ok(self.rival.is_some().then_some(main_z))
     }
 
     /// Whether a rival runs.
@@ -432,7 +433,7 @@ mod tests {
         let (pos, cov) = (one.position(), one.position_cov());
         let (vel, vel_cov) = one.velocity_at(2.0);
         let mut h = TightHypotheses::single(one);
-        assert!(h.split(50.0, f64::NEG_INFINITY, 1000.0).unwrap());
+        assert!(h.split(50.0, f64::NEG_INFINITY, 1000.0).unwrap().is_some_and(|z| z < 50.0));
         // The plane is above the mean: the lower half is the likelier one, and the main one.
         let (down, up) = (h.main.position(), h.rival.as_ref().unwrap().bank.position());
         assert!(up.z > 50.0 && down.z < 50.0, "each half on its side: {} / {}", up.z, down.z);

@@ -124,7 +124,7 @@ pub struct TightParams {
     /// `Some(1000)`: a hypothesis goes only when the reports make it a thousand times less likely
     /// than the other (3.7 σ of evidence). Measured on the grid
     /// (README "The fold of a high node"): `no-baro` p80 24.38 → 18.42 m, coverage95 0.81 → 0.94;
-    /// `no-imu` 36.10 → 34.62 m, 0.80 → 0.83; every other row unchanged.
+    /// `no-imu` 36.10 → 34.28 m, 0.80 → 0.84; every other row unchanged.
     pub rival_max_odds: Option<f64>,
     /// Without a barometer, the height is the weakly observed axis (nodes and target near one
     /// plane, or a ground ring): a pseudo-measurement `z = z_ref + n`, n ~ N(0, σ²), pulls the
