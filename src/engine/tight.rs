@@ -14,8 +14,8 @@ use crate::estimation::channel::{Channel, LN10};
 use crate::estimation::channel_est::correlated_variance;
 use crate::estimation::params::NoiseParams;
 use crate::estimation::tight::{
-    CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, Gate, InitLink, InnovationStats, MAX_LINKS, Settled,
-    TightHypotheses, TightModes, TightParams, multilaterate,
+    CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, Gate, InitLink, InnovationStats, MAX_LINKS, TightHypotheses,
+    TightModes, TightParams, multilaterate,
 };
 
 /// GDOP reported when the fresh links do not span 3-D (`Fix::gdop` is never infinite).
@@ -333,7 +333,7 @@ impl TightUav {
     /// (unless a GPS fix gave the anchor its height).
     fn follow_swap(&mut self) {
         if let Some(f) = self.filter.as_mut()
-            && let Settled::Swapped { anchor_z } = f.take_settled()
+            && let Some(anchor_z) = f.take_swap()
             && !self.anchor_from_gps
         {
             self.anchor_z = Some(anchor_z);

@@ -32,7 +32,7 @@ mod imm;
 mod init;
 mod params;
 
-pub use hypotheses::{Settled, TightHypotheses, side_odds};
+pub use hypotheses::{TightHypotheses, side_odds};
 pub use imm::TightModes;
 pub use init::{InitLink, InitSolution, multilaterate};
 pub use params::{CONSIDER_MIN_GAMMA_SIGMA, CONSIDER_MIN_P0_SIGMA_DB, TightParams};
@@ -797,11 +797,7 @@ impl TightFilter {
         if !(floor.is_finite() && z < floor) {
             return Ok(());
         }
-        let pzz = self.P[(IP + 2, IP + 2)];
-        let u = self.P.column(IP + 2).into_owned();
-        self.x.axpy((floor - z) / pzz, &u, 1.0);
-        self.x[IP + 2] = floor;
-        self.check("ground constraint")
+        self.move_height_to(floor, "ground constraint")
     }
 
     /// Keep the height at or below `ceiling` (see [`Self::constrain_above`]): one side of a
@@ -811,17 +807,23 @@ impl TightFilter {
         if !(ceiling.is_finite() && z > ceiling) {
             return Ok(());
         }
+        self.move_height_to(ceiling, "ceiling constraint")
+    }
+
+    /// Set the height to `z`, the other states moved along through the covariance (the
+    /// projection of the constraints above and below).
+    fn move_height_to(&mut self, z: f64, what: &'static str) -> Result<(), NumError> {
         let pzz = self.P[(IP + 2, IP + 2)];
         let u = self.P.column(IP + 2).into_owned();
-        self.x.axpy((ceiling - z) / pzz, &u, 1.0);
-        self.x[IP + 2] = ceiling;
-        self.check("ceiling constraint")
+        self.x.axpy((z - self.x[IP + 2]) / pzz, &u, 1.0);
+        self.x[IP + 2] = z;
+        self.check(what)
     }
 
     /// Replace the state by the moments of its Gaussian truncated to heights in `[lo, hi]`, the
     /// other states following the height through the covariance: one side of a node's plane for
-    /// a position hypothesis (`TightHypotheses::split`). Returns the mass that was inside.
-    pub fn truncate_height(&mut self, lo: f64, hi: f64) -> Result<f64, NumError> {
+    /// a position hypothesis (`TightHypotheses::split`).
+    pub fn truncate_height(&mut self, lo: f64, hi: f64) -> Result<(), NumError> {
         let pzz = self.P[(IP + 2, IP + 2)];
         if !(pzz.is_finite() && pzz > 0.0) {
             return Err(NumError::NotPositiveDefinite("height variance"));
@@ -835,8 +837,7 @@ impl TightFilter {
         let gain = self.P.column(IP + 2).into_owned() / pzz;
         self.x.axpy(sz * mean, &gain, 1.0);
         self.P.ger(-pzz * (1.0 - var), &gain, &gain, 1.0);
-        self.check("height truncation")?;
-        Ok(mass)
+        self.check("height truncation")
     }
 
     /// Widen the position covariance by `add` (symmetric PSD) and the velocity variance by

@@ -41,15 +41,6 @@ struct Rival {
     anchor_z: f64,
 }
 
-/// What [`TightHypotheses`] did with its rival at the last measurement.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Settled {
-    /// Nothing changed.
-    Unchanged,
-    /// The rival won and is the main bank now; its anchor height is this.
-    Swapped { anchor_z: f64 },
-}
-
 /// The `tight` filter's banks: the main one and, while the reports leave two places open, a
 /// rival (see the module documentation).
 #[derive(Debug, Clone)]
@@ -58,22 +49,21 @@ pub struct TightHypotheses {
     rival: Option<Rival>,
     /// `ln` of the odds bound (`TightParams::rival_max_odds`).
     log_bound: f64,
-    /// A swap not yet reported by [`TightHypotheses::take_settled`].
-    settled: Settled,
+    /// The anchor height of a rival that won and is the main bank now, until
+    /// [`TightHypotheses::take_swap`] reports it.
+    swapped_anchor: Option<f64>,
 }
 
 impl TightHypotheses {
     /// One bank, no rival.
     pub fn single(main: TightModes) -> Self {
-        Self { main, rival: None, log_bound: f64::INFINITY, settled: Settled::Unchanged }
+        Self { main, rival: None, log_bound: f64::INFINITY, swapped_anchor: None }
     }
 
-    /// The main bank and a rival with `ln odds` `log_odds` against it (from the initialisation's
-    /// costs), its anchor at `rival_anchor_z`; either is dropped once the odds pass `max_odds`
-    /// either way.
-    /// Each bank keeps to its side of a node's plane ([`Self::keep_sides`]), the main one above
-    /// it when `main_above`.
-    pub fn with_rival(
+    /// The main bank and a rival with `ln odds` `log_odds` against it, its anchor at
+    /// `rival_anchor_z`, either dropped once the odds pass `max_odds` either way; each keeps to
+    /// its side of a node's plane ([`Self::keep_sides`]), the main one above it when `main_above`.
+    fn with_rival(
         main: TightModes,
         rival: TightModes,
         log_odds: f64,
@@ -88,14 +78,15 @@ impl TightHypotheses {
             anchor_z: rival_anchor_z,
             main_above,
         });
-        Self { main, rival, log_bound, settled: Settled::Unchanged }
+        Self { main, rival, log_bound, swapped_anchor: None }
     }
 
     /// Without a rival yet: cut the bank at the plane `z = plane` over the ground `floor`, one
-    /// bank on each side (each its Gaussian truncated to that side, [`TightModes::truncate_height`]), the likelier the main one, the
-    /// odds the masses' ratio; either is dropped once the odds pass `max_odds` either way. The
-    /// main bank's height when it was cut (not when a side would hold less than 10⁻³ of the
-    /// mass); each bank's height anchor holds its own height at the cut.
+    /// bank on each side (its Gaussian truncated to that side, [`TightModes::truncate_height`]),
+    /// the likelier the main one, the odds the masses' ratio; either is dropped once the odds
+    /// pass `max_odds` either way. Returns the main bank's height at the cut (`None`, no cut,
+    /// when a side would hold less than 10⁻³ of the mass); each bank's height anchor holds its
+    /// own height at the cut.
     pub fn split(&mut self, plane: f64, floor: f64, max_odds: f64) -> Result<Option<f64>, NumError> {
         if self.rival.is_some() {
             return Ok(None);
@@ -120,14 +111,14 @@ impl TightHypotheses {
         self.rival.is_some()
     }
 
-    /// The rival's weight in the mixture (0 without one).
-    pub fn rival_weight(&self) -> f64 {
-        self.rival.as_ref().map_or(0.0, |r| weight(r.log_odds))
+    /// The rival's weight in the mixture, `1/(1 + e^{−ln odds})` (0 without one).
+    fn rival_weight(&self) -> f64 {
+        self.rival.as_ref().map_or(0.0, |r| 1.0 / (1.0 + (-r.log_odds).exp()))
     }
 
-    /// The last swap, reported once.
-    pub fn take_settled(&mut self) -> Settled {
-        std::mem::replace(&mut self.settled, Settled::Unchanged)
+    /// The anchor height of the rival that last won, reported once.
+    pub fn take_swap(&mut self) -> Option<f64> {
+        self.swapped_anchor.take()
     }
 
     fn each(&mut self, mut op: impl FnMut(&mut TightModes) -> Result<(), NumError>) -> Result<(), NumError> {
@@ -170,7 +161,7 @@ impl TightHypotheses {
     fn promote_rival(&mut self) {
         if let Some(r) = self.rival.take() {
             self.main = *r.bank;
-            self.settled = Settled::Swapped { anchor_z: r.anchor_z };
+            self.swapped_anchor = Some(r.anchor_z);
         }
     }
 
@@ -296,7 +287,7 @@ impl TightHypotheses {
     pub fn consider_position_cov_at(&self, t: f64) -> Matrix3<f64> {
         let a = self.main.consider_position_cov_at(t);
         let Some(r) = self.rival.as_ref() else { return a };
-        let w = weight(r.log_odds);
+        let w = self.rival_weight();
         a * (1.0 - w) + r.bank.consider_position_cov_at(t) * w
     }
 
@@ -304,7 +295,7 @@ impl TightHypotheses {
         let (a, ca) = g(&self.main);
         let Some(r) = self.rival.as_ref() else { return (a, ca) };
         let (b, cb) = g(&r.bank);
-        let w = weight(r.log_odds);
+        let w = self.rival_weight();
         mixture(&a, &ca, &b, &cb, [1.0 - w, w])
     }
 
@@ -396,11 +387,6 @@ fn erfc(x: f64) -> f64 {
     if x >= 0.0 { e } else { 2.0 - e }
 }
 
-/// The rival's weight `1/(1 + e^{−ln odds})`.
-fn weight(log_odds: f64) -> f64 {
-    1.0 / (1.0 + (-log_odds).exp())
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -472,7 +458,7 @@ mod tests {
         assert!(h.rival_weight() > 0.5, "the altitude is evidence for the lower one");
         h.update_position(&Vector3::new(0.0, 0.0, 35.0)).unwrap();
         assert!(!h.has_rival(), "a GPS position leaves one");
-        assert_eq!(h.take_settled(), Settled::Swapped { anchor_z: 40.0 });
+        assert_eq!(h.take_swap(), Some(40.0));
         assert!((h.position().z - 35.0).abs() < 2.0);
     }
 }

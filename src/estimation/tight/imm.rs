@@ -238,7 +238,7 @@ impl TightModes {
     /// Truncate each model's Gaussian to heights in `[lo, hi]` (see
     /// [`TightFilter::truncate_height`]).
     pub fn truncate_height(&mut self, lo: f64, hi: f64) -> Result<(), NumError> {
-        self.each(|f| f.truncate_height(lo, hi).map(|_| ()))
+        self.each(|f| f.truncate_height(lo, hi))
     }
 
     pub fn inflate(&mut self, add: &Matrix3<f64>, vel_var: f64) -> Result<(), NumError> {
